@@ -1,0 +1,51 @@
+//! The `mtft` command. Each subcommand lives in its own file under `cmd/`.
+//!
+//! Exit codes: 0 success, 1 a runtime error (bad input, unreadable file, model
+//! failure), 2 a usage error (clap).
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+/// MTFT trajectory prediction: predict where vehicles drive next from incomplete tracks.
+#[derive(Debug, Parser)]
+#[command(name = "mtft", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    Predict(cmd::predict::Args),
+    Import(cmd::import::Args),
+    Info(cmd::info::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Predict(a) => cmd::predict::run(a),
+        Command::Import(a) => cmd::import::run(a),
+        Command::Info(a) => cmd::info::run(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // A closed pipe (`mtft ... | head`) is not an error worth reporting.
+            if e.chain().any(|c| {
+                c.downcast_ref::<std::io::Error>()
+                    .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            }) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}

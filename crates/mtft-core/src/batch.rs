@@ -1,0 +1,384 @@
+//! The batch file: the project's interchange format for prepared scenes.
+//!
+//! A safetensors file with
+//! * `history` f32 `[N, L, 2]`: positions in metres, relative to each scene's target,
+//! * `observed` u8 `[N, L]`: 1 where the position was observed,
+//! * `scene_sizes` i64 `[B]`: rows per scene; row 0 of each scene is its target,
+//! * optionally `future` f32 `[B, T, 2]`: the targets' ground truth,
+//!
+//! and string metadata; `mtft.preset` names the preset the scenes were built for.
+//! Predictions are written the same way with a single tensor `prediction` f32 `[B, T, 2]`.
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::Path;
+
+use safetensors::{Dtype, SafeTensors};
+
+use crate::config::Preset;
+use crate::error::{Error, Result};
+
+/// Metadata key holding the preset name.
+pub const PRESET_KEY: &str = "mtft.preset";
+
+/// Prepared scenes in memory (plain row-major data, no tensors).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Batch {
+    /// `[N, L, 2]`
+    pub history: Vec<f32>,
+    /// `[N, L]`, 0 or 1.
+    pub observed: Vec<u8>,
+    /// `[B]`, each at least 1, summing to N.
+    pub scene_sizes: Vec<usize>,
+    /// History steps L.
+    pub history_len: usize,
+    /// `[B, T, 2]` when the ground truth is known.
+    pub future: Option<Vec<f32>>,
+    /// Future steps T (0 when there is no future).
+    pub future_len: usize,
+    /// Free-form string metadata (preset, sources, target ids, ...).
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl Batch {
+    /// Vehicles N over all scenes.
+    pub fn num_rows(&self) -> usize {
+        self.scene_sizes.iter().sum()
+    }
+
+    /// Scenes B.
+    pub fn num_scenes(&self) -> usize {
+        self.scene_sizes.len()
+    }
+
+    /// Row range of each scene; the first row of each is its target.
+    pub fn scene_ranges(&self) -> Vec<Range<usize>> {
+        let mut start = 0;
+        self.scene_sizes
+            .iter()
+            .map(|&s| {
+                let r = start..start + s;
+                start += s;
+                r
+            })
+            .collect()
+    }
+
+    pub fn preset(&self) -> Option<Result<Preset>> {
+        self.metadata.get(PRESET_KEY).map(|p| p.parse())
+    }
+
+    /// Checks that all arrays agree in shape and that `observed` is 0/1.
+    pub fn validate(&self) -> Result<()> {
+        let l = self.history_len;
+        if l == 0 {
+            return Err(Error::Input("history has 0 steps".into()));
+        }
+        if let Some(i) = self.scene_sizes.iter().position(|&s| s == 0) {
+            return Err(Error::Input(format!("scene {i} has no rows (scene_sizes[{i}] = 0)")));
+        }
+        let n = self.num_rows();
+        if self.history.len() != n * l * 2 {
+            return Err(Error::Input(format!(
+                "history has {} values, expected N*L*2 = {n}*{l}*2 (N = sum of scene_sizes)",
+                self.history.len()
+            )));
+        }
+        if self.observed.len() != n * l {
+            return Err(Error::Input(format!(
+                "observed has {} values, expected N*L = {n}*{l}",
+                self.observed.len()
+            )));
+        }
+        if let Some(i) = self.observed.iter().position(|&o| o > 1) {
+            return Err(Error::Input(format!(
+                "observed[{}, {}] = {}, expected 0 or 1",
+                i / l,
+                i % l,
+                self.observed[i]
+            )));
+        }
+        if let Some(f) = &self.future {
+            let (b, t) = (self.num_scenes(), self.future_len);
+            if t == 0 || f.len() != b * t * 2 {
+                return Err(Error::Input(format!(
+                    "future has {} values, expected B*T*2 with B = {b}, T = {t}",
+                    f.len()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads a batch file, checking names, dtypes and shapes.
+    pub fn read(path: impl AsRef<Path>) -> Result<Batch> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| Error::Safetensors {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        let metadata: BTreeMap<String, String> = meta
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
+
+        let history = tensor(path, &st, "history", Dtype::F32, 3)?;
+        let (n, l) = (history.0[0], history.0[1]);
+        if history.0[2] != 2 {
+            return Err(shape_error(path, "history", "[N, L, 2]", &history.0));
+        }
+        let observed = tensor(path, &st, "observed", Dtype::U8, 2)?;
+        if observed.0 != [n, l] {
+            return Err(shape_error(path, "observed", &format!("[{n}, {l}]"), &observed.0));
+        }
+        let sizes = tensor(path, &st, "scene_sizes", Dtype::I64, 1)?;
+        let scene_sizes = sizes
+            .1
+            .chunks_exact(8)
+            .enumerate()
+            .map(|(i, c)| {
+                let v = i64::from_le_bytes(c.try_into().expect("chunk of 8"));
+                usize::try_from(v).ok().filter(|&v| v > 0).ok_or_else(|| {
+                    Error::Input(format!("{}: scene_sizes[{i}] = {v}, expected > 0", path.display()))
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let (future, future_len) = if st.names().contains(&"future") {
+            let f = tensor(path, &st, "future", Dtype::F32, 3)?;
+            if f.0[0] != scene_sizes.len() || f.0[2] != 2 {
+                return Err(shape_error(
+                    path,
+                    "future",
+                    &format!("[{}, T, 2]", scene_sizes.len()),
+                    &f.0,
+                ));
+            }
+            (Some(f32s(&f.1)), f.0[1])
+        } else {
+            (None, 0)
+        };
+        let batch = Batch {
+            history: f32s(&history.1),
+            observed: observed.1.to_vec(),
+            scene_sizes,
+            history_len: l,
+            future,
+            future_len,
+            metadata,
+        };
+        if batch.num_rows() != n {
+            return Err(Error::Input(format!(
+                "{}: scene_sizes sum to {}, but history has N = {n} rows",
+                path.display(),
+                batch.num_rows()
+            )));
+        }
+        batch
+            .validate()
+            .map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
+        Ok(batch)
+    }
+
+    /// Writes the batch whole or not at all (a temporary file renamed into place).
+    pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
+        self.validate()?;
+        let (n, l) = (self.num_rows(), self.history_len);
+        let sizes: Vec<u8> = self
+            .scene_sizes
+            .iter()
+            .flat_map(|&s| (s as i64).to_le_bytes())
+            .collect();
+        let mut tensors = vec![
+            ("history".to_string(), Dtype::F32, vec![n, l, 2], f32_bytes(&self.history)),
+            ("observed".to_string(), Dtype::U8, vec![n, l], self.observed.clone()),
+            ("scene_sizes".to_string(), Dtype::I64, vec![self.num_scenes()], sizes),
+        ];
+        if let Some(f) = &self.future {
+            tensors.push((
+                "future".to_string(),
+                Dtype::F32,
+                vec![self.num_scenes(), self.future_len, 2],
+                f32_bytes(f),
+            ));
+        }
+        write_tensors(path.as_ref(), tensors, &self.metadata)
+    }
+}
+
+/// Writes `prediction` f32 `[B, T, 2]` with the given metadata.
+pub fn write_prediction(
+    path: impl AsRef<Path>,
+    prediction: &[f32],
+    future_len: usize,
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    let b = prediction.len() / (future_len * 2).max(1);
+    write_tensors(
+        path.as_ref(),
+        vec![(
+            "prediction".to_string(),
+            Dtype::F32,
+            vec![b, future_len, 2],
+            f32_bytes(prediction),
+        )],
+        metadata,
+    )
+}
+
+/// Reads `prediction` f32 `[B, T, 2]` back: returns the values and T.
+pub fn read_prediction(path: impl AsRef<Path>) -> Result<(Vec<f32>, usize)> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
+    let (shape, data) = tensor(path, &st, "prediction", Dtype::F32, 3)?;
+    Ok((f32s(data), shape[1]))
+}
+
+/// Serialises named raw tensors to `path` through a temporary file in the same folder.
+pub(crate) fn write_tensors(
+    path: &Path,
+    tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)>,
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    let views = tensors
+        .iter()
+        .map(|(name, dtype, shape, data)| {
+            safetensors::tensor::TensorView::new(*dtype, shape.clone(), data)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| Error::Input(format!("tensor `{name}`: {e}")))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let meta = (!metadata.is_empty()).then(|| metadata.clone().into_iter().collect());
+    let bytes = safetensors::tensor::serialize(views, meta).map_err(|e| Error::Safetensors {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
+    write_atomically(path, &bytes)
+}
+
+/// Writes `bytes` to a temporary file beside `path`, then renames it into place, so a
+/// reader never sees a half-written file.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    result.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })
+}
+
+fn tensor<'a>(
+    path: &Path,
+    st: &SafeTensors<'a>,
+    name: &str,
+    dtype: Dtype,
+    rank: usize,
+) -> Result<(Vec<usize>, &'a [u8])> {
+    let view = st.tensor(name).map_err(|_| Error::MissingTensor {
+        path: path.into(),
+        name: name.into(),
+        expected: vec![],
+    })?;
+    if view.dtype() != dtype {
+        return Err(Error::WrongDtype {
+            path: path.into(),
+            name: name.into(),
+            expected: format!("{dtype:?}"),
+            found: format!("{:?}", view.dtype()),
+        });
+    }
+    if view.shape().len() != rank {
+        return Err(Error::WrongShape {
+            path: path.into(),
+            name: name.into(),
+            expected: vec![0; rank],
+            found: view.shape().to_vec(),
+        });
+    }
+    Ok((view.shape().to_vec(), view.data()))
+}
+
+fn shape_error(path: &Path, name: &str, expected: &str, found: &[usize]) -> Error {
+    Error::Input(format!(
+        "{}: tensor `{name}` has shape {found:?}, expected {expected}",
+        path.display()
+    ))
+}
+
+fn f32s(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().expect("chunk of 4")))
+        .collect()
+}
+
+fn f32_bytes(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Batch {
+        Batch {
+            history: (0..3 * 4 * 2).map(|i| i as f32 * 0.5).collect(),
+            observed: vec![1, 0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 1],
+            scene_sizes: vec![1, 2],
+            history_len: 4,
+            future: Some(vec![0.25; 2 * 3 * 2]),
+            future_len: 3,
+            metadata: [(PRESET_KEY.to_string(), "argoverse".to_string())].into(),
+        }
+    }
+
+    #[test]
+    fn round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.safetensors");
+        let b = sample();
+        b.write(&p).unwrap();
+        assert_eq!(Batch::read(&p).unwrap(), b);
+        assert_eq!(b.scene_ranges(), vec![0..1, 1..3]);
+    }
+
+    #[test]
+    fn inconsistent_shapes_are_refused() {
+        let mut b = sample();
+        b.scene_sizes = vec![1, 3];
+        assert!(b.validate().unwrap_err().to_string().contains("history has 24 values"));
+        let mut b = sample();
+        b.observed[5] = 2;
+        assert!(b.validate().unwrap_err().to_string().contains("observed[1, 1] = 2"));
+    }
+
+    #[test]
+    fn garbage_file_names_the_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("junk.safetensors");
+        std::fs::write(&p, b"not a tensor file").unwrap();
+        let e = Batch::read(&p).unwrap_err().to_string();
+        assert!(e.contains("junk.safetensors"), "{e}");
+    }
+}

@@ -1,0 +1,298 @@
+//! Model configuration: the presets of MODEL.md and the paper's ablation variants.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+use crate::error::{Error, Result};
+
+/// A named dataset setting of the released model (MODEL.md, table of presets).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    Highd,
+    Ngsim,
+    Argoverse,
+    Iargoverse,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 4] = [
+        Preset::Highd,
+        Preset::Ngsim,
+        Preset::Argoverse,
+        Preset::Iargoverse,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Highd => "highd",
+            Preset::Ngsim => "ngsim",
+            Preset::Argoverse => "argoverse",
+            Preset::Iargoverse => "iargoverse",
+        }
+    }
+
+    /// Sampling rate of the model's history and future, in Hz.
+    pub fn rate_hz(self) -> f64 {
+        match self {
+            Preset::Highd | Preset::Ngsim => 5.0,
+            Preset::Argoverse | Preset::Iargoverse => 10.0,
+        }
+    }
+
+    /// Highway presets train with MSE; urban ones with the L1 loss and random rotation.
+    pub fn is_highway(self) -> bool {
+        matches!(self, Preset::Highd | Preset::Ngsim)
+    }
+}
+
+impl fmt::Display for Preset {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Preset {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Preset::ALL
+            .into_iter()
+            .find(|p| p.name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "unknown preset `{s}` (expected one of highd, ngsim, argoverse, iargoverse)"
+                ))
+            })
+    }
+}
+
+/// The model and its ablations (paper, Ablation Experiments).
+///
+/// * `Mtft`: scale masks (MAH) and CRMF, the released model.
+/// * `MTf`: scale masks, no CRMF. The temporal feature is built from the last encoder
+///   pass: its heads are merged per step with `enc_l2` (the same layer that merges
+///   passes 1-3), giving `[N, L, D]`, and the L rows are flattened into the MLP
+///   `enc_l4(leaky_relu(enc_l3(.)))`, with `enc_l3: L*D -> L*D/2`. It has no
+///   `MultiScaleFus.*` tensors.
+/// * `VTf`: as `MTf`, but without scale masks: every head sees every observed step
+///   (the observation mask still blocks missing keys).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Variant {
+    #[serde(rename = "mtft")]
+    Mtft,
+    #[serde(rename = "m-tf")]
+    MTf,
+    #[serde(rename = "v-tf")]
+    VTf,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Mtft => "mtft",
+            Variant::MTf => "m-tf",
+            Variant::VTf => "v-tf",
+        }
+    }
+
+    pub fn has_crmf(self) -> bool {
+        self == Variant::Mtft
+    }
+
+    pub fn has_scale_masks(self) -> bool {
+        self != Variant::VTf
+    }
+}
+
+impl fmt::Display for Variant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Variant {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "mtft" => Ok(Variant::Mtft),
+            "m-tf" | "mtf" => Ok(Variant::MTf),
+            "v-tf" | "vtf" => Ok(Variant::VTf),
+            _ => Err(Error::Config(format!(
+                "unknown variant `{s}` (expected mtft, m-tf or v-tf)"
+            ))),
+        }
+    }
+}
+
+/// Everything that fixes the model's shapes and behaviour.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Config {
+    pub preset: Preset,
+    pub variant: Variant,
+    /// History steps.
+    pub history_len: usize,
+    /// Future steps.
+    pub future_len: usize,
+    /// Hidden size D.
+    pub hidden: usize,
+    /// Number of scales (= heads) H.
+    pub heads: usize,
+    /// Dropout probability of the decoder MLP (training only).
+    pub dropout: f64,
+}
+
+impl Config {
+    /// The released setting of a preset (D = 128, H = 5), variant MTFT.
+    pub fn preset(preset: Preset) -> Self {
+        let (history_len, future_len, dropout) = match preset {
+            Preset::Highd => (15, 25, 0.15),
+            Preset::Ngsim => (15, 25, 0.25),
+            Preset::Argoverse => (20, 30, 0.10),
+            Preset::Iargoverse => (20, 30, 0.25),
+        };
+        Config {
+            preset,
+            variant: Variant::Mtft,
+            history_len,
+            future_len,
+            hidden: 128,
+            heads: 5,
+            dropout,
+        }
+    }
+
+    pub fn with_variant(mut self, variant: Variant) -> Self {
+        self.variant = variant;
+        self
+    }
+
+    /// A reduced hidden size, for small test fixtures (the released model uses 128).
+    pub fn with_hidden(mut self, hidden: usize) -> Self {
+        self.hidden = hidden;
+        self
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let Config {
+            history_len: l,
+            future_len: t,
+            hidden: d,
+            heads: h,
+            dropout,
+            ..
+        } = *self;
+        if l == 0 || t == 0 || h == 0 {
+            return Err(Error::Config(format!(
+                "history_len ({l}), future_len ({t}) and heads ({h}) must be positive"
+            )));
+        }
+        if d == 0 || d % 4 != 0 {
+            return Err(Error::Config(format!(
+                "hidden size {d} must be a positive multiple of 4 (the decoder uses D/2 and D/4)"
+            )));
+        }
+        if !(0.0..1.0).contains(&dropout) {
+            return Err(Error::Config(format!("dropout {dropout} must be in [0, 1)")));
+        }
+        Ok(())
+    }
+
+    /// Rows flattened into `enc_l3`: L steps of F and H rows of R_c for MTFT, the L
+    /// merged steps for the ablations.
+    pub fn temporal_rows(&self) -> usize {
+        if self.variant.has_crmf() {
+            self.history_len + self.heads
+        } else {
+            self.history_len
+        }
+    }
+
+    /// Every tensor of the model with its shape, in checkpoint key order. `enc_l5` is
+    /// listed: released checkpoints carry it, and we write it so that files we train
+    /// load into the authors' code too.
+    pub fn tensor_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, h) = (self.hidden, self.heads);
+        let flat = self.temporal_rows() * d;
+        let mut out: Vec<(String, Vec<usize>)> = Vec::new();
+        let mut push = |name: &str, weight: Vec<usize>, bias: usize| {
+            out.push((format!("{name}.weight"), weight));
+            out.push((format!("{name}.bias"), vec![bias]));
+        };
+        let mha = |push: &mut dyn FnMut(&str, Vec<usize>, usize), prefix: &str| {
+            for proj in ["W_Q", "W_K", "W_V"] {
+                push(&format!("{prefix}.{proj}"), vec![h * d, d], h * d);
+            }
+            push(&format!("{prefix}.layer_norm"), vec![d], d);
+        };
+        push("enc_l1", vec![d, 2], d);
+        mha(&mut push, "TempEL.enc_self_attn");
+        push("TempEL.ffn.Linear1", vec![2 * d, d], 2 * d);
+        push("TempEL.ffn.Linear2", vec![d, 2 * d], d);
+        push("TempEL.ffn.layer_norm", vec![d], d);
+        push("enc_l2", vec![d, h * d], d);
+        if self.variant.has_crmf() {
+            for proj in ["W_Q", "W_K", "W_V"] {
+                push(&format!("MultiScaleFus.{proj}"), vec![d, d], d);
+            }
+        }
+        push("enc_l3", vec![flat / 2, flat], flat / 2);
+        push("enc_l4", vec![d, flat / 2], d);
+        mha(&mut push, "GlobalSocial");
+        push("enc_l5", vec![d, h * d], d);
+        push("dec_l1", vec![d / 2, d], d / 2);
+        push("dec_l2", vec![d / 4, d / 2], d / 4);
+        push("dec_l3", vec![2, d / 4], 2);
+        // The decoder's LSTM cell (torch.nn.LSTMCell names), before dec_l1.
+        let at = out.len() - 6;
+        out.splice(
+            at..at,
+            [
+                ("dec_LT.weight_ih".to_string(), vec![4 * d, d]),
+                ("dec_LT.weight_hh".to_string(), vec![4 * d, d]),
+                ("dec_LT.bias_ih".to_string(), vec![4 * d]),
+                ("dec_LT.bias_hh".to_string(), vec![4 * d]),
+            ],
+        );
+        out
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.tensor_shapes()
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn released_model_has_48_tensors_and_4_360_610_parameters_at_l15() {
+        let c = Config::preset(Preset::Highd);
+        assert_eq!(c.tensor_shapes().len(), 48);
+        assert_eq!(c.parameter_count(), 4_360_610);
+    }
+
+    #[test]
+    fn ablations_drop_the_fusion_tensors_and_shrink_enc_l3() {
+        let c = Config::preset(Preset::Argoverse).with_variant(Variant::MTf);
+        let shapes = c.tensor_shapes();
+        assert_eq!(shapes.len(), 42);
+        assert!(!shapes.iter().any(|(n, _)| n.starts_with("MultiScaleFus")));
+        let enc_l3 = shapes.iter().find(|(n, _)| n == "enc_l3.weight").unwrap();
+        assert_eq!(enc_l3.1, vec![20 * 128 / 2, 20 * 128]);
+    }
+
+    #[test]
+    fn presets_parse_and_validate() {
+        for p in Preset::ALL {
+            assert_eq!(p.name().parse::<Preset>().unwrap(), p);
+            Config::preset(p).validate().unwrap();
+        }
+        assert!("highway".parse::<Preset>().is_err());
+        assert!(Config::preset(Preset::Highd).with_hidden(6).validate().is_err());
+    }
+}

@@ -1,0 +1,67 @@
+//! The typed error of the data and config boundary: it says which file, tensor or
+//! value is wrong. Tensor code inside the model returns `candle_core::Result`.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not a safetensors file: {reason}", path.display())]
+    Safetensors { path: PathBuf, reason: String },
+    #[error("{}: not a readable PyTorch checkpoint: {reason}", path.display())]
+    Pickle { path: PathBuf, reason: String },
+    #[error("{}: tensor `{name}` is missing (expected shape {expected:?})", path.display())]
+    MissingTensor {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+    },
+    #[error("{}: unexpected tensor `{name}` with shape {found:?} (not part of the {variant} model)", path.display())]
+    UnexpectedTensor {
+        path: PathBuf,
+        name: String,
+        found: Vec<usize>,
+        variant: String,
+    },
+    #[error("{}: tensor `{name}` has shape {found:?}, expected {expected:?}", path.display())]
+    WrongShape {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    #[error("{}: tensor `{name}` has dtype {found}, expected {expected}", path.display())]
+    WrongDtype {
+        path: PathBuf,
+        name: String,
+        expected: String,
+        found: String,
+    },
+    #[error("{}: metadata `{key}`: {reason}", path.display())]
+    Metadata {
+        path: PathBuf,
+        key: String,
+        reason: String,
+    },
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("invalid input: {0}")]
+    Input(String),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

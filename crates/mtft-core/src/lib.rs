@@ -1,0 +1,23 @@
+//! # mtft-core
+//!
+//! MTFT, the Multi-scale Temporal Fusion Transformer (paper in `shared/paper`), predicts a
+//! vehicle's future positions from its past track even when steps of that track are
+//! missing, without imputing them first. This crate holds the model on candle tensors
+//! (loading the authors' released checkpoints by tensor name), the batch file format,
+//! and (in later modules) training, metrics, baselines and the track-log readers.
+//!
+//! The forward pass follows `MODEL.md` (the released `FMSTF` class) exactly:
+//! [`masks`] (scale and observation masks), [`attention`] (scale-masked multi-head
+//! attention, MAH), [`encoder`], [`crmf`] (continuity-representation-guided multi-scale
+//! fusion), [`interaction`], [`decoder`], assembled in [`model`].
+
+pub mod batch;
+pub mod config;
+pub mod error;
+pub mod rng;
+
+pub use batch::Batch;
+pub use config::{Config, Preset, Variant};
+pub use error::{Error, Result};
+
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,1 @@
+pub use mtft_core::VERSION;
