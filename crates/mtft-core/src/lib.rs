@@ -11,13 +11,24 @@
 //! attention, MAH), [`encoder`], [`crmf`] (continuity-representation-guided multi-scale
 //! fusion), [`interaction`], [`decoder`], assembled in [`model`].
 
+pub mod attention;
 pub mod batch;
 pub mod config;
+pub mod crmf;
+pub mod decoder;
+pub mod encoder;
 pub mod error;
+pub mod interaction;
+pub mod masks;
+pub mod model;
+pub mod nn;
 pub mod rng;
+pub mod weights;
 
 pub use batch::Batch;
 pub use config::{Config, Preset, Variant};
 pub use error::{Error, Result};
+pub use model::{Inputs, Mtft, Outputs};
+pub use weights::{LoadOptions, Storage};
 
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

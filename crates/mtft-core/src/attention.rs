@@ -1,0 +1,70 @@
+//! Multi-scale attention (the paper's MAH; MODEL.md layer 2).
+//!
+//! H heads of width D each (the projections are D -> H*D, not D -> D split H ways);
+//! scores at blocked places are replaced by -1e9; the output is `LN(ctx + Q)`, the
+//! residual being the projected query of each head.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::nn::{masked_fill, softmax_last, LayerNorm, Linear, Mode};
+
+#[derive(Clone, Debug)]
+pub struct MultiScaleAttention {
+    w_q: Linear,
+    w_k: Linear,
+    w_v: Linear,
+    layer_norm: LayerNorm,
+    heads: usize,
+    hidden: usize,
+}
+
+impl MultiScaleAttention {
+    pub fn new(vb: VarBuilder, hidden: usize, heads: usize) -> Result<Self> {
+        Ok(MultiScaleAttention {
+            w_q: Linear::new(vb.pp("W_Q"), hidden, heads * hidden)?,
+            w_k: Linear::new(vb.pp("W_K"), hidden, heads * hidden)?,
+            w_v: Linear::new(vb.pp("W_V"), hidden, heads * hidden)?,
+            layer_norm: LayerNorm::new(vb.pp("layer_norm"), hidden)?,
+            heads,
+            hidden,
+        })
+    }
+
+    /// `x [N, S, D]`, `blocked` u8 broadcastable to `[N, H, S, S]` -> `[N, H, S, D]`.
+    pub fn forward(&self, x: &Tensor, blocked: &Tensor, mode: &Mode) -> Result<Tensor> {
+        let q = self.split_heads(&self.w_q.forward(x)?)?;
+        let k_t = self.split_heads(&self.w_k.forward(x)?)?.transpose(2, 3)?.contiguous()?;
+        let v = self.split_heads(&self.w_v.forward(x)?)?;
+        let scores = (q.matmul(&k_t)? / (self.hidden as f64).sqrt())?;
+        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
+        let ctx = attn.matmul(&v)?;
+        self.layer_norm.forward(&(ctx + q)?, mode)
+    }
+
+    /// Head 0 only, for one query row per group: `query [B, D]`, `keys [B, S, D]`,
+    /// `blocked` u8 `[B, 1, S]` -> `[B, D]`. Equal to head 0 of [`Self::forward`] at
+    /// the query row, since heads do not mix before the layer norm.
+    pub fn forward_head0(
+        &self,
+        query: &Tensor,
+        keys: &Tensor,
+        blocked: &Tensor,
+        mode: &Mode,
+    ) -> Result<Tensor> {
+        let d = self.hidden;
+        let q = self.w_q.rows(d)?.forward(query)?.unsqueeze(1)?; // [B, 1, D]
+        let k_t = self.w_k.rows(d)?.forward(keys)?.transpose(1, 2)?.contiguous()?; // [B, D, S]
+        let v = self.w_v.rows(d)?.forward(keys)?; // [B, S, D]
+        let scores = (q.matmul(&k_t)? / (d as f64).sqrt())?;
+        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
+        let ctx = attn.matmul(&v)?;
+        self.layer_norm.forward(&(ctx + q)?, mode)?.squeeze(1)
+    }
+
+    /// `[N, S, H*D]` -> `[N, H, S, D]` (head h takes features h*D .. h*D+D-1).
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, s, _) = x.dims3()?;
+        x.reshape((n, s, self.heads, self.hidden))?.transpose(1, 2)?.contiguous()
+    }
+}

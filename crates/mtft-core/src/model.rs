@@ -1,0 +1,202 @@
+//! The assembled MTFT model (MODEL.md, released class `FMSTF`).
+//!
+//! ```text
+//! history -> enc_l1 + PE -> TemporalEncoder (4 passes, observation mask) -> R_m
+//!   -> CRMF (continuity weights, MultiScaleFus) -> [F; R_c] -> enc_l3, enc_l4 -> e_temp
+//!   -> Interaction (GlobalSocial, head 0, per scene) -> v_tar -> Decoder -> [B, T, 2]
+//! ```
+//! The ablations M-TF and V-TF replace CRMF by `enc_l2` on the last pass (see
+//! [`Variant`]). Training and inference share this forward pass; only [`Mode`] differs.
+
+use std::path::Path;
+
+use candle_core::{Device, Module, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::batch::Batch;
+use crate::config::{Config, Variant};
+use crate::crmf::{MultiScaleFusion, TemporalHead};
+use crate::decoder::Decoder;
+use crate::encoder::TemporalEncoder;
+use crate::error::{Error, Result};
+use crate::interaction::{Interaction, SceneIndex};
+use crate::masks::{scale_mask, BatchMasks};
+use crate::nn::{Linear, Mode};
+use crate::weights::{self, LoadOptions};
+
+/// A batch turned into model inputs: zero-filled history, masks and scene indices,
+/// built once and shared by every layer.
+#[derive(Clone, Debug)]
+pub struct Inputs {
+    /// f32 `[N, L, 2]`, 0 at missing steps.
+    pub history: Tensor,
+    pub masks: BatchMasks,
+    pub scenes: SceneIndex,
+}
+
+/// The forward pass's outputs.
+#[derive(Clone, Debug)]
+pub struct Outputs {
+    /// f32 `[B, T, 2]`, metres in each scene's frame.
+    pub prediction: Tensor,
+    /// Temporal feature of every vehicle, f32 `[N, D]`.
+    pub e_temp: Tensor,
+    /// Interaction output at each target, f32 `[B, D]`.
+    pub v_tar: Tensor,
+}
+
+#[derive(Clone, Debug)]
+pub struct Mtft {
+    config: Config,
+    device: Device,
+    enc_l1: Linear,
+    /// Positional encoding `[L, D]`.
+    positional: Tensor,
+    /// Scale mask `[H, L, L]` of this L (all zeros for V-TF).
+    scale_mask: Vec<u8>,
+    encoder: TemporalEncoder,
+    fusion: Option<MultiScaleFusion>,
+    temporal_head: TemporalHead,
+    interaction: Interaction,
+    decoder: Decoder,
+}
+
+impl Mtft {
+    /// Builds the model from a VarBuilder whose names are the checkpoint keys.
+    pub fn new(vb: VarBuilder, config: &Config) -> Result<Self> {
+        config.validate()?;
+        let Config {
+            history_len: l,
+            future_len: t,
+            hidden: d,
+            heads: h,
+            ..
+        } = *config;
+        let device = vb.device().clone();
+        Ok(Mtft {
+            enc_l1: Linear::new(vb.pp("enc_l1"), 2, d)?,
+            positional: positional_encoding(l, d, &device)?,
+            scale_mask: scale_mask(h, l, config.variant.has_scale_masks()),
+            encoder: TemporalEncoder::new(vb.clone(), d, h)?,
+            fusion: match config.variant {
+                Variant::Mtft => Some(MultiScaleFusion::new(vb.pp("MultiScaleFus"), d)?),
+                Variant::MTf | Variant::VTf => None,
+            },
+            temporal_head: TemporalHead::new(vb.clone(), config.temporal_rows(), d)?,
+            interaction: Interaction::new(vb.clone(), d, h)?,
+            decoder: Decoder::new(vb, d, t, config.dropout)?,
+            config: config.clone(),
+            device,
+        })
+    }
+
+    /// Loads a safetensors file or a PyTorch `.pth` checkpoint (strict: every tensor
+    /// present with its shape, nothing unexpected but `enc_l5`).
+    pub fn load(path: impl AsRef<Path>, options: &LoadOptions) -> Result<Self> {
+        let (config, tensors) = weights::load(path.as_ref(), options)?;
+        let vb = VarBuilder::from_tensors(tensors, candle_core::DType::F32, &Device::Cpu);
+        Mtft::new(vb, &config)
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Checks a batch's arrays and turns them into [`Inputs`].
+    pub fn inputs(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Inputs> {
+        let (l, h) = (self.config.history_len, self.config.heads);
+        let n: usize = scene_sizes.iter().sum();
+        if scene_sizes.is_empty() {
+            return Err(Error::Input("the batch has no scenes".into()));
+        }
+        if let Some(i) = scene_sizes.iter().position(|&s| s == 0) {
+            return Err(Error::Input(format!("scene {i} has no rows")));
+        }
+        if history.len() != n * l * 2 || observed.len() != n * l {
+            return Err(Error::Input(format!(
+                "the model expects history [N, {l}, 2] and observed [N, {l}] with N = {n} \
+                 (the sum of scene_sizes); got {} and {} values",
+                history.len(),
+                observed.len()
+            )));
+        }
+        let mut filled = Vec::with_capacity(history.len());
+        for (i, (&obs, xy)) in observed.iter().zip(history.chunks_exact(2)).enumerate() {
+            match obs {
+                0 => filled.extend([0.0, 0.0]),
+                1 if xy.iter().all(|v| v.is_finite()) => filled.extend_from_slice(xy),
+                1 => {
+                    return Err(Error::Input(format!(
+                        "history[{}, {}] = ({}, {}) is observed but not finite \
+                         (mark it missing with observed = 0)",
+                        i / l,
+                        i % l,
+                        xy[0],
+                        xy[1]
+                    )))
+                }
+                v => {
+                    return Err(Error::Input(format!(
+                        "observed[{}, {}] = {v}, expected 0 or 1",
+                        i / l,
+                        i % l
+                    )))
+                }
+            }
+        }
+        Ok(Inputs {
+            history: Tensor::from_vec(filled, (n, l, 2), &self.device)?,
+            masks: BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?,
+            scenes: SceneIndex::new(scene_sizes, &self.device)?,
+        })
+    }
+
+    pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
+        let embedded = self.enc_l1.forward(&inputs.history)?.broadcast_add(&self.positional)?;
+        let r_m = self.encoder.forward(&embedded, &inputs.masks.observation, mode)?;
+        let rows = match &self.fusion {
+            Some(fusion) => fusion.forward(&r_m, &inputs.masks.continuity)?,
+            None => self.encoder.merge_heads(&r_m)?,
+        };
+        let e_temp = self.temporal_head.forward(&rows)?;
+        let v_tar = self.interaction.forward(&e_temp, &inputs.scenes, mode)?;
+        let prediction = self.decoder.forward(&v_tar, mode)?;
+        Ok(Outputs {
+            prediction,
+            e_temp,
+            v_tar,
+        })
+    }
+
+    /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.
+    pub fn predict(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
+        let inputs = self.inputs(history, observed, scene_sizes)?;
+        let out = self.forward(&inputs, &mut Mode::Eval)?;
+        Ok(out.prediction.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// Predictions for a batch file's scenes; its L (and preset, when recorded) must
+    /// match the model's.
+    pub fn predict_batch(&self, batch: &Batch) -> Result<Vec<f32>> {
+        if batch.history_len != self.config.history_len {
+            return Err(Error::Input(format!(
+                "the batch has {} history steps, the {} model expects {}",
+                batch.history_len, self.config.preset, self.config.history_len
+            )));
+        }
+        self.predict(&batch.history, &batch.observed, &batch.scene_sizes)
+    }
+}
+
+/// `PE[p, j] = sin(p / 1000^(j/D))` for even j, `cos(p / 1000^((j-1)/D))` for odd j.
+/// The released model uses base 1000 (not the usual 10000).
+pub fn positional_encoding(len: usize, hidden: usize, device: &Device) -> candle_core::Result<Tensor> {
+    let mut pe = Vec::with_capacity(len * hidden);
+    for p in 0..len {
+        for j in 0..hidden {
+            let angle = p as f64 / 1000f64.powf((j - j % 2) as f64 / hidden as f64);
+            pe.push(if j % 2 == 0 { angle.sin() } else { angle.cos() } as f32);
+        }
+    }
+    Tensor::from_vec(pe, (len, hidden), device)
+}

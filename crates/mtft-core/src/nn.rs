@@ -1,0 +1,136 @@
+//! Small building blocks shared by the layers: a Linear that flattens leading axes,
+//! layer norm and softmax in a fused (inference) or differentiable (training) form,
+//! and the seeded dropout.
+//!
+//! candle's fused `softmax_last_dim` and `layer_norm` have no backward pass: a gradient
+//! through them silently vanishes (STACK.md). [`Mode`] picks the fused kernels for
+//! inference and the composed, differentiable ones for training; both compute the same
+//! function.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::rng::SplitMix64;
+
+/// Inference, or training with dropout drawn from a seeded stream.
+#[derive(Debug)]
+pub enum Mode<'a> {
+    Eval,
+    Train(&'a mut SplitMix64),
+}
+
+impl Mode<'_> {
+    pub fn is_train(&self) -> bool {
+        matches!(self, Mode::Train(_))
+    }
+}
+
+/// `y = x W^T + b` over the last axis of an input of any rank.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = vb.get(out_dim, "bias")?;
+        Ok(Linear { weight, bias })
+    }
+
+    /// The first `rows` output features only (head 0 of a multi-head projection).
+    pub fn rows(&self, rows: usize) -> Result<Linear> {
+        Ok(Linear {
+            weight: self.weight.narrow(0, 0, rows)?,
+            bias: self.bias.narrow(0, 0, rows)?,
+        })
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim.max(1);
+        let y = x
+            .reshape((rows, in_dim))?
+            .matmul(&self.weight.t()?)?
+            .broadcast_add(&self.bias)?;
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// Layer norm over the last axis (eps 1e-5, as torch.nn.LayerNorm).
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    pub const EPS: f32 = 1e-5;
+
+    pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
+        Ok(LayerNorm {
+            weight: vb.get(dim, "weight")?,
+            bias: vb.get(dim, "bias")?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, mode: &Mode) -> Result<Tensor> {
+        if mode.is_train() {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, Self::EPS)
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
+        }
+    }
+}
+
+/// Softmax over the last axis.
+pub fn softmax_last(x: &Tensor, mode: &Mode) -> Result<Tensor> {
+    if mode.is_train() {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    }
+}
+
+/// Replaces the scores at blocked places (mask != 0) by -1e9, as the released model's
+/// `masked_fill_`: a row with every key blocked becomes uniform, never NaN.
+pub fn masked_fill(scores: &Tensor, blocked: &Tensor) -> Result<Tensor> {
+    let fill = Tensor::new(-1e9f32, scores.device())?.broadcast_as(scores.shape())?;
+    blocked.broadcast_as(scores.shape())?.where_cond(&fill, scores)
+}
+
+pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::leaky_relu(x, 0.1)
+}
+
+/// Inverted dropout with a mask from the seeded stream (candle's CPU RNG cannot be
+/// seeded); the identity in evaluation.
+pub fn dropout(x: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
+    let Mode::Train(rng) = mode else {
+        return Ok(x.clone());
+    };
+    if p <= 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = (0..x.elem_count())
+        .map(|_| if rng.next_unit() >= p { keep as f32 } else { 0.0 })
+        .collect();
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    x.mul(&mask)
+}
+
+/// Converts a stored tensor (f32, f16 or bf16) to f32.
+pub fn to_f32(t: &Tensor) -> Result<Tensor> {
+    if t.dtype() == DType::F32 {
+        Ok(t.clone())
+    } else {
+        t.to_dtype(DType::F32)
+    }
+}

@@ -1,0 +1,266 @@
+//! Weight files: strict loading of safetensors files and of the authors' PyTorch
+//! `.pth` checkpoints, and saving with the config in the metadata.
+//!
+//! Metadata written (and read) by this project:
+//! * `mtft.config`: the whole [`Config`] as JSON;
+//! * `mtft.preset`, `mtft.variant`: the same, readable at a glance;
+//! * anything else the caller passes (the training record, for example).
+//!
+//! A file without `mtft.config` (an imported checkpoint, a file from another tool)
+//! needs the preset from the caller; the hidden size is then read off `enc_l1.weight`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::batch::write_tensors;
+use crate::config::{Config, Preset, Variant};
+use crate::error::{Error, Result};
+use crate::nn::to_f32;
+
+pub const CONFIG_KEY: &str = "mtft.config";
+pub const VARIANT_KEY: &str = "mtft.variant";
+use crate::batch::PRESET_KEY;
+
+/// Tensors released checkpoints carry that the forward pass does not use.
+const UNUSED: &[&str] = &["enc_l5.weight", "enc_l5.bias"];
+
+/// What the caller knows about a weight file beyond its metadata.
+#[derive(Clone, Debug, Default)]
+pub struct LoadOptions {
+    /// Required when the file has no `mtft.config`/`mtft.preset` metadata; must agree
+    /// with it otherwise.
+    pub preset: Option<Preset>,
+    /// For files without metadata that are not MTFT (the ablations).
+    pub variant: Option<Variant>,
+}
+
+/// How to store the weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Storage {
+    #[default]
+    F32,
+    /// Half the size; loading converts back to f32.
+    F16,
+}
+
+/// Reads a safetensors or `.pth` weight file (chosen by its first bytes), resolves its
+/// config and checks every tensor against it.
+pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<String, Tensor>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    // torch.save writes a zip archive ("PK"); anything else is taken for safetensors.
+    let (tensors, metadata) = if bytes.starts_with(b"PK") {
+        (read_pth(path)?, BTreeMap::new())
+    } else {
+        read_safetensors(path, &bytes)?
+    };
+    let config = resolve_config(path, &tensors, &metadata, options)?;
+    check(path, &tensors, &config)?;
+    let tensors = tensors
+        .into_iter()
+        .map(|(k, v)| Ok((k, to_f32(&v)?)))
+        .collect::<Result<HashMap<_, _>>>()?;
+    Ok((config, tensors))
+}
+
+/// The tensors of a `torch.save(model.state_dict())` file, without Python. A
+/// `module.` prefix (DataParallel) is dropped; a state dict nested under
+/// `state_dict` or `model` is found too.
+pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let pickle_error = |e: candle_core::Error| Error::Pickle {
+        path: path.into(),
+        reason: e.to_string(),
+    };
+    let mut tensors = candle_core::pickle::read_all(path).map_err(pickle_error)?;
+    for key in ["state_dict", "model"] {
+        if !tensors.is_empty() {
+            break;
+        }
+        tensors = candle_core::pickle::read_all_with_key(path, Some(key)).map_err(pickle_error)?;
+    }
+    if tensors.is_empty() {
+        return Err(Error::Pickle {
+            path: path.into(),
+            reason: "it holds no tensors (expected a state_dict of the FMSTF model)".into(),
+        });
+    }
+    Ok(tensors
+        .into_iter()
+        .map(|(k, v)| (k.strip_prefix("module.").unwrap_or(&k).to_string(), v))
+        .collect())
+}
+
+fn read_safetensors(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<(HashMap<String, Tensor>, BTreeMap<String, String>)> {
+    let bad = |reason: String| Error::Safetensors {
+        path: path.into(),
+        reason,
+    };
+    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
+    let mut tensors = HashMap::new();
+    for (name, view) in st.tensors() {
+        let dtype = match view.dtype() {
+            Dtype::F32 => DType::F32,
+            Dtype::F16 => DType::F16,
+            Dtype::BF16 => DType::BF16,
+            other => {
+                return Err(Error::WrongDtype {
+                    path: path.into(),
+                    name,
+                    expected: "F32 (or F16, BF16)".into(),
+                    found: format!("{other:?}"),
+                })
+            }
+        };
+        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
+        tensors.insert(name, t);
+    }
+    let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+    Ok((tensors, metadata))
+}
+
+/// The config from the metadata, else from the caller's preset, and the two must agree.
+fn resolve_config(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    metadata: &BTreeMap<String, String>,
+    options: &LoadOptions,
+) -> Result<Config> {
+    let meta_error = |key: &str, reason: String| Error::Metadata {
+        path: path.into(),
+        key: key.into(),
+        reason,
+    };
+    let config = if let Some(json) = metadata.get(CONFIG_KEY) {
+        let c: Config = serde_json::from_str(json)
+            .map_err(|e| meta_error(CONFIG_KEY, format!("not a valid config: {e}")))?;
+        c.validate().map_err(|e| meta_error(CONFIG_KEY, e.to_string()))?;
+        c
+    } else {
+        let preset = match (metadata.get(PRESET_KEY), options.preset) {
+            (Some(p), _) => p.parse().map_err(|e: Error| meta_error(PRESET_KEY, e.to_string()))?,
+            (None, Some(p)) => p,
+            (None, None) => {
+                return Err(meta_error(
+                    PRESET_KEY,
+                    "the file does not say which preset it is for; give it \
+                     (--preset highd|ngsim|argoverse|iargoverse)"
+                        .into(),
+                ))
+            }
+        };
+        let variant = match (metadata.get(VARIANT_KEY), options.variant) {
+            (Some(v), _) => v.parse().map_err(|e: Error| meta_error(VARIANT_KEY, e.to_string()))?,
+            (None, Some(v)) => v,
+            (None, None) if tensors.contains_key("MultiScaleFus.W_Q.weight") => Variant::Mtft,
+            (None, None) => {
+                return Err(meta_error(
+                    VARIANT_KEY,
+                    "the file has no MultiScaleFus tensors, so it is not an MTFT model; \
+                     give its variant (--variant m-tf|v-tf)"
+                        .into(),
+                ))
+            }
+        };
+        let mut c = Config::preset(preset).with_variant(variant);
+        if let Some(w) = tensors.get("enc_l1.weight") {
+            c.hidden = w.dim(0)?;
+        }
+        c
+    };
+    for (given, found, key) in [
+        (options.preset.map(|p| p.to_string()), config.preset.to_string(), PRESET_KEY),
+        (options.variant.map(|v| v.to_string()), config.variant.to_string(), VARIANT_KEY),
+    ] {
+        if let Some(given) = given.filter(|g| *g != found) {
+            return Err(meta_error(
+                key,
+                format!("the file is a {found} model, but {given} was asked for"),
+            ));
+        }
+    }
+    Ok(config)
+}
+
+/// Strict check: every tensor of `config` present with its shape; nothing else but
+/// the unused `enc_l5`.
+pub fn check(path: &Path, tensors: &HashMap<String, Tensor>, config: &Config) -> Result<()> {
+    let expected = config.tensor_shapes();
+    for (name, shape) in &expected {
+        match tensors.get(name) {
+            None if UNUSED.contains(&name.as_str()) => {}
+            None => {
+                return Err(Error::MissingTensor {
+                    path: path.into(),
+                    name: name.clone(),
+                    expected: shape.clone(),
+                })
+            }
+            Some(t) if t.dims() != shape.as_slice() => {
+                return Err(Error::WrongShape {
+                    path: path.into(),
+                    name: name.clone(),
+                    expected: shape.clone(),
+                    found: t.dims().to_vec(),
+                })
+            }
+            Some(_) => {}
+        }
+    }
+    let mut unexpected: Vec<_> = tensors
+        .iter()
+        .filter(|(name, _)| !expected.iter().any(|(e, _)| e == *name))
+        .collect();
+    unexpected.sort_by(|a, b| a.0.cmp(b.0));
+    if let Some((name, t)) = unexpected.first() {
+        return Err(Error::UnexpectedTensor {
+            path: path.into(),
+            name: (*name).clone(),
+            found: t.dims().to_vec(),
+            variant: config.variant.to_string(),
+        });
+    }
+    Ok(())
+}
+
+/// Writes the model's tensors (in checkpoint key order) with the config and `extra`
+/// metadata, whole or not at all.
+pub fn save(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    config: &Config,
+    extra: &BTreeMap<String, String>,
+    storage: Storage,
+) -> Result<()> {
+    check(path, tensors, config)?;
+    let mut raw = Vec::new();
+    for (name, shape) in config.tensor_shapes() {
+        let Some(t) = tensors.get(&name) else { continue };
+        let (dtype, data) = match storage {
+            Storage::F32 => (Dtype::F32, to_f32(t)?.flatten_all()?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+            Storage::F16 => (
+                Dtype::F16,
+                t.to_dtype(DType::F16)?
+                    .flatten_all()?
+                    .to_vec1::<half::f16>()?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            ),
+        };
+        raw.push((name, dtype, shape, data));
+    }
+    let mut metadata = extra.clone();
+    metadata.insert(
+        CONFIG_KEY.into(),
+        serde_json::to_string(config).map_err(|e| Error::Config(e.to_string()))?,
+    );
+    metadata.insert(PRESET_KEY.into(), config.preset.to_string());
+    metadata.insert(VARIANT_KEY.into(), config.variant.to_string());
+    write_tensors(path, raw, &metadata)
+}
