@@ -1,0 +1,137 @@
+//! Properties of the forward pass that hold for any weights (here the fixture rule at
+//! full size, argoverse and highd shapes).
+
+mod common;
+
+use common::*;
+use mtft_core::rng::SplitMix64;
+use mtft_core::{Config, Mtft, Preset, Variant};
+
+struct Scenes {
+    history: Vec<f32>,
+    observed: Vec<u8>,
+    sizes: Vec<usize>,
+}
+
+/// Random scenes: positions within +-40 m, each step missing with probability `p_miss`.
+fn random_scenes(rng: &mut SplitMix64, l: usize, sizes: &[usize], p_miss: f64) -> Scenes {
+    let n: usize = sizes.iter().sum();
+    let history = (0..n * l * 2).map(|_| (rng.next_unit() * 80.0 - 40.0) as f32).collect();
+    let observed = (0..n * l).map(|_| u8::from(rng.next_unit() >= p_miss)).collect();
+    Scenes { history, observed, sizes: sizes.to_vec() }
+}
+
+fn predict(model: &Mtft, s: &Scenes) -> Vec<f32> {
+    model.predict(&s.history, &s.observed, &s.sizes).unwrap()
+}
+
+fn models() -> Vec<Mtft> {
+    vec![
+        fixture_model(&Config::preset(Preset::Argoverse), 11),
+        fixture_model(&Config::preset(Preset::Highd).with_variant(Variant::MTf), 12),
+        fixture_model(&Config::preset(Preset::Highd).with_variant(Variant::VTf), 13),
+    ]
+}
+
+#[test]
+fn values_at_missing_positions_do_not_change_the_prediction() {
+    let mut rng = SplitMix64::new(1);
+    for model in models() {
+        let l = model.config().history_len;
+        let s = random_scenes(&mut rng, l, &[4, 1, 7], 0.4);
+        let base = predict(&model, &s);
+        let mut garbage = Scenes { history: s.history.clone(), ..s };
+        for (i, &o) in garbage.observed.iter().enumerate() {
+            if o == 0 {
+                let v = [f32::NAN, f32::INFINITY, 1e30, -5.0][i % 4];
+                garbage.history[2 * i] = v;
+                garbage.history[2 * i + 1] = -v;
+            }
+        }
+        assert_eq!(predict(&model, &garbage), base);
+    }
+}
+
+#[test]
+fn reordering_neighbours_does_not_change_the_prediction() {
+    let mut rng = SplitMix64::new(2);
+    for model in models() {
+        let l = model.config().history_len;
+        let s = random_scenes(&mut rng, l, &[6, 3], 0.3);
+        let base = predict(&model, &s);
+        // Reverse the neighbours (rows 1..6) of scene 0, keep the target first.
+        let order: Vec<usize> = [0, 5, 4, 3, 2, 1, 6, 7, 8].into();
+        let permuted = Scenes {
+            history: order.iter().flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec()).collect(),
+            observed: order.iter().flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec()).collect(),
+            sizes: s.sizes.clone(),
+        };
+        let got = predict(&model, &permuted);
+        assert!(max_abs_diff(&got, &base) < 1e-6, "{}", max_abs_diff(&got, &base));
+        // The target's row does matter: moving a neighbour first changes the prediction.
+        let swapped: Vec<usize> = [1, 0, 2, 3, 4, 5, 6, 7, 8].into();
+        let other = Scenes {
+            history: swapped.iter().flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec()).collect(),
+            observed: swapped.iter().flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec()).collect(),
+            sizes: s.sizes.clone(),
+        };
+        assert!(max_abs_diff(&predict(&model, &other), &base) > 1e-4);
+    }
+}
+
+#[test]
+fn a_scene_predicts_the_same_alone_and_inside_a_batch() {
+    let mut rng = SplitMix64::new(3);
+    for model in models() {
+        let (l, t) = (model.config().history_len, model.config().future_len);
+        let s = random_scenes(&mut rng, l, &[3, 9, 1, 5], 0.5);
+        let batch = predict(&model, &s);
+        let mut row = 0;
+        for (b, &size) in s.sizes.iter().enumerate() {
+            let alone = Scenes {
+                history: s.history[row * l * 2..(row + size) * l * 2].to_vec(),
+                observed: s.observed[row * l..(row + size) * l].to_vec(),
+                sizes: vec![size],
+            };
+            let got = predict(&model, &alone);
+            let want = &batch[b * t * 2..(b + 1) * t * 2];
+            assert!(max_abs_diff(&got, want) < 1e-6, "scene {b}: {}", max_abs_diff(&got, want));
+            row += size;
+        }
+    }
+}
+
+#[test]
+fn no_nan_or_infinity_for_any_missing_pattern() {
+    let mut rng = SplitMix64::new(4);
+    for model in models() {
+        let l = model.config().history_len;
+        for p_miss in [0.0, 0.3, 0.6, 0.9, 1.0] {
+            let mut s = random_scenes(&mut rng, l, &[1, 2, 8], p_miss);
+            // Structured patterns in scene 2: one step only, every other step, last step missing.
+            for (k, row) in s.observed[3 * l..].chunks_exact_mut(l).enumerate() {
+                for (j, o) in row.iter_mut().enumerate() {
+                    *o = match k % 4 {
+                        0 => u8::from(j == 0),
+                        1 => u8::from(j % 2 == 0),
+                        2 => u8::from(j + 1 != l),
+                        _ => *o,
+                    };
+                }
+            }
+            let p = predict(&model, &s);
+            assert!(p.iter().all(|v| v.is_finite()), "p_miss {p_miss}: {p:?}");
+        }
+    }
+}
+
+#[test]
+fn observed_non_finite_values_are_an_error_naming_the_place() {
+    let model = fixture_model(&Config::preset(Preset::Argoverse).with_hidden(16), 5);
+    let mut s = random_scenes(&mut SplitMix64::new(5), 20, &[2], 0.0);
+    s.history[2 * (20 + 7)] = f32::NAN;
+    let e = model.predict(&s.history, &s.observed, &s.sizes).unwrap_err().to_string();
+    assert!(e.contains("history[1, 7]"), "{e}");
+    let e = model.predict(&s.history[..10], &s.observed, &s.sizes).unwrap_err().to_string();
+    assert!(e.contains("expects history [N, 20, 2]"), "{e}");
+}
