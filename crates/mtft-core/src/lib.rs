@@ -12,6 +12,7 @@
 //! fusion), [`interaction`], [`decoder`], assembled in [`model`].
 
 pub mod attention;
+pub mod baselines;
 pub mod batch;
 pub mod config;
 pub mod crmf;
@@ -20,6 +21,7 @@ pub mod encoder;
 pub mod error;
 pub mod interaction;
 pub mod masks;
+pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod rng;
