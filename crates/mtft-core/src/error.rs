@@ -51,6 +51,9 @@ pub enum Error {
     Config(String),
     #[error("invalid input: {0}")]
     Input(String),
+    /// A track log could not be read (names the file, line and column or offset).
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }

@@ -15,6 +15,7 @@ pub mod attention;
 pub mod baselines;
 pub mod batch;
 pub mod config;
+pub mod data;
 pub mod crmf;
 pub mod decoder;
 pub mod encoder;

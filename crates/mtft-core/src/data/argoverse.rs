@@ -1,0 +1,108 @@
+//! Argoverse 1.1 motion-forecasting sequences: one CSV per 5 s sequence,
+//! `TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME`, seconds and metres (city frame).
+//!
+//! * The AGENT track is the dataset's target ([`super::Track::target`]).
+//! * The prediction time is the sequence's 20th distinct timestamp (2 s observed, then
+//!   30 future frames), kept in [`super::Recording::prediction_time`]. A sequence with
+//!   fewer than 20 timestamps has none (the builder then falls back to its grid).
+//! * Timestamps are irregular (not exactly 0.1 s apart, and a few sequences are sampled
+//!   far slower): the scene builder resamples by time, not by row index.
+//! * OTHERS tracks are often partial or vanish and reappear: those gaps become
+//!   `observed = 0` at the resampled steps they cover.
+
+use std::path::Path;
+
+use super::csvutil::{self, Cells, Header};
+use super::{read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, NO_LANE};
+
+/// Number of observed frames of an Argoverse 1 sequence.
+pub const OBSERVED_FRAMES: usize = 20;
+
+/// True when the header is Argoverse 1's.
+pub fn is_header(line: &[u8]) -> bool {
+    let l = String::from_utf8_lossy(line).to_ascii_uppercase();
+    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
+    ["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"]
+        .iter()
+        .all(|c| cols.contains(c))
+}
+
+pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
+    let bytes = read_bytes(path)?;
+    read_from(path, &bytes, opts)
+}
+
+pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
+    let mut rdr = csvutil::reader(bytes, b',', false);
+    let mut rec = csv::ByteRecord::new();
+    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+        return Err(DataError::file(path, "the file is empty"));
+    }
+    let h = Header::new(&rec);
+    let ct = h.require(path, "TIMESTAMP", &["timestamp"])?;
+    let ci = h.require(path, "TRACK_ID", &["track_id"])?;
+    let ck = h.require(path, "OBJECT_TYPE", &["object_type"])?;
+    let cx = h.require(path, "X", &["x"])?;
+    let cy = h.require(path, "Y", &["y"])?;
+    let needed = ct.max(ci).max(ck).max(cx).max(cy) + 1;
+    let names: Vec<String> = h.names.iter().map(|n| n.to_ascii_uppercase()).collect();
+    let mut b = RecordingBuilder::default();
+    let mut times: Vec<f64> = Vec::with_capacity(64);
+    loop {
+        match rdr.read_byte_record(&mut rec) {
+            Ok(true) => {}
+            Ok(false) => break,
+            Err(e) => return Err(csvutil::csv_error(path, e)),
+        }
+        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
+            continue;
+        }
+        b.stats.rows += 1;
+        let cells = Cells::new(path, &rec, &names);
+        let row = (|| -> DataResult<_> {
+            cells.expect_len(needed)?;
+            let t = cells.finite(ct)?;
+            let id = cells.id(ci)?;
+            let kind = cells.bytes(ck)?;
+            let x = cells.coord(cx)?;
+            let y = cells.coord(cy)?;
+            Ok((t, id, kind, x, y))
+        })();
+        match row {
+            Ok((t, id, kind, x, y)) => {
+                let tr = b.track(id, kind);
+                if kind == b"AGENT" {
+                    b.tracks[tr as usize].target = true;
+                }
+                if times.last() != Some(&t) {
+                    times.push(t);
+                }
+                b.push(tr, t, x, y, NO_LANE);
+            }
+            Err(e) => b.stats.skip(opts, e)?,
+        }
+    }
+    let mut r = b.finish(path, stem(path), Format::Argoverse, vec![path.to_path_buf()])?;
+    times.sort_by(f64::total_cmp);
+    times.dedup();
+    r.prediction_time = times.get(OBSERVED_FRAMES - 1).copied();
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn agent_is_the_target_and_the_20th_timestamp_the_prediction_time() {
+        let mut s = String::from("TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n");
+        for i in 0..50 {
+            let t = 100.0 + i as f64 * 0.1;
+            s += &format!("{t},a,AGENT,{i},0,PIT\n{t},o,OTHERS,0,{i},PIT\n");
+        }
+        let r = read_from(Path::new("s.csv"), s.as_bytes(), &ReadOptions::default()).unwrap();
+        assert!(r.track("a").unwrap().target);
+        assert!(!r.track("o").unwrap().target);
+        assert_eq!(r.prediction_time, Some(100.0 + 19.0 * 0.1));
+    }
+}

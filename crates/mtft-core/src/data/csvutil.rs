@@ -1,0 +1,204 @@
+//! Shared pieces of the CSV readers: a header index, and typed cell access whose errors
+//! name the file, line and column.
+
+use std::path::Path;
+
+use csv::ByteRecord;
+
+use super::error::{DataError, DataResult, Location};
+
+/// A reader over in-memory CSV bytes: trims cells, accepts ragged rows (the readers
+/// check the field count themselves, to name the line), skips a UTF-8 BOM.
+pub(crate) fn reader(bytes: &[u8], delimiter: u8, has_headers: bool) -> csv::Reader<&[u8]> {
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    csv::ReaderBuilder::new()
+        .delimiter(delimiter)
+        .has_headers(has_headers)
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .from_reader(bytes)
+}
+
+/// Turns a csv crate error into ours (its position, when it has one).
+pub(crate) fn csv_error(path: &Path, e: csv::Error) -> DataError {
+    let line = e.position().map(|p| p.line());
+    let msg = match e.kind() {
+        csv::ErrorKind::Io(io) => io.to_string(),
+        _ => e.to_string(),
+    };
+    DataError::new(
+        path,
+        Location {
+            line,
+            ..Location::default()
+        },
+        msg,
+    )
+}
+
+/// The header row, lower-cased, with lookups by any of several names.
+#[derive(Debug)]
+pub(crate) struct Header {
+    pub names: Vec<String>,
+}
+
+impl Header {
+    pub fn new(rec: &ByteRecord) -> Self {
+        Header {
+            names: rec
+                .iter()
+                .map(|c| String::from_utf8_lossy(c).trim().to_ascii_lowercase())
+                .collect(),
+        }
+    }
+
+    /// Index of the first column named any of `names` (case-insensitive).
+    pub fn find(&self, names: &[&str]) -> Option<usize> {
+        names
+            .iter()
+            .find_map(|n| self.names.iter().position(|h| h.eq_ignore_ascii_case(n)))
+    }
+
+    /// Like [`Header::find`], failing with an error that lists the header.
+    pub fn require(&self, path: &Path, what: &str, names: &[&str]) -> DataResult<usize> {
+        self.find(names).ok_or_else(|| {
+            DataError::new(
+                path,
+                Location::line(1),
+                format!(
+                    "no {what} column: expected one named {}; the header has {}",
+                    names
+                        .iter()
+                        .map(|n| format!("`{n}`"))
+                        .collect::<Vec<_>>()
+                        .join(" or "),
+                    self.names
+                        .iter()
+                        .map(|n| format!("`{n}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+        })
+    }
+}
+
+/// Cells of one record, with the names used in errors.
+pub(crate) struct Cells<'a> {
+    pub path: &'a Path,
+    pub rec: &'a ByteRecord,
+    pub line: u64,
+    pub names: &'a [String],
+}
+
+impl<'a> Cells<'a> {
+    pub fn new(path: &'a Path, rec: &'a ByteRecord, names: &'a [String]) -> Self {
+        let line = rec.position().map_or(0, |p| p.line());
+        Cells {
+            path,
+            rec,
+            line,
+            names,
+        }
+    }
+
+    fn name(&self, i: usize) -> String {
+        self.names.get(i).cloned().unwrap_or_default()
+    }
+
+    pub fn err(&self, i: usize, msg: impl Into<String>) -> DataError {
+        DataError::new(self.path, Location::cell(self.line, i + 1, self.name(i)), msg)
+    }
+
+    /// Fails unless the row has at least `n` fields.
+    pub fn expect_len(&self, n: usize) -> DataResult<()> {
+        let found = self.rec.len();
+        if found < n {
+            return Err(DataError::new(
+                self.path,
+                Location::cell(self.line, found + 1, self.name(found)),
+                format!("the row has {found} fields, expected {n}"),
+            ));
+        }
+        Ok(())
+    }
+
+    pub fn bytes(&self, i: usize) -> DataResult<&'a [u8]> {
+        self.rec
+            .get(i)
+            .ok_or_else(|| self.err(i, format!("the row has {} fields, column {} is missing", self.rec.len(), i + 1)))
+    }
+
+    pub fn str(&self, i: usize) -> DataResult<&'a str> {
+        let b = self.bytes(i)?;
+        std::str::from_utf8(b).map_err(|_| self.err(i, "not valid UTF-8"))
+    }
+
+    /// A non-empty identifier.
+    pub fn id(&self, i: usize) -> DataResult<&'a [u8]> {
+        let b = self.bytes(i)?;
+        if b.is_empty() {
+            return Err(self.err(i, "empty id"));
+        }
+        Ok(b)
+    }
+
+    /// A finite number (times, frame numbers).
+    pub fn finite(&self, i: usize) -> DataResult<f64> {
+        let s = self.str(i)?;
+        if s.is_empty() {
+            return Err(self.err(i, "empty value, expected a number"));
+        }
+        match parse_f64(s) {
+            Some(v) if v.is_finite() => Ok(v),
+            Some(v) => Err(self.err(i, format!("expected a finite number, found {v}"))),
+            None => Err(self.err(i, format!("not a number: `{}`", truncate(s)))),
+        }
+    }
+
+    /// A coordinate: NaN, infinities and empty cells are missing (returned as NaN).
+    pub fn coord(&self, i: usize) -> DataResult<f64> {
+        let s = self.str(i)?;
+        if s.is_empty() {
+            return Ok(f64::NAN);
+        }
+        parse_f64(s).ok_or_else(|| self.err(i, format!("not a number: `{}`", truncate(s))))
+    }
+
+    /// An integer (possibly written as `3.0`), or `None` for an empty cell.
+    pub fn opt_int(&self, i: usize) -> DataResult<Option<i64>> {
+        let s = self.str(i)?;
+        if s.is_empty() {
+            return Ok(None);
+        }
+        if let Ok(v) = s.parse::<i64>() {
+            return Ok(Some(v));
+        }
+        match parse_f64(s) {
+            Some(v) if v.is_finite() && v.fract() == 0.0 && v.abs() < 9.0e15 => Ok(Some(v as i64)),
+            _ => Err(self.err(i, format!("expected an integer, found `{}`", truncate(s)))),
+        }
+    }
+}
+
+/// Parses a decimal number; accepts `nan`, `inf` in any case.
+pub(crate) fn parse_f64(s: &str) -> Option<f64> {
+    s.parse::<f64>().ok()
+}
+
+pub(crate) fn truncate(s: &str) -> String {
+    if s.chars().count() > 40 {
+        format!("{}...", s.chars().take(40).collect::<String>())
+    } else {
+        s.to_string()
+    }
+}
+
+/// The first line of `bytes` (without BOM and line ending), at most 64 KiB.
+pub(crate) fn first_line(bytes: &[u8]) -> &[u8] {
+    let b = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    let b = &b[..b.len().min(65536)];
+    let end = b.iter().position(|&c| c == b'\n').unwrap_or(b.len());
+    let line = &b[..end];
+    line.strip_suffix(b"\r").unwrap_or(line)
+}

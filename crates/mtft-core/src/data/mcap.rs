@@ -1,0 +1,473 @@
+//! MCAP track logs: a schema of our own, simple enough that a perception stack can log
+//! it directly, and its reader and writer (`mtft convert`).
+//!
+//! ## The schema
+//! * Channel: topic `/mtft/tracks` (any topic is read), message encoding `json`, schema
+//!   `mtft.TrackFrame` with encoding `jsonschema` ([`SCHEMA_JSON`]).
+//! * One message per frame: `{"timestamp": 12.3, "objects": [{"id": "7", "x": 1.5,
+//!   "y": -2.0, "type": "car", "length": 4.5, "width": 1.8, "lane": 2}]}`. Seconds on the
+//!   log's clock, metres in the log's frame. `id` is a string or an integer; `x` and `y`
+//!   may be `null` (a missing observation); `type`, `length`, `width`, `lane`, `target`
+//!   (the dataset's own prediction target), `direction` (highD driving direction) and
+//!   `axes` (the scene axes, row-major 2x2, see [`super::Track::axes`]) are optional.
+//! * The message's `log_time` is the timestamp in nanoseconds (clamped to 0..2^64); the
+//!   JSON `timestamp` is authoritative.
+//! * Each channel is one recording. Channel metadata: `recording` (its name),
+//!   optionally `prediction_time` and `frame_period` (seconds), `source_format`.
+//!
+//! ## Reading damaged files
+//! The reader walks the file's records itself, so every error names a byte offset.
+//! A truncated or corrupted file gives the messages before the damage
+//! ([`McapRead::recordings`]) and an error saying where it stopped ([`McapRead::error`]).
+//! Chunks compressed with zstd or lz4 are read; a chunk claiming more than 1 GiB
+//! uncompressed is refused rather than allocated.
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::{
+    read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
+    RecordingBuilder, IDENTITY, NO_LANE,
+};
+
+pub const TOPIC: &str = "/mtft/tracks";
+pub const SCHEMA_NAME: &str = "mtft.TrackFrame";
+
+/// The JSON schema of one message.
+pub const SCHEMA_JSON: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "mtft.TrackFrame",
+  "description": "The tracked objects of one frame. Seconds on the log's clock, metres in the log's frame.",
+  "type": "object",
+  "required": ["timestamp", "objects"],
+  "properties": {
+    "timestamp": {"type": "number", "description": "Time of the frame, seconds"},
+    "objects": {
+      "type": "array",
+      "items": {
+        "type": "object",
+        "required": ["id", "x", "y"],
+        "properties": {
+          "id": {"type": ["string", "integer"], "description": "Track id, stable across frames"},
+          "x": {"type": ["number", "null"], "description": "metres; null when not observed"},
+          "y": {"type": ["number", "null"], "description": "metres; null when not observed"},
+          "type": {"type": "string", "description": "Object type or class"},
+          "length": {"type": "number", "description": "metres"},
+          "width": {"type": "number", "description": "metres"},
+          "lane": {"type": "integer", "description": "Lane id"},
+          "target": {"type": "boolean", "description": "The dataset's own prediction target"},
+          "direction": {"type": "integer", "description": "Driving direction (highD: 1 or 2)"},
+          "axes": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4,
+                   "description": "Scene axes in the log frame, row-major 2x2: log = origin + A scene"}
+        }
+      }
+    }
+  }
+}"#;
+
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+const MAX_CHUNK: u64 = 1 << 30;
+
+#[derive(Debug, Serialize, Deserialize)]
+struct FrameMsg {
+    timestamp: f64,
+    #[serde(default)]
+    objects: Vec<ObjectMsg>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(untagged)]
+enum Id {
+    Text(String),
+    Int(i64),
+    UInt(u64),
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct ObjectMsg {
+    id: Id,
+    x: Option<f64>,
+    y: Option<f64>,
+    #[serde(rename = "type", default, skip_serializing_if = "Option::is_none")]
+    kind: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    length: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    width: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lane: Option<i64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    target: Option<bool>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    direction: Option<i8>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    axes: Option<[f64; 4]>,
+}
+
+/// What [`read_lenient`] got from a file: the recordings read before any damage, and the
+/// error where reading stopped.
+#[derive(Debug)]
+pub struct McapRead {
+    pub recordings: Vec<Recording>,
+    /// Messages of the track schema read.
+    pub messages: u64,
+    pub error: Option<DataError>,
+}
+
+/// Reads an MCAP file strictly: any damage is an error (it says how many messages came
+/// before it).
+pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<(Vec<Recording>, u64)> {
+    let r = read_lenient(path, opts)?;
+    match r.error {
+        Some(mut e) => {
+            e.message = format!("{} ({} messages read before it)", e.message, r.messages);
+            Err(e)
+        }
+        None => Ok((r.recordings, r.messages)),
+    }
+}
+
+/// Reads what can be read. Errors only when nothing could be (unreadable, not MCAP).
+pub fn read_lenient(path: &Path, opts: &ReadOptions) -> DataResult<McapRead> {
+    let bytes = read_bytes(path)?;
+    read_from(path, &bytes, opts)
+}
+
+struct ChannelState {
+    name: String,
+    metadata: BTreeMap<String, String>,
+    builder: RecordingBuilder,
+    order: usize,
+}
+
+struct Walker<'a> {
+    path: &'a Path,
+    opts: &'a ReadOptions,
+    /// schema id -> is ours
+    schemas: BTreeMap<u16, bool>,
+    channels: BTreeMap<u16, Option<ChannelState>>,
+    messages: u64,
+    ignored: u64,
+    base: String,
+}
+
+impl Walker<'_> {
+    fn record(&mut self, rec: ::mcap::records::Record<'_>, at: &Location) -> DataResult<()> {
+        use ::mcap::records::Record;
+        match rec {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, header.name == SCHEMA_NAME);
+            }
+            Record::Channel(ch) => {
+                if self.channels.contains_key(&ch.id) {
+                    return Ok(());
+                }
+                let ours = self.schemas.get(&ch.schema_id).copied().unwrap_or(false)
+                    && ch.message_encoding == "json";
+                let state = ours.then(|| {
+                    let order = self.channels.values().filter(|c| c.is_some()).count();
+                    let name = ch
+                        .metadata
+                        .get("recording")
+                        .cloned()
+                        .unwrap_or_else(|| format!("{}#{}", self.base, ch.topic));
+                    ChannelState {
+                        name,
+                        metadata: ch.metadata.clone(),
+                        builder: RecordingBuilder::default(),
+                        order,
+                    }
+                });
+                self.channels.insert(ch.id, state);
+            }
+            Record::Message { header, data } => match self.channels.get_mut(&header.channel_id) {
+                Some(Some(state)) => {
+                    self.messages += 1;
+                    let b = &mut state.builder;
+                    b.stats.rows += 1;
+                    match serde_json::from_slice::<FrameMsg>(&data) {
+                        Ok(frame) => {
+                            b.stats.rows += frame.objects.len().saturating_sub(1) as u64;
+                            if !frame.timestamp.is_finite() {
+                                let e = DataError::new(self.path, at.clone(), "message timestamp is not finite");
+                                b.stats.skip(self.opts, e)?;
+                                return Ok(());
+                            }
+                            for o in frame.objects {
+                                let id = match &o.id {
+                                    Id::Text(s) => s.clone(),
+                                    Id::Int(v) => v.to_string(),
+                                    Id::UInt(v) => v.to_string(),
+                                };
+                                let tr = b.track(id.as_bytes(), o.kind.as_deref().unwrap_or("").as_bytes());
+                                let info = &mut b.tracks[tr as usize];
+                                info.target |= o.target.unwrap_or(false);
+                                if let Some(d) = o.direction {
+                                    info.direction = d;
+                                }
+                                if let Some(a) = o.axes.filter(|a| a.iter().all(|v| v.is_finite())) {
+                                    info.axes = a;
+                                }
+                                if let (None, Some(l), Some(w)) = (info.size, o.length, o.width) {
+                                    info.size = Some([l, w]);
+                                }
+                                let lane = match o.lane {
+                                    Some(l) => {
+                                        b.has_lanes = true;
+                                        l.clamp(-1_000_000, 1_000_000) as i32
+                                    }
+                                    None => NO_LANE,
+                                };
+                                b.push(
+                                    tr,
+                                    frame.timestamp,
+                                    o.x.unwrap_or(f64::NAN),
+                                    o.y.unwrap_or(f64::NAN),
+                                    lane,
+                                );
+                            }
+                        }
+                        Err(e) => {
+                            let err = DataError::new(
+                                self.path,
+                                at.clone(),
+                                format!("message {} is not a valid {SCHEMA_NAME}: {e}", header.sequence),
+                            );
+                            b.stats.skip(self.opts, err)?;
+                        }
+                    }
+                }
+                Some(None) => self.ignored += 1,
+                None => {
+                    return Err(DataError::new(
+                        self.path,
+                        at.clone(),
+                        format!("message on channel {} which was never defined", header.channel_id),
+                    ))
+                }
+            },
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn chunk(&mut self, header: ::mcap::records::ChunkHeader, data: &[u8], offset: u64) -> DataResult<()> {
+        let at = Location::offset(offset);
+        if !matches!(header.compression.as_str(), "" | "zstd" | "lz4") {
+            return Err(DataError::new(
+                self.path,
+                at,
+                format!("chunk compressed with unsupported `{}`", header.compression),
+            ));
+        }
+        if header.uncompressed_size > MAX_CHUNK {
+            return Err(DataError::new(
+                self.path,
+                at,
+                format!("chunk claims {} bytes uncompressed, more than the 1 GiB limit", header.uncompressed_size),
+            ));
+        }
+        if header.compression.is_empty() && header.uncompressed_size != data.len() as u64 {
+            return Err(DataError::new(
+                self.path,
+                at,
+                format!(
+                    "uncompressed chunk claims {} bytes but holds {}",
+                    header.uncompressed_size,
+                    data.len()
+                ),
+            ));
+        }
+        let reader = ::mcap::read::ChunkReader::new(header, data)
+            .map_err(|e| DataError::new(self.path, at.clone(), format!("bad chunk: {e}")))?;
+        for (i, rec) in reader.enumerate() {
+            let rec = rec.map_err(|e| {
+                DataError::new(self.path, at.clone(), format!("chunk record {}: {e}", i + 1))
+            })?;
+            let mut inner = at.clone();
+            inner.column_name = Some(format!("chunk record {}", i + 1));
+            self.record(rec, &inner)?;
+        }
+        Ok(())
+    }
+}
+
+pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<McapRead> {
+    if !bytes.starts_with(MAGIC) {
+        return Err(DataError::new(path, Location::offset(0), "not an MCAP file (no MCAP magic at the start)"));
+    }
+    let mut w = Walker {
+        path,
+        opts,
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        messages: 0,
+        ignored: 0,
+        base: stem(path),
+    };
+    let error = walk(&mut w, bytes).err();
+    let mut states: Vec<ChannelState> = std::mem::take(&mut w.channels).into_values().flatten().collect();
+    states.sort_by_key(|s| s.order);
+    let mut recordings = Vec::new();
+    let mut error = error;
+    for s in states {
+        if s.builder.stats.rows == 0 {
+            continue;
+        }
+        match s.builder.finish(path, s.name, Format::Mcap, vec![path.to_path_buf()]) {
+            Ok(mut r) => {
+                r.prediction_time = s.metadata.get("prediction_time").and_then(|v| v.parse().ok());
+                r.frame_period = s.metadata.get("frame_period").and_then(|v| v.parse().ok());
+                r.stats.ignored_messages = w.ignored;
+                recordings.push(r);
+            }
+            Err(e) => {
+                if error.is_none() {
+                    error = Some(e);
+                }
+            }
+        }
+    }
+    if recordings.is_empty() && error.is_none() {
+        error = Some(DataError::file(
+            path,
+            if w.ignored > 0 {
+                format!("no `{SCHEMA_NAME}` messages ({} messages of other schemas ignored)", w.ignored)
+            } else {
+                format!("no `{SCHEMA_NAME}` messages")
+            },
+        ));
+    }
+    Ok(McapRead {
+        recordings,
+        messages: w.messages,
+        error,
+    })
+}
+
+/// Walks the top-level records; stops at the footer or at the first damage.
+fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
+    use ::mcap::records::{op, Record};
+    let path = w.path;
+    let len = bytes.len() as u64;
+    let mut pos = MAGIC.len() as u64;
+    loop {
+        if pos == len {
+            return Err(DataError::new(
+                path,
+                Location::offset(pos),
+                "the file ends without the MCAP footer (truncated?)",
+            ));
+        }
+        if len - pos < 9 {
+            return Err(DataError::new(
+                path,
+                Location::offset(pos),
+                format!("truncated: {} bytes left, a record header needs 9", len - pos),
+            ));
+        }
+        let p = pos as usize;
+        let opcode = bytes[p];
+        let mut l = [0u8; 8];
+        l.copy_from_slice(&bytes[p + 1..p + 9]);
+        let rlen = u64::from_le_bytes(l);
+        if rlen > len - pos - 9 {
+            return Err(DataError::new(
+                path,
+                Location::offset(pos),
+                format!(
+                    "truncated: record (opcode {opcode:#04x}) claims {rlen} bytes, only {} remain",
+                    len - pos - 9
+                ),
+            ));
+        }
+        let body = &bytes[p + 9..p + 9 + rlen as usize];
+        let at = Location::offset(pos);
+        let bad = |e: ::mcap::McapError| DataError::new(path, Location::offset(pos), format!("malformed record (opcode {opcode:#04x}): {e}"));
+        match opcode {
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => {
+                let rec = ::mcap::read::parse_record(opcode, body).map_err(bad)?;
+                w.record(rec, &at)?;
+            }
+            op::CHUNK => match ::mcap::read::parse_record(opcode, body).map_err(bad)? {
+                Record::Chunk { header, data } => w.chunk(header, &data, pos)?,
+                _ => return Err(DataError::new(path, at, "malformed chunk record")),
+            },
+            op::DATA_END | op::FOOTER => return Ok(()),
+            _ => {}
+        }
+        pos += 9 + rlen;
+    }
+}
+
+/// Writes recordings to an MCAP file of this schema (zstd chunks), one channel per
+/// recording, one message per distinct timestamp. Written whole or not at all.
+pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
+    let bytes = to_bytes(recordings).map_err(|e| DataError::file(path, format!("cannot write MCAP: {e}")))?;
+    super::write_file(path, &bytes)
+}
+
+/// The bytes [`write`] writes.
+pub fn to_bytes(recordings: &[Recording]) -> Result<Vec<u8>, ::mcap::McapError> {
+    let mut w = ::mcap::WriteOptions::new()
+        .compression(Some(::mcap::Compression::Zstd))
+        .profile("")
+        .library(format!("mtft {}", crate::VERSION))
+        .create(Cursor::new(Vec::new()))?;
+    let schema = w.add_schema(SCHEMA_NAME, "jsonschema", SCHEMA_JSON.as_bytes())?;
+    for rec in recordings {
+        let mut meta = BTreeMap::new();
+        meta.insert("recording".to_string(), rec.name.clone());
+        meta.insert("source_format".to_string(), rec.format.name().to_string());
+        if let Some(t) = rec.prediction_time {
+            meta.insert("prediction_time".to_string(), format!("{t:?}"));
+        }
+        if let Some(p) = rec.frame_period {
+            meta.insert("frame_period".to_string(), format!("{p:?}"));
+        }
+        let channel = w.add_channel(schema, TOPIC, "json", &meta)?;
+        let order = super::generic::frame_order(rec);
+        let mut seq = 0u32;
+        let mut i = 0;
+        while i < order.len() {
+            let (ti, si) = order[i];
+            let t = rec.tracks[ti].t[si];
+            let mut objects = Vec::new();
+            while i < order.len() && rec.tracks[order[i].0].t[order[i].1] == t {
+                let (ti, si) = order[i];
+                let tr = &rec.tracks[ti];
+                objects.push(ObjectMsg {
+                    id: Id::Text(tr.id.clone()),
+                    x: Some(tr.x[si]),
+                    y: Some(tr.y[si]),
+                    kind: (!tr.kind.is_empty()).then(|| tr.kind.clone()),
+                    length: tr.size.map(|s| s[0]),
+                    width: tr.size.map(|s| s[1]),
+                    lane: tr.lane.get(si).copied().filter(|&l| l != NO_LANE).map(i64::from),
+                    target: tr.target.then_some(true),
+                    direction: (tr.direction != 0).then_some(tr.direction),
+                    axes: (tr.axes != IDENTITY).then_some(tr.axes),
+                });
+                i += 1;
+            }
+            let data = serde_json::to_vec(&FrameMsg { timestamp: t, objects })
+                .map_err(|e| ::mcap::McapError::Io(std::io::Error::other(e)))?;
+            let ns = (t * 1e9).clamp(0.0, u64::MAX as f64) as u64;
+            w.write_to_known_channel(
+                &::mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: seq,
+                    log_time: ns,
+                    publish_time: ns,
+                },
+                &data,
+            )?;
+            seq = seq.wrapping_add(1);
+        }
+    }
+    w.finish()?;
+    Ok(w.into_inner().into_inner())
+}

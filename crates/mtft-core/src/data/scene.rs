@@ -1,0 +1,619 @@
+//! The scene builder: recordings in, scenes (and [`Batch`]es) out.
+//!
+//! For each recording:
+//! 1. Every track is resampled to the preset's rate ([`super::resample`]).
+//! 2. Prediction times: the dataset's own (Argoverse: the 20th timestamp, one scene
+//!    per sequence), or else every `stride` grid steps from the first step that has L
+//!    steps of history behind it to the last that has T steps of future after it.
+//! 3. Targets at each prediction time ([`TargetRule`]):
+//!    * `dataset`: the log's own target (Argoverse AGENT, MCAP/CSV `target`). It needs
+//!      one observed history step; a future step without an observation near it is
+//!      interpolated between the raw samples around it (counted in `mtft.future_filled`);
+//!      a future beyond the track's end drops the scene.
+//!    * `all`: every track observed at the prediction time, observed at all T future
+//!      steps, and observed at `min_history` history steps or more (default L: complete).
+//!    * `ids`: the listed ids, with the `dataset` rule's requirements.
+//!    * `auto` (default): `dataset` when the recording has a dataset target, else `all`.
+//! 4. Frame: positions relative to the target's last observed history position (the
+//!    position at the prediction time when observed), in metres, in the target's scene
+//!    axes ([`super::Track::axes`]: identity except for highD). Mapping back:
+//!    `log = origin + A * scene`, with origin and A kept per scene (`mtft.scene_frames`).
+//! 5. Neighbours: the other tracks with at least one observed step in the history
+//!    window; each is placed by its last observed position in the window, expressed in
+//!    the target's scene frame as `(d0, d1)`. Then ([`NeighbourRule`]):
+//!    * `lanes` (default for highway presets): same driving direction when both are
+//!      known; `|d1|` (longitudinal) at most `longitudinal_range` (default 27.432 m =
+//!      90 ft, the CS-LSTM grid); same or adjacent lane (`|lane - target lane| <= 1`) when
+//!      both lane ids are known, else `|d0|` (lateral) at most 1.5 lane widths.
+//!      Nearest `|d1|` first (ties: `|d0|`, then track order).
+//!    * `radius` (default for urban presets): Euclidean distance at most `radius`
+//!      (default 30 m), nearest first (ties: track order).
+//!    * At most `max_neighbours` (K, default 12) are kept.
+//!
+//! Missing history steps are `observed = 0` with position (0, 0).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt;
+use std::str::FromStr;
+
+use serde::Serialize;
+
+use super::resample::{self, Grid, Rule};
+use super::{DataError, DataResult, Recording, NO_LANE};
+use crate::batch::{Batch, PRESET_KEY};
+use crate::config::{Config, Preset};
+
+/// Metadata keys written by [`to_batch`] (all JSON unless noted; arrays have one entry
+/// per scene, in scene order).
+pub mod keys {
+    /// Preset name (plain text).
+    pub use crate::batch::PRESET_KEY as PRESET;
+    /// Array of the source files of this batch (paths as given).
+    pub const SOURCES: &str = "mtft.sources";
+    /// Per scene: index into `mtft.sources` of its recording's first file.
+    pub const SCENE_SOURCES: &str = "mtft.scene_sources";
+    /// Per scene: recording name (file stem, `file#location`, ...).
+    pub const RECORDINGS: &str = "mtft.recordings";
+    /// Per scene: the target's track id (text).
+    pub const TARGET_IDS: &str = "mtft.target_ids";
+    /// Per scene: the track ids of all its rows, target first.
+    pub const ROW_IDS: &str = "mtft.row_ids";
+    /// Per scene: prediction time in seconds on the log's clock (the last history step).
+    pub const PREDICTION_TIMES: &str = "mtft.prediction_times";
+    /// Per scene: `[x0, y0, a00, a01, a10, a11]`: `log = (x0, y0) + A * scene`.
+    pub const SCENE_FRAMES: &str = "mtft.scene_frames";
+    /// Per scene: future steps of the target filled by interpolation (dataset targets).
+    pub const FUTURE_FILLED: &str = "mtft.future_filled";
+    /// Split name (plain text: train, val, test or all).
+    pub const SPLIT: &str = "mtft.split";
+    /// Grid rate in Hz (plain text).
+    pub const RATE_HZ: &str = "mtft.rate_hz";
+    /// The builder options (JSON object).
+    pub const BUILDER: &str = "mtft.builder";
+}
+
+/// Which tracks are targets.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub enum TargetRule {
+    #[default]
+    Auto,
+    Dataset,
+    All,
+    Ids(BTreeSet<String>),
+}
+
+impl FromStr for TargetRule {
+    type Err = String;
+    /// `auto`, `dataset`, `all`, or `ids:7,12,...` (also a bare comma list).
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s.to_ascii_lowercase().as_str() {
+            "auto" => TargetRule::Auto,
+            "dataset" | "agent" => TargetRule::Dataset,
+            "all" => TargetRule::All,
+            _ => {
+                let list = s.strip_prefix("ids:").unwrap_or(s);
+                let ids: BTreeSet<String> = list
+                    .split(',')
+                    .map(str::trim)
+                    .filter(|x| !x.is_empty())
+                    .map(str::to_string)
+                    .collect();
+                if ids.is_empty() {
+                    return Err(format!("targets `{s}`: expected auto, dataset, all or ids:ID,ID,..."));
+                }
+                TargetRule::Ids(ids)
+            }
+        })
+    }
+}
+
+impl fmt::Display for TargetRule {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            TargetRule::Auto => f.write_str("auto"),
+            TargetRule::Dataset => f.write_str("dataset"),
+            TargetRule::All => f.write_str("all"),
+            TargetRule::Ids(ids) => write!(f, "ids:{}", ids.iter().cloned().collect::<Vec<_>>().join(",")),
+        }
+    }
+}
+
+/// How neighbours are chosen.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NeighbourRule {
+    /// `lanes` for highway presets, `radius` for urban ones.
+    #[default]
+    Auto,
+    Lanes,
+    Radius,
+}
+
+impl FromStr for NeighbourRule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(NeighbourRule::Auto),
+            "lanes" | "lane" => Ok(NeighbourRule::Lanes),
+            "radius" => Ok(NeighbourRule::Radius),
+            _ => Err(format!("unknown neighbour rule `{s}` (expected auto, lanes or radius)")),
+        }
+    }
+}
+
+/// Everything the builder needs; [`BuildOptions::new`] gives the documented defaults.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BuildOptions {
+    pub preset: Preset,
+    pub history_len: usize,
+    pub future_len: usize,
+    pub targets: TargetRule,
+    pub neighbours: NeighbourRule,
+    pub max_neighbours: usize,
+    /// Metres, `radius` rule.
+    pub radius: f64,
+    /// Metres, `lanes` rule.
+    pub longitudinal_range: f64,
+    /// Metres, `lanes` rule without lane ids.
+    pub lane_width: f64,
+    /// Grid steps between prediction times (default: one second's worth).
+    pub stride: Option<usize>,
+    /// Observed history steps an `all` target needs (default L).
+    pub min_history: Option<usize>,
+    /// Resampling overrides, seconds (see [`super::resample`]).
+    pub tolerance: Option<f64>,
+    pub max_gap: Option<f64>,
+}
+
+impl BuildOptions {
+    pub fn new(preset: Preset) -> Self {
+        let c = Config::preset(preset);
+        BuildOptions {
+            preset,
+            history_len: c.history_len,
+            future_len: c.future_len,
+            targets: TargetRule::Auto,
+            neighbours: NeighbourRule::Auto,
+            max_neighbours: 12,
+            radius: 30.0,
+            longitudinal_range: 90.0 * super::FEET,
+            lane_width: 3.7,
+            stride: None,
+            min_history: None,
+            tolerance: None,
+            max_gap: None,
+        }
+    }
+
+    pub fn dt(&self) -> f64 {
+        1.0 / self.preset.rate_hz()
+    }
+
+    pub fn stride_steps(&self) -> usize {
+        self.stride.unwrap_or(self.preset.rate_hz().round() as usize).max(1)
+    }
+
+    pub fn neighbour_rule(&self) -> NeighbourRule {
+        match self.neighbours {
+            NeighbourRule::Auto if self.preset.is_highway() => NeighbourRule::Lanes,
+            NeighbourRule::Auto => NeighbourRule::Radius,
+            r => r,
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.history_len == 0 || self.future_len == 0 {
+            return Err("history and future lengths must be at least 1".into());
+        }
+        for (name, v) in [
+            ("radius", self.radius),
+            ("longitudinal range", self.longitudinal_range),
+            ("lane width", self.lane_width),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} must be a non-negative number of metres, got {v}"));
+            }
+        }
+        for (name, v) in [("tolerance", self.tolerance), ("max gap", self.max_gap)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(format!("{name} must be a non-negative number of seconds, got {v}"));
+                }
+            }
+        }
+        if self.min_history.is_some_and(|m| m > self.history_len) {
+            return Err(format!("min history exceeds the history length {}", self.history_len));
+        }
+        Ok(())
+    }
+
+    /// The options as JSON, for `mtft.builder`.
+    pub fn to_json(&self) -> String {
+        #[derive(Serialize)]
+        struct J<'a> {
+            preset: &'a str,
+            rate_hz: f64,
+            history_len: usize,
+            future_len: usize,
+            targets: String,
+            neighbours: NeighbourRule,
+            max_neighbours: usize,
+            radius_m: f64,
+            longitudinal_range_m: f64,
+            lane_width_m: f64,
+            stride_steps: usize,
+            min_history: usize,
+            tolerance_s: Option<f64>,
+            max_gap_s: Option<f64>,
+        }
+        serde_json::to_string(&J {
+            preset: self.preset.name(),
+            rate_hz: self.preset.rate_hz(),
+            history_len: self.history_len,
+            future_len: self.future_len,
+            targets: self.targets.to_string(),
+            neighbours: self.neighbour_rule(),
+            max_neighbours: self.max_neighbours,
+            radius_m: self.radius,
+            longitudinal_range_m: self.longitudinal_range,
+            lane_width_m: self.lane_width,
+            stride_steps: self.stride_steps(),
+            min_history: self.min_history.unwrap_or(self.history_len),
+            tolerance_s: self.tolerance,
+            max_gap_s: self.max_gap,
+        })
+        .unwrap_or_default()
+    }
+}
+
+/// One scene: a target and its neighbours, ready for a batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scene {
+    pub recording: String,
+    pub source: String,
+    /// Row ids, target first.
+    pub rows: Vec<String>,
+    /// Index of the target track in its recording (for splits).
+    pub target_index: usize,
+    pub time: f64,
+    /// Log-frame origin and scene axes: `log = origin + A * scene`.
+    pub origin: [f64; 2],
+    pub axes: [f64; 4],
+    /// `[rows, L, 2]`
+    pub history: Vec<f32>,
+    /// `[rows, L]`
+    pub observed: Vec<u8>,
+    /// `[T, 2]`
+    pub future: Vec<f32>,
+    pub future_filled: u32,
+}
+
+/// Counts for the report.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct BuildStats {
+    pub recordings: u64,
+    pub tracks: u64,
+    pub prediction_times: u64,
+    pub scenes: u64,
+    /// Recordings asked for their dataset target that have none.
+    pub without_dataset_target: u64,
+    /// Dataset/ids targets dropped: no observed history step in the window.
+    pub target_unobserved: u64,
+    /// Dataset/ids targets dropped: the future runs past the track's end.
+    pub future_incomplete: u64,
+    /// Future steps filled by interpolation.
+    pub future_filled: u64,
+}
+
+impl BuildStats {
+    pub fn add(&mut self, o: &BuildStats) {
+        self.recordings += o.recordings;
+        self.tracks += o.tracks;
+        self.prediction_times += o.prediction_times;
+        self.scenes += o.scenes;
+        self.without_dataset_target += o.without_dataset_target;
+        self.target_unobserved += o.target_unobserved;
+        self.future_incomplete += o.future_incomplete;
+        self.future_filled += o.future_filled;
+    }
+}
+
+/// Row-major 2x2 transpose times a vector: `A^T v` (A is orthonormal: that is `A^-1 v`).
+fn to_scene(a: &[f64; 4], v: [f64; 2]) -> [f64; 2] {
+    [a[0] * v[0] + a[2] * v[1], a[1] * v[0] + a[3] * v[1]]
+}
+
+struct Candidate {
+    track: usize,
+    /// Last observed step in the window, and its log position and lane.
+    pos: [f64; 2],
+    lane: i32,
+}
+
+/// Builds the scenes of one recording.
+pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Scene>, BuildStats)> {
+    let source = rec
+        .sources
+        .first()
+        .map(|p| p.display().to_string())
+        .unwrap_or_default();
+    let path = rec.sources.first().cloned().unwrap_or_default();
+    let mut stats = BuildStats {
+        recordings: 1,
+        tracks: rec.tracks.len() as u64,
+        ..BuildStats::default()
+    };
+    let Some((t_min, t_max)) = rec.time_span() else {
+        return Ok((Vec::new(), stats));
+    };
+    let (l, t_len) = (opts.history_len as i64, opts.future_len as i64);
+    let dt = opts.dt();
+    let grid = Grid {
+        anchor: rec.prediction_time.unwrap_or(t_min),
+        dt,
+    };
+    let rule = Rule::for_recording(rec, dt, opts.tolerance, opts.max_gap);
+    let mut tracks = Vec::with_capacity(rec.tracks.len());
+    for tr in &rec.tracks {
+        tracks.push(resample::resample(tr, grid, rule).map_err(|steps| {
+            DataError::file(
+                &path,
+                format!(
+                    "recording {}: track `{}` spans {steps} steps of {dt} s (from {} to {} s), more than the limit of {}; are the time units right?",
+                    rec.name,
+                    tr.id,
+                    tr.t.first().unwrap_or(&0.0),
+                    tr.t.last().unwrap_or(&0.0),
+                    resample::MAX_STEPS
+                ),
+            )
+        })?);
+    }
+    let has_dataset_target = rec.tracks.iter().any(|t| t.target);
+    let rule_t = match &opts.targets {
+        TargetRule::Auto if has_dataset_target => TargetRule::Dataset,
+        TargetRule::Auto => TargetRule::All,
+        r => r.clone(),
+    };
+    if rule_t == TargetRule::Dataset && !has_dataset_target {
+        stats.without_dataset_target += 1;
+        return Ok((Vec::new(), stats));
+    }
+    let k_last = ((t_max + rule.tolerance - grid.anchor) / dt).floor() as i64;
+    let k_first = ((t_min - rule.tolerance - grid.anchor) / dt).ceil() as i64;
+    let times: Vec<i64> = if rec.prediction_time.is_some() {
+        vec![0]
+    } else {
+        let stride = opts.stride_steps() as i64;
+        let start = k_first + l - 1;
+        let end = k_last - t_len;
+        if end < start {
+            Vec::new()
+        } else {
+            (0..=(end - start) / stride).map(|j| start + j * stride).collect()
+        }
+    };
+    let min_hist = opts.min_history.unwrap_or(opts.history_len);
+    let neighbour_rule = opts.neighbour_rule();
+    let mut scenes = Vec::new();
+    for &k0 in &times {
+        stats.prediction_times += 1;
+        let (w0, w1) = (k0 - l + 1, k0);
+        // Tracks with an observed step in the window.
+        let candidates: Vec<Candidate> = tracks
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.end() > w0 && r.first <= w1)
+            .filter_map(|(i, r)| {
+                let k = r.last_observed_in(w0, w1)?;
+                Some(Candidate {
+                    track: i,
+                    pos: r.at(k)?,
+                    lane: r.lane_at(k),
+                })
+            })
+            .collect();
+        for c in &candidates {
+            let ti = c.track;
+            let tr = &rec.tracks[ti];
+            let rs = &tracks[ti];
+            let is_target = match &rule_t {
+                TargetRule::Dataset => tr.target,
+                TargetRule::Ids(ids) => ids.contains(&tr.id),
+                TargetRule::All => {
+                    rs.is_observed(k0)
+                        && (k0 + 1..=k0 + t_len).all(|k| rs.is_observed(k))
+                        && rs.count_observed_in(w0, w1) >= min_hist
+                }
+                TargetRule::Auto => false, // resolved to Dataset or All above
+            };
+            if !is_target {
+                continue;
+            }
+            // Future.
+            let mut future_log = Vec::with_capacity(opts.future_len);
+            let mut filled = 0u32;
+            for k in k0 + 1..=k0 + t_len {
+                match rs.at(k) {
+                    Some(p) => future_log.push(p),
+                    None => match resample::interpolate_at(tr, grid.time(k), rule.tolerance) {
+                        Some(p) => {
+                            filled += 1;
+                            future_log.push(p);
+                        }
+                        None => break,
+                    },
+                }
+            }
+            if future_log.len() < opts.future_len {
+                stats.future_incomplete += 1;
+                continue;
+            }
+            let origin = c.pos;
+            let a = tr.axes;
+            let target_lane = c.lane;
+            // Neighbours.
+            let mut chosen: Vec<(f64, f64, usize)> = Vec::new();
+            for n in &candidates {
+                if n.track == ti {
+                    continue;
+                }
+                let d = to_scene(&a, [n.pos[0] - origin[0], n.pos[1] - origin[1]]);
+                match neighbour_rule {
+                    NeighbourRule::Lanes => {
+                        let nd = rec.tracks[n.track].direction;
+                        if tr.direction != 0 && nd != 0 && nd != tr.direction {
+                            continue;
+                        }
+                        if d[1].abs() > opts.longitudinal_range {
+                            continue;
+                        }
+                        let near_lane = if target_lane != NO_LANE && n.lane != NO_LANE {
+                            (i64::from(n.lane) - i64::from(target_lane)).abs() <= 1
+                        } else {
+                            d[0].abs() <= 1.5 * opts.lane_width
+                        };
+                        if near_lane {
+                            chosen.push((d[1].abs(), d[0].abs(), n.track));
+                        }
+                    }
+                    _ => {
+                        let dist = d[0].hypot(d[1]);
+                        if dist <= opts.radius {
+                            chosen.push((dist, 0.0, n.track));
+                        }
+                    }
+                }
+            }
+            chosen.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.cmp(&y.2)));
+            chosen.truncate(opts.max_neighbours);
+            let rows: Vec<usize> = std::iter::once(ti).chain(chosen.iter().map(|c| c.2)).collect();
+            let lu = opts.history_len;
+            let mut history = vec![0f32; rows.len() * lu * 2];
+            let mut observed = vec![0u8; rows.len() * lu];
+            for (r, &row) in rows.iter().enumerate() {
+                let rs = &tracks[row];
+                for s in 0..lu {
+                    if let Some(p) = rs.at(w0 + s as i64) {
+                        let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
+                        history[(r * lu + s) * 2] = d[0] as f32;
+                        history[(r * lu + s) * 2 + 1] = d[1] as f32;
+                        observed[r * lu + s] = 1;
+                    }
+                }
+            }
+            let future: Vec<f32> = future_log
+                .iter()
+                .flat_map(|p| {
+                    let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
+                    [d[0] as f32, d[1] as f32]
+                })
+                .collect();
+            stats.future_filled += u64::from(filled);
+            stats.scenes += 1;
+            scenes.push(Scene {
+                recording: rec.name.clone(),
+                source: source.clone(),
+                rows: rows.iter().map(|&i| rec.tracks[i].id.clone()).collect(),
+                target_index: ti,
+                time: grid.time(k0),
+                origin,
+                axes: a,
+                history,
+                observed,
+                future,
+                future_filled: filled,
+            });
+        }
+        if matches!(rule_t, TargetRule::Dataset | TargetRule::Ids(_)) {
+            let wanted = rec.tracks.iter().enumerate().filter(|(_, t)| match &rule_t {
+                TargetRule::Dataset => t.target,
+                TargetRule::Ids(ids) => ids.contains(&t.id),
+                _ => false,
+            });
+            for (i, _) in wanted {
+                if !candidates.iter().any(|c| c.track == i) && rec.prediction_time.is_some() {
+                    stats.target_unobserved += 1;
+                }
+            }
+        }
+    }
+    Ok((scenes, stats))
+}
+
+/// Packs scenes into a batch with the metadata of [`keys`].
+pub fn to_batch(scenes: &[Scene], opts: &BuildOptions, split: &str) -> Batch {
+    let l = opts.history_len;
+    let mut b = Batch {
+        history_len: l,
+        future_len: opts.future_len,
+        future: Some(Vec::with_capacity(scenes.len() * opts.future_len * 2)),
+        ..Batch::default()
+    };
+    let mut sources: Vec<String> = Vec::new();
+    let mut source_index: BTreeMap<String, usize> = BTreeMap::new();
+    let mut scene_sources = Vec::with_capacity(scenes.len());
+    for s in scenes {
+        b.history.extend_from_slice(&s.history);
+        b.observed.extend_from_slice(&s.observed);
+        b.scene_sizes.push(s.rows.len());
+        if let Some(f) = b.future.as_mut() {
+            f.extend_from_slice(&s.future);
+        }
+        let idx = *source_index.entry(s.source.clone()).or_insert_with(|| {
+            sources.push(s.source.clone());
+            sources.len() - 1
+        });
+        scene_sources.push(idx);
+    }
+    let m = &mut b.metadata;
+    m.insert(PRESET_KEY.to_string(), opts.preset.name().to_string());
+    m.insert(keys::RATE_HZ.to_string(), opts.preset.rate_hz().to_string());
+    m.insert(keys::SPLIT.to_string(), split.to_string());
+    m.insert(keys::BUILDER.to_string(), opts.to_json());
+    m.insert(keys::SOURCES.to_string(), json(&sources));
+    m.insert(keys::SCENE_SOURCES.to_string(), json(&scene_sources));
+    m.insert(
+        keys::RECORDINGS.to_string(),
+        json(&scenes.iter().map(|s| s.recording.as_str()).collect::<Vec<_>>()),
+    );
+    m.insert(
+        keys::TARGET_IDS.to_string(),
+        json(&scenes.iter().map(|s| s.rows[0].as_str()).collect::<Vec<_>>()),
+    );
+    m.insert(
+        keys::ROW_IDS.to_string(),
+        json(&scenes.iter().map(|s| s.rows.clone()).collect::<Vec<_>>()),
+    );
+    m.insert(
+        keys::PREDICTION_TIMES.to_string(),
+        json(&scenes.iter().map(|s| s.time).collect::<Vec<_>>()),
+    );
+    m.insert(
+        keys::SCENE_FRAMES.to_string(),
+        json(
+            &scenes
+                .iter()
+                .map(|s| [s.origin[0], s.origin[1], s.axes[0], s.axes[1], s.axes[2], s.axes[3]])
+                .collect::<Vec<_>>(),
+        ),
+    );
+    m.insert(
+        keys::FUTURE_FILLED.to_string(),
+        json(&scenes.iter().map(|s| s.future_filled).collect::<Vec<_>>()),
+    );
+    b
+}
+
+/// Compact JSON of plain data (strings, numbers, arrays: serialisation cannot fail).
+fn json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).unwrap_or_default()
+}
+
+/// Maps a position of scene `i` of a batch written by [`to_batch`] back to the log frame.
+pub fn scene_to_log(frame: &[f64; 6], p: [f64; 2]) -> [f64; 2] {
+    [
+        frame[0] + frame[2] * p[0] + frame[3] * p[1],
+        frame[1] + frame[4] * p[0] + frame[5] * p[1],
+    ]
+}
