@@ -26,6 +26,7 @@ pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod rng;
+pub mod train;
 pub mod weights;
 
 pub use batch::Batch;

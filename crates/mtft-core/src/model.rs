@@ -10,7 +10,7 @@
 
 use std::path::Path;
 
-use candle_core::{Device, Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::batch::Batch;
@@ -49,6 +49,8 @@ pub struct Outputs {
 pub struct Mtft {
     config: Config,
     device: Device,
+    /// f32 for use; f64 for gradient checks.
+    dtype: DType,
     enc_l1: Linear,
     /// Positional encoding `[L, D]`.
     positional: Tensor,
@@ -72,10 +74,10 @@ impl Mtft {
             heads: h,
             ..
         } = *config;
-        let device = vb.device().clone();
+        let (device, dtype) = (vb.device().clone(), vb.dtype());
         Ok(Mtft {
             enc_l1: Linear::new(vb.pp("enc_l1"), 2, d)?,
-            positional: positional_encoding(l, d, &device)?,
+            positional: positional_encoding(l, d, &device)?.to_dtype(dtype)?,
             scale_mask: scale_mask(h, l, config.variant.has_scale_masks()),
             encoder: TemporalEncoder::new(vb.clone(), d, h)?,
             fusion: match config.variant {
@@ -87,6 +89,7 @@ impl Mtft {
             decoder: Decoder::new(vb, d, t, config.dropout)?,
             config: config.clone(),
             device,
+            dtype,
         })
     }
 
@@ -144,9 +147,11 @@ impl Mtft {
                 }
             }
         }
+        let mut masks = BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?;
+        masks.continuity = masks.continuity.to_dtype(self.dtype)?;
         Ok(Inputs {
-            history: Tensor::from_vec(filled, (n, l, 2), &self.device)?,
-            masks: BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?,
+            history: Tensor::from_vec(filled, (n, l, 2), &self.device)?.to_dtype(self.dtype)?,
+            masks,
             scenes: SceneIndex::new(scene_sizes, &self.device)?,
         })
     }
@@ -172,7 +177,7 @@ impl Mtft {
     pub fn predict(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
         let inputs = self.inputs(history, observed, scene_sizes)?;
         let out = self.forward(&inputs, &mut Mode::Eval)?;
-        Ok(out.prediction.flatten_all()?.to_vec1::<f32>()?)
+        Ok(out.prediction.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// Predictions for a batch file's scenes; its L (and preset, when recorded) must

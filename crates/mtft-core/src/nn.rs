@@ -101,7 +101,9 @@ pub fn softmax_last(x: &Tensor, mode: &Mode) -> Result<Tensor> {
 /// Replaces the scores at blocked places (mask != 0) by -1e9, as the released model's
 /// `masked_fill_`: a row with every key blocked becomes uniform, never NaN.
 pub fn masked_fill(scores: &Tensor, blocked: &Tensor) -> Result<Tensor> {
-    let fill = Tensor::new(-1e9f32, scores.device())?.broadcast_as(scores.shape())?;
+    let fill = Tensor::new(-1e9f32, scores.device())?
+        .to_dtype(scores.dtype())?
+        .broadcast_as(scores.shape())?;
     blocked.broadcast_as(scores.shape())?.where_cond(&fill, scores)
 }
 

@@ -36,6 +36,11 @@ impl SplitMix64 {
         SplitMix64::new(seed ^ fnv1a64(name))
     }
 
+    /// The generator's state, to save and resume a run ([`SplitMix64::new`] restores it).
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(GAMMA);
         mix64(self.state)

@@ -264,3 +264,29 @@ pub fn save(
     metadata.insert(VARIANT_KEY.into(), config.variant.to_string());
     write_tensors(path, raw, &metadata)
 }
+
+/// Fresh weights as PyTorch initialises the released model, from a seed: Linear
+/// weights and biases uniform in +-1/sqrt(fan_in), LSTM cell tensors uniform in
+/// +-1/sqrt(D), layer norms weight 1 and bias 0. One SplitMix64 stream per tensor.
+pub fn init(config: &Config, seed: u64) -> Result<HashMap<String, Tensor>> {
+    let shapes = config.tensor_shapes();
+    let mut out = HashMap::with_capacity(shapes.len());
+    for (name, shape) in &shapes {
+        let count: usize = shape.iter().product();
+        let values: Vec<f32> = if name.contains("layer_norm") {
+            vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; count]
+        } else {
+            let fan_in = if name.starts_with("dec_LT.") {
+                config.hidden
+            } else {
+                let weight = name.replace(".bias", ".weight");
+                shapes.iter().find(|(n, _)| *n == weight).map_or(1, |(_, s)| s[1])
+            };
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            let mut rng = crate::rng::SplitMix64::named(seed, name);
+            (0..count).map(|_| ((2.0 * rng.next_unit() - 1.0) * bound) as f32).collect()
+        };
+        out.insert(name.clone(), Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?);
+    }
+    Ok(out)
+}

@@ -1,0 +1,456 @@
+//! Training (MODEL.md "Training recipe of the release"): Adam without weight decay,
+//! the learning rate halved every 25 epochs, batches of 256 scenes, random hiding of
+//! target steps, MSE for the highway presets and, for the urban ones, the mean absolute
+//! error plus the same at the last step with every scene rotated by a random angle.
+//!
+//! Everything random (initial weights, shuffling, hiding, rotation, dropout) comes from
+//! one seed through SplitMix64 streams, so a run is reproducible. The trainer's state
+//! (weights, Adam moments, epoch, generator) can be saved and resumed.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{write_tensors, Batch};
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::model::Mtft;
+use crate::nn::Mode;
+use crate::rng::SplitMix64;
+use crate::weights::{self, Storage};
+
+/// The loss of MODEL.md's preset table.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Loss {
+    /// Mean squared error over all steps and both coordinates (highway presets).
+    Mse,
+    /// Mean absolute error over all steps and coordinates plus the same at the last
+    /// step only (urban presets).
+    L1Final,
+}
+
+/// Training settings; [`TrainOptions::released`] is the recipe of the release.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// The learning rate is halved every this many epochs.
+    pub halve_every: usize,
+    pub loss: Loss,
+    /// Rotate each training scene by a random angle about its origin.
+    pub rotate: bool,
+    /// Random hiding of target steps: k uniform in `int(L*lo) .. int(L*hi) - 1`.
+    pub hide_lo: f64,
+    pub hide_hi: f64,
+    pub seed: u64,
+}
+
+impl TrainOptions {
+    pub fn released(config: &Config) -> Self {
+        let urban = !config.preset.is_highway();
+        TrainOptions {
+            epochs: 200,
+            batch_size: 256,
+            learning_rate: 6e-5,
+            halve_every: 25,
+            loss: if urban { Loss::L1Final } else { Loss::Mse },
+            rotate: urban,
+            hide_lo: 0.0,
+            hide_hi: 0.9,
+            seed: 0,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 || self.halve_every == 0 {
+            return Err(Error::Config("batch size and --halve-every must be positive".into()));
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
+            return Err(Error::Config(format!("learning rate {} must be positive", self.learning_rate)));
+        }
+        if !(0.0 <= self.hide_lo && self.hide_lo <= self.hide_hi && self.hide_hi <= 1.0) {
+            return Err(Error::Config(format!(
+                "hiding interval ({}, {}) must satisfy 0 <= lo <= hi <= 1",
+                self.hide_lo, self.hide_hi
+            )));
+        }
+        Ok(())
+    }
+
+    /// Learning rate of a (0-based) epoch.
+    pub fn learning_rate_at(&self, epoch: usize) -> f64 {
+        self.learning_rate * 0.5f64.powi((epoch / self.halve_every) as i32)
+    }
+}
+
+/// One line of the training record.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochRecord {
+    pub epoch: usize,
+    pub learning_rate: f64,
+    pub train_loss: f64,
+    pub val_loss: f64,
+    pub val_ade: f64,
+    pub val_fde: f64,
+    pub seconds: f64,
+}
+
+/// Validation numbers of one pass over a batch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Evaluation {
+    pub loss: f64,
+    pub ade: f64,
+    pub fde: f64,
+}
+
+/// Adam as torch.optim.Adam (betas 0.9, 0.999, eps 1e-8, no weight decay).
+#[derive(Debug)]
+struct Adam {
+    m: HashMap<String, Tensor>,
+    v: HashMap<String, Tensor>,
+    step: u64,
+}
+
+impl Adam {
+    const B1: f64 = 0.9;
+    const B2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    fn new(vars: &BTreeMap<String, Var>) -> Result<Self> {
+        let zeros = |v: &Var| v.zeros_like();
+        Ok(Adam {
+            m: vars.iter().map(|(k, v)| Ok((k.clone(), zeros(v)?))).collect::<Result<_>>()?,
+            v: vars.iter().map(|(k, v)| Ok((k.clone(), zeros(v)?))).collect::<Result<_>>()?,
+            step: 0,
+        })
+    }
+
+    fn update(&mut self, vars: &BTreeMap<String, Var>, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step += 1;
+        let c1 = 1.0 - Self::B1.powi(self.step as i32);
+        let c2 = 1.0 - Self::B2.powi(self.step as i32);
+        for (name, var) in vars {
+            // Unused tensors (enc_l5) get no gradient and stay as they are.
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let m = ((&self.m[name] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
+            let v = ((&self.v[name] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
+            let denom = ((&v / c2)?.sqrt()? + Self::EPS)?;
+            let delta = ((&m / c1)? / denom)?;
+            var.set(&(var.as_tensor() - (delta * lr)?)?)?;
+            self.m.insert(name.clone(), m);
+            self.v.insert(name.clone(), v);
+        }
+        Ok(())
+    }
+}
+
+/// A model being trained, with its optimiser and generator.
+#[derive(Debug)]
+pub struct Trainer {
+    pub config: Config,
+    pub options: TrainOptions,
+    vars: BTreeMap<String, Var>,
+    model: Mtft,
+    adam: Adam,
+    rng: SplitMix64,
+    /// Epochs completed.
+    pub epoch: usize,
+    pub history: Vec<EpochRecord>,
+    /// Best validation loss so far (None before the first validation).
+    pub best_val_loss: Option<f64>,
+}
+
+impl Trainer {
+    /// A fresh model initialised from `options.seed`.
+    pub fn new(config: &Config, options: TrainOptions) -> Result<Self> {
+        let init = weights::init(config, options.seed)?;
+        Trainer::from_tensors(config, options, init)
+    }
+
+    /// Starts from given weights (fine-tuning, or a resumed run).
+    pub fn from_tensors(config: &Config, options: TrainOptions, tensors: HashMap<String, Tensor>) -> Result<Self> {
+        options.validate()?;
+        config.validate()?;
+        let vars: BTreeMap<String, Var> = tensors
+            .into_iter()
+            .map(|(k, t)| Ok((k, Var::from_tensor(&t.to_dtype(DType::F32)?)?)))
+            .collect::<Result<_>>()?;
+        let as_tensors = vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        let model = Mtft::new(VarBuilder::from_tensors(as_tensors, DType::F32, &Device::Cpu), config)?;
+        Ok(Trainer {
+            config: config.clone(),
+            adam: Adam::new(&vars)?,
+            rng: SplitMix64::named(options.seed, "training"),
+            options,
+            vars,
+            model,
+            epoch: 0,
+            history: Vec::new(),
+            best_val_loss: None,
+        })
+    }
+
+    pub fn model(&self) -> &Mtft {
+        &self.model
+    }
+
+    /// One epoch over `train` in shuffled batches; `progress(done, total, loss)` after
+    /// each batch. Returns the mean training loss.
+    pub fn train_epoch(&mut self, train: &Batch, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<f64> {
+        self.check_data(train, "training")?;
+        let lr = self.options.learning_rate_at(self.epoch);
+        let mut order: Vec<usize> = (0..train.num_scenes()).collect();
+        self.rng.shuffle(&mut order);
+        let ranges = train.scene_ranges();
+        let (mut sum, mut count) = (0.0, 0);
+        for chunk in order.chunks(self.options.batch_size) {
+            let mut sub = gather(train, &ranges, chunk);
+            hide_target_steps(&mut sub, self.options.hide_lo, self.options.hide_hi, &mut self.rng);
+            if self.options.rotate {
+                rotate_scenes(&mut sub, &mut self.rng);
+            }
+            let inputs = self.model.inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+            let out = self.model.forward(&inputs, &mut Mode::Train(&mut self.rng))?;
+            let future = future_tensor(&sub)?;
+            let loss = loss(self.options.loss, &out.prediction, &future)?;
+            let value = f64::from(loss.to_scalar::<f32>()?);
+            if !value.is_finite() {
+                return Err(Error::Input(format!(
+                    "the training loss became {value} at epoch {}; lower the learning rate",
+                    self.epoch + 1
+                )));
+            }
+            let grads = loss.backward()?;
+            self.adam.update(&self.vars, &grads, lr)?;
+            sum += value * chunk.len() as f64;
+            count += chunk.len();
+            progress(count, order.len(), sum / count as f64);
+        }
+        self.epoch += 1;
+        Ok(sum / count.max(1) as f64)
+    }
+
+    /// Loss, ADE and FDE on `data` with the hiding drawn from `seed` (the same each
+    /// epoch, so epochs compare), no rotation, no dropout.
+    pub fn evaluate(&self, data: &Batch, seed: u64) -> Result<Evaluation> {
+        self.check_data(data, "validation")?;
+        let mut rng = SplitMix64::named(seed, "validation");
+        let ranges = data.scene_ranges();
+        let order: Vec<usize> = (0..data.num_scenes()).collect();
+        let (mut loss_sum, mut ade_sum, mut fde_sum) = (0.0, 0.0, 0.0);
+        let t = self.config.future_len;
+        for chunk in order.chunks(self.options.batch_size) {
+            let mut sub = gather(data, &ranges, chunk);
+            hide_target_steps(&mut sub, self.options.hide_lo, self.options.hide_hi, &mut rng);
+            let inputs = self.model.inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+            let out = self.model.forward(&inputs, &mut Mode::Eval)?;
+            let future = future_tensor(&sub)?;
+            loss_sum += f64::from(loss(self.options.loss, &out.prediction, &future)?.to_scalar::<f32>()?) * chunk.len() as f64;
+            let pred = out.prediction.flatten_all()?.to_vec1::<f32>()?;
+            let fut = sub.future.as_deref().unwrap_or_default();
+            for (p, f) in pred.chunks_exact(t * 2).zip(fut.chunks_exact(t * 2)) {
+                let err: Vec<f64> = p
+                    .chunks_exact(2)
+                    .zip(f.chunks_exact(2))
+                    .map(|(a, b)| f64::from(a[0] - b[0]).hypot(f64::from(a[1] - b[1])))
+                    .collect();
+                ade_sum += err.iter().sum::<f64>() / t as f64;
+                fde_sum += err[t - 1];
+            }
+        }
+        let n = data.num_scenes() as f64;
+        Ok(Evaluation {
+            loss: loss_sum / n,
+            ade: ade_sum / n,
+            fde: fde_sum / n,
+        })
+    }
+
+    /// The weights as a map from checkpoint key to tensor.
+    pub fn tensors(&self) -> HashMap<String, Tensor> {
+        self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+    }
+
+    /// Writes the model with its config and training record in the metadata.
+    pub fn save_model(&self, path: &Path, storage: Storage) -> Result<()> {
+        let mut extra = BTreeMap::new();
+        extra.insert("mtft.training.options".into(), to_json(&self.options)?);
+        extra.insert("mtft.training.record".into(), to_json(&self.history)?);
+        weights::save(path, &self.tensors(), &self.config, &extra, storage)
+    }
+
+    /// Writes everything needed to resume: weights, Adam moments, epoch, generator.
+    pub fn save_state(&self, path: &Path) -> Result<()> {
+        let mut raw = Vec::new();
+        for (prefix, map) in [("weight", self.tensors()), ("adam_m", self.adam.m.clone()), ("adam_v", self.adam.v.clone())] {
+            for (name, t) in map {
+                let data = t.flatten_all()?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect();
+                raw.push((format!("{prefix}/{name}"), safetensors::Dtype::F32, t.dims().to_vec(), data));
+            }
+        }
+        raw.sort_by(|a, b| a.0.cmp(&b.0));
+        let state = ResumeState {
+            config: self.config.clone(),
+            options: self.options.clone(),
+            epoch: self.epoch,
+            adam_step: self.adam.step,
+            rng: self.rng.state(),
+            history: self.history.clone(),
+            best_val_loss: self.best_val_loss,
+        };
+        let metadata = [("mtft.training.state".to_string(), to_json(&state)?)].into();
+        write_tensors(path, raw, &metadata)
+    }
+
+    /// Resumes from [`Trainer::save_state`]'s file. `epochs` may extend the run.
+    pub fn resume(path: &Path, epochs: Option<usize>) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bad = |reason: String| Error::Safetensors { path: path.into(), reason };
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let json = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("mtft.training.state"))
+            .ok_or_else(|| bad("no `mtft.training.state` metadata: not a training state file".into()))?;
+        let state: ResumeState = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
+        let all = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+        let part = |prefix: &str| -> HashMap<String, Tensor> {
+            all.iter()
+                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
+                .collect()
+        };
+        let mut options = state.options;
+        if let Some(e) = epochs {
+            options.epochs = e;
+        }
+        let weights = part("weight/");
+        weights::check(path, &weights, &state.config)?;
+        let mut trainer = Trainer::from_tensors(&state.config, options, weights)?;
+        trainer.adam.m = part("adam_m/");
+        trainer.adam.v = part("adam_v/");
+        trainer.adam.step = state.adam_step;
+        trainer.rng = SplitMix64::new(state.rng);
+        trainer.epoch = state.epoch;
+        trainer.history = state.history;
+        trainer.best_val_loss = state.best_val_loss;
+        Ok(trainer)
+    }
+
+    fn check_data(&self, data: &Batch, what: &str) -> Result<()> {
+        if data.history_len != self.config.history_len || data.future_len != self.config.future_len || data.future.is_none() {
+            return Err(Error::Input(format!(
+                "the {what} data has L = {}, T = {}{}; the {} model needs L = {}, T = {} and the future",
+                data.history_len,
+                data.future_len,
+                if data.future.is_none() { " and no future" } else { "" },
+                self.config.preset,
+                self.config.history_len,
+                self.config.future_len
+            )));
+        }
+        if data.num_scenes() == 0 {
+            return Err(Error::Input(format!("the {what} data has no scenes")));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct ResumeState {
+    config: Config,
+    options: TrainOptions,
+    epoch: usize,
+    adam_step: u64,
+    rng: u64,
+    history: Vec<EpochRecord>,
+    best_val_loss: Option<f64>,
+}
+
+fn to_json<T: Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string(v).map_err(|e| Error::Config(e.to_string()))
+}
+
+/// The loss between predictions and ground truth, both `[B, T, 2]`.
+pub fn loss(kind: Loss, prediction: &Tensor, future: &Tensor) -> candle_core::Result<Tensor> {
+    let diff = (prediction - future)?;
+    match kind {
+        Loss::Mse => diff.sqr()?.mean_all(),
+        Loss::L1Final => {
+            let t = diff.dim(1)?;
+            diff.abs()?.mean_all()? + diff.narrow(1, t - 1, 1)?.abs()?.mean_all()?
+        }
+    }
+}
+
+fn future_tensor(batch: &Batch) -> candle_core::Result<Tensor> {
+    let future = batch.future.clone().unwrap_or_default();
+    Tensor::from_vec(future, (batch.num_scenes(), batch.future_len, 2), &Device::Cpu)
+}
+
+/// The scenes `chosen` of `data` as a batch of their own.
+fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> Batch {
+    let (l, t) = (data.history_len, data.future_len);
+    let mut sub = Batch {
+        history_len: l,
+        future_len: t,
+        future: Some(Vec::with_capacity(chosen.len() * t * 2)),
+        ..Batch::default()
+    };
+    let future = data.future.as_deref().unwrap_or_default();
+    for &s in chosen {
+        let r = &ranges[s];
+        sub.history.extend_from_slice(&data.history[r.start * l * 2..r.end * l * 2]);
+        sub.observed.extend_from_slice(&data.observed[r.start * l..r.end * l]);
+        sub.scene_sizes.push(r.len());
+        if let Some(f) = sub.future.as_mut() {
+            f.extend_from_slice(&future[s * t * 2..(s + 1) * t * 2]);
+        }
+    }
+    sub
+}
+
+/// The release's random hiding: for each target, k uniform in
+/// `int(L*lo) .. int(L*hi) - 1` distinct history steps are marked missing (steps
+/// already missing stay missing; neighbours keep their real gaps).
+pub fn hide_target_steps(batch: &mut Batch, lo: f64, hi: f64, rng: &mut SplitMix64) {
+    let l = batch.history_len;
+    let (k_min, k_end) = ((l as f64 * lo) as usize, (l as f64 * hi) as usize);
+    let mut start = 0;
+    for &size in &batch.scene_sizes {
+        if k_end > k_min {
+            let k = k_min + rng.below((k_end - k_min) as u64) as usize;
+            let mut steps: Vec<usize> = (0..l).collect();
+            rng.shuffle(&mut steps);
+            for &j in &steps[..k] {
+                batch.observed[start * l + j] = 0;
+            }
+        }
+        start += size;
+    }
+}
+
+/// Rotates every scene (history and future) by its own random angle about the origin,
+/// the target's last observed position.
+fn rotate_scenes(batch: &mut Batch, rng: &mut SplitMix64) {
+    let (l, t) = (batch.history_len, batch.future_len);
+    let mut start = 0;
+    for (s, &size) in batch.scene_sizes.iter().enumerate() {
+        let angle = rng.next_unit() * std::f64::consts::TAU;
+        let (sin, cos) = (angle.sin() as f32, angle.cos() as f32);
+        let turn = |xy: &mut [f32]| {
+            let (x, y) = (xy[0], xy[1]);
+            xy[0] = cos * x - sin * y;
+            xy[1] = sin * x + cos * y;
+        };
+        batch.history[start * l * 2..(start + size) * l * 2].chunks_exact_mut(2).for_each(turn);
+        if let Some(f) = batch.future.as_mut() {
+            f[s * t * 2..(s + 1) * t * 2].chunks_exact_mut(2).for_each(turn);
+        }
+        start += size;
+    }
+}

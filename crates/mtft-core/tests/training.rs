@@ -1,0 +1,192 @@
+//! Training: gradients against finite differences, the loss going down, and resuming
+//! giving the same run as not stopping.
+
+mod common;
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarBuilder;
+use mtft_core::nn::Mode;
+use mtft_core::rng::SplitMix64;
+use mtft_core::train::{loss, Loss, TrainOptions, Trainer};
+use mtft_core::{weights, Batch, Config, Mtft, Preset, Variant};
+
+fn small_config(variant: Variant) -> Config {
+    let mut c = Config::preset(Preset::Argoverse).with_variant(variant).with_hidden(8);
+    c.history_len = 6;
+    c.future_len = 4;
+    c.heads = 3;
+    c.dropout = 0.0;
+    c
+}
+
+/// Scenes of vehicles driving straight at their own speed and heading, in the target's
+/// frame, with some steps missing.
+fn straight_scenes(config: &Config, scenes: usize, seed: u64) -> Batch {
+    let (l, t) = (config.history_len, config.future_len);
+    let mut rng = SplitMix64::new(seed);
+    let mut b = Batch { history_len: l, future_len: t, future: Some(Vec::new()), ..Batch::default() };
+    for _ in 0..scenes {
+        let size = 1 + rng.below(3) as usize;
+        for row in 0..size {
+            let (vx, vy) = (rng.next_unit() * 2.0 + 0.5, rng.next_unit() - 0.5);
+            let (ox, oy) = if row == 0 { (0.0, 0.0) } else { (rng.next_unit() * 20.0 - 10.0, rng.next_unit() * 6.0 - 3.0) };
+            for j in 0..l {
+                let k = j as f64 - (l - 1) as f64;
+                b.history.extend([(ox + vx * k) as f32, (oy + vy * k) as f32]);
+                b.observed.push(u8::from(rng.next_unit() > 0.2 || j == l - 1));
+            }
+            if row == 0 {
+                for j in 1..=t {
+                    b.future.as_mut().unwrap().extend([(vx * j as f64) as f32, (vy * j as f64) as f32]);
+                }
+            }
+        }
+        b.scene_sizes.push(size);
+    }
+    b
+}
+
+fn options(seed: u64) -> TrainOptions {
+    TrainOptions {
+        epochs: 3,
+        batch_size: 8,
+        learning_rate: 3e-3,
+        halve_every: 25,
+        loss: Loss::L1Final,
+        rotate: true,
+        hide_lo: 0.0,
+        hide_hi: 0.5,
+        seed,
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    for variant in [Variant::Mtft, Variant::MTf] {
+        let config = small_config(variant);
+        let init = weights::init(&config, 3).unwrap();
+        // f64 so that central differences are accurate to ~1e-8.
+        let vars: HashMap<String, Var> = init
+            .iter()
+            .map(|(k, t)| (k.clone(), Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap()))
+            .collect();
+        let tensors = vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        let model = Mtft::new(VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu), &config).unwrap();
+        let data = straight_scenes(&config, 3, 9);
+        let inputs = model.inputs(&data.history, &data.observed, &data.scene_sizes).unwrap();
+        let future = Tensor::from_vec(data.future.clone().unwrap(), (3, config.future_len, 2), &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
+        let mut rng = SplitMix64::new(0);
+        let objective = |model: &Mtft, rng: &mut SplitMix64| {
+            let out = model.forward(&inputs, &mut Mode::Train(rng)).unwrap();
+            loss(Loss::Mse, &out.prediction, &future).unwrap()
+        };
+        let grads = objective(&model, &mut rng).backward().unwrap();
+        let mut checked = 0;
+        for name in [
+            "enc_l1.weight",
+            "TempEL.enc_self_attn.W_Q.weight",
+            "TempEL.enc_self_attn.layer_norm.weight",
+            "TempEL.ffn.Linear1.bias",
+            "enc_l2.weight",
+            "MultiScaleFus.W_K.weight",
+            "enc_l3.weight",
+            "GlobalSocial.W_V.weight",
+            "GlobalSocial.layer_norm.bias",
+            "dec_LT.weight_hh",
+            "dec_l3.bias",
+        ] {
+            let Some(var) = vars.get(name) else {
+                assert_eq!(variant, Variant::MTf, "{name}");
+                continue;
+            };
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let g = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for &i in &[0, base.len() / 2, base.len() - 1] {
+                let eps = 1e-5;
+                let mut at = |delta: f64| {
+                    let mut v = base.clone();
+                    v[i] += delta;
+                    var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap()).unwrap();
+                    objective(&model, &mut SplitMix64::new(0)).to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+                at(0.0);
+                let err = (numeric - g[i]).abs();
+                assert!(err <= 1e-6 + 1e-4 * numeric.abs(), "{variant} {name}[{i}]: autograd {} vs numeric {numeric}", g[i]);
+                checked += 1;
+            }
+        }
+        assert!(checked >= 27);
+    }
+}
+
+#[test]
+fn a_few_steps_on_a_fixed_batch_lower_the_loss() {
+    let config = small_config(Variant::Mtft).with_hidden(16);
+    let data = straight_scenes(&config, 16, 1);
+    let mut opts = options(5);
+    opts.rotate = false;
+    opts.hide_hi = 0.0;
+    opts.batch_size = 16;
+    opts.learning_rate = 1e-2;
+    let mut trainer = Trainer::new(&config, opts).unwrap();
+    let before = trainer.evaluate(&data, 0).unwrap();
+    for _ in 0..25 {
+        trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    }
+    let after = trainer.evaluate(&data, 0).unwrap();
+    assert!(after.loss < 0.7 * before.loss, "{before:?} -> {after:?}");
+    assert!(after.ade < before.ade);
+}
+
+#[test]
+fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
+    let config = small_config(Variant::Mtft);
+    let data = straight_scenes(&config, 20, 2);
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state.safetensors");
+
+    let mut straight = Trainer::new(&config, options(1)).unwrap();
+    for _ in 0..3 {
+        straight.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    }
+    let mut first = Trainer::new(&config, options(1)).unwrap();
+    first.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    first.save_state(&state).unwrap();
+    let mut resumed = Trainer::resume(&state, None).unwrap();
+    assert_eq!(resumed.epoch, 1);
+    for _ in 0..2 {
+        resumed.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    }
+    let (a, b) = (straight.tensors(), resumed.tensors());
+    for (name, t) in &a {
+        let d = (t - &b[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0, "{name}");
+    }
+    // Another seed is another run.
+    let mut other = Trainer::new(&config, options(2)).unwrap();
+    other.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    let d = (&other.tensors()["enc_l3.weight"] - &a["enc_l3.weight"]).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(d.to_scalar::<f32>().unwrap() > 0.0);
+}
+
+#[test]
+fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
+    let config = small_config(Variant::Mtft);
+    let data = straight_scenes(&config, 6, 3);
+    let mut trainer = Trainer::new(&config, options(4)).unwrap();
+    trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("m.safetensors");
+    trainer.save_model(&p, mtft_core::Storage::F32).unwrap();
+    let loaded = Mtft::load(&p, &Default::default()).unwrap();
+    let a = loaded.predict(&data.history, &data.observed, &data.scene_sizes).unwrap();
+    let b = trainer.model().predict(&data.history, &data.observed, &data.scene_sizes).unwrap();
+    assert_eq!(a, b);
+}
