@@ -22,6 +22,8 @@ enum Command {
     Predict(cmd::predict::Args),
     Import(cmd::import::Args),
     Info(cmd::info::Args),
+    Prepare(cmd::prepare::Args),
+    Convert(cmd::convert::Args),
 }
 
 fn main() -> ExitCode {
@@ -30,6 +32,8 @@ fn main() -> ExitCode {
         Command::Predict(a) => cmd::predict::run(a),
         Command::Import(a) => cmd::import::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Prepare(a) => cmd::prepare::run(a),
+        Command::Convert(a) => cmd::convert::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

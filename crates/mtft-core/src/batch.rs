@@ -263,7 +263,40 @@ pub(crate) fn write_tensors(
         path: path.into(),
         reason: e.to_string(),
     })?;
-    write_atomically(path, &bytes)
+    write_atomically(path, &canonical_header(bytes))
+}
+
+/// safetensors serialises the metadata from a `HashMap`, in a different order on every
+/// run. Rewrites the JSON header with sorted keys, so that the same batch always gives
+/// the same bytes (the data offsets are relative to the data section: unchanged).
+fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
+    type Header = BTreeMap<String, serde_json::Value>;
+    let Some(n) = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(|b| u64::from_le_bytes(b) as usize)
+    else {
+        return bytes;
+    };
+    let Some(Ok(mut header)) = bytes.get(8..8 + n).map(serde_json::from_slice::<Header>) else {
+        return bytes;
+    };
+    if let Some(meta) = header.remove("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> = match meta {
+            serde_json::Value::Object(m) => m.into_iter().collect(),
+            _ => return bytes,
+        };
+        header.insert("__metadata__".into(), serde_json::json!(sorted));
+    }
+    let Ok(mut text) = serde_json::to_vec(&header) else {
+        return bytes;
+    };
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }
 
 /// Writes `bytes` to a temporary file beside `path`, then renames it into place, so a

@@ -1,6 +1,8 @@
+pub mod convert;
 pub mod import;
 pub mod info;
 pub mod predict;
+pub mod prepare;
 
 use mtft_core::{LoadOptions, Preset, Variant};
 

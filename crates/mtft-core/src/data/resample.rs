@@ -188,27 +188,35 @@ pub fn resample(track: &Track, grid: Grid, rule: Rule) -> Result<Resampled, i64>
 }
 
 /// The position at time `t` interpolated between the raw samples around it, whatever
-/// the gap, when `t` lies within the track's span (widened by `tolerance`). Used only to
-/// complete the future of a dataset's own target; the filled steps are counted.
-pub fn interpolate_at(track: &Track, t: f64, tolerance: f64) -> Option<[f64; 2]> {
+/// the gap, when `t` lies within the track's span; up to `reach` seconds beyond either end
+/// it is extrapolated linearly from the two end samples (held, for a single sample).
+/// Used only to complete the future of a dataset's own target; the filled steps are
+/// counted.
+pub fn interpolate_at(track: &Track, t: f64, reach: f64) -> Option<[f64; 2]> {
     let ts = &track.t;
+    let n = ts.len();
     let (&first, &last) = (ts.first()?, ts.last()?);
-    if t < first - tolerance || t > last + tolerance {
+    if t < first - reach - SAME_TIME || t > last + reach + SAME_TIME {
         return None;
     }
-    let j = ts.partition_point(|&s| s < t);
-    if j == 0 {
+    let lerp = |a: usize, b: usize| {
+        let w = (t - ts[a]) / (ts[b] - ts[a]);
+        [
+            track.x[a] + w * (track.x[b] - track.x[a]),
+            track.y[a] + w * (track.y[b] - track.y[a]),
+        ]
+    };
+    if n == 1 {
         return Some([track.x[0], track.y[0]]);
     }
-    if j == ts.len() {
-        return Some([track.x[j - 1], track.y[j - 1]]);
-    }
-    let (a, b) = (j - 1, j);
-    let w = (t - ts[a]) / (ts[b] - ts[a]);
-    Some([
-        track.x[a] + w * (track.x[b] - track.x[a]),
-        track.y[a] + w * (track.y[b] - track.y[a]),
-    ])
+    let j = ts.partition_point(|&s| s < t);
+    Some(if j == 0 {
+        lerp(0, 1)
+    } else if j == n {
+        lerp(n - 2, n - 1)
+    } else {
+        lerp(j - 1, j)
+    })
 }
 
 #[cfg(test)]

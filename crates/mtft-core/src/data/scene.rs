@@ -8,8 +8,10 @@
 //! 3. Targets at each prediction time ([`TargetRule`]):
 //!    * `dataset`: the log's own target (Argoverse AGENT, MCAP/CSV `target`). It needs
 //!      one observed history step; a future step without an observation near it is
-//!      interpolated between the raw samples around it (counted in `mtft.future_filled`);
-//!      a future beyond the track's end drops the scene.
+//!      interpolated between the raw samples around it, or extrapolated linearly up to
+//!      one step past the track's end (Argoverse's last frame is often a few ms short of
+//!      3 s after the prediction time); those steps are counted in `mtft.future_filled`.
+//!      A future further beyond the track's end drops the scene.
 //!    * `all`: every track observed at the prediction time, observed at all T future
 //!      steps, and observed at `min_history` history steps or more (default L: complete).
 //!    * `ids`: the listed ids, with the `dataset` rule's requirements.
@@ -436,7 +438,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             for k in k0 + 1..=k0 + t_len {
                 match rs.at(k) {
                     Some(p) => future_log.push(p),
-                    None => match resample::interpolate_at(tr, grid.time(k), rule.tolerance) {
+                    None => match resample::interpolate_at(tr, grid.time(k), dt) {
                         Some(p) => {
                             filled += 1;
                             future_log.push(p);

@@ -1,0 +1,112 @@
+//! `mtft convert`: between track-log formats (any readable log to MCAP or generic CSV).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use mtft_core::data::{self, Format, ReadOptions};
+
+use super::prepare::CsvArgs;
+
+/// Convert a track log to our MCAP track schema or to a generic CSV
+/// (`timestamp,track_id,object_type,x,y,...`, seconds and metres).
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The log to read (any format `mtft prepare` reads).
+    #[arg(value_name = "INPUT")]
+    pub input: PathBuf,
+    /// The file to write; its extension (.mcap or .csv) picks the format unless --to is given.
+    #[arg(value_name = "OUTPUT")]
+    pub output: PathBuf,
+    /// Force the reader: csv, highd, ngsim, argoverse, interaction or mcap.
+    #[arg(long, value_name = "FORMAT")]
+    pub format: Option<Format>,
+    /// Output format: mcap or csv.
+    #[arg(long, value_name = "FORMAT")]
+    pub to: Option<Format>,
+    /// Skip and count malformed rows (and read a damaged MCAP up to the damage).
+    #[arg(long)]
+    pub skip_bad_rows: bool,
+    /// Print nothing but errors.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub csv: CsvArgs,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let to = match args.to {
+        Some(f) => f,
+        None => match args
+            .output
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            Some("mcap") => Format::Mcap,
+            Some("csv") => Format::Csv,
+            _ => bail!(
+                "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
+                args.output.display()
+            ),
+        },
+    };
+    if !matches!(to, Format::Mcap | Format::Csv) {
+        bail!("--to {to}: only mcap and csv can be written");
+    }
+    let opts = ReadOptions {
+        skip_bad_rows: args.skip_bad_rows,
+        layout: args.csv.layout(),
+    };
+    let inputs = data::discover(&args.input, args.format)?;
+    if inputs.len() != 1 {
+        bail!(
+            "{}: a folder of {} files; convert takes one log file",
+            args.input.display(),
+            inputs.len()
+        );
+    }
+    let input = &inputs[0];
+    let mut warning = None;
+    let recordings = if input.format == Format::Mcap && args.skip_bad_rows {
+        let r = data::mcap::read_lenient(&input.path, &opts)?;
+        if let Some(e) = r.error {
+            if r.recordings.is_empty() {
+                return Err(e.into());
+            }
+            warning = Some(format!("{e} (kept the {} messages before it)", r.messages));
+        }
+        r.recordings
+    } else {
+        data::read_input(input, &opts)?
+    };
+    match to {
+        Format::Mcap => data::mcap::write(&recordings, &args.output)?,
+        _ => data::generic::write(&recordings, &args.output)?,
+    }
+    if !args.quiet {
+        let mut stats = data::ReadStats::default();
+        for r in &recordings {
+            stats.add(&r.stats);
+        }
+        let tracks: usize = recordings.iter().map(|r| r.tracks.len()).sum();
+        let samples: usize = recordings.iter().map(|r| r.num_samples()).sum();
+        println!(
+            "{} ({}) -> {} ({}): {} recordings, {} tracks, {} samples; {} rows skipped, {} duplicates, {} missing coordinates",
+            input.path.display(),
+            input.format,
+            args.output.display(),
+            to,
+            recordings.len(),
+            tracks,
+            samples,
+            stats.bad_rows,
+            stats.duplicates,
+            stats.non_finite
+        );
+        if let Some(w) = warning {
+            println!("warning: {w}");
+        }
+    }
+    Ok(())
+}
