@@ -412,8 +412,21 @@ pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
 
 /// The bytes [`write`] writes.
 pub fn to_bytes(recordings: &[Recording]) -> Result<Vec<u8>, ::mcap::McapError> {
-    let mut w = ::mcap::WriteOptions::new()
-        .compression(Some(::mcap::Compression::Zstd))
+    to_bytes_with(recordings, Some(::mcap::Compression::Zstd), None)
+}
+
+/// [`to_bytes`] with a choice of chunk compression and chunk size (bytes; the mcap
+/// crate's default when `None`).
+pub fn to_bytes_with(
+    recordings: &[Recording],
+    compression: Option<::mcap::Compression>,
+    chunk_size: Option<u64>,
+) -> Result<Vec<u8>, ::mcap::McapError> {
+    let mut opts = ::mcap::WriteOptions::new().compression(compression);
+    if chunk_size.is_some() {
+        opts = opts.chunk_size(chunk_size);
+    }
+    let mut w = opts
         .profile("")
         .library(format!("mtft {}", crate::VERSION))
         .create(Cursor::new(Vec::new()))?;

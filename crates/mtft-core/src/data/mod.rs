@@ -396,6 +396,28 @@ pub fn read_input(input: &Input, opts: &ReadOptions) -> DataResult<Vec<Recording
     }
 }
 
+/// Parses in-memory bytes as `format`; `path` only names the source in errors and
+/// recording names. highD needs its meta files and is read from disk only.
+pub fn read_from_bytes(format: Format, path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Vec<Recording>> {
+    if bytes.is_empty() {
+        return Err(DataError::file(path, "the file is empty"));
+    }
+    match format {
+        Format::Csv => generic::read_bytes_as(path, bytes, opts),
+        Format::Ngsim => ngsim::read_from(path, bytes, opts),
+        Format::Argoverse => argoverse::read_from(path, bytes, opts).map(|r| vec![r]),
+        Format::Interaction => interaction::read_from(path, bytes, opts).map(|r| vec![r]),
+        Format::Mcap => {
+            let r = mcap::read_from(path, bytes, opts)?;
+            match r.error {
+                Some(e) => Err(e),
+                None => Ok(r.recordings),
+            }
+        }
+        Format::Highd => Err(DataError::file(path, "highD is read from its three files on disk")),
+    }
+}
+
 /// Reads a whole file into memory, naming it in the error.
 pub(crate) fn read_bytes(path: &Path) -> DataResult<Vec<u8>> {
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;

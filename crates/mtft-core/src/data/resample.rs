@@ -24,7 +24,7 @@ use super::{Recording, Track, NO_LANE};
 pub const SAME_TIME: f64 = 1e-6;
 
 /// Longest track span the builder resamples, in grid steps (one track's arrays).
-pub const MAX_STEPS: i64 = 20_000_000;
+pub const MAX_STEPS: i64 = 2_000_000;
 
 /// `t_k = anchor + k * dt`.
 #[derive(Clone, Copy, Debug, PartialEq)]

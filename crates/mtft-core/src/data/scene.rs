@@ -325,8 +325,31 @@ fn to_scene(a: &[f64; 4], v: [f64; 2]) -> [f64; 2] {
     [a[0] * v[0] + a[2] * v[1], a[1] * v[0] + a[3] * v[1]]
 }
 
+struct Piece {
+    track: usize,
+    /// The samples of this piece.
+    raw: super::Track,
+    rs: resample::Resampled,
+}
+
+fn sub_track(tr: &super::Track, a: usize, b: usize) -> super::Track {
+    super::Track {
+        id: String::new(),
+        kind: String::new(),
+        target: tr.target,
+        direction: tr.direction,
+        axes: tr.axes,
+        size: tr.size,
+        t: tr.t[a..b].to_vec(),
+        x: tr.x[a..b].to_vec(),
+        y: tr.y[a..b].to_vec(),
+        lane: if tr.lane.len() == tr.t.len() { tr.lane[a..b].to_vec() } else { Vec::new() },
+    }
+}
+
 struct Candidate {
     track: usize,
+    piece: usize,
     /// Last observed step in the window, and its log position and lane.
     pos: [f64; 2],
     lane: i32,
@@ -355,22 +378,37 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
         dt,
     };
     let rule = Rule::for_recording(rec, dt, opts.tolerance, opts.max_gap);
-    let mut tracks = Vec::with_capacity(rec.tracks.len());
-    for tr in &rec.tracks {
-        tracks.push(resample::resample(tr, grid, rule).map_err(|steps| {
-            DataError::file(
-                &path,
-                format!(
-                    "recording {}: track `{}` spans {steps} steps of {dt} s (from {} to {} s), more than the limit of {}; are the time units right?",
-                    rec.name,
-                    tr.id,
-                    tr.t.first().unwrap_or(&0.0),
-                    tr.t.last().unwrap_or(&0.0),
-                    resample::MAX_STEPS
-                ),
-            )
-        })?);
+    // Tracks are cut at gaps longer than a whole window (L + T steps and a margin): no
+    // scene can see both sides of such a gap, and the resampled arrays then stay
+    // proportional to the samples, not to the time a reused id spans.
+    let cut = (l + t_len + 2) as f64 * dt;
+    let mut pieces: Vec<Piece> = Vec::with_capacity(rec.tracks.len());
+    for (ti, tr) in rec.tracks.iter().enumerate() {
+        let mut start = 0;
+        for i in 1..=tr.t.len() {
+            if i == tr.t.len() || tr.t[i] - tr.t[i - 1] > cut {
+                let raw = sub_track(tr, start, i);
+                let rs = resample::resample(&raw, grid, rule).map_err(|steps| {
+                    DataError::file(
+                        &path,
+                        format!(
+                            "recording {}: track `{}` spans {steps} steps of {dt} s without a long gap (from {} to {} s), more than the limit of {}; are the time units right?",
+                            rec.name,
+                            tr.id,
+                            raw.t.first().unwrap_or(&0.0),
+                            raw.t.last().unwrap_or(&0.0),
+                            resample::MAX_STEPS
+                        ),
+                    )
+                })?;
+                if !rs.observed.is_empty() {
+                    pieces.push(Piece { track: ti, raw, rs });
+                }
+                start = i;
+            }
+        }
     }
+    pieces.sort_by_key(|p| (p.rs.first, p.track));
     let has_dataset_target = rec.tracks.iter().any(|t| t.target);
     let rule_t = match &opts.targets {
         TargetRule::Auto if has_dataset_target => TargetRule::Dataset,
@@ -398,27 +436,36 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
     let min_hist = opts.min_history.unwrap_or(opts.history_len);
     let neighbour_rule = opts.neighbour_rule();
     let mut scenes = Vec::new();
+    let mut next = 0usize; // pieces[..next] have started
+    let mut active: Vec<usize> = Vec::new();
     for &k0 in &times {
         stats.prediction_times += 1;
         let (w0, w1) = (k0 - l + 1, k0);
-        // Tracks with an observed step in the window.
-        let candidates: Vec<Candidate> = tracks
+        while next < pieces.len() && pieces[next].rs.first <= w1 {
+            active.push(next);
+            next += 1;
+        }
+        active.retain(|&p| pieces[p].rs.end() > w0);
+        // Pieces with an observed step in the window, in track order.
+        let mut candidates: Vec<Candidate> = active
             .iter()
-            .enumerate()
-            .filter(|(_, r)| r.end() > w0 && r.first <= w1)
-            .filter_map(|(i, r)| {
+            .filter_map(|&p| {
+                let r = &pieces[p].rs;
                 let k = r.last_observed_in(w0, w1)?;
                 Some(Candidate {
-                    track: i,
+                    track: pieces[p].track,
+                    piece: p,
                     pos: r.at(k)?,
                     lane: r.lane_at(k),
                 })
             })
             .collect();
+        candidates.sort_by_key(|c| c.track);
         for c in &candidates {
             let ti = c.track;
             let tr = &rec.tracks[ti];
-            let rs = &tracks[ti];
+            let piece = &pieces[c.piece];
+            let rs = &piece.rs;
             let is_target = match &rule_t {
                 TargetRule::Dataset => tr.target,
                 TargetRule::Ids(ids) => ids.contains(&tr.id),
@@ -438,7 +485,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             for k in k0 + 1..=k0 + t_len {
                 match rs.at(k) {
                     Some(p) => future_log.push(p),
-                    None => match resample::interpolate_at(tr, grid.time(k), dt) {
+                    None => match resample::interpolate_at(&piece.raw, grid.time(k), dt) {
                         Some(p) => {
                             filled += 1;
                             future_log.push(p);
@@ -455,7 +502,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             let a = tr.axes;
             let target_lane = c.lane;
             // Neighbours.
-            let mut chosen: Vec<(f64, f64, usize)> = Vec::new();
+            let mut chosen: Vec<(f64, f64, usize, usize)> = Vec::new();
             for n in &candidates {
                 if n.track == ti {
                     continue;
@@ -476,25 +523,26 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                             d[0].abs() <= 1.5 * opts.lane_width
                         };
                         if near_lane {
-                            chosen.push((d[1].abs(), d[0].abs(), n.track));
+                            chosen.push((d[1].abs(), d[0].abs(), n.track, n.piece));
                         }
                     }
                     _ => {
                         let dist = d[0].hypot(d[1]);
                         if dist <= opts.radius {
-                            chosen.push((dist, 0.0, n.track));
+                            chosen.push((dist, 0.0, n.track, n.piece));
                         }
                     }
                 }
             }
             chosen.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.cmp(&y.2)));
             chosen.truncate(opts.max_neighbours);
-            let rows: Vec<usize> = std::iter::once(ti).chain(chosen.iter().map(|c| c.2)).collect();
+            // (track, piece) of each row, target first.
+            let rows: Vec<(usize, usize)> = std::iter::once((ti, c.piece)).chain(chosen.iter().map(|c| (c.2, c.3))).collect();
             let lu = opts.history_len;
             let mut history = vec![0f32; rows.len() * lu * 2];
             let mut observed = vec![0u8; rows.len() * lu];
-            for (r, &row) in rows.iter().enumerate() {
-                let rs = &tracks[row];
+            for (r, &(_, piece)) in rows.iter().enumerate() {
+                let rs = &pieces[piece].rs;
                 for s in 0..lu {
                     if let Some(p) = rs.at(w0 + s as i64) {
                         let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
@@ -516,7 +564,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             scenes.push(Scene {
                 recording: rec.name.clone(),
                 source: source.clone(),
-                rows: rows.iter().map(|&i| rec.tracks[i].id.clone()).collect(),
+                rows: rows.iter().map(|&(i, _)| rec.tracks[i].id.clone()).collect(),
                 target_index: ti,
                 time: grid.time(k0),
                 origin,
