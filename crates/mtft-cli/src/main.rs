@@ -22,6 +22,7 @@ enum Command {
     Predict(cmd::predict::Args),
     Import(cmd::import::Args),
     Info(cmd::info::Args),
+    Train(cmd::train::Args),
     Prepare(cmd::prepare::Args),
     Convert(cmd::convert::Args),
 }
@@ -32,6 +33,7 @@ fn main() -> ExitCode {
         Command::Predict(a) => cmd::predict::run(a),
         Command::Import(a) => cmd::import::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Train(a) => cmd::train::run(a),
         Command::Prepare(a) => cmd::prepare::run(a),
         Command::Convert(a) => cmd::convert::run(a),
     };

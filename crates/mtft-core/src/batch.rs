@@ -68,6 +68,33 @@ impl Batch {
         self.metadata.get(PRESET_KEY).map(|p| p.parse())
     }
 
+    /// Concatenates batches of the same L and T (metadata of the first is kept).
+    pub fn concat(batches: Vec<Batch>) -> Result<Batch> {
+        let mut iter = batches.into_iter();
+        let Some(mut out) = iter.next() else {
+            return Err(Error::Input("no batches to concatenate".into()));
+        };
+        for b in iter {
+            if b.history_len != out.history_len
+                || b.future_len != out.future_len
+                || b.future.is_some() != out.future.is_some()
+            {
+                return Err(Error::Input(format!(
+                    "cannot concatenate batches with L = {}, T = {} and L = {}, T = {} \
+                     (or with and without future)",
+                    out.history_len, out.future_len, b.history_len, b.future_len
+                )));
+            }
+            out.history.extend(b.history);
+            out.observed.extend(b.observed);
+            out.scene_sizes.extend(b.scene_sizes);
+            if let (Some(f), Some(g)) = (out.future.as_mut(), b.future) {
+                f.extend(g);
+            }
+        }
+        Ok(out)
+    }
+
     /// Checks that all arrays agree in shape and that `observed` is 0/1.
     pub fn validate(&self) -> Result<()> {
         let l = self.history_len;

@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{write_tensors, Batch};
 use crate::config::Config;
+use crate::data::masking;
 use crate::error::{Error, Result};
 use crate::model::Mtft;
 use crate::nn::Mode;
@@ -48,6 +49,11 @@ pub struct TrainOptions {
     pub hide_lo: f64,
     pub hide_hi: f64,
     pub seed: u64,
+    /// Scenes per epoch (default: all). Smaller epochs on a large set mean more
+    /// frequent validation and checkpoints; the scenes are still drawn from one
+    /// shuffled pass over the data, reshuffled when it is used up.
+    #[serde(default)]
+    pub epoch_scenes: Option<usize>,
 }
 
 impl TrainOptions {
@@ -63,11 +69,12 @@ impl TrainOptions {
             hide_lo: 0.0,
             hide_hi: 0.9,
             seed: 0,
+            epoch_scenes: None,
         }
     }
 
     pub fn validate(&self) -> Result<()> {
-        if self.batch_size == 0 || self.halve_every == 0 {
+        if self.batch_size == 0 || self.halve_every == 0 || self.epoch_scenes == Some(0) {
             return Err(Error::Config("batch size and --halve-every must be positive".into()));
         }
         if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
@@ -158,6 +165,9 @@ pub struct Trainer {
     model: Mtft,
     adam: Adam,
     rng: SplitMix64,
+    /// The current pass over the training scenes and how far it has got.
+    order: Vec<usize>,
+    cursor: usize,
     /// Epochs completed.
     pub epoch: usize,
     pub history: Vec<EpochRecord>,
@@ -189,6 +199,8 @@ impl Trainer {
             options,
             vars,
             model,
+            order: Vec::new(),
+            cursor: 0,
             epoch: 0,
             history: Vec::new(),
             best_val_loss: None,
@@ -204,8 +216,7 @@ impl Trainer {
     pub fn train_epoch(&mut self, train: &Batch, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<f64> {
         self.check_data(train, "training")?;
         let lr = self.options.learning_rate_at(self.epoch);
-        let mut order: Vec<usize> = (0..train.num_scenes()).collect();
-        self.rng.shuffle(&mut order);
+        let order = self.next_scenes(train.num_scenes());
         let ranges = train.scene_ranges();
         let (mut sum, mut count) = (0.0, 0);
         for chunk in order.chunks(self.options.batch_size) {
@@ -233,6 +244,24 @@ impl Trainer {
         }
         self.epoch += 1;
         Ok(sum / count.max(1) as f64)
+    }
+
+    /// The scenes of the next epoch: the next `epoch_scenes` of the current shuffled
+    /// pass, starting a new pass when it is used up (or the data changed).
+    fn next_scenes(&mut self, scenes: usize) -> Vec<usize> {
+        let want = self.options.epoch_scenes.unwrap_or(scenes).min(scenes);
+        let mut chosen = Vec::with_capacity(want);
+        while chosen.len() < want {
+            if self.order.len() != scenes || self.cursor == scenes {
+                self.order = (0..scenes).collect();
+                self.rng.shuffle(&mut self.order);
+                self.cursor = 0;
+            }
+            let take = (want - chosen.len()).min(scenes - self.cursor);
+            chosen.extend_from_slice(&self.order[self.cursor..self.cursor + take]);
+            self.cursor += take;
+        }
+        chosen
     }
 
     /// Loss, ADE and FDE on `data` with the hiding drawn from `seed` (the same each
@@ -300,6 +329,8 @@ impl Trainer {
             epoch: self.epoch,
             adam_step: self.adam.step,
             rng: self.rng.state(),
+            order: self.order.clone(),
+            cursor: self.cursor,
             history: self.history.clone(),
             best_val_loss: self.best_val_loss,
         };
@@ -335,6 +366,8 @@ impl Trainer {
         trainer.adam.v = part("adam_v/");
         trainer.adam.step = state.adam_step;
         trainer.rng = SplitMix64::new(state.rng);
+        trainer.order = state.order;
+        trainer.cursor = state.cursor;
         trainer.epoch = state.epoch;
         trainer.history = state.history;
         trainer.best_val_loss = state.best_val_loss;
@@ -367,6 +400,8 @@ struct ResumeState {
     epoch: usize,
     adam_step: u64,
     rng: u64,
+    order: Vec<usize>,
+    cursor: usize,
     history: Vec<EpochRecord>,
     best_val_loss: Option<f64>,
 }
@@ -414,23 +449,13 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
     sub
 }
 
-/// The release's random hiding: for each target, k uniform in
-/// `int(L*lo) .. int(L*hi) - 1` distinct history steps are marked missing (steps
-/// already missing stay missing; neighbours keep their real gaps).
-pub fn hide_target_steps(batch: &mut Batch, lo: f64, hi: f64, rng: &mut SplitMix64) {
+/// The release's random hiding ([`masking::hide_released`]) on every scene's target,
+/// drawing from the trainer's own stream.
+fn hide_target_steps(batch: &mut Batch, lo: f64, hi: f64, rng: &mut SplitMix64) {
     let l = batch.history_len;
-    let (k_min, k_end) = ((l as f64 * lo) as usize, (l as f64 * hi) as usize);
-    let mut start = 0;
-    for &size in &batch.scene_sizes {
-        if k_end > k_min {
-            let k = k_min + rng.below((k_end - k_min) as u64) as usize;
-            let mut steps: Vec<usize> = (0..l).collect();
-            rng.shuffle(&mut steps);
-            for &j in &steps[..k] {
-                batch.observed[start * l + j] = 0;
-            }
-        }
-        start += size;
+    for range in batch.scene_ranges() {
+        let row = range.start;
+        masking::hide_released(rng, &mut batch.observed[row * l..(row + 1) * l], lo, hi);
     }
 }
 

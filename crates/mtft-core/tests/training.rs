@@ -59,6 +59,7 @@ fn options(seed: u64) -> TrainOptions {
         hide_lo: 0.0,
         hide_hi: 0.5,
         seed,
+        epoch_scenes: None,
     }
 }
 
@@ -152,11 +153,13 @@ fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
     let state = dir.path().join("state.safetensors");
 
-    let mut straight = Trainer::new(&config, options(1)).unwrap();
+    // Epochs of 7 of the 20 scenes: the resumed run must continue the same pass.
+    let opts = TrainOptions { epoch_scenes: Some(7), ..options(1) };
+    let mut straight = Trainer::new(&config, opts.clone()).unwrap();
     for _ in 0..3 {
         straight.train_epoch(&data, &mut |_, _, _| {}).unwrap();
     }
-    let mut first = Trainer::new(&config, options(1)).unwrap();
+    let mut first = Trainer::new(&config, opts).unwrap();
     first.train_epoch(&data, &mut |_, _, _| {}).unwrap();
     first.save_state(&state).unwrap();
     let mut resumed = Trainer::resume(&state, None).unwrap();

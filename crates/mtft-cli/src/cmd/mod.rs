@@ -2,6 +2,7 @@ pub mod convert;
 pub mod import;
 pub mod info;
 pub mod predict;
+pub mod train;
 pub mod prepare;
 
 use mtft_core::{LoadOptions, Preset, Variant};

@@ -1,0 +1,239 @@
+//! `mtft train`: train a model on prepared scenes, keeping the best checkpoint.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use mtft_core::train::{EpochRecord, Loss, TrainOptions, Trainer};
+use mtft_core::{Batch, Config, Preset, Storage, Variant};
+
+/// Train MTFT (or an ablation) on batch files made by `mtft prepare`.
+///
+/// Defaults are the released recipe: Adam, learning rate 6e-5 halved every 25 epochs,
+/// 200 epochs, batches of 256 scenes, random hiding of 0 to 90% of each target's
+/// history, MSE for highway presets, L1 + final-step L1 with random rotation for urban
+/// ones. On a CPU, a higher learning rate and fewer epochs are the usual change.
+///
+/// Every epoch ends with a validation pass (hiding drawn from a fixed seed); the model
+/// with the lowest validation loss is written to --output, with its config and training
+/// record in the metadata. The full state (weights, Adam moments, generator) goes to
+/// --state after every epoch, for --resume.
+///
+/// Example:
+///   mtft prepare /data/argoverse1 --preset argoverse -o prepared/
+///   mtft train --data prepared/ -o model.safetensors --lr 1e-3 --epochs 30
+///   mtft train --data prepared/ -o model.safetensors --resume model.state.safetensors --epochs 60
+#[derive(Debug, clap::Args)]
+#[command(verbatim_doc_comment)]
+pub struct Args {
+    /// Folder written by `mtft prepare` (uses train*.safetensors and val*.safetensors).
+    #[arg(long, value_name = "DIR", required_unless_present = "train")]
+    pub data: Option<PathBuf>,
+    /// Training batch files (instead of --data).
+    #[arg(long, value_name = "FILE", num_args = 1.., conflicts_with = "data", requires = "val")]
+    pub train: Vec<PathBuf>,
+    /// Validation batch files (instead of --data).
+    #[arg(long, value_name = "FILE", num_args = 1..)]
+    pub val: Vec<PathBuf>,
+    /// Where the best model goes.
+    #[arg(long, short = 'o', value_name = "FILE")]
+    pub output: PathBuf,
+    /// Preset (default: the one recorded in the batch files).
+    #[arg(long)]
+    pub preset: Option<Preset>,
+    #[arg(long, default_value = "mtft")]
+    pub variant: Variant,
+    /// Hidden size D (the released model uses 128).
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 200)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 256)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 6e-5)]
+    pub lr: f64,
+    /// Halve the learning rate every this many epochs.
+    #[arg(long, default_value_t = 25)]
+    pub halve_every: usize,
+    /// Loss (default: mse for highway presets, l1-final for urban ones).
+    #[arg(long, value_parser = parse_loss)]
+    pub loss: Option<Loss>,
+    /// Random rotation of training scenes: on/off (default: on for urban presets).
+    #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
+    pub rotate: Option<bool>,
+    /// Random hiding of target steps: k from int(L*lo) to int(L*hi)-1.
+    #[arg(long, default_value_t = 0.0)]
+    pub hide_lo: f64,
+    #[arg(long, default_value_t = 0.9)]
+    pub hide_hi: f64,
+    /// Seed of initialisation, shuffling, hiding, rotation and dropout.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Scenes per epoch (default: all); validation and checkpoints come every epoch.
+    #[arg(long, value_name = "N")]
+    pub epoch_scenes: Option<usize>,
+    /// Resume from a state file written by an earlier run (--epochs may extend it).
+    #[arg(long, value_name = "FILE")]
+    pub resume: Option<PathBuf>,
+    /// The resumable state (default: OUTPUT with extension .state.safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub state: Option<PathBuf>,
+    /// The loss curves as CSV (default: OUTPUT with extension .csv).
+    #[arg(long, value_name = "FILE")]
+    pub log: Option<PathBuf>,
+    /// Store the best model as f16.
+    #[arg(long)]
+    pub f16: bool,
+}
+
+fn parse_loss(s: &str) -> Result<Loss, String> {
+    match s {
+        "mse" => Ok(Loss::Mse),
+        "l1-final" => Ok(Loss::L1Final),
+        _ => Err(format!("unknown loss `{s}` (expected mse or l1-final)")),
+    }
+}
+
+fn sibling(path: &Path, suffix: &str) -> PathBuf {
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!("{stem}{suffix}"))
+}
+
+/// The split's batch files in a prepared folder: `SPLIT.safetensors` or its shards.
+fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            name == format!("{split}.safetensors")
+                || (name.starts_with(&format!("{split}-")) && name.ends_with(".safetensors"))
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        bail!("{} has no {split}.safetensors (is it a folder written by `mtft prepare` with a split?)", dir.display());
+    }
+    Ok(files)
+}
+
+fn read_all(files: &[PathBuf]) -> Result<Batch> {
+    let batches = files.iter().map(Batch::read).collect::<Result<Vec<_>, _>>()?;
+    Ok(Batch::concat(batches)?)
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let (train_files, val_files) = match &args.data {
+        Some(dir) => (split_files(dir, "train")?, split_files(dir, "val")?),
+        None => (args.train.clone(), args.val.clone()),
+    };
+    let train = read_all(&train_files)?;
+    let val = read_all(&val_files)?;
+    let state_path = args.state.clone().unwrap_or_else(|| sibling(&args.output, ".state.safetensors"));
+    let log_path = args.log.clone().unwrap_or_else(|| sibling(&args.output, ".csv"));
+
+    let mut trainer = match &args.resume {
+        Some(path) => Trainer::resume(path, Some(args.epochs)).with_context(|| format!("resuming from {}", path.display()))?,
+        None => {
+            let preset = match (args.preset, train.preset().transpose()?) {
+                (Some(p), Some(q)) if p != q => bail!("the data was prepared for {q}, but --preset {p} was given"),
+                (Some(p), _) | (None, Some(p)) => p,
+                (None, None) => bail!("the batch files do not record a preset: give --preset"),
+            };
+            let config = Config::preset(preset).with_variant(args.variant).with_hidden(args.hidden);
+            let mut options = TrainOptions::released(&config);
+            options.epochs = args.epochs;
+            options.batch_size = args.batch_size;
+            options.learning_rate = args.lr;
+            options.halve_every = args.halve_every;
+            options.loss = args.loss.unwrap_or(options.loss);
+            options.rotate = args.rotate.unwrap_or(options.rotate);
+            options.hide_lo = args.hide_lo;
+            options.hide_hi = args.hide_hi;
+            options.seed = args.seed;
+            options.epoch_scenes = args.epoch_scenes;
+            Trainer::new(&config, options)?
+        }
+    };
+    let epochs = trainer.options.epochs;
+    eprintln!(
+        "training {} ({}, D = {}, {} parameters) on {} scenes ({} vehicles), validating on {}; epochs {}..{}",
+        trainer.config.preset,
+        trainer.config.variant,
+        trainer.config.hidden,
+        trainer.config.parameter_count(),
+        train.num_scenes(),
+        train.num_rows(),
+        val.num_scenes(),
+        trainer.epoch + 1,
+        epochs
+    );
+    if trainer.epoch == 0 || !log_path.exists() {
+        std::fs::write(&log_path, "epoch,learning_rate,train_loss,val_loss,val_ade,val_fde,seconds\n")
+            .with_context(|| format!("writing {}", log_path.display()))?;
+    }
+    let storage = if args.f16 { Storage::F16 } else { Storage::F32 };
+    let per_epoch = trainer.options.epoch_scenes.unwrap_or(train.num_scenes()).min(train.num_scenes());
+    let bar = ProgressBar::new(per_epoch as u64);
+    bar.set_style(
+        ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} scenes, loss {msg}, {per_sec}, ETA {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    while trainer.epoch < epochs {
+        let started = std::time::Instant::now();
+        let epoch = trainer.epoch;
+        bar.set_prefix(format!("{}/{epochs}", epoch + 1));
+        bar.reset();
+        // Without a terminal the bar is hidden: log a line every ~5% of the epoch instead.
+        let (hidden, step) = (bar.is_hidden(), (per_epoch / 20).max(1));
+        let mut next_line = step;
+        let train_loss = trainer.train_epoch(&train, &mut |done, total, loss| {
+            bar.set_position(done as u64);
+            bar.set_message(format!("{loss:.4}"));
+            if hidden && (done >= next_line || done == total) {
+                eprintln!("  epoch {}: {done}/{total} scenes, loss {loss:.4}, {:.0} s", epoch + 1, started.elapsed().as_secs_f64());
+                next_line = done + step;
+            }
+        })?;
+        let eval = trainer.evaluate(&val, trainer.options.seed)?;
+        let record = EpochRecord {
+            epoch: epoch + 1,
+            learning_rate: trainer.options.learning_rate_at(epoch),
+            train_loss,
+            val_loss: eval.loss,
+            val_ade: eval.ade,
+            val_fde: eval.fde,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        trainer.history.push(record.clone());
+        let improved = trainer.best_val_loss.is_none_or(|b| eval.loss < b);
+        if improved {
+            trainer.best_val_loss = Some(eval.loss);
+            trainer.save_model(&args.output, storage)?;
+        }
+        trainer.save_state(&state_path)?;
+        let mut log = std::fs::OpenOptions::new().append(true).open(&log_path)?;
+        writeln!(
+            log,
+            "{},{},{:.6},{:.6},{:.6},{:.6},{:.1}",
+            record.epoch, record.learning_rate, record.train_loss, record.val_loss, record.val_ade, record.val_fde, record.seconds
+        )?;
+        bar.suspend(|| {
+            eprintln!(
+                "epoch {}/{epochs}: train loss {train_loss:.4}, val loss {:.4}, ADE {:.3} m, FDE {:.3} m, {:.0} s ({:.1} scenes/s){}",
+                record.epoch,
+                eval.loss,
+                eval.ade,
+                eval.fde,
+                record.seconds,
+                per_epoch as f64 / record.seconds,
+                if improved { " *best" } else { "" }
+            )
+        });
+    }
+    bar.finish_and_clear();
+    eprintln!("best model -> {} (state {}, curves {})", args.output.display(), state_path.display(), log_path.display());
+    Ok(())
+}
