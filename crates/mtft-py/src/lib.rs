@@ -1,1 +1,35 @@
-pub use mtft_core::VERSION;
+//! # mtft-py
+//!
+//! The native module `mtft._mtft` behind the Python package `mtft` (`python/mtft/`).
+//! A thin layer over `mtft-core`; each file mirrors a core module:
+//!
+//! | file | core | Python |
+//! | --- | --- | --- |
+//! | [`model`] | `model`, `weights` | `mtft.Model` (`load`, `default`, `predict`, config properties) |
+//! | [`batch`] | `batch` | `mtft.read_batch`, `mtft.write_batch` |
+//! | [`data`] | `data` (readers, scene builder) | `mtft.prepare` |
+//! | [`metrics`] | `metrics` | `mtft.metrics` |
+//! | [`error`] | `error`, `data::error` | every core error becomes a built-in Python exception |
+//! | [`convert`] | | numpy arrays in (checked, converted to float32 C order) and out |
+//!
+//! Long calls (loading, the forward pass, reading logs) release the GIL.
+
+use pyo3::prelude::*;
+
+mod batch;
+mod convert;
+mod data;
+mod error;
+mod metrics;
+mod model;
+
+#[pymodule]
+fn _mtft(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", mtft_core::VERSION)?;
+    m.add_class::<model::Model>()?;
+    m.add_function(wrap_pyfunction!(batch::read_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(batch::write_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(data::prepare, m)?)?;
+    m.add_function(wrap_pyfunction!(metrics::metrics, m)?)?;
+    Ok(())
+}

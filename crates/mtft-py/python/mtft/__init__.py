@@ -1,0 +1,36 @@
+"""MTFT vehicle trajectory prediction from incomplete histories, in Rust, for numpy.
+
+MTFT (the Multi-scale Temporal Fusion Transformer) predicts where a vehicle drives next
+from its past track even when steps of that track are missing, without imputing them.
+This package is a thin layer over the Rust crate ``mtft-core``: the same forward pass,
+batch files, track-log readers and metrics as the ``mtft`` command.
+
+Example::
+
+    import mtft
+
+    model = mtft.Model.load("highd.safetensors")        # or mtft.Model.default("argoverse")
+    batch = mtft.prepare("01_tracks.csv", preset="highd")  # or mtft.read_batch(path)
+    pred = model.predict(batch["history"], batch["observed"], batch["scene_sizes"])
+    print(mtft.metrics(pred, batch["future"], preset="highd")["overall"])
+
+Arrays follow the batch format: ``history`` ``[N, L, 2]`` float32 metres (relative to
+each scene's target), ``observed`` ``[N, L]`` 0/1, ``scene_sizes`` ``[B]`` (rows per
+scene, target first), ``future`` and predictions ``[B, T, 2]``.
+
+Errors are built-in exceptions: ``ValueError`` for bad arrays, shapes, options or file
+contents (the message names the argument, or the file, line and column), ``OSError``
+(``FileNotFoundError``, ``PermissionError``, ...) when a file cannot be read or written.
+Messages are those the ``mtft`` command prints.
+"""
+
+from ._mtft import (
+    Model as Model,
+    __version__ as __version__,
+    metrics as metrics,
+    prepare as prepare,
+    read_batch as read_batch,
+    write_batch as write_batch,
+)
+
+__all__ = ["Model", "metrics", "prepare", "read_batch", "write_batch", "__version__"]

@@ -1,0 +1,207 @@
+"""Type stubs of the native module ``mtft._mtft`` (re-exported by ``mtft``)."""
+
+import os
+from typing import Dict, List, Literal, Mapping, Optional, Sequence, TypedDict, Union, overload
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+PathLike = Union[str, os.PathLike[str]]
+Preset = Literal["highd", "ngsim", "argoverse", "iargoverse"]
+Variant = Literal["mtft", "m-tf", "v-tf"]
+ArrayLike = npt.ArrayLike
+
+class Batch(TypedDict):
+    """A batch as returned by :func:`read_batch` (and :func:`prepare`)."""
+
+    history: npt.NDArray[np.float32]
+    """``[N, L, 2]`` positions in metres, relative to each scene's target; 0 where missing."""
+    observed: npt.NDArray[np.uint8]
+    """``[N, L]``: 1 where the position was observed."""
+    scene_sizes: npt.NDArray[np.int64]
+    """``[B]`` rows per scene; the first row of each scene is its target."""
+    future: Optional[npt.NDArray[np.float32]]
+    """``[B, T, 2]`` ground truth of the targets, when known."""
+    preset: Optional[str]
+    target_ids: Optional[List[str]]
+    """Per scene: the target's track id in its log."""
+    prediction_times: Optional[npt.NDArray[np.float64]]
+    """Per scene ``[B]``: seconds on the log's clock of the last history step."""
+    recordings: Optional[List[str]]
+    row_ids: Optional[List[List[str]]]
+    """Per scene: the track ids of its rows, target first."""
+    scene_frames: Optional[npt.NDArray[np.float64]]
+    """``[B, 6]`` ``(x0, y0, a00, a01, a10, a11)``: ``log = (x0, y0) + A @ scene``."""
+    metadata: Dict[str, str]
+    """Every metadata string of the file."""
+
+class PrepareStats(TypedDict):
+    inputs: int
+    formats: List[str]
+    rows: int
+    bad_rows: int
+    bad_row_examples: List[str]
+    duplicates: int
+    non_finite: int
+    ignored_messages: int
+    recordings: int
+    tracks: int
+    prediction_times: int
+    scenes: int
+    without_dataset_target: int
+    target_unobserved: int
+    future_incomplete: int
+    future_filled: int
+
+class Prepared(Batch):
+    """:func:`prepare`'s result: a batch plus the report of the run."""
+
+    stats: PrepareStats
+    warnings: List[str]
+
+class HorizonMetrics(TypedDict):
+    paper_rmse: float
+    """The paper's RMSE: cumulative over the horizon's steps, per coordinate, metres."""
+    per_step_rmse: float
+    """Euclidean error at the horizon's last step, RMS over samples (CS-LSTM), metres."""
+    ade: float
+    fde: float
+    miss_rate: float
+
+class _HorizonReportBase(TypedDict):
+    seconds: float
+    steps: int
+
+class HorizonReport(_HorizonReportBase, total=False):
+    metrics: HorizonMetrics
+    """Absent when the horizon is longer than the future."""
+
+class MetricsReport(TypedDict):
+    samples: int
+    rate_hz: float
+    future_len: int
+    miss_threshold_m: float
+    overall: HorizonMetrics
+    """Over the whole future: the Argoverse ADE, FDE and MR."""
+    horizons: List[HorizonReport]
+
+class Model:
+    """A loaded MTFT model (or ablation); immutable, thread-safe, predicts without the GIL."""
+
+    @staticmethod
+    def load(path: PathLike, preset: Optional[Preset] = None, variant: Optional[Variant] = None) -> "Model":
+        """Loads a safetensors file written by ``mtft`` or the authors' ``.pth`` checkpoint.
+
+        ``preset`` is required for files that do not record it (``.pth``). Raises
+        ``OSError`` for an unreadable file, ``ValueError`` for a missing, unexpected or
+        misshapen tensor.
+        """
+    @staticmethod
+    def default(preset: Preset) -> "Model":
+        """The model shipped with the package (``mtft/models/<preset>.safetensors``, or
+        ``$MTFT_MODELS/<preset>.safetensors``); ``FileNotFoundError`` saying how to make
+        the weights (``mtft train``, ``mtft import``) when there is none."""
+    def predict(self, history: ArrayLike, observed: ArrayLike, scene_sizes: ArrayLike) -> npt.NDArray[np.float32]:
+        """Predictions ``[B, T, 2]`` float32 from ``history`` ``[N, L, 2]``, ``observed``
+        ``[N, L]`` and ``scene_sizes`` ``[B]``. Any float/int dtype or memory layout is
+        converted (same answer as float32 C order); a wrong shape or dtype raises
+        ``ValueError`` naming the argument. Releases the GIL."""
+    @property
+    def preset(self) -> str: ...
+    @property
+    def variant(self) -> str: ...
+    @property
+    def L(self) -> int:
+        """History steps."""
+    @property
+    def history_len(self) -> int: ...
+    @property
+    def T(self) -> int:
+        """Future steps."""
+    @property
+    def future_len(self) -> int: ...
+    @property
+    def hidden(self) -> int:
+        """Hidden size D."""
+    @property
+    def heads(self) -> int:
+        """Scales (attention heads) H."""
+    @property
+    def rate_hz(self) -> float: ...
+    @property
+    def parameter_count(self) -> int: ...
+    @property
+    def path(self) -> str: ...
+    @property
+    def config(self) -> Dict[str, Union[str, int, float]]:
+        """The whole config (``preset``, ``variant``, ``history_len``, ``future_len``,
+        ``hidden``, ``heads``, ``dropout``)."""
+
+def read_batch(path: PathLike) -> Batch:
+    """Reads a batch file (``OSError`` if unreadable, ``ValueError`` if invalid)."""
+
+@overload
+def write_batch(
+    path: PathLike,
+    history: ArrayLike,
+    observed: ArrayLike,
+    scene_sizes: ArrayLike,
+    future: Optional[ArrayLike] = None,
+    *,
+    metadata: Optional[Mapping[str, str]] = None,
+    preset: Optional[Preset] = None,
+) -> None:
+    """Writes a batch file that ``mtft predict`` reads (whole or not at all)."""
+@overload
+def write_batch(
+    path: PathLike,
+    history: Mapping[str, object],
+    *,
+    metadata: Optional[Mapping[str, str]] = None,
+    preset: Optional[Preset] = None,
+) -> None:
+    """Writes a batch dict from :func:`read_batch` or :func:`prepare`."""
+
+def prepare(
+    path: Union[PathLike, Sequence[PathLike]],
+    preset: Preset,
+    *,
+    format: Optional[Literal["csv", "highd", "ngsim", "argoverse", "interaction", "mcap"]] = None,
+    targets: Union[str, Sequence[str], None] = None,
+    neighbours: Literal["auto", "lanes", "radius"] = "auto",
+    max_neighbours: int = 12,
+    radius: float = 30.0,
+    longitudinal_range: float = 27.432,
+    lane_width: float = 3.7,
+    stride: Optional[int] = None,
+    min_history: Optional[int] = None,
+    history_len: Optional[int] = None,
+    future_len: Optional[int] = None,
+    tolerance: Optional[float] = None,
+    max_gap: Optional[float] = None,
+    skip_bad_rows: bool = False,
+    time_column: Optional[str] = None,
+    id_column: Optional[str] = None,
+    x_column: Optional[str] = None,
+    y_column: Optional[str] = None,
+    type_column: Optional[str] = None,
+    time_unit: Optional[str] = None,
+    frame_rate: Optional[float] = None,
+    length_unit: Literal["m", "ft"] = "m",
+) -> Prepared:
+    """Reads track logs and builds the scenes of ``mtft prepare PATH --preset P --split
+    none`` in memory (same arrays, same order, same metadata)."""
+
+def metrics(
+    prediction: ArrayLike,
+    future: ArrayLike,
+    *,
+    preset: Optional[Preset] = None,
+    rate_hz: Optional[float] = None,
+    horizons: Optional[Sequence[float]] = None,
+    miss_threshold: float = 2.0,
+) -> MetricsReport:
+    """The paper's metrics (RMSE at each horizon, per-step RMSE, ADE, FDE, MR) of
+    ``[B, T, 2]`` predictions against ground truth; give ``preset`` or ``rate_hz``."""

@@ -1,0 +1,258 @@
+//! Track logs to scenes (core `data`): `mtft.prepare`, the readers and the scene builder
+//! of `mtft prepare`, in memory.
+//!
+//! The scenes are those `mtft prepare INPUT --preset P --split none` writes to
+//! `all.safetensors`, in the same order (inputs in discovery order, recordings in file
+//! order, scenes in builder order), with the same metadata.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use mtft_core::data::scene::{self, BuildOptions, BuildStats, NeighbourRule, TargetRule};
+use mtft_core::data::{
+    discover, mcap, read_input, CsvLayout, DataError, DataResult, Format, Input, LengthUnit,
+    ReadOptions, ReadStats, TimeUnit,
+};
+use mtft_core::Preset;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyString};
+use rayon::prelude::*;
+
+use crate::batch::{batch_dict, str_list};
+use crate::error::{data_to_py, to_py, value_error};
+
+fn parse<T: std::str::FromStr<Err = String>>(value: Option<&str>) -> PyResult<Option<T>> {
+    value.map(|v| v.parse::<T>().map_err(value_error)).transpose()
+}
+
+/// `path` as one path or a list of them.
+fn paths(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PathBuf>> {
+    if let Ok(p) = obj.extract::<PathBuf>() {
+        return Ok(vec![p]);
+    }
+    let list: Vec<PathBuf> = obj
+        .extract()
+        .map_err(|_| value_error("path must be a path (str or os.PathLike) or a list of paths"))?;
+    if list.is_empty() {
+        return Err(value_error("path is an empty list: give at least one log file or folder"));
+    }
+    Ok(list)
+}
+
+/// `targets` as a rule name (`auto`, `dataset`, `all`, `ids:7,12`) or a list of ids.
+fn targets(obj: &Bound<'_, PyAny>) -> PyResult<TargetRule> {
+    if let Ok(s) = obj.cast::<PyString>() {
+        return s.to_cow()?.parse::<TargetRule>().map_err(value_error);
+    }
+    let ids: Vec<String> = obj.extract().map_err(|_| {
+        value_error("targets must be auto, dataset, all, ids:ID,ID,... or a list of track ids (str)")
+    })?;
+    let ids: BTreeSet<String> = ids.into_iter().collect();
+    if ids.is_empty() {
+        return Err(value_error("targets is an empty list of ids"));
+    }
+    Ok(TargetRule::Ids(ids))
+}
+
+struct Unit {
+    scenes: Vec<scene::Scene>,
+    read: ReadStats,
+    build: BuildStats,
+    warnings: Vec<String>,
+}
+
+/// Reads one input and builds its scenes (as `mtft prepare` does for each input).
+fn process(input: &Input, read: &ReadOptions, build: &BuildOptions) -> DataResult<Unit> {
+    let mut warnings = Vec::new();
+    let recordings = if input.format == Format::Mcap && read.skip_bad_rows {
+        let r = mcap::read_lenient(&input.path, read)?;
+        if let Some(e) = r.error {
+            if r.recordings.is_empty() {
+                return Err(e);
+            }
+            warnings.push(format!("{e} (kept the {} messages before it)", r.messages));
+        }
+        r.recordings
+    } else {
+        read_input(input, read)?
+    };
+    let mut unit = Unit {
+        scenes: Vec::new(),
+        read: ReadStats::default(),
+        build: BuildStats::default(),
+        warnings,
+    };
+    for rec in &recordings {
+        unit.read.add(&rec.stats);
+        let (scenes, stats) = scene::build_scenes(rec, build)?;
+        unit.build.add(&stats);
+        unit.scenes.extend(scenes);
+    }
+    Ok(unit)
+}
+
+/// The error of `mtft prepare` when no scene could be built.
+fn no_scene(inputs: &[Input], build: &BuildStats, opts: &BuildOptions) -> DataError {
+    let why = if build.without_dataset_target > 0 {
+        format!(
+            "{} recordings have no dataset target (use --targets all)",
+            build.without_dataset_target
+        )
+    } else {
+        format!(
+            "{} recordings, {} prediction times: no track is long enough for {} history + {} future steps at {} Hz, or none meets the target rule",
+            build.recordings,
+            build.prediction_times,
+            opts.history_len,
+            opts.future_len,
+            opts.preset.rate_hz()
+        )
+    };
+    DataError::file(
+        inputs.first().map_or(Path::new(""), |i| i.path.as_path()),
+        format!("no scene could be built: {why}"),
+    )
+}
+
+/// Reads track logs and builds the scenes ``mtft prepare`` would, in memory.
+///
+/// ``path`` is a log file, a folder (its ``.csv``, ``.txt`` and ``.mcap`` files) or a
+/// list of them: highD (``XX_tracks.csv`` with its meta files), NGSIM, Argoverse 1,
+/// INTERACTION, generic CSV or MCAP, detected from the content (or forced with
+/// ``format``). ``preset`` fixes the rate and the history and future lengths; the other
+/// options are those of ``mtft prepare`` (same names, same defaults). ``targets`` may
+/// also be a list of track ids.
+///
+/// Returns the dict of :func:`read_batch` (``history``, ``observed``, ``scene_sizes``,
+/// ``future``, ``target_ids``, ``prediction_times``, ``recordings``, ``row_ids``,
+/// ``scene_frames``, ``preset``, ``metadata``) plus ``stats`` (counts of rows read,
+/// skipped and dropped, scenes built) and ``warnings``. The arrays equal those of
+/// ``mtft prepare PATH --preset PRESET --split none`` (``all.safetensors``).
+#[pyfunction]
+#[pyo3(signature = (
+    path, preset, *, format=None, targets=None, neighbours="auto", max_neighbours=12,
+    radius=30.0, longitudinal_range=27.432, lane_width=3.7, stride=None, min_history=None,
+    history_len=None, future_len=None, tolerance=None, max_gap=None, skip_bad_rows=false,
+    time_column=None, id_column=None, x_column=None, y_column=None, type_column=None,
+    time_unit=None, frame_rate=None, length_unit="m"
+))]
+#[allow(clippy::too_many_arguments)]
+pub fn prepare<'py>(
+    py: Python<'py>,
+    path: &Bound<'py, PyAny>,
+    preset: &str,
+    format: Option<&str>,
+    targets: Option<&Bound<'py, PyAny>>,
+    neighbours: &str,
+    max_neighbours: usize,
+    radius: f64,
+    longitudinal_range: f64,
+    lane_width: f64,
+    stride: Option<usize>,
+    min_history: Option<usize>,
+    history_len: Option<usize>,
+    future_len: Option<usize>,
+    tolerance: Option<f64>,
+    max_gap: Option<f64>,
+    skip_bad_rows: bool,
+    time_column: Option<String>,
+    id_column: Option<String>,
+    x_column: Option<String>,
+    y_column: Option<String>,
+    type_column: Option<String>,
+    time_unit: Option<&str>,
+    frame_rate: Option<f64>,
+    length_unit: &str,
+) -> PyResult<Bound<'py, PyDict>> {
+    let inputs_given = paths(path)?;
+    let preset = preset.parse::<Preset>().map_err(to_py)?;
+    let mut build = BuildOptions::new(preset);
+    if let Some(l) = history_len {
+        build.history_len = l;
+    }
+    if let Some(t) = future_len {
+        build.future_len = t;
+    }
+    if let Some(t) = targets {
+        build.targets = self::targets(t)?;
+    }
+    build.neighbours = neighbours.parse::<NeighbourRule>().map_err(value_error)?;
+    build.max_neighbours = max_neighbours;
+    build.radius = radius;
+    build.longitudinal_range = longitudinal_range;
+    build.lane_width = lane_width;
+    build.stride = stride;
+    build.min_history = min_history;
+    build.tolerance = tolerance;
+    build.max_gap = max_gap;
+    build
+        .validate()
+        .map_err(|e| value_error(format!("invalid options: {e}")))?;
+    let read = ReadOptions {
+        skip_bad_rows,
+        layout: CsvLayout {
+            time_column,
+            id_column,
+            x_column,
+            y_column,
+            type_column,
+            time_unit: parse::<TimeUnit>(time_unit)?,
+            frame_rate,
+            length_unit: length_unit.parse::<LengthUnit>().map_err(value_error)?,
+        },
+    };
+    let format = parse::<Format>(format)?;
+
+    let result = py.detach(|| -> DataResult<_> {
+        let mut inputs = Vec::new();
+        for p in &inputs_given {
+            inputs.extend(discover(p, format)?);
+        }
+        let units: Vec<DataResult<Unit>> =
+            inputs.par_iter().map(|i| process(i, &read, &build)).collect();
+        let (mut scenes, mut read_stats, mut build_stats, mut warnings) =
+            (Vec::new(), ReadStats::default(), BuildStats::default(), Vec::new());
+        for u in units {
+            let u = u?;
+            read_stats.add(&u.read);
+            build_stats.add(&u.build);
+            warnings.extend(u.warnings);
+            scenes.extend(u.scenes);
+        }
+        if build_stats.scenes == 0 {
+            return Err(no_scene(&inputs, &build_stats, &build));
+        }
+        let mut formats: Vec<String> = inputs.iter().map(|i| i.format.name().to_string()).collect();
+        formats.sort();
+        formats.dedup();
+        let batch = scene::to_batch(&scenes, &build, "all");
+        Ok((batch, inputs.len(), formats, read_stats, build_stats, warnings))
+    });
+    let (batch, inputs, formats, read_stats, build_stats, warnings) = result.map_err(data_to_py)?;
+    let out = batch_dict(py, &batch, "prepare")?;
+    let stats = PyDict::new(py);
+    stats.set_item("inputs", inputs)?;
+    stats.set_item("formats", str_list(py, &formats)?)?;
+    stats.set_item("rows", read_stats.rows)?;
+    stats.set_item("bad_rows", read_stats.bad_rows)?;
+    stats.set_item("bad_row_examples", str_list(py, &read_stats.bad_row_examples)?)?;
+    stats.set_item("duplicates", read_stats.duplicates)?;
+    stats.set_item("non_finite", read_stats.non_finite)?;
+    stats.set_item("ignored_messages", read_stats.ignored_messages)?;
+    let b = &build_stats;
+    for (key, value) in [
+        ("recordings", b.recordings),
+        ("tracks", b.tracks),
+        ("prediction_times", b.prediction_times),
+        ("scenes", b.scenes),
+        ("without_dataset_target", b.without_dataset_target),
+        ("target_unobserved", b.target_unobserved),
+        ("future_incomplete", b.future_incomplete),
+        ("future_filled", b.future_filled),
+    ] {
+        stats.set_item(key, value)?;
+    }
+    out.set_item("stats", stats)?;
+    out.set_item("warnings", str_list(py, &warnings)?)?;
+    Ok(out)
+}

@@ -1,0 +1,232 @@
+//! `mtft.Model`: a loaded MTFT model (core `model` and `weights`).
+
+use std::path::{Path, PathBuf};
+
+use mtft_core::{LoadOptions, Mtft, Preset, Variant};
+use numpy::{PyArray1, PyArray3, PyArrayMethods};
+use pyo3::exceptions::PyFileNotFoundError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::batch::checked_arrays;
+use crate::convert::json_to_py;
+use crate::error::to_py;
+
+/// A loaded MTFT model (or one of the paper's ablations), ready to predict.
+///
+/// Load one with :meth:`Model.load` (a safetensors file written by ``mtft``, or the
+/// authors' PyTorch ``.pth`` checkpoint) or :meth:`Model.default` (the weights shipped
+/// with the package). A model is immutable and safe to share between threads: the
+/// forward pass releases the GIL, so a thread pool calling :meth:`predict` runs in
+/// parallel.
+#[pyclass(module = "mtft", name = "Model", frozen)]
+#[derive(Debug)]
+pub struct Model {
+    inner: Mtft,
+    path: PathBuf,
+}
+
+fn parse_preset(preset: Option<&str>) -> PyResult<Option<Preset>> {
+    preset.map(|p| p.parse::<Preset>().map_err(to_py)).transpose()
+}
+
+fn parse_variant(variant: Option<&str>) -> PyResult<Option<Variant>> {
+    variant.map(|v| v.parse::<Variant>().map_err(to_py)).transpose()
+}
+
+impl Model {
+    fn open(py: Python<'_>, path: &Path, options: LoadOptions) -> PyResult<Self> {
+        let inner = py.detach(|| Mtft::load(path, &options)).map_err(to_py)?;
+        Ok(Model {
+            inner,
+            path: path.to_path_buf(),
+        })
+    }
+}
+
+/// The released checkpoint of each preset, for the error of `Model.default`.
+fn released_checkpoint(preset: Preset) -> &'static str {
+    match preset {
+        Preset::Highd => "FMSTF_54.pth",
+        Preset::Ngsim => "FMSTF_50.pth",
+        Preset::Argoverse => "FMSTF_189.pth",
+        Preset::Iargoverse => "FMSTF_176.pth",
+    }
+}
+
+#[pymethods]
+impl Model {
+    /// Loads weights from ``path``: a safetensors file written by ``mtft`` (its config is
+    /// in the metadata) or a PyTorch ``.pth`` state dict of the released model.
+    ///
+    /// ``preset`` (highd, ngsim, argoverse, iargoverse) is required for files that do not
+    /// record it (``.pth`` checkpoints) and must agree with the file otherwise;
+    /// ``variant`` (mtft, m-tf, v-tf) likewise. Loading is strict: a missing, unexpected
+    /// or misshapen tensor raises ``ValueError`` naming it; an unreadable file raises
+    /// ``OSError`` (``FileNotFoundError``, ...).
+    #[staticmethod]
+    #[pyo3(signature = (path, preset=None, variant=None))]
+    fn load(py: Python<'_>, path: PathBuf, preset: Option<&str>, variant: Option<&str>) -> PyResult<Self> {
+        let options = LoadOptions {
+            preset: parse_preset(preset)?,
+            variant: parse_variant(variant)?,
+        };
+        Model::open(py, &path, options)
+    }
+
+    /// The default model of ``preset``, shipped with the package as
+    /// ``mtft/models/<preset>.safetensors`` (or found in the folder named by the
+    /// ``MTFT_MODELS`` environment variable, which is looked at first).
+    ///
+    /// Raises ``FileNotFoundError`` saying which weights are needed and how to make them
+    /// (``mtft train``, ``mtft import``) when this package has none for the preset.
+    #[staticmethod]
+    fn default(py: Python<'_>, preset: &str) -> PyResult<Self> {
+        let preset = preset.parse::<Preset>().map_err(to_py)?;
+        let file = format!("{preset}.safetensors");
+        let mut candidates = Vec::new();
+        if let Some(dir) = std::env::var_os("MTFT_MODELS").filter(|d| !d.is_empty()) {
+            candidates.push(PathBuf::from(dir).join(&file));
+        }
+        let package: PathBuf = py.import("mtft")?.getattr("__file__")?.extract()?;
+        if let Some(dir) = package.parent() {
+            candidates.push(dir.join("models").join(&file));
+        }
+        if let Some(found) = candidates.iter().find(|p| p.is_file()) {
+            let options = LoadOptions {
+                preset: Some(preset),
+                variant: None,
+            };
+            return Model::open(py, found, options);
+        }
+        let looked = candidates
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        Err(PyFileNotFoundError::new_err(format!(
+            "no default {preset} model: this mtft package ships no {file} (looked for {looked}). \
+             The wheel includes models/{file} when the repository has it at build time. \
+             Make the weights with `mtft train` (on batch files from `mtft prepare ... --preset {preset}`) \
+             or import the authors' checkpoint with `mtft import {ckpt} --preset {preset} -o {file}`, \
+             then use mtft.Model.load(\"{file}\"), or put the file in the folder named by MTFT_MODELS.",
+            ckpt = released_checkpoint(preset),
+        )))
+    }
+
+    /// Predicts each scene's target: ``[B, T, 2]`` float32, metres, in each scene's
+    /// frame (relative to its target's last observed position).
+    ///
+    /// ``history`` ``[N, L, 2]`` (positions; values at missing steps are ignored, NaN
+    /// allowed), ``observed`` ``[N, L]`` (1 observed, 0 missing), ``scene_sizes`` ``[B]``
+    /// (rows per scene, summing to N; the first row of each scene is its target), as in
+    /// the batch file. float32 C-ordered arrays are read without conversion; float64,
+    /// integer, non-contiguous or Fortran-ordered arrays are converted (same answer), and
+    /// ``observed`` may be bool. A wrong shape or dtype raises ``ValueError`` naming the
+    /// argument. The GIL is released during the forward pass.
+    #[pyo3(signature = (history, observed, scene_sizes))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        history: &Bound<'py, PyAny>,
+        observed: &Bound<'py, PyAny>,
+        scene_sizes: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        let config = self.inner.config();
+        let (history, observed, sizes) =
+            checked_arrays(history, observed, scene_sizes, Some((config.history_len, config.preset)))?;
+        let model = &self.inner;
+        let prediction = py
+            .detach(|| model.predict(&history.data, &observed.data, &sizes))
+            .map_err(to_py)?;
+        PyArray1::from_vec(py, prediction).reshape([sizes.len(), config.future_len, 2])
+    }
+
+    /// Preset name: highd, ngsim, argoverse or iargoverse.
+    #[getter]
+    fn preset(&self) -> &'static str {
+        self.inner.config().preset.name()
+    }
+
+    /// Variant: mtft (the released model), m-tf or v-tf (the paper's ablations).
+    #[getter]
+    fn variant(&self) -> &'static str {
+        self.inner.config().variant.name()
+    }
+
+    /// History steps L the model reads.
+    #[getter(L)]
+    fn l(&self) -> usize {
+        self.inner.config().history_len
+    }
+
+    /// History steps L (same as ``L``).
+    #[getter]
+    fn history_len(&self) -> usize {
+        self.inner.config().history_len
+    }
+
+    /// Future steps T the model predicts.
+    #[getter(T)]
+    fn t(&self) -> usize {
+        self.inner.config().future_len
+    }
+
+    /// Future steps T (same as ``T``).
+    #[getter]
+    fn future_len(&self) -> usize {
+        self.inner.config().future_len
+    }
+
+    /// Hidden size D (128 for the released models).
+    #[getter]
+    fn hidden(&self) -> usize {
+        self.inner.config().hidden
+    }
+
+    /// Number of scales (attention heads) H.
+    #[getter]
+    fn heads(&self) -> usize {
+        self.inner.config().heads
+    }
+
+    /// Sampling rate of history and future, Hz (5 for highd/ngsim, 10 for argoverse).
+    #[getter]
+    fn rate_hz(&self) -> f64 {
+        self.inner.config().preset.rate_hz()
+    }
+
+    /// Number of parameters.
+    #[getter]
+    fn parameter_count(&self) -> usize {
+        self.inner.config().parameter_count()
+    }
+
+    /// The file the weights came from.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.path.clone()
+    }
+
+    /// The whole config as a dict (as recorded in ``mtft.config`` of weight files).
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let value = serde_json::to_value(self.inner.config())
+            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+        Ok(json_to_py(py, &value)?.cast_into::<PyDict>()?)
+    }
+
+    fn __repr__(&self) -> String {
+        let c = self.inner.config();
+        format!(
+            "Model(preset='{}', variant='{}', L={}, T={}, D={}, H={}, path='{}')",
+            c.preset,
+            c.variant,
+            c.history_len,
+            c.future_len,
+            c.hidden,
+            c.heads,
+            self.path.display()
+        )
+    }
+}

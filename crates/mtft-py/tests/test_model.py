@@ -1,0 +1,86 @@
+"""Model.load, Model.default and the config properties."""
+
+import pathlib
+import shutil
+
+import pytest
+
+import mtft
+from conftest import FIXTURES, TINY_WEIGHTS, cli_errors, run_cli
+
+
+def test_config_properties(tiny_model):
+    m = tiny_model
+    assert (m.preset, m.variant, m.L, m.T, m.hidden, m.heads) == ("highd", "mtft", 15, 25, 16, 5)
+    assert (m.history_len, m.future_len, m.rate_hz) == (15, 25, 5.0)
+    assert m.config == {
+        "preset": "highd", "variant": "mtft", "history_len": 15, "future_len": 25,
+        "hidden": 16, "heads": 5, "dropout": 0.15,
+    }
+    assert m.parameter_count > 0
+    assert pathlib.Path(m.path) == TINY_WEIGHTS
+    assert "preset='highd'" in repr(m)
+
+
+def test_pth_checkpoint_loads_with_its_preset(tiny_model, tiny_case):
+    pth = FIXTURES / "tiny" / "tiny.pth"
+    with pytest.raises(ValueError, match="preset"):
+        mtft.Model.load(pth)
+    m = mtft.Model.load(pth, preset="highd")
+    assert m.hidden == 16
+    h, o, s = tiny_case["history"], tiny_case["observed"], tiny_case["scene_sizes"]
+    assert (m.predict(h, o, s) == tiny_model.predict(h, o, s)).all()
+
+
+def test_load_errors_match_the_cli(mtft_bin, tmp_path):
+    bad = FIXTURES / "tiny" / "tiny_bad_shape.pth"
+    with pytest.raises(ValueError) as e:
+        mtft.Model.load(bad, preset="highd")
+    proc = run_cli(mtft_bin, "info", "--weights", bad, "--preset", "highd", check=False)
+    assert str(e.value) in cli_errors(proc)
+    assert "has shape" in str(e.value)
+    with pytest.raises(FileNotFoundError, match="nope.safetensors: No such file"):
+        mtft.Model.load(tmp_path / "nope.safetensors")
+    with pytest.raises(ValueError, match="unknown preset `mars`"):
+        mtft.Model.load(TINY_WEIGHTS, preset="mars")
+    with pytest.raises(ValueError, match="unknown variant"):
+        mtft.Model.load(TINY_WEIGHTS, variant="x")
+
+
+def test_default_without_shipped_weights_says_how_to_get_them(monkeypatch, tmp_path):
+    monkeypatch.setenv("MTFT_MODELS", str(tmp_path))
+    package_models = pathlib.Path(mtft.__file__).parent / "models" / "ngsim.safetensors"
+    if package_models.exists():
+        pytest.skip("this build ships an ngsim model")
+    with pytest.raises(FileNotFoundError) as e:
+        mtft.Model.default("ngsim")
+    msg = str(e.value)
+    assert "ngsim.safetensors" in msg and "mtft train" in msg and "mtft import FMSTF_50.pth" in msg
+    assert str(tmp_path) in msg
+    with pytest.raises(ValueError, match="unknown preset"):
+        mtft.Model.default("mars")
+
+
+def test_default_loads_from_mtft_models(monkeypatch, tmp_path, tiny_model):
+    shutil.copy(TINY_WEIGHTS, tmp_path / "highd.safetensors")
+    monkeypatch.setenv("MTFT_MODELS", str(tmp_path))
+    m = mtft.Model.default("highd")
+    assert m.config == tiny_model.config
+    assert pathlib.Path(m.path) == tmp_path / "highd.safetensors"
+
+
+def test_shipped_default_models_load():
+    shipped = sorted((pathlib.Path(mtft.__file__).parent / "models").glob("*.safetensors"))
+    if not shipped:
+        pytest.skip("this build ships no default model (models/ was empty at build time)")
+    for f in shipped:
+        m = mtft.Model.default(f.stem)
+        assert m.preset == f.stem
+
+
+def test_typed_package():
+    package = pathlib.Path(mtft.__file__).parent
+    assert (package / "py.typed").exists() and (package / "_mtft.pyi").exists()
+    for name in mtft.__all__:
+        assert getattr(mtft, name).__doc__ or name == "__version__"
+    assert mtft.Model.predict.__doc__ and "GIL" in mtft.Model.predict.__doc__
