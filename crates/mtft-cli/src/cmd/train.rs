@@ -47,8 +47,9 @@ pub struct Args {
     /// Hidden size D (the released model uses 128).
     #[arg(long, default_value_t = 128)]
     pub hidden: usize,
-    #[arg(long, default_value_t = 200)]
-    pub epochs: usize,
+    /// Epochs in all (default 200; a resumed run keeps its own unless given).
+    #[arg(long)]
+    pub epochs: Option<usize>,
     #[arg(long, default_value_t = 256)]
     pub batch_size: usize,
     #[arg(long, default_value_t = 6e-5)]
@@ -134,7 +135,7 @@ pub fn run(args: Args) -> Result<()> {
     let log_path = args.log.clone().unwrap_or_else(|| sibling(&args.output, ".csv"));
 
     let mut trainer = match &args.resume {
-        Some(path) => Trainer::resume(path, Some(args.epochs)).with_context(|| format!("resuming from {}", path.display()))?,
+        Some(path) => Trainer::resume(path, args.epochs).with_context(|| format!("resuming from {}", path.display()))?,
         None => {
             let preset = match (args.preset, train.preset().transpose()?) {
                 (Some(p), Some(q)) if p != q => bail!("the data was prepared for {q}, but --preset {p} was given"),
@@ -143,7 +144,7 @@ pub fn run(args: Args) -> Result<()> {
             };
             let config = Config::preset(preset).with_variant(args.variant).with_hidden(args.hidden);
             let mut options = TrainOptions::released(&config);
-            options.epochs = args.epochs;
+            options.epochs = args.epochs.unwrap_or(options.epochs);
             options.batch_size = args.batch_size;
             options.learning_rate = args.lr;
             options.halve_every = args.halve_every;

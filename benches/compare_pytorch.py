@@ -1,0 +1,195 @@
+#!/usr/bin/env python3
+"""mtft against a PyTorch eager implementation of the same model, on the same CPU.
+
+The PyTorch model below is written from MODEL.md the way the released code computes
+it: all H heads of the interaction with one N x N block mask over the whole batch, and
+a Python loop over the decoder steps. Both load the same safetensors weights (a seeded
+initialisation, argoverse or highd preset) and get the same inputs (scenes of 9 vehicles,
+30 % of history missing); the script checks that they agree to 1e-4 and prints
+
+    batch size | PyTorch ms | mtft ms | ratio
+
+Usage (installs torch if it is missing; not part of CI):
+    python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20]
+Needs the mtft Python package (bash scripts/setup.sh builds and installs it).
+"""
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def ensure_torch():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        subprocess.check_call([sys.executable, "-m", "pip", "install", "--quiet", "torch"])
+
+
+PRESETS = {"highd": (15, 25), "ngsim": (15, 25), "argoverse": (20, 30), "iargoverse": (20, 30)}
+
+
+def build_torch_model(torch, weights, L, T, D=128, H=5):
+    nn = torch.nn
+    F = torch.nn.functional
+
+    def t(name):
+        return torch.from_numpy(np.ascontiguousarray(weights[name], dtype=np.float32))
+
+    def linear(prefix):
+        return lambda x: F.linear(x, t(prefix + ".weight"), t(prefix + ".bias"))
+
+    def layer_norm(prefix):
+        w, b = t(prefix + ".weight"), t(prefix + ".bias")
+        return lambda x: F.layer_norm(x, (D,), w, b, 1e-5)
+
+    class MHA(nn.Module):
+        def __init__(self, prefix):
+            super().__init__()
+            self.q, self.k, self.v = (linear(f"{prefix}.{p}") for p in ("W_Q", "W_K", "W_V"))
+            self.ln = layer_norm(prefix + ".layer_norm")
+
+        def forward(self, x, blocked):
+            n, s, _ = x.shape
+            q = self.q(x).view(n, s, H, D).transpose(1, 2)
+            k = self.k(x).view(n, s, H, D).transpose(1, 2)
+            v = self.v(x).view(n, s, H, D).transpose(1, 2)
+            scores = q @ k.transpose(-1, -2) / math.sqrt(D)
+            scores = scores.masked_fill(blocked, -1e9)
+            return self.ln(torch.softmax(scores, -1) @ v + q)
+
+    enc_l1, enc_l2, enc_l3, enc_l4 = (linear(f"enc_l{i}") for i in (1, 2, 3, 4))
+    temp_attn = MHA("TempEL.enc_self_attn")
+    ffn1, ffn2 = linear("TempEL.ffn.Linear1"), linear("TempEL.ffn.Linear2")
+    ffn_ln = layer_norm("TempEL.ffn.layer_norm")
+    fus_q, fus_k, fus_v = (linear(f"MultiScaleFus.{p}") for p in ("W_Q", "W_K", "W_V"))
+    social = MHA("GlobalSocial")
+    w_ih, w_hh, b_ih, b_hh = (t(f"dec_LT.{n}") for n in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+    dec1, dec2, dec3 = (linear(f"dec_l{i}") for i in (1, 2, 3))
+
+    pos = np.arange(L)[:, None]
+    j = np.arange(D)[None, :]
+    angle = pos / np.power(1000.0, (j - j % 2) / D)
+    pe = torch.from_numpy(np.where(j % 2 == 0, np.sin(angle), np.cos(angle)).astype(np.float32))
+    a = np.arange(L)
+    scale = torch.from_numpy(np.stack([(np.abs(a[:, None] - a[None, :]) % (h + 1)) != 0 for h in range(H)]))
+
+    def forward(history, observed, scene_sizes):
+        x = torch.where(observed[..., None], history, torch.zeros_like(history))
+        n = x.shape[0]
+        blocked = scale[None] | ~observed[:, None, None, :]  # [N, H, L, L]
+        e = enc_l1(x) + pe
+        for p in range(4):
+            y = temp_attn(e, blocked)
+            y = ffn_ln(ffn2(torch.relu(ffn1(y))) + y)
+            if p < 3:
+                e = enc_l2(y.transpose(1, 2).reshape(n, L, H * D))
+        r_m = y
+        delta = (~blocked).sum(-1).float()  # [N, H, L]
+        w = torch.softmax(delta, -1)
+        r_c = (w[..., None] * r_m).sum(2)  # [N, H, D]
+        score = (fus_k(r_m) * fus_q(r_c)[:, :, None, :]).sum(-1) / math.sqrt(D)  # [N, H, L]
+        alpha = torch.softmax(score, 1)
+        fused = (alpha[..., None] * fus_v(r_m)).sum(1)  # [N, L, D]
+        flat = torch.cat([fused, r_c], 1).reshape(n, -1)
+        e_temp = enc_l4(F.leaky_relu(enc_l3(flat), 0.1))
+        ids = torch.repeat_interleave(torch.arange(len(scene_sizes)), scene_sizes)
+        social_blocked = (ids[:, None] != ids[None, :])[None, None]  # [1, 1, N, N]
+        out = social(e_temp[None], social_blocked)  # [1, H, N, D]
+        starts = torch.cumsum(scene_sizes, 0) - scene_sizes
+        h = out[0, 0, starts]
+        c = h
+        hs = []
+        for _ in range(T):
+            gates = F.linear(h, w_ih, b_ih) + F.linear(h, w_hh, b_hh)
+            i, f, g, o = gates.chunk(4, 1)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            hs.append(h)
+        hs = torch.stack(hs, 1)
+        return dec3(F.leaky_relu(dec2(F.leaky_relu(dec1(hs), 0.1)), 0.1))
+
+    return forward
+
+
+def make_scenes(rng, count, L, vehicles=9, missing=0.3):
+    n = count * vehicles
+    speed = rng.uniform(0.5, 3.0, size=(n, 1))
+    k = np.arange(L)[None, :] - (L - 1)
+    history = np.zeros((n, L, 2), np.float32)
+    history[..., 0] = speed * k + rng.uniform(-30, 30, size=(n, 1))
+    history[..., 1] = rng.uniform(-6, 6, size=(n, 1))
+    history[::vehicles] -= history[::vehicles, -1:, :]
+    observed = (rng.random((n, L)) >= missing).astype(np.uint8)
+    observed[::vehicles, -1] = 1
+    return history, observed, np.full(count, vehicles, np.int64)
+
+
+def timed(fn, repeats):
+    fn()
+    best = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(best))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="argoverse", choices=sorted(PRESETS))
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--batches", default="1,8,32,256")
+    args = ap.parse_args()
+
+    os.environ.setdefault("RAYON_NUM_THREADS", str(args.threads))
+    ensure_torch()
+    import torch
+    import mtft
+
+    torch.set_num_threads(args.threads)
+    L, T = PRESETS[args.preset]
+    # Seeded weights by the fixture rule (fixtures/reference), saved for mtft to load.
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "reference"))
+    import mtft_reference as reference
+    from safetensors.numpy import save_file
+
+    dropout = {"highd": 0.15, "ngsim": 0.25, "argoverse": 0.1, "iargoverse": 0.25}[args.preset]
+    cfg = reference.Config(preset=args.preset, variant="mtft", history_len=L, future_len=T, hidden=128, heads=5, dropout=dropout)
+    weights = reference.make_weights(cfg, 0)
+    config_json = json.dumps(dict(preset=args.preset, variant="mtft", history_len=L, future_len=T, hidden=128, heads=5, dropout=dropout))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "weights.safetensors")
+        save_file(weights, path, metadata={"mtft.config": config_json})
+        model = mtft.Model.load(path)
+    torch_forward = build_torch_model(torch, weights, L, T)
+    rng = np.random.default_rng(0)
+    print(f"preset {args.preset}, {args.threads} threads (torch {torch.__version__}), median of {args.repeats}")
+    print(f"{'scenes':>7} | {'PyTorch ms':>10} | {'mtft ms':>8} | {'ratio':>6}")
+    rows = []
+    for b in map(int, args.batches.split(",")):
+        history, observed, sizes = make_scenes(rng, b, L)
+        th, to, ts = torch.from_numpy(history), torch.from_numpy(observed.astype(bool)), torch.from_numpy(sizes)
+        with torch.inference_mode():
+            ref = torch_forward(th, to, ts).numpy()
+        ours = model.predict(history, observed, sizes)
+        diff = float(np.abs(ref - ours).max())
+        if diff > 1e-4:
+            sys.exit(f"batch {b}: mtft and PyTorch differ by {diff:.2e} (> 1e-4)")
+        with torch.inference_mode():
+            torch_ms = timed(lambda: torch_forward(th, to, ts), args.repeats)
+        mtft_ms = timed(lambda: model.predict(history, observed, sizes), args.repeats)
+        rows.append(dict(scenes=b, torch_ms=torch_ms, mtft_ms=mtft_ms, ratio=torch_ms / mtft_ms, max_diff=diff))
+        print(f"{b:>7} | {torch_ms:>10.2f} | {mtft_ms:>8.2f} | {torch_ms / mtft_ms:>5.2f}x   (max |diff| {diff:.1e})")
+    print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
