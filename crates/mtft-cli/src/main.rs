@@ -1,7 +1,7 @@
 //! The `mtft` command. Each subcommand lives in its own file under `cmd/`.
 //!
 //! Exit codes: 0 success, 1 a runtime error (bad input, unreadable file, model
-//! failure), 2 a usage error (clap).
+//! failure), 2 a usage error (clap), 3 `predict`/`eval` found no scene in the input.
 
 use std::process::ExitCode;
 
@@ -20,6 +20,8 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     Predict(cmd::predict::Args),
+    Eval(cmd::eval::Args),
+    Plot(cmd::plot::Args),
     Import(cmd::import::Args),
     Info(cmd::info::Args),
     Train(cmd::train::Args),
@@ -31,6 +33,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(a) => cmd::predict::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Plot(a) => cmd::plot::run(a),
         Command::Import(a) => cmd::import::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Train(a) => cmd::train::run(a),
@@ -50,6 +54,9 @@ fn main() -> ExitCode {
             eprintln!("error: {e}");
             for cause in e.chain().skip(1) {
                 eprintln!("  caused by: {cause}");
+            }
+            if e.downcast_ref::<cmd::inputs::NoScenes>().is_some() {
+                return ExitCode::from(cmd::inputs::EXIT_NO_SCENES);
             }
             ExitCode::FAILURE
         }

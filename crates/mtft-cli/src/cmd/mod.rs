@@ -1,6 +1,9 @@
 pub mod convert;
+pub mod eval;
 pub mod import;
 pub mod info;
+pub mod inputs;
+pub mod plot;
 pub mod predict;
 pub mod train;
 pub mod prepare;

@@ -1,62 +1,325 @@
-//! `mtft predict`: a batch file in, predictions out.
+//! `mtft predict`: track logs (or batch files) in, predictions in the log's frame out.
 
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use anyhow::{Context, Result};
-use mtft_core::{batch, Batch, Mtft};
+use anyhow::{bail, Context, Result};
+use mtft_core::data::scene;
+use mtft_core::data::Recording;
+use mtft_core::output::{Predictions, Unit};
+use mtft_core::plot::{self, PlotOptions};
+use mtft_core::{batch, Batch};
 
-use super::WeightArgs;
+use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 
-/// Predict the future of every scene's target in a batch file.
+/// Predict where vehicles drive next, from track logs or batch files.
 ///
-/// The input is a batch file (safetensors with `history` [N, L, 2], `observed` [N, L],
-/// `scene_sizes` [B]); the output is a safetensors file with `prediction` [B, T, 2]
-/// in metres, in each scene's frame (relative to its target's last observed position).
+/// INPUT is a track log (highD XX_tracks.csv, NGSIM, Argoverse 1, INTERACTION, a generic
+/// CSV, or our MCAP track schema), a folder of logs, or a batch file of prepared scenes.
+/// The scene builder of `mtft prepare` picks the targets and their neighbours (same
+/// options); every target it finds is predicted T steps ahead.
 ///
-/// Example:
-///   mtft predict --weights fixtures/tiny/tiny.safetensors \
-///       --input fixtures/tiny/tiny_case.safetensors --output /tmp/pred.safetensors
+/// Predictions are written in the log's own frame and units: metres, or feet for NGSIM
+/// logs (and generic CSVs read with --length-unit ft); highD positions are box centres.
+/// Times are seconds on the log's clock. The format follows the extension of --output:
+///   .csv          recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y
+///                 (true_x, true_y: the real future where the log has it); `-` = stdout
+///   .json         per scene: history, truth, times and each model's points
+///   .mcap         the input tracks, the predictions (schema mtft.PredictionFrame) and
+///                 foxglove.SceneUpdate lines and boxes: open it in Foxglove (metres)
+///   .safetensors  `prediction` [B, T, 2] in each scene's frame (metres, relative to the
+///                 target's last observed position), with the batch's metadata
+///
+/// Models (--model, comma-separated, one or more): mtft (the weights of --weights, or the
+/// default model of the preset: models/PRESET.safetensors), cv, kf-cv, kf-ca (physics
+/// baselines, no weights), or NAME=FILE for other weights (e.g. m-tf=ablation.safetensors).
+///
+/// Exit codes: 0 success; 1 an error (unreadable or malformed input, weights missing or
+/// not matching the input, output not writable), named with its file; 2 a usage error;
+/// 3 no scene could be built from the input (nothing is written).
+///
+/// Examples:
+///   mtft predict -i fixtures/logs/argoverse1 -o predictions.csv
+///   mtft predict -i tracks.mcap -o predictions.mcap --weights model.safetensors
+///   mtft predict -i 01_tracks.csv -o p.json --model cv,kf-ca --plot p.svg --plot-targets 1,7
 #[derive(Debug, clap::Args)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
-    #[command(flatten)]
-    pub weights: WeightArgs,
-    /// Batch file of prepared scenes.
-    #[arg(long, short = 'i', value_name = "FILE")]
-    pub input: PathBuf,
-    /// Where to write the predictions (written whole or not at all).
+    /// Track logs, folders of logs, or batch files.
+    #[arg(long, short = 'i', value_name = "PATH", required = true, num_args = 1..)]
+    pub input: Vec<PathBuf>,
+    /// Output file: .csv, .json, .mcap or .safetensors (written whole or not at all);
+    /// `-` writes CSV to stdout.
     #[arg(long, short = 'o', value_name = "FILE")]
     pub output: PathBuf,
+    #[command(flatten)]
+    pub weights: ModelArgs,
+    /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
+    #[arg(long = "model", short = 'm', value_name = "MODEL", default_value = "mtft")]
+    pub models: Vec<String>,
+    /// Unit of positions in CSV and JSON: log (the log's own: ft for NGSIM), m or ft.
+    #[arg(long, value_name = "UNIT", default_value = "log", value_parser = ["log", "m", "ft"])]
+    pub units: String,
+    /// Also draw the predictions as an SVG file.
+    #[arg(long, value_name = "FILE.svg")]
+    pub plot: Option<PathBuf>,
+    /// Target ids to plot (default: the first scenes).
+    #[arg(long, value_name = "IDS", value_delimiter = ',')]
+    pub plot_targets: Vec<String>,
+    /// At most this many panels in the plot.
+    #[arg(long, value_name = "N", default_value_t = 12)]
+    pub plot_max: usize,
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Print nothing but errors (no progress, no summary).
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum OutputKind {
+    Csv,
+    Json,
+    Mcap,
+    Safetensors,
+}
+
+impl OutputKind {
+    fn of(path: &Path) -> Result<Self> {
+        if path.as_os_str() == "-" {
+            return Ok(OutputKind::Csv);
+        }
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        Ok(match ext.as_deref() {
+            Some("csv") => OutputKind::Csv,
+            Some("json") => OutputKind::Json,
+            Some("mcap") => OutputKind::Mcap,
+            Some("safetensors") => OutputKind::Safetensors,
+            _ => bail!(
+                "{}: cannot tell the output format from the extension: use .csv, .json, .mcap or .safetensors",
+                path.display()
+            ),
+        })
+    }
+}
+
+/// The scenes of the run, as one batch with the builder's metadata.
+struct Loaded {
+    batch: Batch,
+    recordings: Vec<Recording>,
+    unit: Unit,
+    name: String,
+    summary: String,
+    warnings: Vec<String>,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let model = Mtft::load(&args.weights.weights, &args.weights.options())
-        .with_context(|| format!("loading weights {}", args.weights.weights.display()))?;
-    let batch = Batch::read(&args.input)?;
-    if let Some(preset) = batch.preset() {
-        let preset = preset.with_context(|| format!("reading {}", args.input.display()))?;
-        let expected = model.config().preset;
-        if preset.rate_hz() != expected.rate_hz() || preset.is_highway() != expected.is_highway() {
-            anyhow::bail!(
-                "{} was prepared for the {preset} preset, but the weights are a {expected} model",
-                args.input.display()
-            );
+    let start = Instant::now();
+    let specs = inputs::parse_models(&args.models)?;
+    let read = args.scene.read_options();
+    let mut classified: Option<Inputs> = None;
+    let resolved = inputs::resolve(&specs, &args.weights, || {
+        let i = inputs::classify(&args.input, args.scene.format)?;
+        let p = match &i {
+            Inputs::Logs(logs) => inputs::default_preset(logs, &read)?,
+            Inputs::Batches(files) => match inputs::batch_preset(&files[0])? {
+                Some(p) => p,
+                None => bail!("{} records no preset: give --preset", files[0].display()),
+            },
+        };
+        classified = Some(i);
+        Ok(p)
+    })?;
+    let kind = OutputKind::of(&args.output)?;
+    if kind == OutputKind::Safetensors && specs.len() != 1 {
+        bail!("{}: a safetensors output holds one model's predictions; give one --model", args.output.display());
+    }
+    let classified = match classified {
+        Some(c) => c,
+        None => inputs::classify(&args.input, args.scene.format)?,
+    };
+    let preset = resolved.preset;
+    let (l, t) = (resolved.history_len, resolved.future_len);
+    let loaded = match classified {
+        Inputs::Batches(files) => {
+            if files.len() != 1 && kind == OutputKind::Safetensors {
+                bail!("a safetensors output takes one input batch file, not {}", files.len());
+            }
+            let mut batches = Vec::new();
+            for f in &files {
+                let b = Batch::read(f)?;
+                if let Some(p) = b.preset() {
+                    let p = p.with_context(|| format!("reading {}", f.display()))?;
+                    let expected = resolved.predictors.iter().find_map(|m| m.model()).map(|m| m.config().preset).unwrap_or(preset);
+                    if !inputs::compatible(p, expected) {
+                        bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
+                    }
+                }
+                if b.history_len != l {
+                    bail!("{}: the batch has {} history steps, the {preset} models expect {l}", f.display(), b.history_len);
+                }
+                batches.push(b);
+            }
+            let scenes: usize = batches.iter().map(Batch::num_scenes).sum();
+            let batch = if batches.len() == 1 {
+                batches.pop().context("one batch")?
+            } else {
+                concat_with_metadata(batches, &files)?
+            };
+            Loaded {
+                summary: format!(
+                    "{} ({} vehicles) from {}",
+                    inputs::plural(scenes, "scene"),
+                    batch.num_rows(),
+                    inputs::plural(files.len(), "batch file")
+                ),
+                batch,
+                recordings: Vec::new(),
+                unit: Unit::Metres,
+                name: inputs::stem(&files[0]),
+                warnings: Vec::new(),
+            }
+        }
+        Inputs::Logs(logs) => {
+            let build = args.scene.build_options(preset, l, t)?;
+            let (unit, unit_warning) = inputs::log_unit(&logs, &read);
+            let bar = inputs::progress(logs.len() as u64, "reading", args.quiet);
+            let keep = kind == OutputKind::Mcap;
+            let mut scenes = Vec::new();
+            let mut recordings = Vec::new();
+            let stats = inputs::for_each_log(&logs, &build, &read, &bar, |_, recs, s| {
+                scenes.extend(s);
+                if keep {
+                    recordings.extend(recs);
+                }
+                Ok(())
+            })?;
+            bar.finish_and_clear();
+            if scenes.is_empty() {
+                return Err(inputs::no_scenes(&stats.build, &build).into());
+            }
+            let mut formats: Vec<&str> = logs.iter().map(|i| i.format.name()).collect();
+            formats.sort_unstable();
+            formats.dedup();
+            let batch = scene::to_batch(&scenes, &build, "predict");
+            let mut warnings = stats.warnings;
+            warnings.extend(unit_warning);
+            Loaded {
+                summary: format!(
+                    "{} from {} ({}, {}, {preset} preset); skipped: {}",
+                    inputs::plural(scenes.len(), "scene"),
+                    inputs::plural(logs.len(), "input"),
+                    formats.join(", "),
+                    inputs::plural(stats.build.recordings as usize, "recording"),
+                    inputs::skipped(&stats.build, &stats.read)
+                ),
+                batch,
+                recordings,
+                unit,
+                name: String::new(),
+                warnings,
+            }
+        }
+    };
+    let future_len = if resolved.predictors.iter().any(|p| p.model().is_some()) || loaded.batch.future_len == 0 {
+        t
+    } else {
+        loaded.batch.future_len
+    };
+    let bar = inputs::progress(resolved.predictors.len() as u64, "predicting", args.quiet);
+    let mut outputs = Vec::with_capacity(resolved.predictors.len());
+    for p in &resolved.predictors {
+        bar.set_message(p.name().to_string());
+        let pred = p
+            .predict(&loaded.batch, future_len)
+            .with_context(|| format!("predicting with `{}`", p.name()))?;
+        outputs.push((p.name().to_string(), pred));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let mut predictions = Predictions::from_batch(&loaded.batch, &outputs, preset.rate_hz(), &loaded.name)?;
+    if predictions.preset.is_empty() {
+        predictions.preset = preset.to_string();
+    }
+    predictions.unit = match args.units.as_str() {
+        "m" => Unit::Metres,
+        "ft" => Unit::Feet,
+        _ => loaded.unit,
+    };
+    let out = &args.output;
+    match kind {
+        OutputKind::Csv if out.as_os_str() == "-" => {
+            let mut stdout = std::io::stdout().lock();
+            stdout.write_all(predictions.to_csv().as_bytes())?;
+            stdout.flush()?;
+        }
+        OutputKind::Csv => inputs::write_output(out, predictions.to_csv().as_bytes())?,
+        OutputKind::Json => inputs::write_output(out, predictions.to_json().as_bytes())?,
+        OutputKind::Mcap => {
+            let bytes = predictions.to_mcap(&loaded.recordings)?;
+            inputs::write_output(out, &bytes)?;
+        }
+        OutputKind::Safetensors => {
+            let mut metadata = loaded.batch.metadata.clone();
+            metadata.insert(batch::PRESET_KEY.into(), preset.to_string());
+            let variant = resolved.predictors[0].model().map_or_else(|| resolved.predictors[0].name().to_string(), |m| m.config().variant.to_string());
+            metadata.insert("mtft.variant".into(), variant);
+            metadata.insert("mtft.model".into(), resolved.predictors[0].name().to_string());
+            batch::write_prediction(out, &outputs[0].1, future_len, &metadata)
+                .with_context(|| format!("writing {}", out.display()))?;
         }
     }
-    let started = std::time::Instant::now();
-    let prediction = model
-        .predict_batch(&batch)
-        .with_context(|| format!("predicting {}", args.input.display()))?;
-    let mut metadata = batch.metadata.clone();
-    metadata.insert(batch::PRESET_KEY.into(), model.config().preset.to_string());
-    metadata.insert("mtft.variant".into(), model.config().variant.to_string());
-    batch::write_prediction(&args.output, &prediction, model.config().future_len, &metadata)?;
-    eprintln!(
-        "predicted {} scenes ({} vehicles) in {:.1} ms -> {}",
-        batch.num_scenes(),
-        batch.num_rows(),
-        started.elapsed().as_secs_f64() * 1e3,
-        args.output.display()
-    );
+    if let Some(svg_path) = &args.plot {
+        let opts = PlotOptions {
+            targets: args.plot_targets.clone(),
+            max_panels: args.plot_max,
+            ..PlotOptions::default()
+        };
+        let svg = plot::svg(&predictions, &opts).with_context(|| format!("plotting {}", svg_path.display()))?;
+        inputs::write_output(svg_path, svg.as_bytes())?;
+    }
+    if !args.quiet {
+        for w in &loaded.warnings {
+            eprintln!("warning: {w}");
+        }
+        let models: Vec<&str> = resolved.predictors.iter().map(|p| p.name()).collect();
+        let dest = if out.as_os_str() == "-" { "stdout".to_string() } else { out.display().to_string() };
+        eprintln!(
+            "predicted {} in {}; models {}; {} -> {dest}{} ({})",
+            inputs::plural(predictions.num_targets(), "target"),
+            loaded.summary,
+            models.join(", "),
+            inputs::elapsed(start.elapsed()),
+            args.plot.as_ref().map(|p| format!(", {}", p.display())).unwrap_or_default(),
+            match kind {
+                OutputKind::Mcap => "m".to_string(),
+                OutputKind::Safetensors => "m, scene frames".to_string(),
+                _ => predictions.unit.to_string(),
+            }
+        );
+    }
     Ok(())
+}
+
+/// Concatenates batch files, keeping the per-scene metadata of each (which
+/// `Batch::concat` drops), so predictions map back to every file's frames.
+fn concat_with_metadata(batches: Vec<Batch>, files: &[PathBuf]) -> Result<Batch> {
+    use mtft_core::data::scene::keys;
+    use mtft_core::output::SceneMeta;
+    let mut metas = Vec::new();
+    for (b, f) in batches.iter().zip(files) {
+        metas.push(SceneMeta::of(b, &inputs::stem(f)).with_context(|| format!("reading {}", f.display()))?);
+    }
+    let mut out = Batch::concat(batches).context("concatenating the batch files")?;
+    let json = |v: serde_json::Value| v.to_string();
+    let cat = |f: &dyn Fn(&SceneMeta) -> serde_json::Value| {
+        json(serde_json::Value::Array(metas.iter().flat_map(|m| f(m).as_array().cloned().unwrap_or_default()).collect()))
+    };
+    out.metadata.insert(keys::TARGET_IDS.into(), cat(&|m| serde_json::json!(m.target_ids)));
+    out.metadata.insert(keys::RECORDINGS.into(), cat(&|m| serde_json::json!(m.recordings)));
+    out.metadata.insert(keys::ROW_IDS.into(), cat(&|m| serde_json::json!(m.row_ids)));
+    out.metadata.insert(keys::PREDICTION_TIMES.into(), cat(&|m| serde_json::json!(m.prediction_times)));
+    out.metadata.insert(keys::SCENE_FRAMES.into(), cat(&|m| serde_json::json!(m.frames)));
+    Ok(out)
 }

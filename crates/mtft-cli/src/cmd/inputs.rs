@@ -1,0 +1,585 @@
+//! What `mtft predict` and `mtft eval` share: model flags and the default weights,
+//! scene-builder flags, reading logs or batch files, progress bars and summaries.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use mtft_core::baselines::BaselineKind;
+use mtft_core::data::scene::{self, BuildOptions, BuildStats, NeighbourRule, Scene, TargetRule};
+use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats, Recording};
+use mtft_core::eval::Predictor;
+use mtft_core::output::Unit;
+use mtft_core::{Batch, Config, LoadOptions, Mtft, Preset, Variant};
+
+use super::prepare::CsvArgs;
+
+/// Nothing could be predicted or evaluated: no scene in the input. Exit code 3.
+#[derive(Debug)]
+pub struct NoScenes(pub String);
+
+impl std::fmt::Display for NoScenes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for NoScenes {}
+
+/// Exit code of [`NoScenes`].
+pub const EXIT_NO_SCENES: u8 = 3;
+
+/// Which weights to use for MTFT.
+#[derive(Debug, clap::Args)]
+pub struct ModelArgs {
+    /// Weights for the `mtft` model: a safetensors file written by mtft, or the authors'
+    /// PyTorch checkpoint (.pth). Default: models/PRESET.safetensors, looked up in
+    /// $MTFT_MODELS, ./models and the models folder of the installation.
+    #[arg(long, short = 'w', value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Preset: highd, ngsim, argoverse or iargoverse. Default: the one the weights record,
+    /// else the input's (highD logs: highd; NGSIM: ngsim; Argoverse, INTERACTION, CSV and
+    /// MCAP: argoverse, or highd for MCAP tracks with a driving direction).
+    #[arg(long, value_name = "PRESET")]
+    pub preset: Option<Preset>,
+    /// Variant of weights whose file does not record it: mtft, m-tf or v-tf.
+    #[arg(long, value_name = "VARIANT")]
+    pub variant: Option<Variant>,
+}
+
+/// How scenes are cut from logs (the options of `mtft prepare`).
+#[derive(Debug, clap::Args)]
+pub struct SceneArgs {
+    /// Force the reader: csv, highd, ngsim, argoverse, interaction or mcap (default: detected).
+    #[arg(long, value_name = "FORMAT")]
+    pub format: Option<Format>,
+    /// Targets: auto (the dataset's own, else all), dataset, all, or ids:ID,ID,...
+    #[arg(long, value_name = "RULE", default_value = "auto")]
+    pub targets: TargetRule,
+    /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
+    #[arg(long, value_name = "RULE", default_value = "auto")]
+    pub neighbours: NeighbourRule,
+    /// At most K neighbours per scene.
+    #[arg(long, short = 'k', value_name = "K", default_value_t = 12)]
+    pub max_neighbours: usize,
+    /// Radius of the radius rule, metres.
+    #[arg(long, value_name = "M", default_value_t = 30.0)]
+    pub radius: f64,
+    /// Longitudinal range of the lanes rule, metres (default 90 ft).
+    #[arg(long, value_name = "M", default_value_t = 27.432)]
+    pub longitudinal_range: f64,
+    /// Lane width used by the lanes rule when the log has no lane ids, metres.
+    #[arg(long, value_name = "M", default_value_t = 3.7)]
+    pub lane_width: f64,
+    /// Grid steps between prediction times (default: one second's worth).
+    #[arg(long, value_name = "STEPS")]
+    pub stride: Option<usize>,
+    /// Observed history steps an `all` target needs (default: all L).
+    #[arg(long, value_name = "N")]
+    pub min_history: Option<usize>,
+    /// Resampling: how far (s) a sample may be from a grid step it stands for alone.
+    #[arg(long, value_name = "SECONDS")]
+    pub tolerance: Option<f64>,
+    /// Resampling: the longest gap (s) between samples that is interpolated over.
+    #[arg(long, value_name = "SECONDS")]
+    pub max_gap: Option<f64>,
+    /// Skip and count malformed rows (and read a damaged MCAP up to the damage).
+    #[arg(long)]
+    pub skip_bad_rows: bool,
+    #[command(flatten)]
+    pub csv: CsvArgs,
+}
+
+impl SceneArgs {
+    pub fn read_options(&self) -> ReadOptions {
+        ReadOptions {
+            skip_bad_rows: self.skip_bad_rows,
+            layout: self.csv.layout(),
+        }
+    }
+
+    pub fn build_options(&self, preset: Preset, history_len: usize, future_len: usize) -> Result<BuildOptions> {
+        let mut b = BuildOptions::new(preset);
+        b.history_len = history_len;
+        b.future_len = future_len;
+        b.targets = self.targets.clone();
+        b.neighbours = self.neighbours;
+        b.max_neighbours = self.max_neighbours;
+        b.radius = self.radius;
+        b.longitudinal_range = self.longitudinal_range;
+        b.lane_width = self.lane_width;
+        b.stride = self.stride;
+        b.min_history = self.min_history;
+        b.tolerance = self.tolerance;
+        b.max_gap = self.max_gap;
+        b.validate().map_err(anyhow::Error::msg).context("invalid scene options")?;
+        Ok(b)
+    }
+}
+
+/// One `--model` entry.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ModelSpec {
+    /// `mtft`: the weights of --weights, or the default model of the preset.
+    Mtft,
+    Baseline(BaselineKind),
+    /// `NAME=FILE`: weights from FILE (any variant), labelled NAME.
+    Named(String, PathBuf),
+}
+
+impl ModelSpec {
+    pub fn name(&self) -> String {
+        match self {
+            ModelSpec::Mtft => "mtft".into(),
+            ModelSpec::Baseline(k) => k.name().into(),
+            ModelSpec::Named(n, _) => n.clone(),
+        }
+    }
+}
+
+/// Parses `--model` values: comma lists of `mtft`, `cv`, `kf-cv`, `kf-ca`, `NAME=FILE`.
+pub fn parse_models(values: &[String]) -> Result<Vec<ModelSpec>> {
+    let mut out: Vec<ModelSpec> = Vec::new();
+    for v in values {
+        for item in v.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let spec = match item.split_once('=') {
+                Some((name, file)) => {
+                    let name = name.trim();
+                    if name.is_empty() || file.trim().is_empty() {
+                        bail!("--model `{item}`: expected NAME=FILE");
+                    }
+                    ModelSpec::Named(name.to_string(), PathBuf::from(file.trim()))
+                }
+                None if item.eq_ignore_ascii_case("mtft") => ModelSpec::Mtft,
+                None => match item.parse::<BaselineKind>() {
+                    Ok(k) => ModelSpec::Baseline(k),
+                    Err(_) => bail!(
+                        "--model `{item}`: expected mtft, cv, kf-cv, kf-ca, or NAME=FILE for other weights (e.g. m-tf=ablation.safetensors)"
+                    ),
+                },
+            };
+            if out.iter().any(|o| o.name() == spec.name()) {
+                bail!("--model: `{}` is given twice", spec.name());
+            }
+            out.push(spec);
+        }
+    }
+    if out.is_empty() {
+        bail!("--model: no model given");
+    }
+    Ok(out)
+}
+
+/// The inputs of a run.
+#[derive(Debug)]
+pub enum Inputs {
+    /// Batch files (prepared scenes).
+    Batches(Vec<PathBuf>),
+    /// Track logs.
+    Logs(Vec<Input>),
+}
+
+fn is_safetensors(path: &Path) -> bool {
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("safetensors")) {
+        return true;
+    }
+    // 8-byte little-endian header length, then `{"`.
+    let mut head = [0u8; 10];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok_and(|_| head[8] == b'{' && head[9] == b'"' && u64::from_le_bytes(head[..8].try_into().unwrap_or_default()) < 100_000_000)
+}
+
+/// Sorts inputs into batch files (files, or a folder written by `mtft prepare`: its test
+/// split, or `all`) and logs (files or folders). Mixing the two is refused.
+pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs> {
+    let mut batches = Vec::new();
+    let mut logs = Vec::new();
+    for p in paths {
+        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
+        if meta.is_dir() && p.join("manifest.json").is_file() {
+            let mut files: Vec<PathBuf> = Vec::new();
+            for split in ["test", "all"] {
+                let mut f: Vec<PathBuf> = std::fs::read_dir(p)
+                    .with_context(|| format!("{}: cannot list", p.display()))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|q| {
+                        let n = q.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                        n == format!("{split}.safetensors") || (n.starts_with(&format!("{split}-")) && n.ends_with(".safetensors"))
+                    })
+                    .collect();
+                f.sort();
+                if !f.is_empty() {
+                    files = f;
+                    break;
+                }
+            }
+            if files.is_empty() {
+                bail!("{}: a folder of `mtft prepare` without test*.safetensors or all*.safetensors", p.display());
+            }
+            batches.extend(files);
+        } else if meta.is_file() && format.is_none() && is_safetensors(p) {
+            batches.push(p.clone());
+        } else {
+            logs.extend(data::discover(p, format)?);
+        }
+    }
+    match (batches.is_empty(), logs.is_empty()) {
+        (false, false) => bail!("give either batch files or track logs, not both"),
+        (false, true) => Ok(Inputs::Batches(batches)),
+        _ => Ok(Inputs::Logs(logs)),
+    }
+}
+
+/// The preset logs of these formats call for (see [`ModelArgs::preset`]).
+pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
+    let mut found: Option<(Preset, &Path)> = None;
+    for input in inputs {
+        let p = match input.format {
+            Format::Highd => Preset::Highd,
+            Format::Ngsim => Preset::Ngsim,
+            Format::Mcap => {
+                let recs = data::read_input(input, read)?;
+                if recs.iter().flat_map(|r| &r.tracks).any(|t| t.direction != 0) {
+                    Preset::Highd
+                } else {
+                    Preset::Argoverse
+                }
+            }
+            Format::Argoverse | Format::Interaction | Format::Csv => Preset::Argoverse,
+        };
+        match found {
+            Some((q, first)) if q != p => bail!(
+                "{} calls for the {q} preset and {} for {p}: give --preset, or run them separately",
+                first.display(),
+                input.path.display()
+            ),
+            None => found = Some((p, &input.path)),
+            _ => {}
+        }
+    }
+    found.map(|f| f.0).context("no input")
+}
+
+/// Unit of the logs' positions: feet when every input is NGSIM (or a generic CSV read
+/// with --length-unit ft), else metres.
+pub fn log_unit(inputs: &[Input], read: &ReadOptions) -> (Unit, Option<String>) {
+    let feet: Vec<bool> = inputs
+        .iter()
+        .map(|i| i.format == Format::Ngsim || (i.format == Format::Csv && read.layout.length_unit == LengthUnit::Feet))
+        .collect();
+    if feet.iter().all(|&f| f) {
+        (Unit::Feet, None)
+    } else if feet.iter().any(|&f| f) {
+        (
+            Unit::Metres,
+            Some("inputs mix feet and metres: positions are written in metres".into()),
+        )
+    } else {
+        (Unit::Metres, None)
+    }
+}
+
+/// Folders searched for `PRESET.safetensors`, in order.
+pub fn model_dirs() -> Vec<PathBuf> {
+    let mut dirs = Vec::new();
+    if let Some(d) = std::env::var_os("MTFT_MODELS").filter(|d| !d.is_empty()) {
+        dirs.push(PathBuf::from(d));
+    }
+    dirs.push(PathBuf::from("models"));
+    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+        // target/release/mtft -> the repository's models/; bin/mtft -> share/mtft/models.
+        dirs.push(exe_dir.join("../../models"));
+        dirs.push(exe_dir.join("../share/mtft/models"));
+    }
+    dirs
+}
+
+/// The default weights of a preset, or an error saying which are needed and how to get them.
+pub fn default_weights(preset: Preset) -> Result<PathBuf> {
+    let name = format!("{preset}.safetensors");
+    let dirs = model_dirs();
+    for d in &dirs {
+        let p = d.join(&name);
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
+    let searched = dirs.iter().map(|d| tidy(d).display().to_string()).collect::<Vec<_>>().join(", ");
+    let shipped = if preset == Preset::Argoverse {
+        "The argoverse model ships as models/argoverse.safetensors in the repository; it is missing here."
+            .to_string()
+    } else {
+        format!("No default {preset} model ships with mtft (only argoverse).")
+    };
+    bail!(
+        "no weights for the {preset} preset: give --weights FILE, or put {name} in one of: {searched} (or set MTFT_MODELS). \
+         {shipped} Train one (`mtft prepare LOGS --preset {preset} -o prepared/` then `mtft train --data prepared/ -o models/{name}`), \
+         or import the authors' checkpoint (`mtft import FMSTF.pth --preset {preset} -o models/{name}`). \
+         Without a model, --model cv (or kf-cv, kf-ca) predicts with a physics baseline."
+    )
+}
+
+/// `a/b/../c` -> `a/c` (lexically, for messages).
+fn tidy(p: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            std::path::Component::ParentDir if out.file_name().is_some() => {
+                out.pop();
+            }
+            std::path::Component::CurDir => {}
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// `1 input`, `2 inputs`.
+pub fn plural(n: usize, what: &str) -> String {
+    if n == 1 {
+        format!("1 {what}")
+    } else {
+        format!("{n} {what}s")
+    }
+}
+
+/// Loads weights, naming the file in the error.
+pub fn load(path: &Path, args: &ModelArgs) -> Result<Mtft> {
+    Mtft::load(
+        path,
+        &LoadOptions {
+            preset: args.preset,
+            variant: args.variant,
+        },
+    )
+    .with_context(|| format!("loading weights {}", path.display()))
+}
+
+/// Two presets a model can be used across: same rate, same kind of road.
+pub fn compatible(a: Preset, b: Preset) -> bool {
+    a.rate_hz() == b.rate_hz() && a.is_highway() == b.is_highway()
+}
+
+/// The models of a run, the preset scenes are built with, and their L and T.
+#[derive(Debug)]
+pub struct Resolved {
+    pub predictors: Vec<Predictor>,
+    pub preset: Preset,
+    pub history_len: usize,
+    pub future_len: usize,
+}
+
+/// Loads the models of `specs`. Weights named on the command line are loaded first, so
+/// their errors come before any input is read; `input_preset` is called only when no
+/// flag or weight file fixes the preset.
+pub fn resolve(specs: &[ModelSpec], args: &ModelArgs, input_preset: impl FnOnce() -> Result<Preset>) -> Result<Resolved> {
+    let mut loaded: Vec<(usize, Mtft)> = Vec::new();
+    for (i, s) in specs.iter().enumerate() {
+        match s {
+            ModelSpec::Mtft => {
+                if let Some(w) = &args.weights {
+                    loaded.push((i, load(w, args)?));
+                }
+            }
+            ModelSpec::Named(_, w) => loaded.push((i, load(w, args)?)),
+            ModelSpec::Baseline(_) => {}
+        }
+    }
+    let preset = match (args.preset, loaded.first()) {
+        (Some(p), _) => p,
+        (None, Some((_, m))) => m.config().preset,
+        (None, None) => input_preset()?,
+    };
+    if specs.contains(&ModelSpec::Mtft) && args.weights.is_none() {
+        let i = specs.iter().position(|s| *s == ModelSpec::Mtft).unwrap_or(0);
+        let path = default_weights(preset)?;
+        loaded.push((i, load(&path, args)?));
+    }
+    loaded.sort_by_key(|(i, _)| *i);
+    let (history_len, future_len) = match loaded.first() {
+        Some((_, m)) => (m.config().history_len, m.config().future_len),
+        None => {
+            let c = Config::preset(preset);
+            (c.history_len, c.future_len)
+        }
+    };
+    for (i, m) in &loaded {
+        let c = m.config();
+        if !compatible(c.preset, preset) {
+            bail!(
+                "model `{}` is a {} model ({} Hz), but the scenes are built for the {preset} preset ({} Hz)",
+                specs[*i].name(),
+                c.preset,
+                c.preset.rate_hz(),
+                preset.rate_hz()
+            );
+        }
+        if (c.history_len, c.future_len) != (history_len, future_len) {
+            bail!(
+                "model `{}` has L = {}, T = {}, but `{}` has L = {history_len}, T = {future_len}",
+                specs[*i].name(),
+                c.history_len,
+                c.future_len,
+                specs[loaded[0].0].name()
+            );
+        }
+    }
+    let mut models = loaded.into_iter();
+    let mut next = models.next();
+    let mut predictors = Vec::with_capacity(specs.len());
+    for (i, s) in specs.iter().enumerate() {
+        match s {
+            ModelSpec::Baseline(kind) => predictors.push(Predictor::Baseline {
+                kind: *kind,
+                rate_hz: preset.rate_hz(),
+            }),
+            _ => {
+                let (j, m) = next.take().context("model not loaded")?;
+                debug_assert_eq!(i, j);
+                predictors.push(Predictor::Model {
+                    name: s.name(),
+                    model: Box::new(m),
+                });
+                next = models.next();
+            }
+        }
+    }
+    Ok(Resolved {
+        predictors,
+        preset,
+        history_len,
+        future_len,
+    })
+}
+
+/// The preset recorded in a batch file, if any.
+pub fn batch_preset(path: &Path) -> Result<Option<Preset>> {
+    let b = Batch::read(path)?;
+    match b.preset() {
+        Some(p) => Ok(Some(p.with_context(|| format!("reading {}", path.display()))?)),
+        None => Ok(None),
+    }
+}
+
+/// Counts of a run over logs.
+#[derive(Debug, Default)]
+pub struct LogStats {
+    pub inputs: usize,
+    pub read: ReadStats,
+    pub build: BuildStats,
+    pub warnings: Vec<String>,
+}
+
+/// Reads each log, builds its scenes and hands them to `each` (input order).
+pub fn for_each_log(
+    inputs: &[Input],
+    build: &BuildOptions,
+    read: &ReadOptions,
+    bar: &ProgressBar,
+    mut each: impl FnMut(&Input, Vec<Recording>, Vec<Scene>) -> Result<()>,
+) -> Result<LogStats> {
+    let mut stats = LogStats::default();
+    for input in inputs {
+        let recordings = if input.format == Format::Mcap && read.skip_bad_rows {
+            let r = data::mcap::read_lenient(&input.path, read)?;
+            if let Some(e) = r.error {
+                if r.recordings.is_empty() {
+                    return Err(e.into());
+                }
+                stats.warnings.push(format!("{e} (kept the {} messages before it)", r.messages));
+            }
+            r.recordings
+        } else {
+            data::read_input(input, read)?
+        };
+        let mut scenes = Vec::new();
+        for rec in &recordings {
+            stats.read.add(&rec.stats);
+            let (s, b) = scene::build_scenes(rec, build)?;
+            stats.build.add(&b);
+            scenes.extend(s);
+        }
+        stats.inputs += 1;
+        each(input, recordings, scenes)?;
+        bar.inc(1);
+    }
+    Ok(stats)
+}
+
+/// Why targets were skipped, for the summary line (empty when none were).
+pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
+    let mut parts = Vec::new();
+    if b.without_dataset_target > 0 {
+        parts.push(format!("{} recordings without a dataset target (try --targets all)", b.without_dataset_target));
+    }
+    if b.target_unobserved > 0 {
+        parts.push(format!("{} targets unobserved in the history window", b.target_unobserved));
+    }
+    if b.future_incomplete > 0 {
+        parts.push(format!("{} targets whose future runs past the track's end", b.future_incomplete));
+    }
+    if read.bad_rows > 0 {
+        parts.push(format!("{} malformed rows", read.bad_rows));
+    }
+    if parts.is_empty() {
+        "none".into()
+    } else {
+        parts.join(", ")
+    }
+}
+
+/// Why no scene came out of the logs.
+pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> NoScenes {
+    let why = if b.without_dataset_target > 0 && b.without_dataset_target == b.recordings {
+        format!("{} recordings have no dataset target (use --targets all)", b.without_dataset_target)
+    } else {
+        format!(
+            "{} recordings, {} prediction times: no track has {} history + {} future steps at {} Hz observed, \
+             or none meets the target rule `{}` (see --targets, --min-history)",
+            b.recordings,
+            b.prediction_times,
+            build.history_len,
+            build.future_len,
+            build.preset.rate_hz(),
+            build.targets
+        )
+    };
+    NoScenes(format!("no scene could be built: {why}"))
+}
+
+/// A progress bar on stderr, hidden when stderr is not a terminal or with --quiet.
+pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// Writes `bytes` to `path` whole or not at all.
+pub fn write_output(path: &Path, bytes: &[u8]) -> Result<()> {
+    mtft_core::batch::write_atomically(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The file stem, for the recording name of a batch file without metadata.
+pub fn stem(path: &Path) -> String {
+    path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// `1.23 s` or `45 ms`.
+pub fn elapsed(d: std::time::Duration) -> String {
+    let s = d.as_secs_f64();
+    if s >= 1.0 {
+        format!("{s:.2} s")
+    } else {
+        format!("{:.0} ms", s * 1e3)
+    }
+}

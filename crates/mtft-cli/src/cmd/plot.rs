@@ -1,0 +1,58 @@
+//! `mtft plot`: draw a predictions JSON file (from `mtft predict -o x.json`) as SVG.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use mtft_core::output::Predictions;
+use mtft_core::plot::{self, PlotOptions};
+
+use super::inputs;
+
+/// Draw predictions as an SVG image: history, ground truth and each model's path.
+///
+/// One panel per scene: the target's observed history (grey), its real future where
+/// known (green, dashed) and each model's prediction, in the log's frame and units.
+/// (`mtft predict --plot` draws the same and adds the neighbours.)
+///
+/// Example:
+///   mtft predict -i fixtures/logs/highd/01_tracks.csv --model cv,kf-ca -o p.json
+///   mtft plot p.json -o p.svg --targets 1,7
+#[derive(Debug, clap::Args)]
+#[command(verbatim_doc_comment)]
+pub struct Args {
+    /// Predictions written by `mtft predict -o FILE.json`.
+    #[arg(value_name = "PREDICTIONS.json")]
+    pub input: PathBuf,
+    /// The SVG file to write.
+    #[arg(long, short = 'o', value_name = "FILE.svg")]
+    pub output: PathBuf,
+    /// Target ids to draw (default: the first scenes).
+    #[arg(long, value_name = "IDS", value_delimiter = ',')]
+    pub targets: Vec<String>,
+    /// At most this many panels.
+    #[arg(long, value_name = "N", default_value_t = 12)]
+    pub max: usize,
+    /// Panels per row.
+    #[arg(long, value_name = "N", default_value_t = 3)]
+    pub columns: usize,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let text = std::fs::read_to_string(&args.input).with_context(|| format!("reading {}", args.input.display()))?;
+    let predictions = Predictions::from_json(&text).with_context(|| format!("reading {}", args.input.display()))?;
+    let opts = PlotOptions {
+        targets: args.targets.clone(),
+        max_panels: args.max,
+        columns: args.columns,
+        ..PlotOptions::default()
+    };
+    let svg = plot::svg(&predictions, &opts).with_context(|| format!("plotting {}", args.input.display()))?;
+    inputs::write_output(&args.output, svg.as_bytes())?;
+    eprintln!(
+        "drew {} of {} scenes -> {}",
+        svg.matches("<clipPath").count(),
+        predictions.scenes.len(),
+        args.output.display()
+    );
+    Ok(())
+}

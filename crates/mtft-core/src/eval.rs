@@ -1,0 +1,871 @@
+//! The evaluation protocol of the paper (`mtft eval`): missing-rate buckets, several
+//! models on the same masked scenes, and the metrics of [`crate::metrics`].
+//!
+//! For every row of the table, the scenes are copied, target steps are hidden by the
+//! chosen [`MaskRule`] (seeded), every model predicts the same masked copy, and the
+//! errors against the ground truth go to one [`MetricsAccumulator`] per (row, model).
+//! The rows are "as observed" (the scenes' own gaps, nothing hidden) and one per bucket
+//! (by default the paper's (0,30%], (30,60%], (60,90%]).
+//!
+//! ## Rules
+//! * [`MaskRule::Released`]: the released test code. For the bucket `(lo, hi]`, draw
+//!   `k` uniformly from `int(L*lo) ..= int(L*hi) - 1` and hide `k` distinct steps among all
+//!   L ([`crate::data::masking::mask_targets_released`]). Its "(0,30%]" row hides 0 to 20%
+//!   at L = 15 (k in 0..=3), and real gaps come on top: the table reports the missing
+//!   share the targets really had.
+//! * [`MaskRule::Exact`]: the target's total missing share after hiding, real gaps
+//!   included, lies in `(lo, hi]` ([`crate::data::masking::mask_targets_exact`]). A scene
+//!   whose real gaps already exceed `hi` cannot be in the bucket: it is left out of that
+//!   row and counted in [`EvalRow::excluded`].
+//!
+//! ## Determinism
+//! Scenes are taken in input order and cut into chunks of exactly
+//! [`EvalOptions::chunk_scenes`] scenes (the last may be shorter), whatever the files
+//! they came from. The masks of chunk `c` in row `r` are drawn from a stream named by the
+//! seed, the rule, the bucket and `c`. Sums are f64 in a fixed order. So the same inputs,
+//! options and seed give the same table, byte for byte, on every run and thread count.
+
+use std::fmt::Write as _;
+use std::ops::Range;
+use std::str::FromStr;
+
+use serde::Serialize;
+
+use crate::baselines::BaselineKind;
+use crate::batch::{Batch, PRESET_KEY};
+use crate::data::masking;
+use crate::error::{Error, Result};
+use crate::metrics::{MetricsAccumulator, MetricsReport, DEFAULT_MISS_THRESHOLD_M};
+use crate::model::Mtft;
+use crate::rng::SplitMix64;
+
+/// Scenes per forward pass of the model (bounds memory on large inputs).
+pub const PREDICT_CHUNK: usize = 256;
+
+/// How target steps are hidden for a bucket (see the module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MaskRule {
+    /// `k` from `int(L*lo) ..= int(L*hi) - 1` hidden steps: the released test code.
+    #[default]
+    Released,
+    /// Total missing share (real gaps included) within `(lo, hi]`.
+    Exact,
+}
+
+impl MaskRule {
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskRule::Released => "released",
+            MaskRule::Exact => "exact",
+        }
+    }
+
+    /// One sentence for reports.
+    pub fn description(self) -> &'static str {
+        match self {
+            MaskRule::Released => {
+                "released test code: k hidden steps drawn uniformly from int(L*lo) to int(L*hi)-1, \
+                 real gaps on top (its (0,30%] row hides 0-20% at L = 15)"
+            }
+            MaskRule::Exact => {
+                "exact interval: the target's total missing share, real gaps included, drawn in \
+                 (lo, hi]; scenes whose real gaps already exceed hi are excluded from that row"
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for MaskRule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for MaskRule {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "released" | "release" => Ok(MaskRule::Released),
+            "exact" | "exact-interval" => Ok(MaskRule::Exact),
+            _ => Err(Error::Config(format!("unknown rule `{s}` (expected released or exact)"))),
+        }
+    }
+}
+
+/// A model that predicts every scene's target: MTFT (or an ablation) or a baseline.
+#[derive(Debug)]
+pub enum Predictor {
+    /// Weights loaded from a file; `name` labels it in tables and outputs.
+    Model { name: String, model: Box<Mtft> },
+    /// A physics baseline at the preset's rate.
+    Baseline { kind: BaselineKind, rate_hz: f64 },
+}
+
+impl Predictor {
+    pub fn name(&self) -> &str {
+        match self {
+            Predictor::Model { name, .. } => name,
+            Predictor::Baseline { kind, .. } => kind.name(),
+        }
+    }
+
+    /// The model's weights, if it has any.
+    pub fn model(&self) -> Option<&Mtft> {
+        match self {
+            Predictor::Model { model, .. } => Some(model),
+            Predictor::Baseline { .. } => None,
+        }
+    }
+
+    /// Predictions `[B, T, 2]` in each scene's frame. A model predicts its own T, which
+    /// must equal `future_len`; a baseline predicts `future_len` steps.
+    pub fn predict(&self, batch: &Batch, future_len: usize) -> Result<Vec<f32>> {
+        let out = match self {
+            Predictor::Model { name, model } => {
+                let t = model.config().future_len;
+                if t != future_len {
+                    return Err(Error::Input(format!(
+                        "model `{name}` predicts {t} steps, the scenes have {future_len}"
+                    )));
+                }
+                let mut out = Vec::with_capacity(batch.num_scenes() * t * 2);
+                let b = batch.num_scenes();
+                let mut start = 0;
+                while start < b {
+                    let end = (start + PREDICT_CHUNK).min(b);
+                    let part = slice_scenes(batch, start..end);
+                    out.extend(model.predict_batch(&part)?);
+                    start = end;
+                }
+                out
+            }
+            Predictor::Baseline { kind, rate_hz } => kind.build().predict_targets(batch, *rate_hz, future_len)?,
+        };
+        let t2 = future_len * 2;
+        if let Some(i) = out.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "model `{}` predicted a non-finite value for scene {} at step {}",
+                self.name(),
+                i / t2,
+                (i % t2) / 2 + 1
+            )));
+        }
+        Ok(out)
+    }
+}
+
+/// The scenes `range` of a batch (arrays only; the preset is kept, other metadata is not).
+pub fn slice_scenes(batch: &Batch, range: Range<usize>) -> Batch {
+    let keep: Vec<bool> = (0..batch.num_scenes()).map(|i| range.contains(&i)).collect();
+    select_scenes(batch, &keep)
+}
+
+/// The scenes with `keep[i]` (arrays only; the preset is kept, other metadata is not).
+pub fn select_scenes(batch: &Batch, keep: &[bool]) -> Batch {
+    let (l, t) = (batch.history_len, batch.future_len);
+    let mut out = Batch {
+        history_len: l,
+        future_len: t,
+        future: batch.future.as_ref().map(|_| Vec::new()),
+        ..Batch::default()
+    };
+    if let Some(p) = batch.metadata.get(PRESET_KEY) {
+        out.metadata.insert(PRESET_KEY.to_string(), p.clone());
+    }
+    for (i, r) in batch.scene_ranges().into_iter().enumerate() {
+        if !keep.get(i).copied().unwrap_or(false) {
+            continue;
+        }
+        out.history.extend_from_slice(&batch.history[r.start * l * 2..r.end * l * 2]);
+        out.observed.extend_from_slice(&batch.observed[r.start * l..r.end * l]);
+        out.scene_sizes.push(r.len());
+        if let (Some(f), Some(g)) = (out.future.as_mut(), batch.future.as_ref()) {
+            f.extend_from_slice(&g[i * t * 2..(i + 1) * t * 2]);
+        }
+    }
+    out
+}
+
+/// What `mtft eval` does.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOptions {
+    pub rule: MaskRule,
+    pub seed: u64,
+    /// Missing-rate buckets `(lo, hi]`, shares of L.
+    pub buckets: Vec<(f64, f64)>,
+    /// Also a row of the scenes as they are, nothing hidden.
+    pub as_observed: bool,
+    /// Horizons of the RMSE columns, seconds (each a whole number of steps).
+    pub horizons_s: Vec<f64>,
+    pub miss_threshold_m: f64,
+    /// Scenes per masking chunk (part of the seed's meaning: keep it fixed).
+    pub chunk_scenes: usize,
+}
+
+impl EvalOptions {
+    /// The paper's protocol: released rule, seed 0, the three buckets and the as-observed
+    /// row, horizons 1 s .. the whole future in whole seconds, 2 m miss threshold.
+    pub fn paper(future_len: usize, rate_hz: f64) -> Self {
+        EvalOptions {
+            rule: MaskRule::Released,
+            seed: 0,
+            buckets: masking::BUCKETS.to_vec(),
+            as_observed: true,
+            horizons_s: default_horizons(future_len, rate_hz),
+            miss_threshold_m: DEFAULT_MISS_THRESHOLD_M,
+            chunk_scenes: 256,
+        }
+    }
+}
+
+/// 1 s, 2 s, ... up to the whole future (5 s at T = 25, 5 Hz; 3 s at T = 30, 10 Hz).
+pub fn default_horizons(future_len: usize, rate_hz: f64) -> Vec<f64> {
+    let whole = (future_len as f64 / rate_hz + 1e-9).floor() as usize;
+    (1..=whole).map(|s| s as f64).collect()
+}
+
+/// Label of a bucket as the paper prints it: `(0,30%]`.
+pub fn bucket_label(lo: f64, hi: f64) -> String {
+    let pct = |v: f64| {
+        let p = (v * 1000.0).round() / 10.0;
+        if p.fract() == 0.0 {
+            format!("{}", p as i64)
+        } else {
+            format!("{p}")
+        }
+    };
+    format!("({},{}%]", pct(lo), pct(hi))
+}
+
+/// Label of the row without extra hiding.
+pub const AS_OBSERVED: &str = "as observed";
+
+struct RowState {
+    label: String,
+    bounds: Option<(f64, f64)>,
+    accs: Vec<MetricsAccumulator>,
+    scenes: u64,
+    excluded: u64,
+    missing_sum: f64,
+    missing_max: f64,
+    missing_min: f64,
+}
+
+/// Streams batches of scenes through the protocol; [`Evaluator::finish`] gives the table.
+#[derive(Debug)]
+pub struct Evaluator {
+    opts: EvalOptions,
+    models: Vec<Predictor>,
+    history_len: usize,
+    future_len: usize,
+    rate_hz: f64,
+    rows: Vec<RowState>,
+    pending: Option<Batch>,
+    chunks: u64,
+    scenes: u64,
+}
+
+impl std::fmt::Debug for RowState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RowState").field("label", &self.label).field("scenes", &self.scenes).finish()
+    }
+}
+
+impl Evaluator {
+    /// An evaluator of `models` on scenes of `history_len` and `future_len` steps at
+    /// `rate_hz`.
+    pub fn new(opts: EvalOptions, models: Vec<Predictor>, history_len: usize, future_len: usize, rate_hz: f64) -> Result<Self> {
+        if models.is_empty() {
+            return Err(Error::Config("no model to evaluate".into()));
+        }
+        if opts.chunk_scenes == 0 {
+            return Err(Error::Config("chunk_scenes must be at least 1".into()));
+        }
+        for &(lo, hi) in &opts.buckets {
+            if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi && hi < 1.0) {
+                return Err(Error::Config(format!(
+                    "bucket ({lo}, {hi}]: expected 0 <= lo < hi < 1 (shares of the history)"
+                )));
+            }
+        }
+        for m in &models {
+            if let Some(model) = m.model() {
+                let c = model.config();
+                if c.history_len != history_len || c.future_len != future_len {
+                    return Err(Error::Input(format!(
+                        "model `{}` has L = {}, T = {}; the scenes have L = {history_len}, T = {future_len}",
+                        m.name(),
+                        c.history_len,
+                        c.future_len
+                    )));
+                }
+            }
+        }
+        let mut rows = Vec::new();
+        let mut labels: Vec<(String, Option<(f64, f64)>)> = Vec::new();
+        if opts.as_observed {
+            labels.push((AS_OBSERVED.to_string(), None));
+        }
+        for &(lo, hi) in &opts.buckets {
+            labels.push((bucket_label(lo, hi), Some((lo, hi))));
+        }
+        if labels.is_empty() {
+            return Err(Error::Config("no rows: give buckets or the as-observed row".into()));
+        }
+        for (label, bounds) in labels {
+            let accs = models
+                .iter()
+                .map(|_| MetricsAccumulator::new(future_len, rate_hz, &opts.horizons_s, opts.miss_threshold_m))
+                .collect::<Result<Vec<_>>>()?;
+            rows.push(RowState {
+                label,
+                bounds,
+                accs,
+                scenes: 0,
+                excluded: 0,
+                missing_sum: 0.0,
+                missing_max: 0.0,
+                missing_min: f64::INFINITY,
+            });
+        }
+        Ok(Evaluator {
+            opts,
+            models,
+            history_len,
+            future_len,
+            rate_hz,
+            rows,
+            pending: None,
+            chunks: 0,
+            scenes: 0,
+        })
+    }
+
+    pub fn models(&self) -> &[Predictor] {
+        &self.models
+    }
+
+    /// Scenes added so far.
+    pub fn scenes(&self) -> u64 {
+        self.scenes
+    }
+
+    /// Adds scenes (with their `future`); full chunks are evaluated at once.
+    pub fn add(&mut self, batch: &Batch) -> Result<()> {
+        batch.validate()?;
+        if batch.history_len != self.history_len || batch.future_len != self.future_len || batch.future.is_none() {
+            return Err(Error::Input(format!(
+                "scenes with L = {}, T = {}{} cannot be evaluated with L = {}, T = {}",
+                batch.history_len,
+                batch.future_len,
+                if batch.future.is_none() { " and no ground truth" } else { "" },
+                self.history_len,
+                self.future_len
+            )));
+        }
+        if batch.num_scenes() == 0 {
+            return Ok(());
+        }
+        self.scenes += batch.num_scenes() as u64;
+        let mut pending = match self.pending.take() {
+            Some(p) => Batch::concat(vec![p, select_scenes(batch, &vec![true; batch.num_scenes()])])?,
+            None => select_scenes(batch, &vec![true; batch.num_scenes()]),
+        };
+        let c = self.opts.chunk_scenes;
+        while pending.num_scenes() >= c {
+            let chunk = slice_scenes(&pending, 0..c);
+            pending = slice_scenes(&pending, c..pending.num_scenes());
+            self.run_chunk(&chunk)?;
+        }
+        self.pending = (pending.num_scenes() > 0).then_some(pending);
+        Ok(())
+    }
+
+    fn chunk_seed(&self, bounds: Option<(f64, f64)>) -> u64 {
+        let name = match bounds {
+            Some((lo, hi)) => format!("eval/{}/{lo}/{hi}/chunk{}", self.opts.rule, self.chunks),
+            None => format!("eval/observed/chunk{}", self.chunks),
+        };
+        SplitMix64::named(self.opts.seed, &name).next_u64()
+    }
+
+    fn run_chunk(&mut self, chunk: &Batch) -> Result<()> {
+        let l = self.history_len;
+        for r in 0..self.rows.len() {
+            let bounds = self.rows[r].bounds;
+            let seed = self.chunk_seed(bounds);
+            let mut masked = chunk.clone();
+            let masked = match bounds {
+                None => masked,
+                Some((lo, hi)) => match self.opts.rule {
+                    MaskRule::Released => {
+                        masking::mask_targets_released(&mut masked, lo, hi, seed);
+                        masked
+                    }
+                    MaskRule::Exact => {
+                        let m = masking::mask_targets_exact(&mut masked, lo, hi, seed);
+                        let keep: Vec<bool> = m.iter().map(Option::is_some).collect();
+                        let excluded = keep.iter().filter(|k| !**k).count() as u64;
+                        self.rows[r].excluded += excluded;
+                        if excluded > 0 {
+                            select_scenes(&masked, &keep)
+                        } else {
+                            masked
+                        }
+                    }
+                },
+            };
+            let b = masked.num_scenes();
+            if b == 0 {
+                continue;
+            }
+            let row = &mut self.rows[r];
+            row.scenes += b as u64;
+            for range in masked.scene_ranges() {
+                let t = range.start;
+                let missing = masked.observed[t * l..(t + 1) * l].iter().filter(|&&o| o == 0).count();
+                let share = missing as f64 / l as f64;
+                row.missing_sum += share;
+                row.missing_max = row.missing_max.max(share);
+                row.missing_min = row.missing_min.min(share);
+            }
+            let future = masked.future.as_deref().unwrap_or(&[]);
+            for (m, model) in self.models.iter().enumerate() {
+                let pred = model.predict(&masked, self.future_len)?;
+                self.rows[r].accs[m].add(&pred, future)?;
+            }
+        }
+        self.chunks += 1;
+        Ok(())
+    }
+
+    /// Evaluates what is left and returns the table.
+    pub fn finish(mut self) -> Result<EvalTable> {
+        if let Some(p) = self.pending.take() {
+            self.run_chunk(&p)?;
+        }
+        if self.scenes == 0 {
+            return Err(Error::Input("no scenes were evaluated".into()));
+        }
+        let mut rows = Vec::new();
+        for row in &self.rows {
+            for (m, model) in self.models.iter().enumerate() {
+                let metrics = if row.scenes > 0 { Some(row.accs[m].finish()?) } else { None };
+                rows.push(EvalRow {
+                    bucket: row.label.clone(),
+                    bounds: row.bounds.map(|(lo, hi)| [lo, hi]),
+                    model: model.name().to_string(),
+                    scenes: row.scenes,
+                    excluded: row.excluded,
+                    missing_share_mean: if row.scenes > 0 { row.missing_sum / row.scenes as f64 } else { 0.0 },
+                    missing_share_min: if row.scenes > 0 { row.missing_min } else { 0.0 },
+                    missing_share_max: row.missing_max,
+                    metrics,
+                });
+            }
+        }
+        Ok(EvalTable {
+            rule: self.opts.rule,
+            rule_description: self.opts.rule.description().to_string(),
+            seed: self.opts.seed,
+            preset: None,
+            rate_hz: self.rate_hz,
+            history_len: self.history_len,
+            future_len: self.future_len,
+            horizons_s: self.opts.horizons_s.clone(),
+            miss_threshold_m: self.opts.miss_threshold_m,
+            chunk_scenes: self.opts.chunk_scenes,
+            scenes: self.scenes,
+            models: self.models.iter().map(|m| m.name().to_string()).collect(),
+            inputs: Vec::new(),
+            rows,
+        })
+    }
+}
+
+/// The table of predictions made elsewhere (`[B, T, 2]` in the scenes' frames, for
+/// example by another implementation) against the ground truth of `batch`: one
+/// "as observed" row, since the hiding must happen before predicting.
+pub fn evaluate_predictions(batch: &Batch, name: &str, prediction: &[f32], opts: &EvalOptions, rate_hz: f64) -> Result<EvalTable> {
+    batch.validate()?;
+    let Some(future) = batch.future.as_deref() else {
+        return Err(Error::Input("the batch has no ground truth (`future`)".into()));
+    };
+    if prediction.len() != future.len() {
+        return Err(Error::Input(format!(
+            "{} predicted values for {} scenes of T = {} ({} values)",
+            prediction.len(),
+            batch.num_scenes(),
+            batch.future_len,
+            future.len()
+        )));
+    }
+    let mut acc = MetricsAccumulator::new(batch.future_len, rate_hz, &opts.horizons_s, opts.miss_threshold_m)?;
+    acc.add(prediction, future)?;
+    let l = batch.history_len;
+    let shares: Vec<f64> = batch
+        .scene_ranges()
+        .into_iter()
+        .map(|r| batch.observed[r.start * l..(r.start + 1) * l].iter().filter(|&&o| o == 0).count() as f64 / l as f64)
+        .collect();
+    let b = shares.len().max(1) as f64;
+    Ok(EvalTable {
+        rule: opts.rule,
+        rule_description: "not applied (predictions were given: the scenes are evaluated as observed)".into(),
+        seed: opts.seed,
+        preset: None,
+        rate_hz,
+        history_len: l,
+        future_len: batch.future_len,
+        horizons_s: opts.horizons_s.clone(),
+        miss_threshold_m: opts.miss_threshold_m,
+        chunk_scenes: opts.chunk_scenes,
+        scenes: batch.num_scenes() as u64,
+        models: vec![name.to_string()],
+        inputs: Vec::new(),
+        rows: vec![EvalRow {
+            bucket: AS_OBSERVED.into(),
+            bounds: None,
+            model: name.to_string(),
+            scenes: batch.num_scenes() as u64,
+            excluded: 0,
+            missing_share_mean: shares.iter().sum::<f64>() / b,
+            missing_share_min: shares.iter().copied().fold(f64::INFINITY, f64::min).min(1.0),
+            missing_share_max: shares.iter().copied().fold(0.0, f64::max),
+            metrics: Some(acc.finish()?),
+        }],
+    })
+}
+
+/// One (row, model) of the table.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalRow {
+    /// `as observed` or the bucket's label, `(0,30%]`.
+    pub bucket: String,
+    /// `[lo, hi]` of the bucket; absent for the as-observed row.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bounds: Option<[f64; 2]>,
+    pub model: String,
+    /// Scenes in this row.
+    pub scenes: u64,
+    /// Scenes left out (exact rule: real gaps already beyond the bucket).
+    pub excluded: u64,
+    /// Missing share of the targets' histories after hiding (real gaps included).
+    pub missing_share_mean: f64,
+    pub missing_share_min: f64,
+    pub missing_share_max: f64,
+    /// Absent when the row has no scene.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub metrics: Option<MetricsReport>,
+}
+
+/// The result of `mtft eval`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalTable {
+    pub rule: MaskRule,
+    pub rule_description: String,
+    pub seed: u64,
+    /// Set by the caller.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
+    pub rate_hz: f64,
+    pub history_len: usize,
+    pub future_len: usize,
+    pub horizons_s: Vec<f64>,
+    pub miss_threshold_m: f64,
+    pub chunk_scenes: usize,
+    /// Scenes evaluated (before any exclusion).
+    pub scenes: u64,
+    pub models: Vec<String>,
+    /// Set by the caller: the inputs, as given.
+    pub inputs: Vec<String>,
+    pub rows: Vec<EvalRow>,
+}
+
+fn secs(s: f64) -> String {
+    if s.fract() == 0.0 {
+        format!("{} s", s as i64)
+    } else {
+        format!("{s} s")
+    }
+}
+
+impl EvalTable {
+    /// The table as the paper prints it: rows buckets x models; RMSE columns per horizon,
+    /// then ADE, FDE and MR over the whole future. Fixed decimals: the same numbers always
+    /// print the same.
+    pub fn to_text(&self) -> String {
+        let mut s = String::new();
+        let whole = self.future_len as f64 / self.rate_hz;
+        let _ = writeln!(
+            s,
+            "{} scenes{}, {} Hz, L = {}, T = {} ({} ahead), seed {}",
+            self.scenes,
+            self.preset.as_ref().map(|p| format!(" ({p} preset)")).unwrap_or_default(),
+            self.rate_hz,
+            self.history_len,
+            self.future_len,
+            secs(whole),
+            self.seed
+        );
+        let _ = writeln!(s, "rule {}: {}", self.rule, self.rule_description);
+        let bw = self.rows.iter().map(|r| r.bucket.len()).max().unwrap_or(6).max(7);
+        let mw = self.rows.iter().map(|r| r.model.len()).max().unwrap_or(5).max(5);
+        let head = |s: &mut String, cols: &[String]| {
+            let _ = write!(s, "{:<bw$}  {:<mw$}  {:>6}  {:>8}", "missing", "model", "scenes", "missing%");
+            for c in cols {
+                let _ = write!(s, "  {c:>7}");
+            }
+            s.push('\n');
+        };
+        let prefix = |s: &mut String, r: &EvalRow| {
+            let _ = write!(
+                s,
+                "{:<bw$}  {:<mw$}  {:>6}  {:>8.1}",
+                r.bucket,
+                r.model,
+                r.scenes,
+                100.0 * r.missing_share_mean
+            );
+        };
+        let cols: Vec<String> = self.horizons_s.iter().map(|&h| secs(h)).collect();
+        type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
+        let tables: [(&str, Pick); 2] = [
+            ("Paper RMSE (m): cumulative over the first k seconds, per coordinate", |m| m.paper_rmse),
+            ("Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)", |m| m.per_step_rmse),
+        ];
+        for (title, pick) in tables {
+            let _ = writeln!(s, "\n{title}");
+            head(&mut s, &cols);
+            for r in &self.rows {
+                prefix(&mut s, r);
+                for &h in &self.horizons_s {
+                    match r.metrics.as_ref().and_then(|m| m.at(h)) {
+                        Some(m) => {
+                            let _ = write!(s, "  {:>7.3}", pick(m));
+                        }
+                        None => {
+                            let _ = write!(s, "  {:>7}", "-");
+                        }
+                    }
+                }
+                s.push('\n');
+            }
+        }
+        let _ = writeln!(
+            s,
+            "\nADE, FDE (m) and MR (share with FDE > {} m) over the whole {} future",
+            self.miss_threshold_m,
+            secs(whole)
+        );
+        head(&mut s, &["ADE".into(), "FDE".into(), "MR".into()]);
+        for r in &self.rows {
+            prefix(&mut s, r);
+            match &r.metrics {
+                Some(m) => {
+                    let _ = write!(s, "  {:>7.3}  {:>7.3}  {:>7.3}", m.overall.ade, m.overall.fde, m.overall.miss_rate);
+                }
+                None => {
+                    let _ = write!(s, "  {:>7}  {:>7}  {:>7}", "-", "-", "-");
+                }
+            }
+            s.push('\n');
+        }
+        if self.rows.iter().any(|r| r.excluded > 0) {
+            let _ = writeln!(s, "\nexcluded (real gaps beyond the bucket):");
+            let mut seen = Vec::new();
+            for r in &self.rows {
+                if r.excluded > 0 && !seen.contains(&&r.bucket) {
+                    seen.push(&r.bucket);
+                    let _ = writeln!(s, "  {}: {} scenes", r.bucket, r.excluded);
+                }
+            }
+        }
+        s
+    }
+
+    /// One line per (row, model): `bucket,model,scenes,excluded,missing_mean,...,
+    /// paper_rmse_1s,...,per_step_rmse_1s,...,ade,fde,mr`. Full precision; empty cells
+    /// where a row has no scene or a horizon is beyond the future.
+    pub fn to_csv(&self) -> String {
+        let mut s = String::new();
+        let tag = |h: f64| {
+            if h.fract() == 0.0 {
+                format!("{}s", h as i64)
+            } else {
+                format!("{h}s")
+            }
+        };
+        s.push_str("bucket,rule,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
+        for &h in &self.horizons_s {
+            let _ = write!(s, ",paper_rmse_{}", tag(h));
+        }
+        for &h in &self.horizons_s {
+            let _ = write!(s, ",per_step_rmse_{}", tag(h));
+        }
+        s.push_str(",ade,fde,mr\n");
+        for r in &self.rows {
+            let _ = write!(
+                s,
+                "{},{},{},{},{},{},{},{},{}",
+                csv_field(&r.bucket),
+                self.rule,
+                self.seed,
+                csv_field(&r.model),
+                r.scenes,
+                r.excluded,
+                r.missing_share_mean,
+                r.missing_share_min,
+                r.missing_share_max
+            );
+            type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
+            let picks: [Pick; 2] = [|m| m.paper_rmse, |m| m.per_step_rmse];
+            for pick in picks {
+                for &h in &self.horizons_s {
+                    match r.metrics.as_ref().and_then(|m| m.at(h)) {
+                        Some(m) => {
+                            let _ = write!(s, ",{}", pick(m));
+                        }
+                        None => s.push(','),
+                    }
+                }
+            }
+            match &r.metrics {
+                Some(m) => {
+                    let _ = writeln!(s, ",{},{},{}", m.overall.ade, m.overall.fde, m.overall.miss_rate);
+                }
+                None => s.push_str(",,,\n"),
+            }
+        }
+        s
+    }
+
+    /// Pretty JSON of the whole table (metrics reports included).
+    pub fn to_json(&self) -> String {
+        let mut s = serde_json::to_string_pretty(self).unwrap_or_default();
+        s.push('\n');
+        s
+    }
+}
+
+/// Quotes a CSV field when it needs it.
+pub(crate) fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) || s.starts_with(' ') || s.ends_with(' ') {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Straight lines at 1 m per step along x: CV is exact, with any gaps.
+    fn straight(scenes: usize, l: usize, t: usize) -> Batch {
+        let mut b = Batch {
+            history_len: l,
+            future_len: t,
+            future: Some(Vec::new()),
+            ..Batch::default()
+        };
+        for s in 0..scenes {
+            let v = 1.0 + s as f32 * 0.1;
+            for i in 0..l {
+                b.history.extend([(i as f32 - (l - 1) as f32) * v, 0.0]);
+                b.observed.push(1);
+            }
+            b.scene_sizes.push(1);
+            for k in 1..=t {
+                b.future.as_mut().unwrap().extend([k as f32 * v, 0.0]);
+            }
+        }
+        b
+    }
+
+    fn cv(rate: f64) -> Predictor {
+        Predictor::Baseline { kind: BaselineKind::Cv, rate_hz: rate }
+    }
+
+    #[test]
+    fn labels_and_horizons() {
+        assert_eq!(bucket_label(0.0, 0.3), "(0,30%]");
+        assert_eq!(bucket_label(0.3, 0.6), "(30,60%]");
+        assert_eq!(bucket_label(0.25, 0.5), "(25,50%]");
+        assert_eq!(default_horizons(25, 5.0), vec![1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(default_horizons(30, 10.0), vec![1.0, 2.0, 3.0]);
+        assert_eq!("exact".parse::<MaskRule>().unwrap(), MaskRule::Exact);
+        assert!("x".parse::<MaskRule>().is_err());
+    }
+
+    #[test]
+    fn cv_is_exact_on_straight_lines_in_every_row() {
+        let opts = EvalOptions { chunk_scenes: 3, ..EvalOptions::paper(25, 5.0) };
+        let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
+        e.add(&straight(7, 15, 25)).unwrap();
+        let table = e.finish().unwrap();
+        assert_eq!(table.rows.len(), 4);
+        for r in &table.rows {
+            assert_eq!(r.scenes, 7);
+            let m = r.metrics.as_ref().unwrap();
+            assert!(m.overall.ade < 1e-5 && m.overall.fde < 1e-5, "{r:?}");
+        }
+        // Released rule at L = 15: (0,30%] hides 0..=3 steps, (60,90%] 9..=12.
+        assert!(table.rows[1].missing_share_max <= 3.0 / 15.0 + 1e-12);
+        assert!(table.rows[3].missing_share_min >= 9.0 / 15.0 - 1e-12);
+        assert!(table.to_text().contains("(60,90%]"));
+    }
+
+    #[test]
+    fn chunking_by_scenes_not_by_batches() {
+        let b = straight(10, 15, 25);
+        let run = |parts: &[Range<usize>]| {
+            let opts = EvalOptions { chunk_scenes: 4, rule: MaskRule::Exact, ..EvalOptions::paper(25, 5.0) };
+            let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
+            for p in parts {
+                e.add(&slice_scenes(&b, p.clone())).unwrap();
+            }
+            e.finish().unwrap().to_csv()
+        };
+        assert_eq!(run(&[0..10]), run(&[0..3, 3..4, 4..10]));
+    }
+
+    #[test]
+    fn exact_rule_excludes_scenes_beyond_the_bucket() {
+        let mut b = straight(2, 10, 5);
+        // Scene 1's target misses 5 of 10 steps: it cannot be in (0,30%].
+        for i in 0..5 {
+            b.observed[10 + i] = 0;
+        }
+        let opts = EvalOptions {
+            rule: MaskRule::Exact,
+            buckets: vec![(0.0, 0.3)],
+            as_observed: false,
+            horizons_s: vec![1.0],
+            ..EvalOptions::paper(5, 5.0)
+        };
+        let mut e = Evaluator::new(opts, vec![cv(5.0)], 10, 5, 5.0).unwrap();
+        e.add(&b).unwrap();
+        let t = e.finish().unwrap();
+        assert_eq!((t.rows[0].scenes, t.rows[0].excluded), (1, 1));
+        assert!(t.rows[0].missing_share_max <= 0.3 + 1e-12 && t.rows[0].missing_share_min > 0.0);
+    }
+
+    #[test]
+    fn select_keeps_the_right_rows() {
+        let b = Batch {
+            history: (0..(1 + 2 + 1) * 2 * 2).map(|v| v as f32).collect(),
+            observed: vec![1; 8],
+            scene_sizes: vec![1, 2, 1],
+            history_len: 2,
+            future: Some((0..3 * 2).map(|v| v as f32).collect()),
+            future_len: 1,
+            ..Batch::default()
+        };
+        let s = select_scenes(&b, &[false, true, false]);
+        assert_eq!(s.scene_sizes, vec![2]);
+        assert_eq!(s.history, (4..12).map(|v| v as f32).collect::<Vec<_>>());
+        assert_eq!(s.future.unwrap(), vec![2.0, 3.0]);
+    }
+}
