@@ -10,6 +10,21 @@ python3 -m pip install --quiet --disable-pip-version-check -r requirements-dev.t
 echo "== Rust workspace (release)"
 cargo build --workspace --release --locked
 
+echo "== Python package: abi3 wheel (release), installed with pip"
+# The wheel ships the repository's default weights (models/<preset>.safetensors) when
+# there are any: they are copied into the package folder (git-ignored) before the build.
+models_dir=crates/mtft-py/python/mtft/models
+rm -rf "$models_dir"
+if compgen -G "models/*.safetensors" > /dev/null; then
+  mkdir -p "$models_dir"
+  cp models/*.safetensors "$models_dir"/
+fi
+rm -rf target/wheels/setup
+python3 -m maturin build --release --locked -m crates/mtft-py/Cargo.toml -o target/wheels/setup
+python3 -m pip install --quiet --disable-pip-version-check --force-reinstall --no-deps \
+  target/wheels/setup/mtft-*.whl
+python3 -c "import mtft; print('mtft', mtft.__version__, 'from', mtft.__file__)"
+
 echo "== mtft predict on the shipped fixture"
 mkdir -p target/example
 ./target/release/mtft predict \

@@ -14,6 +14,10 @@
 //!
 //! Long calls (loading, the forward pass, reading logs) release the GIL.
 
+// The core's error types are large (they carry the path and the expected and found
+// shapes); boxing them is the core's call, not this layer's.
+#![allow(clippy::result_large_err)]
+
 use pyo3::prelude::*;
 
 mod batch;

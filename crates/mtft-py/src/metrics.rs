@@ -1,6 +1,6 @@
 //! The paper's metrics (core `metrics`): `mtft.metrics`.
 
-use mtft_core::metrics::{MetricsAccumulator, DEFAULT_MISS_THRESHOLD_M};
+use mtft_core::metrics::MetricsAccumulator;
 use mtft_core::Preset;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -24,7 +24,7 @@ use crate::error::{to_py, value_error};
 /// horizon. A horizon longer than the future has no ``metrics``. Non-finite values or
 /// mismatched shapes raise ``ValueError``.
 #[pyfunction]
-#[pyo3(signature = (prediction, future, *, preset=None, rate_hz=None, horizons=None, miss_threshold=DEFAULT_MISS_THRESHOLD_M))]
+#[pyo3(signature = (prediction, future, *, preset=None, rate_hz=None, horizons=None, miss_threshold=2.0))]
 pub fn metrics<'py>(
     py: Python<'py>,
     prediction: &Bound<'py, PyAny>,

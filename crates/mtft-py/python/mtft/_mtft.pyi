@@ -1,19 +1,22 @@
 """Type stubs of the native module ``mtft._mtft`` (re-exported by ``mtft``)."""
 
 import os
-from typing import Dict, List, Literal, Mapping, Optional, Sequence, TypedDict, Union, overload
+import pathlib
+from typing import Dict, List, Literal, Mapping, Optional, Sequence, TypedDict, Union, final
 
 import numpy as np
 import numpy.typing as npt
 
+__all__ = ["Model", "__version__", "metrics", "prepare", "read_batch", "write_batch"]
 __version__: str
 
-PathLike = Union[str, os.PathLike[str]]
-Preset = Literal["highd", "ngsim", "argoverse", "iargoverse"]
-Variant = Literal["mtft", "m-tf", "v-tf"]
-ArrayLike = npt.ArrayLike
+# Names for annotations only (not at runtime; use them under `if TYPE_CHECKING:`).
+_PathLike = Union[str, os.PathLike[str]]
+_Preset = Literal["highd", "ngsim", "argoverse", "iargoverse"]
+_Variant = Literal["mtft", "m-tf", "v-tf"]
+_ArrayLike = npt.ArrayLike
 
-class Batch(TypedDict):
+class _Batch(TypedDict):
     """A batch as returned by :func:`read_batch` (and :func:`prepare`)."""
 
     history: npt.NDArray[np.float32]
@@ -37,7 +40,7 @@ class Batch(TypedDict):
     metadata: Dict[str, str]
     """Every metadata string of the file."""
 
-class PrepareStats(TypedDict):
+class _PrepareStats(TypedDict):
     inputs: int
     formats: List[str]
     rows: int
@@ -55,13 +58,13 @@ class PrepareStats(TypedDict):
     future_incomplete: int
     future_filled: int
 
-class Prepared(Batch):
+class _Prepared(_Batch):
     """:func:`prepare`'s result: a batch plus the report of the run."""
 
-    stats: PrepareStats
+    stats: _PrepareStats
     warnings: List[str]
 
-class HorizonMetrics(TypedDict):
+class _HorizonMetrics(TypedDict):
     paper_rmse: float
     """The paper's RMSE: cumulative over the horizon's steps, per coordinate, metres."""
     per_step_rmse: float
@@ -74,24 +77,25 @@ class _HorizonReportBase(TypedDict):
     seconds: float
     steps: int
 
-class HorizonReport(_HorizonReportBase, total=False):
-    metrics: HorizonMetrics
+class _HorizonReport(_HorizonReportBase, total=False):
+    metrics: _HorizonMetrics
     """Absent when the horizon is longer than the future."""
 
-class MetricsReport(TypedDict):
+class _MetricsReport(TypedDict):
     samples: int
     rate_hz: float
     future_len: int
     miss_threshold_m: float
-    overall: HorizonMetrics
+    overall: _HorizonMetrics
     """Over the whole future: the Argoverse ADE, FDE and MR."""
-    horizons: List[HorizonReport]
+    horizons: List[_HorizonReport]
 
+@final
 class Model:
     """A loaded MTFT model (or ablation); immutable, thread-safe, predicts without the GIL."""
 
     @staticmethod
-    def load(path: PathLike, preset: Optional[Preset] = None, variant: Optional[Variant] = None) -> "Model":
+    def load(path: _PathLike, preset: Optional[_Preset] = None, variant: Optional[_Variant] = None) -> "Model":
         """Loads a safetensors file written by ``mtft`` or the authors' ``.pth`` checkpoint.
 
         ``preset`` is required for files that do not record it (``.pth``). Raises
@@ -99,11 +103,11 @@ class Model:
         misshapen tensor.
         """
     @staticmethod
-    def default(preset: Preset) -> "Model":
+    def default(preset: _Preset) -> "Model":
         """The model shipped with the package (``mtft/models/<preset>.safetensors``, or
         ``$MTFT_MODELS/<preset>.safetensors``); ``FileNotFoundError`` saying how to make
         the weights (``mtft train``, ``mtft import``) when there is none."""
-    def predict(self, history: ArrayLike, observed: ArrayLike, scene_sizes: ArrayLike) -> npt.NDArray[np.float32]:
+    def predict(self, history: _ArrayLike, observed: _ArrayLike, scene_sizes: _ArrayLike) -> npt.NDArray[np.float32]:
         """Predictions ``[B, T, 2]`` float32 from ``history`` ``[N, L, 2]``, ``observed``
         ``[N, L]`` and ``scene_sizes`` ``[B]``. Any float/int dtype or memory layout is
         converted (same answer as float32 C order); a wrong shape or dtype raises
@@ -133,40 +137,32 @@ class Model:
     @property
     def parameter_count(self) -> int: ...
     @property
-    def path(self) -> str: ...
+    def path(self) -> pathlib.Path: ...
     @property
     def config(self) -> Dict[str, Union[str, int, float]]:
         """The whole config (``preset``, ``variant``, ``history_len``, ``future_len``,
         ``hidden``, ``heads``, ``dropout``)."""
 
-def read_batch(path: PathLike) -> Batch:
+def read_batch(path: _PathLike) -> _Batch:
     """Reads a batch file (``OSError`` if unreadable, ``ValueError`` if invalid)."""
 
-@overload
 def write_batch(
-    path: PathLike,
-    history: ArrayLike,
-    observed: ArrayLike,
-    scene_sizes: ArrayLike,
-    future: Optional[ArrayLike] = None,
+    path: _PathLike,
+    history: Union[_ArrayLike, Mapping[str, object]],
+    observed: Optional[_ArrayLike] = None,
+    scene_sizes: Optional[_ArrayLike] = None,
+    future: Optional[_ArrayLike] = None,
     *,
     metadata: Optional[Mapping[str, str]] = None,
-    preset: Optional[Preset] = None,
+    preset: Optional[_Preset] = None,
 ) -> None:
-    """Writes a batch file that ``mtft predict`` reads (whole or not at all)."""
-@overload
-def write_batch(
-    path: PathLike,
-    history: Mapping[str, object],
-    *,
-    metadata: Optional[Mapping[str, str]] = None,
-    preset: Optional[Preset] = None,
-) -> None:
-    """Writes a batch dict from :func:`read_batch` or :func:`prepare`."""
+    """Writes a batch file that ``mtft predict`` reads (whole or not at all): the arrays
+    ``history``, ``observed``, ``scene_sizes`` (and ``future``), or one batch dict from
+    :func:`read_batch` or :func:`prepare` in place of ``history``."""
 
 def prepare(
-    path: Union[PathLike, Sequence[PathLike]],
-    preset: Preset,
+    path: Union[_PathLike, Sequence[_PathLike]],
+    preset: _Preset,
     *,
     format: Optional[Literal["csv", "highd", "ngsim", "argoverse", "interaction", "mcap"]] = None,
     targets: Union[str, Sequence[str], None] = None,
@@ -190,18 +186,18 @@ def prepare(
     time_unit: Optional[str] = None,
     frame_rate: Optional[float] = None,
     length_unit: Literal["m", "ft"] = "m",
-) -> Prepared:
+) -> _Prepared:
     """Reads track logs and builds the scenes of ``mtft prepare PATH --preset P --split
     none`` in memory (same arrays, same order, same metadata)."""
 
 def metrics(
-    prediction: ArrayLike,
-    future: ArrayLike,
+    prediction: _ArrayLike,
+    future: _ArrayLike,
     *,
-    preset: Optional[Preset] = None,
+    preset: Optional[_Preset] = None,
     rate_hz: Optional[float] = None,
     horizons: Optional[Sequence[float]] = None,
     miss_threshold: float = 2.0,
-) -> MetricsReport:
+) -> _MetricsReport:
     """The paper's metrics (RMSE at each horizon, per-step RMSE, ADE, FDE, MR) of
     ``[B, T, 2]`` predictions against ground truth; give ``preset`` or ``rate_hz``."""
