@@ -685,9 +685,11 @@ impl EvalTable {
         s
     }
 
-    /// One line per (row, model): `bucket,model,scenes,excluded,missing_mean,...,
-    /// paper_rmse_1s,...,per_step_rmse_1s,...,ade,fde,mr`. Full precision; empty cells
-    /// where a row has no scene or a horizon is beyond the future.
+    /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,seed,model,scenes,
+    /// excluded,missing_share_mean,_min,_max,paper_rmse_1s,...,per_step_rmse_1s,...,
+    /// ade,fde,mr`. `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
+    /// and `bucket_hi` its shares (empty for the as-observed row). Full precision; empty
+    /// cells where a row has no scene or a horizon is beyond the future.
     pub fn to_csv(&self) -> String {
         let mut s = String::new();
         let tag = |h: f64| {
@@ -697,7 +699,7 @@ impl EvalTable {
                 format!("{h}s")
             }
         };
-        s.push_str("bucket,rule,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
+        s.push_str("bucket,bucket_lo,bucket_hi,rule,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
         for &h in &self.horizons_s {
             let _ = write!(s, ",paper_rmse_{}", tag(h));
         }
@@ -706,9 +708,13 @@ impl EvalTable {
         }
         s.push_str(",ade,fde,mr\n");
         for r in &self.rows {
+            let (lo, hi) = match r.bounds {
+                Some([lo, hi]) => (lo.to_string(), hi.to_string()),
+                None => (String::new(), String::new()),
+            };
             let _ = write!(
                 s,
-                "{},{},{},{},{},{},{},{},{}",
+                "{},{lo},{hi},{},{},{},{},{},{},{},{}",
                 csv_field(&r.bucket),
                 self.rule,
                 self.seed,

@@ -173,6 +173,9 @@ pub fn run(args: Args) -> Result<()> {
         miss_threshold_m: args.miss_threshold,
         ..EvalOptions::paper(t, rate)
     };
+    for &h in &opts.horizons_s {
+        mtft_core::metrics::horizon_steps(h, rate).with_context(|| format!("--horizons {h}"))?;
+    }
     let n_models = resolved.predictors.len();
     let mut evaluator = Evaluator::new(opts, resolved.predictors, l, t, rate)?;
     let mut targets: BTreeSet<(String, String)> = BTreeSet::new();
