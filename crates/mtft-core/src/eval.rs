@@ -157,8 +157,23 @@ impl Predictor {
 
 /// The scenes `range` of a batch (arrays only; the preset is kept, other metadata is not).
 pub fn slice_scenes(batch: &Batch, range: Range<usize>) -> Batch {
-    let keep: Vec<bool> = (0..batch.num_scenes()).map(|i| range.contains(&i)).collect();
-    select_scenes(batch, &keep)
+    let (l, t) = (batch.history_len, batch.future_len);
+    let r0: usize = batch.scene_sizes[..range.start].iter().sum();
+    let sizes = batch.scene_sizes[range.clone()].to_vec();
+    let r1 = r0 + sizes.iter().sum::<usize>();
+    let mut out = Batch {
+        history: batch.history[r0 * l * 2..r1 * l * 2].to_vec(),
+        observed: batch.observed[r0 * l..r1 * l].to_vec(),
+        scene_sizes: sizes,
+        history_len: l,
+        future: batch.future.as_ref().map(|f| f[range.start * t * 2..range.end * t * 2].to_vec()),
+        future_len: t,
+        ..Batch::default()
+    };
+    if let Some(p) = batch.metadata.get(PRESET_KEY) {
+        out.metadata.insert(PRESET_KEY.to_string(), p.clone());
+    }
+    out
 }
 
 /// The scenes with `keep[i]` (arrays only; the preset is kept, other metadata is not).
@@ -368,17 +383,26 @@ impl Evaluator {
             return Ok(());
         }
         self.scenes += batch.num_scenes() as u64;
-        let mut pending = match self.pending.take() {
-            Some(p) => Batch::concat(vec![p, select_scenes(batch, &vec![true; batch.num_scenes()])])?,
-            None => select_scenes(batch, &vec![true; batch.num_scenes()]),
-        };
-        let c = self.opts.chunk_scenes;
-        while pending.num_scenes() >= c {
-            let chunk = slice_scenes(&pending, 0..c);
-            pending = slice_scenes(&pending, c..pending.num_scenes());
-            self.run_chunk(&chunk)?;
+        // Chunks of exactly `chunk_scenes`, across batch boundaries.
+        let (c, n) = (self.opts.chunk_scenes, batch.num_scenes());
+        let mut start = 0;
+        if let Some(p) = self.pending.take() {
+            let take = (c - p.num_scenes()).min(n);
+            let merged = Batch::concat(vec![p, slice_scenes(batch, 0..take)])?;
+            start = take;
+            if merged.num_scenes() < c {
+                self.pending = Some(merged);
+                return Ok(());
+            }
+            self.run_chunk(&merged)?;
         }
-        self.pending = (pending.num_scenes() > 0).then_some(pending);
+        while n - start >= c {
+            self.run_chunk(&slice_scenes(batch, start..start + c))?;
+            start += c;
+        }
+        if start < n {
+            self.pending = Some(slice_scenes(batch, start..n));
+        }
         Ok(())
     }
 

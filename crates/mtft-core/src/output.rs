@@ -216,12 +216,14 @@ fn round6(v: f64) -> f64 {
 
 impl Predictions {
     /// Maps the predictions of `models` (name, `[B, T, 2]` in scene frames) for the
-    /// scenes of `batch` to the log frame.
+    /// scenes of `batch` to the log frame. `neighbours`: also keep the other rows'
+    /// histories (for plots; memory grows with the scenes' rows).
     pub fn from_batch(
         batch: &Batch,
         models: &[(String, Vec<f32>)],
         rate_hz: f64,
         name: &str,
+        neighbours: bool,
     ) -> Result<Predictions> {
         let meta = SceneMeta::of(batch, name)?;
         let t = models
@@ -256,6 +258,7 @@ impl Predictions {
             let neighbours = range
                 .clone()
                 .skip(1)
+                .take(if neighbours { usize::MAX } else { 0 })
                 .enumerate()
                 .map(|(k, row)| Neighbour {
                     id: meta.row_ids[i].get(k + 1).cloned().unwrap_or_default(),
@@ -474,172 +477,159 @@ impl Predictions {
         let pred_schema = w.add_schema(PREDICTION_SCHEMA_NAME, "jsonschema", PREDICTION_SCHEMA_JSON.as_bytes())?;
         let scene_schema = w.add_schema(foxglove::SCENE_UPDATE, "jsonschema", scene_schema_text.as_bytes())?;
         let units = BTreeMap::from([("units".to_string(), "m".to_string())]);
-        // (log time, topic order, serial, channel, body)
-        let mut messages: Vec<(u64, u8, usize, u16, Vec<u8>)> = Vec::new();
-        let to_bytes = |v: &Value| serde_json::to_vec(v).unwrap_or_default();
 
         // Targets per recording, to colour them in the track view.
         let mut targets: HashMap<&str, BTreeSet<&str>> = HashMap::new();
         for s in &self.scenes {
             targets.entry(s.recording.as_str()).or_default().insert(s.target_id.as_str());
         }
-        if !recordings.is_empty() {
-            let tracks_scene = w.add_channel(scene_schema, TRACKS_SCENE_TOPIC, "json", &units)?;
-            for rec in recordings {
-                let mut meta = BTreeMap::new();
-                meta.insert("recording".to_string(), rec.name.clone());
-                meta.insert("source_format".to_string(), rec.format.name().to_string());
-                if let Some(t) = rec.prediction_time {
-                    meta.insert("prediction_time".to_string(), format!("{t:?}"));
-                }
-                if let Some(p) = rec.frame_period {
-                    meta.insert("frame_period".to_string(), format!("{p:?}"));
-                }
-                let channel = w.add_channel(track_schema, TOPIC, "json", &meta)?;
-                let rec_targets = targets.get(rec.name.as_str());
-                for (t, lifetime, objects) in frames(rec) {
-                    let mut objs = Vec::with_capacity(objects.len());
-                    let mut entities = Vec::with_capacity(objects.len());
-                    for &(ti, si) in &objects {
-                        let tr = &rec.tracks[ti];
-                        let (x, y) = (tr.x[si], tr.y[si]);
-                        let mut o = serde_json::Map::new();
-                        o.insert("id".into(), json!(tr.id));
-                        o.insert("x".into(), json!(x));
-                        o.insert("y".into(), json!(y));
-                        if !tr.kind.is_empty() {
-                            o.insert("type".into(), json!(tr.kind));
-                        }
-                        if let Some([l, wd]) = tr.size {
-                            o.insert("length".into(), json!(l));
-                            o.insert("width".into(), json!(wd));
-                        }
-                        if let Some(&l) = tr.lane.get(si).filter(|&&l| l != crate::data::NO_LANE) {
-                            o.insert("lane".into(), json!(l));
-                        }
-                        if tr.target {
-                            o.insert("target".into(), json!(true));
-                        }
-                        if tr.direction != 0 {
-                            o.insert("direction".into(), json!(tr.direction));
-                        }
-                        if tr.axes != IDENTITY {
-                            o.insert("axes".into(), json!(tr.axes));
-                        }
-                        objs.push(Value::Object(o));
-                        let [len, wid] = tr.size.unwrap_or([4.5, 1.8]);
-                        let is_target = tr.target || rec_targets.is_some_and(|s| s.contains(tr.id.as_str()));
-                        let color = if is_target { TARGET_BOX } else { OTHER_BOX };
-                        let ent = Entity {
-                            id: format!("{}/{}", rec.name, tr.id),
-                            cubes: vec![foxglove::cube(x, y, 0.75, heading(tr, si), [len, wid, 1.5], color)],
-                            texts: vec![foxglove::text(x, y, 2.5, &tr.id, LABEL, 12.0)],
-                            metadata: vec![("track_id".into(), tr.id.clone()), ("type".into(), tr.kind.clone())],
-                            ..Entity::default()
-                        };
-                        entities.push(ent.json(t, lifetime));
-                    }
-                    let ns = foxglove::nanos(t);
-                    let serial = messages.len();
-                    messages.push((ns, 0, serial, channel, to_bytes(&json!({"timestamp": t, "objects": objs}))));
-                    messages.push((ns, 1, serial + 1, tracks_scene, to_bytes(&foxglove::scene_update(entities))));
-                }
+        // Messages are made in time order, one at a time, from these events:
+        // (log time, topic order, serial, what). Memory holds indices, not message bodies.
+        enum What {
+            Frame { rec: usize, frame: usize, channel: u16 },
+            Group(usize),
+        }
+        let mut events: Vec<(u64, u8, usize, What)> = Vec::new();
+        let mut rec_frames = Vec::with_capacity(recordings.len());
+        let tracks_scene = if recordings.is_empty() {
+            None
+        } else {
+            Some(w.add_channel(scene_schema, TRACKS_SCENE_TOPIC, "json", &units)?)
+        };
+        for (ri, rec) in recordings.iter().enumerate() {
+            let mut meta = BTreeMap::new();
+            meta.insert("recording".to_string(), rec.name.clone());
+            meta.insert("source_format".to_string(), rec.format.name().to_string());
+            if let Some(t) = rec.prediction_time {
+                meta.insert("prediction_time".to_string(), format!("{t:?}"));
             }
+            if let Some(p) = rec.frame_period {
+                meta.insert("frame_period".to_string(), format!("{p:?}"));
+            }
+            let channel = w.add_channel(track_schema, TOPIC, "json", &meta)?;
+            let f = frames(rec);
+            for (fi, frame) in f.iter().enumerate() {
+                events.push((foxglove::nanos(frame.0), 0, events.len(), What::Frame { rec: ri, frame: fi, channel }));
+            }
+            rec_frames.push(f);
         }
         let pred_channel = w.add_channel(pred_schema, PREDICTIONS_TOPIC, "json", &units)?;
         let pred_scene = w.add_channel(scene_schema, PREDICTIONS_SCENE_TOPIC, "json", &units)?;
         let horizon = self.future_len as f64 / self.rate_hz;
-        for (rec, t, lifetime, idx) in self.groups(horizon) {
-            let mut items = Vec::with_capacity(idx.len());
-            let mut entities = Vec::with_capacity(idx.len());
-            for &i in &idx {
-                let sc = &self.scenes[i];
-                let timed = |pts: &[[f64; 2]]| -> Vec<Value> {
-                    pts.iter()
-                        .enumerate()
-                        .map(|(k, p)| json!({"time": self.step_time(sc, k + 1), "x": p[0], "y": p[1]}))
-                        .collect()
-                };
-                let l = sc.history.len();
-                let history: Vec<Value> = sc
-                    .history
-                    .iter()
-                    .enumerate()
-                    .filter_map(|(s, p)| {
-                        p.map(|p| {
-                            let back = (l - 1 - s) as f64 / self.rate_hz;
-                            json!({"time": round6(sc.prediction_time - back), "x": p[0], "y": p[1]})
-                        })
-                    })
-                    .collect();
-                let mut item = serde_json::Map::new();
-                item.insert("target_id".into(), json!(sc.target_id));
-                item.insert("history".into(), json!(history));
-                if let Some(tr) = &sc.truth {
-                    item.insert("truth".into(), json!(timed(tr)));
-                }
-                item.insert(
-                    "predictions".into(),
-                    json!(self
-                        .models
-                        .iter()
-                        .zip(&sc.predicted)
-                        .map(|(m, p)| json!({"model": m, "points": timed(p)}))
-                        .collect::<Vec<_>>()),
-                );
-                items.push(Value::Object(item));
-
-                let observed: Vec<[f64; 2]> = sc.history.iter().flatten().copied().collect();
-                let mut lines = Vec::new();
-                if observed.len() >= 2 {
-                    lines.push(foxglove::line_strip(&observed, 0.2, HISTORY, 3.0));
-                }
-                let start = observed.last().copied();
-                if let Some(tr) = &sc.truth {
-                    let pts: Vec<[f64; 2]> = start.into_iter().chain(tr.iter().copied()).collect();
-                    lines.push(foxglove::line_strip(&pts, 0.2, TRUTH, 3.0));
-                }
-                for (m, p) in sc.predicted.iter().enumerate() {
-                    let pts: Vec<[f64; 2]> = start.into_iter().chain(p.iter().copied()).collect();
-                    lines.push(foxglove::line_strip(&pts, 0.3, model_color(m), 4.0));
-                }
-                let anchor = start.or_else(|| sc.predicted.first().and_then(|p| p.first().copied())).unwrap_or([0.0; 2]);
-                let ent = Entity {
-                    id: format!("{}/{}", sc.recording, sc.target_id),
-                    lines,
-                    texts: vec![foxglove::text(anchor[0], anchor[1], 3.5, &format!("{} ({})", sc.target_id, self.models.join(", ")), LABEL, 14.0)],
-                    metadata: vec![
-                        ("target_id".into(), sc.target_id.clone()),
-                        ("prediction_time".into(), format!("{}", sc.prediction_time)),
-                        ("models".into(), self.models.join(",")),
-                    ],
-                    ..Entity::default()
-                };
-                entities.push(ent.json(t, lifetime));
-            }
-            let ns = foxglove::nanos(t);
-            let serial = messages.len();
-            let body = json!({"timestamp": t, "recording": rec, "rate_hz": self.rate_hz, "targets": items});
-            messages.push((ns, 2, serial, pred_channel, to_bytes(&body)));
-            messages.push((ns, 3, serial + 1, pred_scene, to_bytes(&foxglove::scene_update(entities))));
+        let groups = self.groups(horizon);
+        for (gi, g) in groups.iter().enumerate() {
+            events.push((foxglove::nanos(g.1), 1, events.len(), What::Group(gi)));
         }
-        messages.sort_by_key(|m| (m.0, m.1, m.2));
+        events.sort_by_key(|e| (e.0, e.1, e.2));
+
         let mut seq: HashMap<u16, u32> = HashMap::new();
-        for (ns, _, _, channel, data) in messages {
+        let mut write = |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &Value| {
             let s = seq.entry(channel).or_insert(0);
-            w.write_to_known_channel(
-                &::mcap::records::MessageHeader {
-                    channel_id: channel,
-                    sequence: *s,
-                    log_time: ns,
-                    publish_time: ns,
-                },
-                &data,
-            )?;
+            let data = serde_json::to_vec(body).unwrap_or_default();
+            let header = ::mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: *s,
+                log_time: ns,
+                publish_time: ns,
+            };
             *s = s.wrapping_add(1);
+            w.write_to_known_channel(&header, &data)
+        };
+        for (ns, _, _, what) in events {
+            match what {
+                What::Frame { rec, frame, channel } => {
+                    let r = &recordings[rec];
+                    let (t, lifetime, objects) = &rec_frames[rec][frame];
+                    let (frame_msg, scene) = track_frame(r, *t, *lifetime, objects, targets.get(r.name.as_str()));
+                    write(&mut w, channel, ns, &frame_msg)?;
+                    if let Some(c) = tracks_scene {
+                        write(&mut w, c, ns, &scene)?;
+                    }
+                }
+                What::Group(gi) => {
+                    let (rec, t, lifetime, idx) = &groups[gi];
+                    let (body, scene) = self.prediction_frame(rec, *t, *lifetime, idx);
+                    write(&mut w, pred_channel, ns, &body)?;
+                    write(&mut w, pred_scene, ns, &scene)?;
+                }
+            }
         }
         w.finish()?;
         Ok(w.into_inner().into_inner())
+    }
+
+    /// The `/mtft/predictions` message and the SceneUpdate of one prediction time.
+    fn prediction_frame(&self, rec: &str, t: f64, lifetime: f64, idx: &[usize]) -> (Value, Value) {
+        let mut items = Vec::with_capacity(idx.len());
+        let mut entities = Vec::with_capacity(idx.len());
+        for &i in idx {
+            let sc = &self.scenes[i];
+            let timed = |pts: &[[f64; 2]]| -> Vec<Value> {
+                pts.iter()
+                    .enumerate()
+                    .map(|(k, p)| json!({"time": self.step_time(sc, k + 1), "x": p[0], "y": p[1]}))
+                    .collect()
+            };
+            let l = sc.history.len();
+            let history: Vec<Value> = sc
+                .history
+                .iter()
+                .enumerate()
+                .filter_map(|(s, p)| {
+                    p.map(|p| {
+                        let back = (l - 1 - s) as f64 / self.rate_hz;
+                        json!({"time": round6(sc.prediction_time - back), "x": p[0], "y": p[1]})
+                    })
+                })
+                .collect();
+            let mut item = serde_json::Map::new();
+            item.insert("target_id".into(), json!(sc.target_id));
+            item.insert("history".into(), json!(history));
+            if let Some(tr) = &sc.truth {
+                item.insert("truth".into(), json!(timed(tr)));
+            }
+            item.insert(
+                "predictions".into(),
+                json!(self
+                    .models
+                    .iter()
+                    .zip(&sc.predicted)
+                    .map(|(m, p)| json!({"model": m, "points": timed(p)}))
+                    .collect::<Vec<_>>()),
+            );
+            items.push(Value::Object(item));
+
+            let observed: Vec<[f64; 2]> = sc.history.iter().flatten().copied().collect();
+            let mut lines = Vec::new();
+            if observed.len() >= 2 {
+                lines.push(foxglove::line_strip(&observed, 0.2, HISTORY, 3.0));
+            }
+            let start = observed.last().copied();
+            if let Some(tr) = &sc.truth {
+                let pts: Vec<[f64; 2]> = start.into_iter().chain(tr.iter().copied()).collect();
+                lines.push(foxglove::line_strip(&pts, 0.2, TRUTH, 3.0));
+            }
+            for (m, p) in sc.predicted.iter().enumerate() {
+                let pts: Vec<[f64; 2]> = start.into_iter().chain(p.iter().copied()).collect();
+                lines.push(foxglove::line_strip(&pts, 0.3, model_color(m), 4.0));
+            }
+            let anchor = start.or_else(|| sc.predicted.first().and_then(|p| p.first().copied())).unwrap_or([0.0; 2]);
+            let label = format!("{} ({})", sc.target_id, self.models.join(", "));
+            let ent = Entity {
+                id: format!("{}/{}", sc.recording, sc.target_id),
+                lines,
+                texts: vec![foxglove::text(anchor[0], anchor[1], 3.5, &label, LABEL, 14.0)],
+                metadata: vec![
+                    ("target_id".into(), sc.target_id.clone()),
+                    ("prediction_time".into(), format!("{}", sc.prediction_time)),
+                    ("models".into(), self.models.join(",")),
+                ],
+                ..Entity::default()
+            };
+            entities.push(ent.json(t, lifetime));
+        }
+        let body = json!({"timestamp": t, "recording": rec, "rate_hz": self.rate_hz, "targets": items});
+        (body, foxglove::scene_update(entities))
     }
 
     /// Scenes grouped by (recording, prediction time), in order of first appearance:
@@ -677,6 +667,59 @@ impl Predictions {
         }
         groups
     }
+}
+
+/// The `/mtft/tracks` message (our schema) and the SceneUpdate (boxes with id labels)
+/// of one frame of a recording.
+fn track_frame(
+    rec: &Recording,
+    t: f64,
+    lifetime: f64,
+    objects: &[(usize, usize)],
+    targets: Option<&BTreeSet<&str>>,
+) -> (Value, Value) {
+    let mut objs = Vec::with_capacity(objects.len());
+    let mut entities = Vec::with_capacity(objects.len());
+    for &(ti, si) in objects {
+        let tr = &rec.tracks[ti];
+        let (x, y) = (tr.x[si], tr.y[si]);
+        let mut o = serde_json::Map::new();
+        o.insert("id".into(), json!(tr.id));
+        o.insert("x".into(), json!(x));
+        o.insert("y".into(), json!(y));
+        if !tr.kind.is_empty() {
+            o.insert("type".into(), json!(tr.kind));
+        }
+        if let Some([l, wd]) = tr.size {
+            o.insert("length".into(), json!(l));
+            o.insert("width".into(), json!(wd));
+        }
+        if let Some(&l) = tr.lane.get(si).filter(|&&l| l != crate::data::NO_LANE) {
+            o.insert("lane".into(), json!(l));
+        }
+        if tr.target {
+            o.insert("target".into(), json!(true));
+        }
+        if tr.direction != 0 {
+            o.insert("direction".into(), json!(tr.direction));
+        }
+        if tr.axes != IDENTITY {
+            o.insert("axes".into(), json!(tr.axes));
+        }
+        objs.push(Value::Object(o));
+        let [len, wid] = tr.size.unwrap_or([4.5, 1.8]);
+        let is_target = tr.target || targets.is_some_and(|s| s.contains(tr.id.as_str()));
+        let color = if is_target { TARGET_BOX } else { OTHER_BOX };
+        let ent = Entity {
+            id: format!("{}/{}", rec.name, tr.id),
+            cubes: vec![foxglove::cube(x, y, 0.75, heading(tr, si), [len, wid, 1.5], color)],
+            texts: vec![foxglove::text(x, y, 2.5, &tr.id, LABEL, 12.0)],
+            metadata: vec![("track_id".into(), tr.id.clone()), ("type".into(), tr.kind.clone())],
+            ..Entity::default()
+        };
+        entities.push(ent.json(t, lifetime));
+    }
+    (json!({"timestamp": t, "objects": objs}), foxglove::scene_update(entities))
 }
 
 /// The frames of a recording: `(time, lifetime until the next frame, (track, sample))`.
@@ -807,7 +850,7 @@ mod tests {
     fn maps_back_to_the_log_frame() {
         let b = batch();
         let pred = vec![1.0, 0.0, 2.0, 0.0, 0.0, 2.0, 0.0, 4.0];
-        let p = Predictions::from_batch(&b, &[("cv".into(), pred)], 5.0, "x").unwrap();
+        let p = Predictions::from_batch(&b, &[("cv".into(), pred)], 5.0, "x", false).unwrap();
         assert_eq!(p.scenes[1].predicted[0], vec![[102.0, 5.0], [104.0, 5.0]]);
         assert_eq!(p.scenes[1].history, vec![Some([98.0, 5.0]), Some([100.0, 5.0])]);
         let csv = p.to_csv();
@@ -820,19 +863,19 @@ mod tests {
     #[test]
     fn feet_output_divides_and_nan_is_refused() {
         let b = batch();
-        let mut p = Predictions::from_batch(&b, &[("cv".into(), vec![0.3048; 8])], 5.0, "x").unwrap();
+        let mut p = Predictions::from_batch(&b, &[("cv".into(), vec![0.3048; 8])], 5.0, "x", false).unwrap();
         p.unit = Unit::Feet;
         assert!(p.to_csv().lines().nth(1).unwrap().starts_with("r,a,10,cv,1,10.2,1,1,"));
         let mut bad = vec![0.0; 8];
         bad[5] = f32::NAN;
-        let e = Predictions::from_batch(&b, &[("m".into(), bad)], 5.0, "x").unwrap_err().to_string();
+        let e = Predictions::from_batch(&b, &[("m".into(), bad)], 5.0, "x", false).unwrap_err().to_string();
         assert!(e.contains("scene 1") && e.contains("`b`"), "{e}");
     }
 
     #[test]
     fn one_scene_update_per_prediction_time() {
         let b = batch();
-        let p = Predictions::from_batch(&b, &[("cv".into(), vec![0.0; 8])], 5.0, "x").unwrap();
+        let p = Predictions::from_batch(&b, &[("cv".into(), vec![0.0; 8])], 5.0, "x", false).unwrap();
         let bytes = p.to_mcap(&[]).unwrap();
         let mut scene_updates = 0;
         for m in ::mcap::MessageStream::new(&bytes).unwrap() {

@@ -238,7 +238,7 @@ pub fn run(args: Args) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let mut predictions = Predictions::from_batch(&loaded.batch, &outputs, preset.rate_hz(), &loaded.name)?;
+    let mut predictions = Predictions::from_batch(&loaded.batch, &outputs, preset.rate_hz(), &loaded.name, args.plot.is_some())?;
     if predictions.preset.is_empty() {
         predictions.preset = preset.to_string();
     }
