@@ -74,42 +74,46 @@ impl Model {
         Model::open(py, &path, options)
     }
 
-    /// The default model of ``preset``, shipped with the package as
-    /// ``mtft/models/<preset>.safetensors`` (or found in the folder named by the
-    /// ``MTFT_MODELS`` environment variable, which is looked at first).
+    /// The default model of ``preset``: ``<preset>.safetensors`` in the folder named by
+    /// the ``MTFT_MODELS`` environment variable, in ``./models`` (a checkout of the
+    /// repository; the same folders, in the same order, as the ``mtft`` command), or
+    /// shipped in the package as ``mtft/models/<preset>.safetensors`` (the wheel includes
+    /// the repository's ``models/`` when it has them at build time).
     ///
     /// Raises ``FileNotFoundError`` saying which weights are needed and how to make them
-    /// (``mtft train``, ``mtft import``) when this package has none for the preset.
+    /// (``mtft train``, ``mtft import``) when there are none.
     #[staticmethod]
     fn default(py: Python<'_>, preset: &str) -> PyResult<Self> {
         let preset = preset.parse::<Preset>().map_err(to_py)?;
         let file = format!("{preset}.safetensors");
-        let mut candidates = Vec::new();
+        let mut dirs = Vec::new();
         if let Some(dir) = std::env::var_os("MTFT_MODELS").filter(|d| !d.is_empty()) {
-            candidates.push(PathBuf::from(dir).join(&file));
+            dirs.push(PathBuf::from(dir));
         }
+        dirs.push(PathBuf::from("models"));
         let package: PathBuf = py.import("mtft")?.getattr("__file__")?.extract()?;
         if let Some(dir) = package.parent() {
-            candidates.push(dir.join("models").join(&file));
+            dirs.push(dir.join("models"));
         }
-        if let Some(found) = candidates.iter().find(|p| p.is_file()) {
+        if let Some(found) = dirs.iter().map(|d| d.join(&file)).find(|p| p.is_file()) {
             let options = LoadOptions {
                 preset: Some(preset),
                 variant: None,
             };
-            return Model::open(py, found, options);
+            return Model::open(py, &found, options);
         }
-        let looked = candidates
+        let searched = dirs
             .iter()
-            .map(|p| p.display().to_string())
+            .map(|d| d.display().to_string())
             .collect::<Vec<_>>()
             .join(", ");
         Err(PyFileNotFoundError::new_err(format!(
-            "no default {preset} model: this mtft package ships no {file} (looked for {looked}). \
-             The wheel includes models/{file} when the repository has it at build time. \
-             Make the weights with `mtft train` (on batch files from `mtft prepare ... --preset {preset}`) \
-             or import the authors' checkpoint with `mtft import {ckpt} --preset {preset} -o {file}`, \
-             then use mtft.Model.load(\"{file}\"), or put the file in the folder named by MTFT_MODELS.",
+            "no default weights for the {preset} preset: put {file} in one of: {searched} \
+             (or set MTFT_MODELS), or use mtft.Model.load(path). This mtft package ships none \
+             for {preset} (a wheel includes the repository's models/{file} when it is there at \
+             build time). Train one (`mtft prepare LOGS --preset {preset} -o prepared/` then \
+             `mtft train --data prepared/ -o models/{file}`), or import the authors' checkpoint \
+             (`mtft import {ckpt} --preset {preset} -o models/{file}`).",
             ckpt = released_checkpoint(preset),
         )))
     }

@@ -72,8 +72,7 @@ def test_missing_file_is_file_not_found_with_the_cli_message(mtft_bin, tmp_path)
     missing = tmp_path / "missing.safetensors"
     with pytest.raises(FileNotFoundError) as e:
         mtft.read_batch(missing)
-    proc = run_cli(mtft_bin, "predict", "--weights", TINY_WEIGHTS, "--input", missing,
-                   "--output", tmp_path / "o.safetensors", check=False)
+    proc = run_cli(mtft_bin, "info", "--batch", missing, check=False)
     assert str(e.value) == f"{missing}: No such file or directory (os error 2)"
     assert str(e.value) in cli_errors(proc)
 
@@ -89,8 +88,7 @@ def test_not_a_batch_file_is_a_value_error_with_the_cli_message(mtft_bin, tmp_pa
     with pytest.raises(ValueError) as e:
         mtft.read_batch(junk)
     assert str(junk) in str(e.value) and "not a safetensors file" in str(e.value)
-    proc = run_cli(mtft_bin, "predict", "--weights", TINY_WEIGHTS, "--input", junk,
-                   "--output", tmp_path / "o.safetensors", check=False)
+    proc = run_cli(mtft_bin, "info", "--batch", junk, check=False)
     assert str(e.value) in cli_errors(proc)
 
 

@@ -1,9 +1,12 @@
 """mtft.metrics against the definitions (MODEL.md, evaluation conventions) in NumPy."""
 
+import json
+
 import numpy as np
 import pytest
 
 import mtft
+from conftest import LOGS, TINY_WEIGHTS, hide_steps, run_cli
 
 
 def reference(pred, fut, steps, threshold=2.0):
@@ -62,3 +65,14 @@ def test_metric_errors():
         mtft.metrics(a, a, preset="highd", horizons=[0.3])
     with pytest.raises(ValueError, match="disagrees with the highd preset"):
         mtft.metrics(a, a, preset="highd", rate_hz=10.0)
+
+
+def test_metrics_equal_mtft_eval_on_the_same_predictions(mtft_bin, tiny_model, tmp_path):
+    batch = hide_steps(mtft.prepare(LOGS / "highd" / "01_tracks.csv", preset="highd"), seed=3)
+    batch_file, pred_file, table = (tmp_path / n for n in ("b.safetensors", "p.safetensors", "t.json"))
+    mtft.write_batch(batch_file, batch)
+    run_cli(mtft_bin, "predict", "--weights", TINY_WEIGHTS, "--input", batch_file, "--output", pred_file)
+    run_cli(mtft_bin, "eval", "-i", batch_file, "--predictions", pred_file, "-o", table, "-q")
+    (row,) = json.loads(table.read_text())["rows"]
+    pred = tiny_model.predict(batch["history"], batch["observed"], batch["scene_sizes"])
+    assert mtft.metrics(pred, batch["future"], preset="highd") == row["metrics"]

@@ -49,6 +49,7 @@ def test_load_errors_match_the_cli(mtft_bin, tmp_path):
 
 def test_default_without_shipped_weights_says_how_to_get_them(monkeypatch, tmp_path):
     monkeypatch.setenv("MTFT_MODELS", str(tmp_path))
+    monkeypatch.chdir(tmp_path)  # no ./models here
     package_models = pathlib.Path(mtft.__file__).parent / "models" / "ngsim.safetensors"
     if package_models.exists():
         pytest.skip("this build ships an ngsim model")
@@ -61,21 +62,32 @@ def test_default_without_shipped_weights_says_how_to_get_them(monkeypatch, tmp_p
         mtft.Model.default("mars")
 
 
-def test_default_loads_from_mtft_models(monkeypatch, tmp_path, tiny_model):
-    shutil.copy(TINY_WEIGHTS, tmp_path / "highd.safetensors")
-    monkeypatch.setenv("MTFT_MODELS", str(tmp_path))
-    m = mtft.Model.default("highd")
+def test_default_loads_from_mtft_models_then_dot_models(monkeypatch, tmp_path, tiny_model):
+    (tmp_path / "env").mkdir()
+    (tmp_path / "models").mkdir()
+    shutil.copy(TINY_WEIGHTS, tmp_path / "models" / "highd.safetensors")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MTFT_MODELS", str(tmp_path / "env"))
+    m = mtft.Model.default("highd")  # ./models, as the CLI
     assert m.config == tiny_model.config
-    assert pathlib.Path(m.path) == tmp_path / "highd.safetensors"
+    assert pathlib.Path(m.path) == pathlib.Path("models") / "highd.safetensors"
+    shutil.copy(TINY_WEIGHTS, tmp_path / "env" / "highd.safetensors")
+    assert pathlib.Path(mtft.Model.default("highd").path) == tmp_path / "env" / "highd.safetensors"
+    # A file of another preset is refused by its recorded config.
+    shutil.copy(TINY_WEIGHTS, tmp_path / "env" / "ngsim.safetensors")
+    with pytest.raises(ValueError, match="highd"):
+        mtft.Model.default("ngsim")
 
 
-def test_shipped_default_models_load():
+def test_shipped_default_models_load(monkeypatch, tmp_path):
     shipped = sorted((pathlib.Path(mtft.__file__).parent / "models").glob("*.safetensors"))
     if not shipped:
         pytest.skip("this build ships no default model (models/ was empty at build time)")
+    monkeypatch.delenv("MTFT_MODELS", raising=False)
+    monkeypatch.chdir(tmp_path)
     for f in shipped:
         m = mtft.Model.default(f.stem)
-        assert m.preset == f.stem
+        assert m.preset == f.stem and pathlib.Path(m.path) == f
 
 
 def test_typed_package():

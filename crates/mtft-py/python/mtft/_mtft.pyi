@@ -104,9 +104,10 @@ class Model:
         """
     @staticmethod
     def default(preset: _Preset) -> "Model":
-        """The model shipped with the package (``mtft/models/<preset>.safetensors``, or
-        ``$MTFT_MODELS/<preset>.safetensors``); ``FileNotFoundError`` saying how to make
-        the weights (``mtft train``, ``mtft import``) when there is none."""
+        """The default model of ``preset``: ``<preset>.safetensors`` in ``$MTFT_MODELS``,
+        in ``./models`` (as the ``mtft`` command), or shipped in the package
+        (``mtft/models/``); ``FileNotFoundError`` saying how to make the weights
+        (``mtft train``, ``mtft import``) when there is none."""
     def predict(self, history: _ArrayLike, observed: _ArrayLike, scene_sizes: _ArrayLike) -> npt.NDArray[np.float32]:
         """Predictions ``[B, T, 2]`` float32 from ``history`` ``[N, L, 2]``, ``observed``
         ``[N, L]`` and ``scene_sizes`` ``[B]``. Any float/int dtype or memory layout is
