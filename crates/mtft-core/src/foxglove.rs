@@ -8,6 +8,8 @@
 //! Times are `{"sec", "nsec"}` (seconds clamped to 0 .. 2^32 - 1), positions in metres
 //! in the frame named by `frame_id`.
 
+use std::fmt::Write as _;
+
 use serde_json::{json, Value};
 
 /// The schema name Foxglove looks for.
@@ -21,8 +23,17 @@ pub const FRAME_ID: &str = "map";
 pub struct Color(pub f64, pub f64, pub f64, pub f64);
 
 impl Color {
-    fn json(self) -> Value {
-        json!({"r": self.0, "g": self.1, "b": self.2, "a": self.3})
+    fn write(self, out: &mut String) {
+        let _ = write!(out, r#"{{"r":{},"g":{},"b":{},"a":{}}}"#, f(self.0), f(self.1), f(self.2), f(self.3));
+    }
+}
+
+/// A finite number as JSON (non-finite values, which JSON cannot hold, become 0).
+fn f(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        0.0
     }
 }
 
@@ -48,93 +59,123 @@ pub fn nanos(t: f64) -> u64 {
     s * 1_000_000_000 + u64::from(n)
 }
 
-pub fn time(t: f64) -> Value {
+fn write_time(out: &mut String, t: f64) {
     let (sec, nsec) = sec_nsec(t);
-    json!({"sec": sec, "nsec": nsec})
+    let _ = write!(out, r#"{{"sec":{sec},"nsec":{nsec}}}"#);
 }
 
-/// A non-negative duration.
-pub fn duration(d: f64) -> Value {
-    time(d)
+fn write_pose(out: &mut String, x: f64, y: f64, z: f64, yaw: f64) {
+    let _ = write!(
+        out,
+        r#"{{"position":{{"x":{},"y":{},"z":{}}},"orientation":{{"x":0,"y":0,"z":{},"w":{}}}}}"#,
+        f(x),
+        f(y),
+        f(z),
+        f((yaw / 2.0).sin()),
+        f((yaw / 2.0).cos())
+    );
 }
 
-fn pose(x: f64, y: f64, z: f64, yaw: f64) -> Value {
-    json!({
-        "position": {"x": x, "y": y, "z": z},
-        "orientation": {"x": 0.0, "y": 0.0, "z": (yaw / 2.0).sin(), "w": (yaw / 2.0).cos()}
-    })
+fn write_str(out: &mut String, s: &str) {
+    out.push_str(&serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into()));
 }
 
-/// A line strip through `points` at height `z`, `thickness_px` screen pixels wide.
-pub fn line_strip(points: &[[f64; 2]], z: f64, color: Color, thickness_px: f64) -> Value {
-    json!({
-        "type": 0,
-        "pose": pose(0.0, 0.0, 0.0, 0.0),
-        "thickness": thickness_px,
-        "scale_invariant": true,
-        "points": points.iter().map(|p| json!({"x": p[0], "y": p[1], "z": z})).collect::<Vec<_>>(),
-        "color": color.json(),
-        "colors": [],
-        "indices": [],
-    })
+/// A line strip through `points` at height `z`, `thickness_px` screen pixels wide
+/// (JSON text of a `foxglove.LinePrimitive`).
+pub fn line_strip(points: &[[f64; 2]], z: f64, color: Color, thickness_px: f64) -> String {
+    let mut o = String::with_capacity(120 + points.len() * 40);
+    o.push_str(r#"{"type":0,"pose":"#);
+    write_pose(&mut o, 0.0, 0.0, 0.0, 0.0);
+    let _ = write!(o, r#","thickness":{},"scale_invariant":true,"points":["#, f(thickness_px));
+    for (i, p) in points.iter().enumerate() {
+        if i > 0 {
+            o.push(',');
+        }
+        let _ = write!(o, r#"{{"x":{},"y":{},"z":{}}}"#, f(p[0]), f(p[1]), f(z));
+    }
+    o.push_str(r#"],"color":"#);
+    color.write(&mut o);
+    o.push_str(r#","colors":[],"indices":[]}"#);
+    o
 }
 
-/// A box centred at `(x, y, z)`, turned by `yaw` about z, of `size` (length, width, height).
-pub fn cube(x: f64, y: f64, z: f64, yaw: f64, size: [f64; 3], color: Color) -> Value {
-    json!({
-        "pose": pose(x, y, z, yaw),
-        "size": {"x": size[0], "y": size[1], "z": size[2]},
-        "color": color.json(),
-    })
+/// A box centred at `(x, y, z)`, turned by `yaw` about z, of `size` (length, width,
+/// height) (JSON text of a `foxglove.CubePrimitive`).
+pub fn cube(x: f64, y: f64, z: f64, yaw: f64, size: [f64; 3], color: Color) -> String {
+    let mut o = String::with_capacity(200);
+    o.push_str(r#"{"pose":"#);
+    write_pose(&mut o, x, y, z, yaw);
+    let _ = write!(o, r#","size":{{"x":{},"y":{},"z":{}}},"color":"#, f(size[0]), f(size[1]), f(size[2]));
+    color.write(&mut o);
+    o.push('}');
+    o
 }
 
-/// A text label facing the camera.
-pub fn text(x: f64, y: f64, z: f64, text: &str, color: Color, font_px: f64) -> Value {
-    json!({
-        "pose": pose(x, y, z, 0.0),
-        "billboard": true,
-        "font_size": font_px,
-        "scale_invariant": true,
-        "color": color.json(),
-        "text": text,
-    })
+/// A text label facing the camera (JSON text of a `foxglove.TextPrimitive`).
+pub fn text(x: f64, y: f64, z: f64, text: &str, color: Color, font_px: f64) -> String {
+    let mut o = String::with_capacity(200);
+    o.push_str(r#"{"pose":"#);
+    write_pose(&mut o, x, y, z, 0.0);
+    let _ = write!(o, r#","billboard":true,"font_size":{},"scale_invariant":true,"color":"#, f(font_px));
+    color.write(&mut o);
+    o.push_str(r#","text":"#);
+    write_str(&mut o, text);
+    o.push('}');
+    o
 }
 
-/// The primitives of one entity.
+/// The primitives of one entity (each the JSON text of one primitive).
 #[derive(Debug, Default)]
 pub struct Entity {
     pub id: String,
-    pub lines: Vec<Value>,
-    pub cubes: Vec<Value>,
-    pub texts: Vec<Value>,
+    pub lines: Vec<String>,
+    pub cubes: Vec<String>,
+    pub texts: Vec<String>,
     pub metadata: Vec<(String, String)>,
 }
 
 impl Entity {
-    /// The entity as of `t`, removed after `lifetime` seconds unless replaced.
-    pub fn json(&self, t: f64, lifetime: f64) -> Value {
-        json!({
-            "timestamp": time(t),
-            "frame_id": FRAME_ID,
-            "id": self.id,
-            "lifetime": duration(lifetime),
-            "frame_locked": false,
-            "metadata": self.metadata.iter().map(|(k, v)| json!({"key": k, "value": v})).collect::<Vec<_>>(),
-            "arrows": [],
-            "cubes": self.cubes,
-            "spheres": [],
-            "cylinders": [],
-            "lines": self.lines,
-            "triangles": [],
-            "texts": self.texts,
-            "models": [],
-        })
+    /// The entity as of `t`, removed after `lifetime` seconds unless replaced (JSON text
+    /// of a `foxglove.SceneEntity`).
+    pub fn json(&self, t: f64, lifetime: f64) -> String {
+        let list = |o: &mut String, name: &str, items: &[String]| {
+            let _ = write!(o, r#","{name}":[{}]"#, items.join(","));
+        };
+        let mut o = String::with_capacity(300 + self.lines.iter().chain(&self.cubes).chain(&self.texts).map(String::len).sum::<usize>());
+        o.push_str(r#"{"timestamp":"#);
+        write_time(&mut o, t);
+        let _ = write!(o, r#","frame_id":"{FRAME_ID}","id":"#);
+        write_str(&mut o, &self.id);
+        o.push_str(r#","lifetime":"#);
+        write_time(&mut o, lifetime);
+        o.push_str(r#","frame_locked":false,"metadata":["#);
+        for (i, (k, v)) in self.metadata.iter().enumerate() {
+            if i > 0 {
+                o.push(',');
+            }
+            o.push_str(r#"{"key":"#);
+            write_str(&mut o, k);
+            o.push_str(r#","value":"#);
+            write_str(&mut o, v);
+            o.push('}');
+        }
+        o.push(']');
+        list(&mut o, "arrows", &[]);
+        list(&mut o, "cubes", &self.cubes);
+        list(&mut o, "spheres", &[]);
+        list(&mut o, "cylinders", &[]);
+        list(&mut o, "lines", &self.lines);
+        list(&mut o, "triangles", &[]);
+        list(&mut o, "texts", &self.texts);
+        list(&mut o, "models", &[]);
+        o.push('}');
+        o
     }
 }
 
-/// A SceneUpdate message body: the entities, no deletions.
-pub fn scene_update(entities: Vec<Value>) -> Value {
-    json!({"deletions": [], "entities": entities})
+/// A SceneUpdate message body from entities' JSON texts, no deletions.
+pub fn scene_update(entities: &[String]) -> String {
+    format!(r#"{{"deletions":[],"entities":[{}]}}"#, entities.join(","))
 }
 
 fn number(description: &str) -> Value {
@@ -309,6 +350,24 @@ mod tests {
         assert_eq!(sec_nsec(2.9999999999), (3, 0));
         // f64 holds a time of 3e8 s to about 60 ns.
         assert!(nanos(315_971_499.025).abs_diff(315_971_499_025_000_000) < 100);
+    }
+
+    #[test]
+    fn primitives_are_valid_json() {
+        let e = Entity {
+            id: "a\"b".into(),
+            lines: vec![line_strip(&[[1.0, 2.0], [3.0, f64::NAN]], 0.1, Color(1.0, 0.0, 0.0, 1.0), 2.0)],
+            cubes: vec![cube(1.0, 2.0, 0.5, 0.3, [4.5, 1.8, 1.5], Color(0.0, 0.0, 1.0, 0.5))],
+            texts: vec![text(0.0, 0.0, 1.0, "id \u{e9}\n", Color(1.0, 1.0, 1.0, 1.0), 12.0)],
+            metadata: vec![("k".into(), "v".into())],
+        };
+        let v: Value = serde_json::from_str(&scene_update(&[e.json(1.25, 0.5)])).unwrap();
+        let ent = &v["entities"][0];
+        assert_eq!(ent["id"], "a\"b");
+        assert_eq!(ent["timestamp"], json!({"sec": 1, "nsec": 250_000_000}));
+        assert_eq!(ent["lines"][0]["points"][1]["y"], 0, "NaN becomes 0");
+        assert_eq!(ent["texts"][0]["text"], "id \u{e9}\n");
+        assert!((ent["cubes"][0]["pose"]["orientation"]["z"].as_f64().unwrap() - 0.15f64.sin()).abs() < 1e-12);
     }
 
     #[test]

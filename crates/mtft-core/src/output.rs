@@ -523,9 +523,9 @@ impl Predictions {
         events.sort_by_key(|e| (e.0, e.1, e.2));
 
         let mut seq: HashMap<u16, u32> = HashMap::new();
-        let mut write = |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &Value| {
+        let mut write = |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &str| {
             let s = seq.entry(channel).or_insert(0);
-            let data = serde_json::to_vec(body).unwrap_or_default();
+            let data = body.as_bytes();
             let header = ::mcap::records::MessageHeader {
                 channel_id: channel,
                 sequence: *s,
@@ -533,7 +533,7 @@ impl Predictions {
                 publish_time: ns,
             };
             *s = s.wrapping_add(1);
-            w.write_to_known_channel(&header, &data)
+            w.write_to_known_channel(&header, data)
         };
         for (ns, _, _, what) in events {
             match what {
@@ -559,45 +559,67 @@ impl Predictions {
     }
 
     /// The `/mtft/predictions` message and the SceneUpdate of one prediction time.
-    fn prediction_frame(&self, rec: &str, t: f64, lifetime: f64, idx: &[usize]) -> (Value, Value) {
-        let mut items = Vec::with_capacity(idx.len());
+    fn prediction_frame(&self, rec: &str, t: f64, lifetime: f64, idx: &[usize]) -> (String, String) {
+        #[derive(Serialize)]
+        struct Point {
+            time: f64,
+            x: f64,
+            y: f64,
+        }
+        #[derive(Serialize)]
+        struct ModelPoints<'a> {
+            model: &'a str,
+            points: Vec<Point>,
+        }
+        #[derive(Serialize)]
+        struct Target<'a> {
+            target_id: &'a str,
+            history: Vec<Point>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            truth: Option<Vec<Point>>,
+            predictions: Vec<ModelPoints<'a>>,
+        }
+        #[derive(Serialize)]
+        struct Frame<'a> {
+            timestamp: f64,
+            recording: &'a str,
+            rate_hz: f64,
+            targets: Vec<Target<'a>>,
+        }
+        let mut targets = Vec::with_capacity(idx.len());
         let mut entities = Vec::with_capacity(idx.len());
         for &i in idx {
             let sc = &self.scenes[i];
-            let timed = |pts: &[[f64; 2]]| -> Vec<Value> {
+            let timed = |pts: &[[f64; 2]]| -> Vec<Point> {
                 pts.iter()
                     .enumerate()
-                    .map(|(k, p)| json!({"time": self.step_time(sc, k + 1), "x": p[0], "y": p[1]}))
+                    .map(|(k, p)| Point { time: self.step_time(sc, k + 1), x: p[0], y: p[1] })
                     .collect()
             };
             let l = sc.history.len();
-            let history: Vec<Value> = sc
+            let history: Vec<Point> = sc
                 .history
                 .iter()
                 .enumerate()
                 .filter_map(|(s, p)| {
-                    p.map(|p| {
-                        let back = (l - 1 - s) as f64 / self.rate_hz;
-                        json!({"time": round6(sc.prediction_time - back), "x": p[0], "y": p[1]})
+                    p.map(|p| Point {
+                        time: round6(sc.prediction_time - (l - 1 - s) as f64 / self.rate_hz),
+                        x: p[0],
+                        y: p[1],
                     })
                 })
                 .collect();
-            let mut item = serde_json::Map::new();
-            item.insert("target_id".into(), json!(sc.target_id));
-            item.insert("history".into(), json!(history));
-            if let Some(tr) = &sc.truth {
-                item.insert("truth".into(), json!(timed(tr)));
-            }
-            item.insert(
-                "predictions".into(),
-                json!(self
+            targets.push(Target {
+                target_id: &sc.target_id,
+                history,
+                truth: sc.truth.as_deref().map(timed),
+                predictions: self
                     .models
                     .iter()
                     .zip(&sc.predicted)
-                    .map(|(m, p)| json!({"model": m, "points": timed(p)}))
-                    .collect::<Vec<_>>()),
-            );
-            items.push(Value::Object(item));
+                    .map(|(m, p)| ModelPoints { model: m, points: timed(p) })
+                    .collect(),
+            });
 
             let observed: Vec<[f64; 2]> = sc.history.iter().flatten().copied().collect();
             let mut lines = Vec::new();
@@ -628,8 +650,8 @@ impl Predictions {
             };
             entities.push(ent.json(t, lifetime));
         }
-        let body = json!({"timestamp": t, "recording": rec, "rate_hz": self.rate_hz, "targets": items});
-        (body, foxglove::scene_update(entities))
+        let body = Frame { timestamp: t, recording: rec, rate_hz: self.rate_hz, targets };
+        (serde_json::to_string(&body).unwrap_or_default(), foxglove::scene_update(&entities))
     }
 
     /// Scenes grouped by (recording, prediction time), in order of first appearance:
@@ -677,36 +699,49 @@ fn track_frame(
     lifetime: f64,
     objects: &[(usize, usize)],
     targets: Option<&BTreeSet<&str>>,
-) -> (Value, Value) {
+) -> (String, String) {
+    #[derive(Serialize)]
+    struct Object<'a> {
+        id: &'a str,
+        x: f64,
+        y: f64,
+        #[serde(rename = "type", skip_serializing_if = "str::is_empty")]
+        kind: &'a str,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        length: Option<f64>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        width: Option<f64>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        lane: Option<i32>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        target: Option<bool>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        direction: Option<i8>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        axes: Option<[f64; 4]>,
+    }
+    #[derive(Serialize)]
+    struct Frame<'a> {
+        timestamp: f64,
+        objects: Vec<Object<'a>>,
+    }
     let mut objs = Vec::with_capacity(objects.len());
     let mut entities = Vec::with_capacity(objects.len());
     for &(ti, si) in objects {
         let tr = &rec.tracks[ti];
         let (x, y) = (tr.x[si], tr.y[si]);
-        let mut o = serde_json::Map::new();
-        o.insert("id".into(), json!(tr.id));
-        o.insert("x".into(), json!(x));
-        o.insert("y".into(), json!(y));
-        if !tr.kind.is_empty() {
-            o.insert("type".into(), json!(tr.kind));
-        }
-        if let Some([l, wd]) = tr.size {
-            o.insert("length".into(), json!(l));
-            o.insert("width".into(), json!(wd));
-        }
-        if let Some(&l) = tr.lane.get(si).filter(|&&l| l != crate::data::NO_LANE) {
-            o.insert("lane".into(), json!(l));
-        }
-        if tr.target {
-            o.insert("target".into(), json!(true));
-        }
-        if tr.direction != 0 {
-            o.insert("direction".into(), json!(tr.direction));
-        }
-        if tr.axes != IDENTITY {
-            o.insert("axes".into(), json!(tr.axes));
-        }
-        objs.push(Value::Object(o));
+        objs.push(Object {
+            id: &tr.id,
+            x,
+            y,
+            kind: &tr.kind,
+            length: tr.size.map(|s| s[0]),
+            width: tr.size.map(|s| s[1]),
+            lane: tr.lane.get(si).copied().filter(|&l| l != crate::data::NO_LANE),
+            target: tr.target.then_some(true),
+            direction: (tr.direction != 0).then_some(tr.direction),
+            axes: (tr.axes != IDENTITY).then_some(tr.axes),
+        });
         let [len, wid] = tr.size.unwrap_or([4.5, 1.8]);
         let is_target = tr.target || targets.is_some_and(|s| s.contains(tr.id.as_str()));
         let color = if is_target { TARGET_BOX } else { OTHER_BOX };
@@ -719,7 +754,8 @@ fn track_frame(
         };
         entities.push(ent.json(t, lifetime));
     }
-    (json!({"timestamp": t, "objects": objs}), foxglove::scene_update(entities))
+    let frame = Frame { timestamp: t, objects: objs };
+    (serde_json::to_string(&frame).unwrap_or_default(), foxglove::scene_update(&entities))
 }
 
 /// The frames of a recording: `(time, lifetime until the next frame, (track, sample))`.
