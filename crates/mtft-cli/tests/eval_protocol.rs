@@ -10,7 +10,7 @@ use mtft_core::batch::{write_prediction, PRESET_KEY};
 use mtft_core::Batch;
 
 macro_rules! args {
-    ($($x:expr),* $(,)?) => { vec![$(std::ffi::OsString::from(&$x)),*] };
+    ($($x:expr),* $(,)?) => { [$(std::ffi::OsString::from(&$x)),*] };
 }
 
 fn fixtures() -> PathBuf {

@@ -20,7 +20,7 @@ fn tiny() -> PathBuf {
 
 /// `args!["predict", path, ...]`: any mix of strings and paths.
 macro_rules! args {
-    ($($x:expr),* $(,)?) => { vec![$(std::ffi::OsString::from(&$x)),*] };
+    ($($x:expr),* $(,)?) => { [$(std::ffi::OsString::from(&$x)),*] };
 }
 
 fn mtft<S: AsRef<OsStr>>(args: &[S]) -> Output {
@@ -161,7 +161,7 @@ fn outputs_are_deterministic_byte_for_byte() {
         for k in 0..2 {
             let out = dir.path().join(format!("p{k}.{}", if ext == "svg" { "csv" } else { ext }));
             let svg = dir.path().join(format!("p{k}.svg"));
-            let mut args = args![
+            let mut args: Vec<std::ffi::OsString> = args![
                 "predict",
                 "-i",
                 logs("highd/01_tracks.csv"),
@@ -171,7 +171,7 @@ fn outputs_are_deterministic_byte_for_byte() {
                 tiny(),
                 "-m",
                 "mtft,kf-ca",
-            ];
+            ].to_vec();
             if ext == "svg" {
                 args.extend(args!["--plot", svg]);
             }

@@ -858,7 +858,7 @@ mod tests {
             }
             e.finish().unwrap().to_csv()
         };
-        assert_eq!(run(&[0..10]), run(&[0..3, 3..4, 4..10]));
+        assert_eq!(run(&[0..5, 5..10]), run(&[0..3, 3..4, 4..10]));
     }
 
     #[test]

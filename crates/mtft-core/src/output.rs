@@ -758,8 +758,12 @@ fn track_frame(
     (serde_json::to_string(&frame).unwrap_or_default(), foxglove::scene_update(&entities))
 }
 
-/// The frames of a recording: `(time, lifetime until the next frame, (track, sample))`.
-fn frames(rec: &Recording) -> Vec<(f64, f64, Vec<(usize, usize)>)> {
+/// One frame of a recording: time, lifetime until the next frame, (track, sample) of
+/// each object in it.
+type Frame = (f64, f64, Vec<(usize, usize)>);
+
+/// The frames of a recording, in time order.
+fn frames(rec: &Recording) -> Vec<Frame> {
     let mut all: Vec<(f64, usize, usize)> = rec
         .tracks
         .iter()
@@ -767,7 +771,7 @@ fn frames(rec: &Recording) -> Vec<(f64, f64, Vec<(usize, usize)>)> {
         .flat_map(|(ti, t)| t.t.iter().enumerate().map(move |(i, &time)| (time, ti, i)))
         .collect();
     all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    let mut out: Vec<(f64, f64, Vec<(usize, usize)>)> = Vec::new();
+    let mut out: Vec<Frame> = Vec::new();
     for (t, ti, si) in all {
         match out.last_mut() {
             Some(last) if last.0 == t => last.2.push((ti, si)),
