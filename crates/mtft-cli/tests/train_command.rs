@@ -42,6 +42,10 @@ fn trains_keeps_the_best_model_and_resumes() {
     let csv = std::fs::read_to_string(d("m.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5, "{csv}");
     assert!(csv.lines().last().unwrap().starts_with("4,"));
+
+    // Fine-tuning from the model file: its config (D = 8) is taken over.
+    let o = ok(mtft(&["train", "--train", &all, "--val", &all, "-o", &d("f.safetensors"), "--init", &d("m.safetensors"), "--epochs", "1", "--batch-size", "4"]));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("D = 8"));
 }
 
 #[test]

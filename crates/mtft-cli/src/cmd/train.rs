@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use mtft_core::train::{EpochRecord, Loss, TrainOptions, Trainer};
-use mtft_core::{Batch, Config, Preset, Storage, Variant};
+use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 
 /// Train MTFT (or an ablation) on batch files made by `mtft prepare`.
 ///
@@ -74,6 +74,10 @@ pub struct Args {
     /// Scenes per epoch (default: all); validation and checkpoints come every epoch.
     #[arg(long, value_name = "N")]
     pub epoch_scenes: Option<usize>,
+    /// Start from these weights (a model file) with a fresh optimiser, e.g. to continue
+    /// the shipped default on more data; its config replaces --preset/--variant/--hidden.
+    #[arg(long, value_name = "FILE", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
     /// Resume from a state file written by an earlier run (--epochs may extend it).
     #[arg(long, value_name = "FILE")]
     pub resume: Option<PathBuf>,
@@ -142,7 +146,15 @@ pub fn run(args: Args) -> Result<()> {
                 (Some(p), _) | (None, Some(p)) => p,
                 (None, None) => bail!("the batch files do not record a preset: give --preset"),
             };
-            let config = Config::preset(preset).with_variant(args.variant).with_hidden(args.hidden);
+            let (config, init) = match &args.init {
+                Some(path) => {
+                    let options = mtft_core::LoadOptions { preset: Some(preset), variant: None };
+                    let (config, tensors) = weights::load(path, &options)
+                        .with_context(|| format!("loading --init {}", path.display()))?;
+                    (config, Some(tensors))
+                }
+                None => (Config::preset(preset).with_variant(args.variant).with_hidden(args.hidden), None),
+            };
             let mut options = TrainOptions::released(&config);
             options.epochs = args.epochs.unwrap_or(options.epochs);
             options.batch_size = args.batch_size;
@@ -154,7 +166,10 @@ pub fn run(args: Args) -> Result<()> {
             options.hide_hi = args.hide_hi;
             options.seed = args.seed;
             options.epoch_scenes = args.epoch_scenes;
-            Trainer::new(&config, options)?
+            match init {
+                Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
+                None => Trainer::new(&config, options)?,
+            }
         }
     };
     let epochs = trainer.options.epochs;
