@@ -334,3 +334,13 @@ fn plots_draw_the_chosen_targets() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no prediction for target 99"), "{}", stderr(&o));
 }
+
+#[test]
+fn an_imported_pth_checkpoint_takes_the_preset_of_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
+    let input = logs("highd/01_tracks.csv");
+    ok(&mtft(&args!["predict", "-i", input, "-o", a, "-w", fixtures().join("tiny/tiny.pth")]));
+    ok(&mtft(&args!["predict", "-i", input, "-o", b, "-w", tiny()]));
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+}

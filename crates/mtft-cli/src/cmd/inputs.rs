@@ -347,14 +347,26 @@ pub fn plural(n: usize, what: &str) -> String {
 
 /// Loads weights, naming the file in the error.
 pub fn load(path: &Path, args: &ModelArgs) -> Result<Mtft> {
+    load_as(path, args, args.preset)
+}
+
+fn load_as(path: &Path, args: &ModelArgs, preset: Option<Preset>) -> Result<Mtft> {
     Mtft::load(
         path,
         &LoadOptions {
-            preset: args.preset,
+            preset,
             variant: args.variant,
         },
     )
     .with_context(|| format!("loading weights {}", path.display()))
+}
+
+/// A PyTorch checkpoint (a zip archive): it records no preset.
+fn is_pth(path: &Path) -> bool {
+    let mut head = [0u8; 2];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok_and(|_| &head == b"PK")
 }
 
 /// Two presets a model can be used across: same rate, same kind of road.
@@ -372,25 +384,38 @@ pub struct Resolved {
 }
 
 /// Loads the models of `specs`. Weights named on the command line are loaded first, so
-/// their errors come before any input is read; `input_preset` is called only when no
-/// flag or weight file fixes the preset.
+/// their errors come before any input is read; `input_preset` is called (once) only when
+/// no flag or weight file fixes the preset, or for a `.pth` checkpoint without --preset.
 pub fn resolve(specs: &[ModelSpec], args: &ModelArgs, input_preset: impl FnOnce() -> Result<Preset>) -> Result<Resolved> {
+    // The input's preset, asked for at most once.
+    let mut ask = Some(input_preset);
+    let mut from_input: Option<Preset> = None;
+    let mut input = move || -> Result<Preset> {
+        if let Some(f) = ask.take() {
+            from_input = Some(f()?);
+        }
+        from_input.context("the input's preset")
+    };
     let mut loaded: Vec<(usize, Mtft)> = Vec::new();
     for (i, s) in specs.iter().enumerate() {
-        match s {
-            ModelSpec::Mtft => {
-                if let Some(w) = &args.weights {
-                    loaded.push((i, load(w, args)?));
-                }
-            }
-            ModelSpec::Named(_, w) => loaded.push((i, load(w, args)?)),
-            ModelSpec::Baseline(_) => {}
+        let path = match s {
+            ModelSpec::Mtft => args.weights.as_deref(),
+            ModelSpec::Named(_, w) => Some(w.as_path()),
+            ModelSpec::Baseline(_) => None,
+        };
+        if let Some(path) = path {
+            // A .pth checkpoint without --preset takes the input's.
+            let preset = match args.preset {
+                None if is_pth(path) && std::fs::metadata(path).is_ok() => Some(input()?),
+                p => p,
+            };
+            loaded.push((i, load_as(path, args, preset)?));
         }
     }
     let preset = match (args.preset, loaded.first()) {
         (Some(p), _) => p,
         (None, Some((_, m))) => m.config().preset,
-        (None, None) => input_preset()?,
+        (None, None) => input()?,
     };
     if specs.contains(&ModelSpec::Mtft) && args.weights.is_none() {
         let i = specs.iter().position(|s| *s == ModelSpec::Mtft).unwrap_or(0);
