@@ -269,3 +269,34 @@ fn errors_are_explained() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no ground truth"), "{}", stderr(&o));
 }
+
+#[test]
+fn ablations_named_on_the_command_line_share_one_table() {
+    use mtft_core::{weights, Config, Preset, Storage, Variant};
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for (name, variant) in [("m-tf", Variant::MTf), ("v-tf", Variant::VTf)] {
+        let c = Config::preset(Preset::Highd).with_variant(variant).with_hidden(16);
+        let path = dir.path().join(format!("{name}.safetensors"));
+        weights::save(&path, &weights::init(&c, 3).unwrap(), &c, &BTreeMap::new(), Storage::F32).unwrap();
+        files.push(path);
+    }
+    let out = dir.path().join("t.csv");
+    let models = format!("mtft,m-tf={},v-tf={},cv", files[0].display(), files[1].display());
+    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "-w", tiny(), "--model", models, "--buckets", "60-90", "-o", out]);
+    ok(&o);
+    let t = table(&out);
+    let names: Vec<&str> = t.keys().filter(|k| k.0 == "(60,90%]").map(|k| k.1.as_str()).collect();
+    assert_eq!(names.len(), 4);
+    for m in ["mtft", "m-tf", "v-tf", "cv"] {
+        assert!(names.contains(&m), "{names:?}");
+    }
+    // Different weights, different numbers; the same masks for all (same scenes, same shares).
+    let row = |m: &str| &t[&("(60,90%]".to_string(), m.to_string())];
+    assert_ne!(row("m-tf")["ade"], row("v-tf")["ade"]);
+    assert_eq!(row("m-tf")["missing_share_mean"], row("cv")["missing_share_mean"]);
+    // A name given twice is refused.
+    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "--model", "cv,cv"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("`cv` is given twice"), "{}", stderr(&o));
+}
