@@ -11,6 +11,7 @@
 //! | length, width (optional) | `length`, `width` | same unit as x, y |
 //! | lane (optional) | `lane`, `lane_id` | integer |
 //! | target (optional) | `target` | 1/true marks the dataset's own target |
+//! | direction (optional) | `direction` | driving direction, highD's convention: 1 towards -x, 2 towards +x; sets the highway scene axes as for highD |
 //! | recording (optional) | `recording` | splits the file into several recordings |
 //!
 //! The delimiter is a comma, or a tab or semicolon when the header has those and no comma.
@@ -116,6 +117,7 @@ struct Columns {
     width: Option<usize>,
     lane: Option<usize>,
     target: Option<usize>,
+    direction: Option<usize>,
     recording: Option<usize>,
 }
 
@@ -182,6 +184,7 @@ fn columns(path: &Path, h: &Header, layout: &CsvLayout) -> DataResult<Columns> {
         width: h.find(&["width"]),
         lane: h.find(&["lane", "lane_id"]),
         target: h.find(&["target"]),
+        direction: h.find(&["direction"]),
         recording: h.find(&["recording"]),
     })
 }
@@ -216,7 +219,7 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
     let cols = columns(path, &header, &opts.layout)?;
     let metres = opts.layout.length_unit.to_metres();
     let mut needed = cols.time.max(cols.id).max(cols.x).max(cols.y);
-    for c in [cols.kind, cols.length, cols.width, cols.lane, cols.target, cols.recording]
+    for c in [cols.kind, cols.length, cols.width, cols.lane, cols.target, cols.direction, cols.recording]
         .into_iter()
         .flatten()
     {
@@ -282,13 +285,30 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
                 }
                 _ => None,
             };
-            Ok((t, id, x, y, kind, lane, target, size))
+            let direction = match cols.direction {
+                Some(c) => match cells.opt_int(c)? {
+                    None | Some(0) => 0,
+                    Some(1) => 1,
+                    Some(2) => 2,
+                    Some(v) => return Err(cells.err(c, format!("expected 1 or 2 (or empty), found {v}"))),
+                },
+                None => 0,
+            };
+            Ok((t, id, x, y, kind, lane, target, size, direction))
         })();
         match row {
-            Ok((t, id, x, y, kind, lane, target, size)) => {
+            Ok((t, id, x, y, kind, lane, target, size, direction)) => {
                 let tr = b.track(id, kind);
                 let info = &mut b.tracks[tr as usize];
                 info.target |= target;
+                if direction != 0 && info.direction == 0 {
+                    info.direction = direction;
+                    info.axes = if direction == 1 {
+                        super::highd::AXES_TOWARDS_MINUS_X
+                    } else {
+                        super::highd::AXES_TOWARDS_PLUS_X
+                    };
+                }
                 if info.size.is_none() {
                     info.size = size;
                 }
@@ -317,6 +337,7 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
 
 /// Writes recordings as a generic CSV (seconds, metres), rows ordered by recording, time,
 /// then track order. Numbers are written in the shortest form that reads back exactly.
+/// Scene axes other than the identity and highD's two are not kept (MCAP keeps them).
 /// The file is written whole or not at all.
 pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
     let text = to_csv_string(recordings);
@@ -329,6 +350,7 @@ pub fn to_csv_string(recordings: &[Recording]) -> String {
     let with_size = tracks().any(|t| t.size.is_some());
     let with_lane = tracks().any(|t| !t.lane.is_empty());
     let with_target = tracks().any(|t| t.target);
+    let with_direction = tracks().any(|t| t.direction != 0);
     let with_recording = recordings.len() > 1;
     let mut s = String::from("timestamp,track_id,object_type,x,y");
     if with_size {
@@ -339,6 +361,9 @@ pub fn to_csv_string(recordings: &[Recording]) -> String {
     }
     if with_target {
         s.push_str(",target");
+    }
+    if with_direction {
+        s.push_str(",direction");
     }
     if with_recording {
         s.push_str(",recording");
@@ -366,6 +391,13 @@ pub fn to_csv_string(recordings: &[Recording]) -> String {
             }
             if with_target {
                 s.push_str(if tr.target { ",1" } else { ",0" });
+            }
+            if with_direction {
+                if tr.direction == 0 {
+                    s.push(',');
+                } else {
+                    let _ = write!(s, ",{}", tr.direction);
+                }
             }
             if with_recording {
                 let name = rec.name.rsplit_once('#').map_or(rec.name.as_str(), |(_, n)| n);

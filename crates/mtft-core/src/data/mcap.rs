@@ -20,7 +20,8 @@
 //! A truncated or corrupted file gives the messages before the damage
 //! ([`McapRead::recordings`]) and an error saying where it stopped ([`McapRead::error`]).
 //! Chunks compressed with zstd or lz4 are read; a chunk claiming more than 1 GiB
-//! uncompressed is refused rather than allocated.
+//! uncompressed, or more than 2048 times its compressed size plus 1 MiB, is refused
+//! rather than allocated.
 
 use std::collections::BTreeMap;
 use std::io::Cursor;
@@ -70,6 +71,8 @@ pub const SCHEMA_JSON: &str = r#"{
 
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 const MAX_CHUNK: u64 = 1 << 30;
+/// A chunk may claim at most this many times its compressed size (plus 1 MiB).
+const MAX_RATIO: u64 = 2048;
 
 #[derive(Debug, Serialize, Deserialize)]
 struct FrameMsg {
@@ -256,43 +259,83 @@ impl Walker<'_> {
 
     fn chunk(&mut self, header: ::mcap::records::ChunkHeader, data: &[u8], offset: u64) -> DataResult<()> {
         let at = Location::offset(offset);
-        if !matches!(header.compression.as_str(), "" | "zstd" | "lz4") {
+        let path = self.path;
+        let limit = MAX_CHUNK.min(MAX_RATIO * data.len() as u64 + (1 << 20));
+        if header.uncompressed_size > limit {
             return Err(DataError::new(
-                self.path,
-                at,
-                format!("chunk compressed with unsupported `{}`", header.compression),
-            ));
-        }
-        if header.uncompressed_size > MAX_CHUNK {
-            return Err(DataError::new(
-                self.path,
-                at,
-                format!("chunk claims {} bytes uncompressed, more than the 1 GiB limit", header.uncompressed_size),
-            ));
-        }
-        if header.compression.is_empty() && header.uncompressed_size != data.len() as u64 {
-            return Err(DataError::new(
-                self.path,
+                path,
                 at,
                 format!(
-                    "uncompressed chunk claims {} bytes but holds {}",
+                    "chunk claims {} bytes uncompressed from {} compressed, more than the limit of {limit}",
                     header.uncompressed_size,
                     data.len()
                 ),
             ));
         }
-        let reader = ::mcap::read::ChunkReader::new(header, data)
-            .map_err(|e| DataError::new(self.path, at.clone(), format!("bad chunk: {e}")))?;
-        for (i, rec) in reader.enumerate() {
-            let rec = rec.map_err(|e| {
-                DataError::new(self.path, at.clone(), format!("chunk record {}: {e}", i + 1))
-            })?;
+        let size = header.uncompressed_size as usize;
+        let plain: std::borrow::Cow<[u8]> = match header.compression.as_str() {
+            "" => {
+                if size != data.len() {
+                    return Err(DataError::new(
+                        path,
+                        at,
+                        format!("uncompressed chunk claims {size} bytes but holds {}", data.len()),
+                    ));
+                }
+                std::borrow::Cow::Borrowed(data)
+            }
+            "zstd" => std::borrow::Cow::Owned(
+                zstd::bulk::decompress(data, size)
+                    .map_err(|e| DataError::new(path, at.clone(), format!("bad zstd chunk: {e}")))?,
+            ),
+            "lz4" => {
+                use std::io::Read;
+                let mut out = Vec::with_capacity(size);
+                lz4::Decoder::new(data)
+                    .and_then(|d| d.take(size as u64 + 1).read_to_end(&mut out))
+                    .map_err(|e| DataError::new(path, at.clone(), format!("bad lz4 chunk: {e}")))?;
+                std::borrow::Cow::Owned(out)
+            }
+            other => {
+                return Err(DataError::new(path, at, format!("chunk compressed with unsupported `{other}`")))
+            }
+        };
+        if plain.len() != size {
+            return Err(DataError::new(
+                path,
+                at,
+                format!("chunk decompresses to {} bytes, its header says {size}", plain.len()),
+            ));
+        }
+        // The chunk's records, with the same bounds checks as the top level.
+        let mut pos = 0usize;
+        let mut n = 0usize;
+        while pos < plain.len() {
+            n += 1;
             let mut inner = at.clone();
-            inner.column_name = Some(format!("chunk record {}", i + 1));
-            self.record(rec, &inner)?;
+            inner.column_name = Some(format!("chunk record {n}"));
+            let Some((opcode, body)) = record_at(&plain, pos) else {
+                return Err(DataError::new(path, inner, "chunk ends in the middle of a record"));
+            };
+            pos += 9 + body.len();
+            if matches!(opcode, ::mcap::records::op::SCHEMA | ::mcap::records::op::CHANNEL | ::mcap::records::op::MESSAGE) {
+                let rec = ::mcap::read::parse_record(opcode, body).map_err(|e| {
+                    DataError::new(path, inner.clone(), format!("malformed record (opcode {opcode:#04x}): {e}"))
+                })?;
+                self.record(rec, &inner)?;
+            }
         }
         Ok(())
     }
+}
+
+/// The record (opcode, body) starting at `pos`, when it fits in `bytes`.
+fn record_at(bytes: &[u8], pos: usize) -> Option<(u8, &[u8])> {
+    let opcode = *bytes.get(pos)?;
+    let len = u64::from_le_bytes(bytes.get(pos + 1..pos + 9)?.try_into().ok()?);
+    let len = usize::try_from(len).ok()?;
+    let body = bytes.get(pos + 9..(pos + 9).checked_add(len)?)?;
+    Some((opcode, body))
 }
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<McapRead> {

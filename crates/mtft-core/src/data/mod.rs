@@ -212,7 +212,7 @@ pub struct Recording {
     pub name: String,
     pub sources: Vec<PathBuf>,
     pub format: Format,
-    /// Sorted by first appearance in the log.
+    /// Ordered by first sample time, ties by first appearance in the file.
     pub tracks: Vec<Track>,
     /// The dataset's own prediction time (Argoverse: the 20th timestamp), seconds.
     pub prediction_time: Option<f64>,
@@ -371,7 +371,9 @@ impl RecordingBuilder {
                 ),
             ));
         }
-        // Back to order of first appearance (the builder's index order).
+        // Tracks by first sample time, ties in order of first appearance in the file: an
+        // order that a conversion (which writes frame by frame) preserves.
+        tracks.sort_by(|a, b| a.t[0].total_cmp(&b.t[0]));
         Ok(Recording {
             name,
             sources,

@@ -421,31 +421,35 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
     }
     let k_last = ((t_max + rule.tolerance - grid.anchor) / dt).floor() as i64;
     let k_first = ((t_min - rule.tolerance - grid.anchor) / dt).ceil() as i64;
-    let times: Vec<i64> = if rec.prediction_time.is_some() {
-        vec![0]
+    // Prediction steps `start, start + stride, ..., <= end` (only step 0 with the
+    // dataset's own prediction time). Stretches where no track is present are skipped,
+    // so a stray timestamp far from the rest costs nothing.
+    let (start, end, stride) = if rec.prediction_time.is_some() {
+        (0i64, 0i64, 1i64)
     } else {
-        let stride = opts.stride_steps() as i64;
-        let start = k_first + l - 1;
-        let end = k_last - t_len;
-        if end < start {
-            Vec::new()
-        } else {
-            (0..=(end - start) / stride).map(|j| start + j * stride).collect()
-        }
+        (k_first.saturating_add(l - 1), k_last.saturating_sub(t_len), opts.stride_steps() as i64)
     };
     let min_hist = opts.min_history.unwrap_or(opts.history_len);
     let neighbour_rule = opts.neighbour_rule();
     let mut scenes = Vec::new();
     let mut next = 0usize; // pieces[..next] have started
     let mut active: Vec<usize> = Vec::new();
-    for &k0 in &times {
-        stats.prediction_times += 1;
+    let mut k0 = start;
+    while k0 <= end {
         let (w0, w1) = (k0 - l + 1, k0);
         while next < pieces.len() && pieces[next].rs.first <= w1 {
             active.push(next);
             next += 1;
         }
         active.retain(|&p| pieces[p].rs.end() > w0);
+        if active.is_empty() {
+            // Jump to the first prediction step whose window reaches the next piece.
+            let Some(p) = pieces.get(next) else { break };
+            let ahead = p.rs.first - k0;
+            k0 += (ahead + stride - 1) / stride * stride;
+            continue;
+        }
+        stats.prediction_times += 1;
         // Pieces with an observed step in the window, in track order.
         let mut candidates: Vec<Candidate> = active
             .iter()
@@ -587,6 +591,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                 }
             }
         }
+        k0 += stride;
     }
     Ok((scenes, stats))
 }

@@ -1,0 +1,181 @@
+//! No input may make a reader (or the scene builder after it) panic: random bytes and
+//! mutations of real and hand-made files go through every reader.
+
+use std::path::{Path, PathBuf};
+
+use mtft_core::data::scene::{build_scenes, BuildOptions, TargetRule};
+use mtft_core::data::{highd, mcap, read_from_bytes, Format, ReadOptions, Recording};
+use mtft_core::Preset;
+use proptest::prelude::*;
+
+fn logs() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/logs")
+}
+
+fn seed_files() -> &'static [(Format, Vec<u8>)] {
+    static SEEDS: std::sync::OnceLock<Vec<(Format, Vec<u8>)>> = std::sync::OnceLock::new();
+    SEEDS.get_or_init(make_seeds)
+}
+
+fn make_seeds() -> Vec<(Format, Vec<u8>)> {
+    let read = |f: &str| std::fs::read(logs().join(f)).unwrap();
+    let head = |f: &str, n: usize| {
+        let b = read(f);
+        let mut cut = b.len().min(n);
+        while cut < b.len() && b[cut - 1] != b'\n' {
+            cut += 1;
+        }
+        b[..cut].to_vec()
+    };
+    let argo = head("argoverse1/148.csv", 12000);
+    let recs = read_from_bytes(Format::Argoverse, Path::new("a.csv"), &argo, &ReadOptions::default()).unwrap();
+    vec![
+        (Format::Argoverse, head("argoverse1/148.csv", 2500)),
+        (Format::Ngsim, head("ngsim/trajectories-0400-0415.txt", 2500)),
+        (Format::Ngsim, head("ngsim/combined.csv", 2500)),
+        (Format::Interaction, head("interaction/vehicle_tracks_000.csv", 2500)),
+        (Format::Csv, head("generic/jittered.csv", 2500)),
+        (Format::Mcap, mcap::to_bytes(&recs).unwrap()),
+        (Format::Mcap, mcap::to_bytes_with(&recs, None, Some(2048)).unwrap()),
+        (Format::Mcap, mcap::to_bytes_with(&recs, Some(::mcap::Compression::Lz4), Some(4096)).unwrap()),
+    ]
+}
+
+const READERS: [Format; 5] = [Format::Csv, Format::Ngsim, Format::Argoverse, Format::Interaction, Format::Mcap];
+
+fn exercise(recs: &[Recording]) {
+    for (preset, targets) in [(Preset::Argoverse, TargetRule::Auto), (Preset::Highd, TargetRule::All)] {
+        {
+            let opts = BuildOptions {
+                targets,
+                history_len: 4,
+                future_len: 3,
+                ..BuildOptions::new(preset)
+            };
+            for r in recs {
+                let _ = build_scenes(r, &opts);
+            }
+        }
+    }
+}
+
+/// Every reader, strict and skipping; the builder on whatever reads.
+fn run_all(bytes: &[u8]) {
+    for skip in [false, true] {
+        let opts = ReadOptions {
+            skip_bad_rows: skip,
+            ..ReadOptions::default()
+        };
+        for f in READERS {
+            if let Ok(recs) = read_from_bytes(f, Path::new("fuzz"), bytes, &opts) {
+                exercise(&recs);
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Edit {
+    Flip(usize, u8),
+    Delete(usize, usize),
+    Insert(usize, Vec<u8>),
+    Truncate(usize),
+}
+
+fn edit() -> impl Strategy<Value = Edit> {
+    prop_oneof![
+        (any::<usize>(), any::<u8>()).prop_map(|(i, b)| Edit::Flip(i, b)),
+        (any::<usize>(), 1usize..64).prop_map(|(i, n)| Edit::Delete(i, n)),
+        (
+            any::<usize>(),
+            prop::collection::vec(
+                prop_oneof![Just(b','), Just(b'\n'), Just(b'"'), Just(b'-'), Just(b'e'), Just(b'9'), Just(b' '), any::<u8>()],
+                1..16
+            )
+        )
+            .prop_map(|(i, v)| Edit::Insert(i, v)),
+        any::<usize>().prop_map(Edit::Truncate),
+    ]
+}
+
+fn apply(mut b: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
+    for e in edits {
+        if b.is_empty() {
+            break;
+        }
+        let n = b.len();
+        match e {
+            Edit::Flip(i, v) => b[i % n] ^= v | 1,
+            Edit::Delete(i, k) => {
+                let s = i % n;
+                b.drain(s..(s + k).min(n));
+            }
+            Edit::Insert(i, v) => {
+                let s = i % n;
+                b.splice(s..s, v.iter().copied());
+            }
+            Edit::Truncate(i) => b.truncate(i % n),
+        }
+    }
+    b
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
+        run_all(&bytes);
+    }
+
+    #[test]
+    fn random_text_never_panics(text in "[0-9a-zA-Z,._\\- \n\"]{0,600}") {
+        run_all(text.as_bytes());
+        let mut with_header = b"time,id,x,y,lane,target\n".to_vec();
+        with_header.extend_from_slice(text.as_bytes());
+        run_all(&with_header);
+    }
+
+    #[test]
+    fn mutated_files_never_panic(which in 0usize..8, edits in prop::collection::vec(edit(), 1..6)) {
+        let seeds = seed_files();
+        let (_, bytes) = &seeds[which % seeds.len()];
+        run_all(&apply(bytes.clone(), &edits));
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 40, ..ProptestConfig::default() })]
+
+    /// highD reads three files from disk: mutate each of them.
+    #[test]
+    fn mutated_highd_never_panics(which in 0usize..3, edits in prop::collection::vec(edit(), 1..5)) {
+        let dir = tempfile::tempdir().unwrap();
+        let names = ["01_tracks.csv", "01_tracksMeta.csv", "01_recordingMeta.csv"];
+        for (i, n) in names.iter().enumerate() {
+            let mut b = std::fs::read(logs().join("highd").join(n)).unwrap();
+            if i == 0 {
+                b.truncate(8000);
+            }
+            if i == which {
+                b = apply(b, &edits);
+            }
+            std::fs::write(dir.path().join(n), b).unwrap();
+        }
+        for skip in [false, true] {
+            let opts = ReadOptions { skip_bad_rows: skip, ..ReadOptions::default() };
+            if let Ok(r) = highd::read(&dir.path().join(names[0]), &opts) {
+                exercise(&[r]);
+            }
+        }
+    }
+}
+
+#[test]
+fn every_truncation_of_an_mcap_is_handled() {
+    let seeds = seed_files();
+    let bytes = &seeds[6].1;
+    for cut in (0..bytes.len()).step_by(13) {
+        let _ = read_from_bytes(Format::Mcap, Path::new("t.mcap"), &bytes[..cut], &ReadOptions::default());
+    }
+}
