@@ -57,6 +57,10 @@ impl PrepareOptions {
 /// One batch file written.
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct OutputFile {
+    /// The file's name in the output folder (the manifest lists names, not paths, so that
+    /// the folder can move).
+    pub file: String,
+    #[serde(skip)]
     pub path: PathBuf,
     pub split: String,
     pub scenes: usize,
@@ -168,6 +172,7 @@ impl Writer<'_> {
             .write(&path)
             .map_err(|e| DataError::file(&path, format!("cannot write the batch: {e}")))?;
         self.files.push(OutputFile {
+            file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
             path,
             split: name.to_string(),
             scenes: scenes.len(),
