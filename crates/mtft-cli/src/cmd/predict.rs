@@ -18,7 +18,9 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 /// INPUT is a track log (highD XX_tracks.csv, NGSIM, Argoverse 1, INTERACTION, a generic
 /// CSV, or our MCAP track schema), a folder of logs, or a batch file of prepared scenes.
 /// The scene builder of `mtft prepare` picks the targets and their neighbours (same
-/// options); every target it finds is predicted T steps ahead.
+/// options); every target it finds is predicted T steps ahead. The builder makes scenes
+/// whose future the log holds (so the true path is written beside each prediction): the
+/// last T steps of a log are not prediction times.
 ///
 /// Predictions are written in the log's own frame and units: metres, or feet for NGSIM
 /// logs (and generic CSVs read with --length-unit ft); highD positions are box centres.
