@@ -24,6 +24,10 @@ use crate::masks::{scale_mask, BatchMasks};
 use crate::nn::{Linear, Mode};
 use crate::weights::{self, LoadOptions};
 
+/// Vehicles per forward pass in [`Mtft::predict`]: large enough for efficient matrix
+/// products, small enough that a pass stays under ~100 MB.
+pub const PREDICT_CHUNK_ROWS: usize = 512;
+
 /// A batch turned into model inputs: zero-filled history, masks and scene indices,
 /// built once and shared by every layer.
 #[derive(Clone, Debug)]
@@ -107,7 +111,21 @@ impl Mtft {
 
     /// Checks a batch's arrays and turns them into [`Inputs`].
     pub fn inputs(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Inputs> {
+        let filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, h) = (self.config.history_len, self.config.heads);
+        let n = filled.len() / (2 * l);
+        let mut masks = BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?;
+        masks.continuity = masks.continuity.to_dtype(self.dtype)?;
+        Ok(Inputs {
+            history: Tensor::from_vec(filled, (n, l, 2), &self.device)?.to_dtype(self.dtype)?,
+            masks,
+            scenes: SceneIndex::new(scene_sizes, &self.device)?,
+        })
+    }
+
+    /// Checks shapes and values; returns the history with 0 at missing steps.
+    fn inputs_check(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
+        let l = self.config.history_len;
         let n: usize = scene_sizes.iter().sum();
         if scene_sizes.is_empty() {
             return Err(Error::Input("the batch has no scenes".into()));
@@ -147,13 +165,7 @@ impl Mtft {
                 }
             }
         }
-        let mut masks = BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?;
-        masks.continuity = masks.continuity.to_dtype(self.dtype)?;
-        Ok(Inputs {
-            history: Tensor::from_vec(filled, (n, l, 2), &self.device)?.to_dtype(self.dtype)?,
-            masks,
-            scenes: SceneIndex::new(scene_sizes, &self.device)?,
-        })
+        Ok(filled)
     }
 
     pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
@@ -174,10 +186,32 @@ impl Mtft {
     }
 
     /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.
+    ///
+    /// Scenes are run in chunks of about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
+    /// bounded whatever the batch size (scenes are independent: the result is the same).
     pub fn predict(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
-        let inputs = self.inputs(history, observed, scene_sizes)?;
-        let out = self.forward(&inputs, &mut Mode::Eval)?;
-        Ok(out.prediction.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+        // Check the whole batch first, so that errors name rows of the caller's batch.
+        self.inputs_check(history, observed, scene_sizes)?;
+        let (l, t) = (self.config.history_len, self.config.future_len);
+        let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
+        let (mut first_scene, mut first_row) = (0, 0);
+        while first_scene < scene_sizes.len() {
+            let (mut end, mut rows) = (first_scene, 0);
+            while end < scene_sizes.len() && (end == first_scene || rows + scene_sizes[end] <= PREDICT_CHUNK_ROWS) {
+                rows += scene_sizes[end];
+                end += 1;
+            }
+            let range = first_row..first_row + rows;
+            let inputs = self.inputs(
+                &history[range.start * l * 2..range.end * l * 2],
+                &observed[range.start * l..range.end * l],
+                &scene_sizes[first_scene..end],
+            )?;
+            let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
+            prediction.extend(out.prediction.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+            (first_scene, first_row) = (end, range.end);
+        }
+        Ok(prediction)
     }
 
     /// Predictions for a batch file's scenes; its L (and preset, when recorded) must

@@ -135,3 +135,16 @@ fn observed_non_finite_values_are_an_error_naming_the_place() {
     let e = model.predict(&s.history[..10], &s.observed, &s.sizes).unwrap_err().to_string();
     assert!(e.contains("expects history [N, 20, 2]"), "{e}");
 }
+
+#[test]
+fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
+    let model = fixture_model(&Config::preset(Preset::Argoverse).with_hidden(16), 6);
+    let sizes: Vec<usize> = (0..90).map(|i| 1 + i % 12).collect(); // 585 rows > PREDICT_CHUNK_ROWS
+    assert!(sizes.iter().sum::<usize>() > mtft_core::model::PREDICT_CHUNK_ROWS);
+    let s = random_scenes(&mut SplitMix64::new(6), 20, &sizes, 0.3);
+    let chunked = predict(&model, &s);
+    let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
+    let whole = model.forward(&inputs, &mut mtft_core::nn::Mode::Eval).unwrap();
+    let whole = whole.prediction.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(max_abs_diff(&chunked, &whole) < 1e-6, "{}", max_abs_diff(&chunked, &whole));
+}
