@@ -14,9 +14,12 @@ fn read(path: &Path) -> Vec<Recording> {
     data::read_input(&input, &ReadOptions::default()).unwrap()
 }
 
+/// A recording's name, prediction time, frame period and tracks.
+type Content = (String, Option<f64>, Option<f64>, Vec<data::Track>);
+
 /// Tracks and the recording facts that survive a conversion (not the source, format or
 /// read counts).
-fn content(recs: &[Recording]) -> Vec<(String, Option<f64>, Option<f64>, Vec<data::Track>)> {
+fn content(recs: &[Recording]) -> Vec<Content> {
     recs.iter()
         .map(|r| (r.name.clone(), r.prediction_time, r.frame_period, r.tracks.clone()))
         .collect()

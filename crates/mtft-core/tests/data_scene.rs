@@ -331,3 +331,23 @@ fn masking_touches_targets_only() {
         assert!((10..=13).contains(&m));
     }
 }
+
+#[test]
+fn a_stray_far_timestamp_costs_nothing_and_changes_nothing() {
+    let base = read_from_bytes(Format::Csv, Path::new("h.csv"), hand_made().as_bytes(), &ReadOptions::default()).unwrap();
+    let text = hand_made() + "1000000000,Z,0,0,0\n1000000000.1,T,5,5,1\n";
+    let recs = read_from_bytes(Format::Csv, Path::new("h.csv"), text.as_bytes(), &ReadOptions::default()).unwrap();
+    let opts = BuildOptions::new(Preset::Argoverse);
+    let start = std::time::Instant::now();
+    let (a, _) = build_scenes(&base[0], &opts).unwrap();
+    let (b, _) = build_scenes(&recs[0], &opts).unwrap();
+    assert!(start.elapsed().as_secs_f64() < 5.0, "the empty 31-year stretch was walked");
+    assert_eq!(a.len(), 1);
+    assert_eq!(a[0].rows, b[0].rows);
+    assert_eq!((&a[0].history, &a[0].observed, &a[0].future), (&b[0].history, &b[0].observed, &b[0].future));
+    // A time beyond 2^50 steps from the rest is refused with the track's name.
+    let text = hand_made() + "1e300,Z,0,0,0\n";
+    let recs = read_from_bytes(Format::Csv, Path::new("h.csv"), text.as_bytes(), &ReadOptions::default()).unwrap();
+    let e = build_scenes(&recs[0], &opts).unwrap_err().to_string();
+    assert!(e.contains("track `Z`") && e.contains("too far"), "{e}");
+}

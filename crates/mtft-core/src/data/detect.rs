@@ -77,7 +77,7 @@ pub fn discover(path: &Path, forced: Option<Format>) -> DataResult<Vec<Input>> {
     }
     let mut files = Vec::new();
     collect(path, &mut files)?;
-    files.sort_by(|a, b| natural_key(a).cmp(&natural_key(b)));
+    files.sort_by_cached_key(|p| natural_key(p));
     let mut out = Vec::new();
     for f in files {
         if is_highd_meta(&f) {
@@ -165,7 +165,7 @@ mod tests {
     #[test]
     fn natural_order() {
         let mut v = vec![PathBuf::from("d/10.csv"), PathBuf::from("d/2.csv"), PathBuf::from("d/1.csv")];
-        v.sort_by(|a, b| natural_key(a).cmp(&natural_key(b)));
+        v.sort_by_cached_key(|p| natural_key(p));
         assert_eq!(v, vec![PathBuf::from("d/1.csv"), PathBuf::from("d/2.csv"), PathBuf::from("d/10.csv")]);
     }
 }

@@ -28,6 +28,10 @@
 //! * An empty file, a file with a header and no rows, and a file none of whose rows gives
 //!   a usable position are errors that say so.
 
+// `DataError` carries the file, line, column and offset: a large `Err` on a path that
+// runs once per bad input, never per row, is the right trade.
+#![allow(clippy::result_large_err)]
+
 use std::collections::HashMap;
 use std::fmt;
 use std::path::{Path, PathBuf};

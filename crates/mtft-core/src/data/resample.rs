@@ -26,6 +26,10 @@ pub const SAME_TIME: f64 = 1e-6;
 /// Longest track span the builder resamples, in grid steps (one track's arrays).
 pub const MAX_STEPS: i64 = 2_000_000;
 
+/// Largest grid index (in absolute value) the builder works with (2^50 steps: 3.5
+/// million years at 10 Hz); times further from the anchor are refused.
+pub const MAX_INDEX: f64 = 1_125_899_906_842_624.0;
+
 /// `t_k = anchor + k * dt`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Grid {
@@ -123,7 +127,8 @@ impl Resampled {
     }
 }
 
-/// Resamples one track; `Err` carries the span in steps when it exceeds [`MAX_STEPS`].
+/// Resamples one track; `Err` carries the span in steps when it exceeds [`MAX_STEPS`]
+/// (`i64::MAX` when its times lie more than [`MAX_INDEX`] steps from the anchor).
 pub fn resample(track: &Track, grid: Grid, rule: Rule) -> Result<Resampled, i64> {
     let (Some(&t0), Some(&t1)) = (track.t.first(), track.t.last()) else {
         return Ok(Resampled::default());
@@ -131,7 +136,11 @@ pub fn resample(track: &Track, grid: Grid, rule: Rule) -> Result<Resampled, i64>
     let reach = rule.tolerance.max(SAME_TIME);
     let lo = ((t0 - reach - grid.anchor) / grid.dt).ceil();
     let hi = ((t1 + reach - grid.anchor) / grid.dt).floor();
-    if !(lo.is_finite() && hi.is_finite()) || hi - lo > MAX_STEPS as f64 {
+    // Grid indices stay far from i64's ends, so index arithmetic cannot overflow.
+    if !(lo.is_finite() && hi.is_finite()) || lo.abs() > MAX_INDEX || hi.abs() > MAX_INDEX {
+        return Err(i64::MAX);
+    }
+    if hi - lo > MAX_STEPS as f64 {
         return Err((hi - lo) as i64);
     }
     let (lo, hi) = (lo as i64, hi as i64);

@@ -392,12 +392,19 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                     DataError::file(
                         &path,
                         format!(
-                            "recording {}: track `{}` spans {steps} steps of {dt} s without a long gap (from {} to {} s), more than the limit of {}; are the time units right?",
+                            "recording {}: track `{}` from {} to {} s {}; are the time units right?",
                             rec.name,
                             tr.id,
                             raw.t.first().unwrap_or(&0.0),
                             raw.t.last().unwrap_or(&0.0),
-                            resample::MAX_STEPS
+                            if steps == i64::MAX {
+                                "lies too far from the rest of the recording".to_string()
+                            } else {
+                                format!(
+                                    "spans {steps} steps of {dt} s without a long gap, more than the limit of {}",
+                                    resample::MAX_STEPS
+                                )
+                            }
                         ),
                     )
                 })?;
@@ -419,8 +426,9 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
         stats.without_dataset_target += 1;
         return Ok((Vec::new(), stats));
     }
-    let k_last = ((t_max + rule.tolerance - grid.anchor) / dt).floor() as i64;
-    let k_first = ((t_min - rule.tolerance - grid.anchor) / dt).ceil() as i64;
+    let clamp = |v: f64| v.clamp(-resample::MAX_INDEX, resample::MAX_INDEX) as i64;
+    let k_last = clamp(((t_max + rule.tolerance - grid.anchor) / dt).floor());
+    let k_first = clamp(((t_min - rule.tolerance - grid.anchor) / dt).ceil());
     // Prediction steps `start, start + stride, ..., <= end` (only step 0 with the
     // dataset's own prediction time). Stretches where no track is present are skipped,
     // so a stray timestamp far from the rest costs nothing.
