@@ -100,10 +100,12 @@ pub struct Args {
     /// Future steps T (default: the preset's).
     #[arg(long, value_name = "T")]
     pub future_len: Option<usize>,
-    /// Resampling: how far (s) a sample may be from a grid step it stands for alone.
+    /// Resampling: how far (s) a sample may be from a grid step it stands for alone
+    /// (default: min(step/4, p/2), p = the log's frame period).
     #[arg(long, value_name = "SECONDS")]
     pub tolerance: Option<f64>,
-    /// Resampling: the longest gap (s) between samples that is interpolated over.
+    /// Resampling: the longest gap (s) between samples that is interpolated over
+    /// (default: 1.5 p).
     #[arg(long, value_name = "SECONDS")]
     pub max_gap: Option<f64>,
     /// Split fractions train/val/test, or `none` for one `all` file.
