@@ -145,6 +145,24 @@ fn empty_and_unusable_inputs_say_so() {
     let (_, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr.contains("no scene could be built"), "{stderr}");
+    // With --skip-bad-rows, the empty file is skipped with a warning and the rest used.
+    let o = run(&[
+        "prepare",
+        empty.to_str().unwrap(),
+        logs().join("argoverse1/1.csv").to_str().unwrap(),
+        "--preset",
+        "argoverse",
+        "--split",
+        "none",
+        "--skip-bad-rows",
+        "-o",
+        dir.path().join("o2").to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stdout.contains("1 inputs skipped as unusable"), "{stdout}");
+    assert!(stdout.contains("warning: skipped input: ") && stdout.contains("empty.csv: the file is empty"), "{stdout}");
+    assert!(stdout.contains("split by vehicle: all 1") || stdout.contains("all 1"), "{stdout}");
     // A usage error is exit code 2.
     let o = run(&["prepare", short.to_str().unwrap(), "--preset", "nope", "-o", "x"]);
     assert_eq!(o.status.code(), Some(2));

@@ -120,7 +120,8 @@ pub struct Args {
     /// Scenes per batch file at most (larger splits are written in shards).
     #[arg(long, value_name = "N", default_value_t = 50_000)]
     pub shard_scenes: usize,
-    /// Skip and count malformed rows (and read a damaged MCAP up to the damage).
+    /// Skip and count malformed rows, read a damaged MCAP up to the damage, and skip
+    /// (with a warning) inputs that give nothing usable.
     #[arg(long)]
     pub skip_bad_rows: bool,
     /// Print nothing but errors.
@@ -193,6 +194,9 @@ pub fn run(args: Args) -> Result<()> {
             report.formats.join(", "),
             report.rows
         );
+        if report.skipped_inputs > 0 {
+            println!("{} inputs skipped as unusable (see the warnings below)", report.skipped_inputs);
+        }
         println!(
             "rows: {} skipped as malformed, {} duplicates dropped, {} with NaN/inf/empty coordinates (missing)",
             report.bad_rows, report.duplicates, report.non_finite

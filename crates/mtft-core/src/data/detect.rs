@@ -6,7 +6,8 @@
 //! says which column it could not find). A folder stands for its `.csv`, `.txt` and
 //! `.mcap` files (recursively, hidden ones skipped, in natural name order so `2.csv`
 //! comes before `10.csv`); highD meta files are read with their tracks file, not alone.
-//! `--format` forces a reader for every file.
+//! `--format` forces a reader for every file. An empty or unreadable file is handed to
+//! the generic reader, whose error names it.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -50,6 +51,12 @@ pub(crate) fn detect_bytes(head: &[u8]) -> Format {
     }
 }
 
+/// The detected format; a file that cannot be read or is empty is left to the generic
+/// reader, whose error then names it (so that `--skip-bad-rows` can skip it).
+fn detect_or_csv(path: &Path) -> Format {
+    detect_format(path).unwrap_or(Format::Csv)
+}
+
 fn is_highd_meta(path: &Path) -> bool {
     path.file_name()
         .and_then(|n| n.to_str())
@@ -66,10 +73,7 @@ pub fn discover(path: &Path, forced: Option<Format>) -> DataResult<Vec<Input>> {
                 "a highD meta file: give the recording's XX_tracks.csv (its meta files are read with it)",
             ));
         }
-        let format = match forced {
-            Some(f) => f,
-            None => detect_format(path)?,
-        };
+        let format = forced.unwrap_or_else(|| detect_or_csv(path));
         return Ok(vec![Input {
             path: path.to_path_buf(),
             format,
@@ -83,10 +87,7 @@ pub fn discover(path: &Path, forced: Option<Format>) -> DataResult<Vec<Input>> {
         if is_highd_meta(&f) {
             continue;
         }
-        let format = match forced {
-            Some(fm) => fm,
-            None => detect_format(&f)?,
-        };
+        let format = forced.unwrap_or_else(|| detect_or_csv(&f));
         out.push(Input { path: f, format });
     }
     if out.is_empty() {

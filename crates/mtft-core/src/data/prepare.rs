@@ -7,6 +7,9 @@
 //! `SPLIT-NNNNN.safetensors`; a split that fits in one file is `SPLIT.safetensors`.
 //! Split names are `train`, `val`, `test`, or `all` without a split. Every file is
 //! written whole or not at all; on an error, the files this run wrote are removed.
+//! With `skip_bad_rows`, malformed rows are skipped and counted by the readers, and an
+//! input that yields nothing usable at all (empty, no usable track, a damaged MCAP with
+//! no message before the damage) is skipped with a warning instead of ending the run.
 //! `manifest.json`, written last, lists the files, counts and options, and marks a
 //! complete run; stale batch files of an earlier run in the folder are removed.
 //!
@@ -71,6 +74,8 @@ pub struct OutputFile {
 #[derive(Clone, Debug, Serialize)]
 pub struct PrepareReport {
     pub inputs: usize,
+    /// Inputs skipped as unusable (only with `skip_bad_rows`).
+    pub skipped_inputs: usize,
     pub formats: Vec<String>,
     pub split_by: String,
     pub rows: u64,
@@ -232,6 +237,7 @@ pub fn prepare(opts: &PrepareOptions, progress: &(dyn Fn(usize, usize) + Sync)) 
     let mut read = ReadStats::default();
     let mut build = BuildStats::default();
     let mut warnings = Vec::new();
+    let mut skipped_inputs = 0usize;
     let group = (rayon::current_num_threads() * 8).max(8);
     let shard = opts.shard_scenes.max(1);
     let result = (|| -> DataResult<()> {
@@ -243,7 +249,17 @@ pub fn prepare(opts: &PrepareOptions, progress: &(dyn Fn(usize, usize) + Sync)) 
                 .map(|(input, &sp)| process(input, sp, opts))
                 .collect();
             for u in units {
-                let u = u?;
+                let u = match u {
+                    Ok(u) => u,
+                    // With --skip-bad-rows, an input that gives nothing usable (empty, no
+                    // usable track, unreadable) is skipped and reported, not fatal.
+                    Err(e) if opts.read.skip_bad_rows => {
+                        skipped_inputs += 1;
+                        warnings.push(format!("skipped input: {e}"));
+                        continue;
+                    }
+                    Err(e) => return Err(e),
+                };
                 read.add(&u.read);
                 build.add(&u.build);
                 warnings.extend(u.warnings);
@@ -316,6 +332,7 @@ pub fn prepare(opts: &PrepareOptions, progress: &(dyn Fn(usize, usize) + Sync)) 
         .collect();
     let report = PrepareReport {
         inputs: inputs.len(),
+        skipped_inputs,
         formats,
         split_by: match split_by {
             SplitBy::Sequence => "sequence",
