@@ -25,8 +25,8 @@ use crate::nn::{Linear, Mode};
 use crate::weights::{self, LoadOptions};
 
 /// Vehicles per forward pass in [`Mtft::predict`]: large enough for efficient matrix
-/// products, small enough that a pass stays under ~100 MB.
-pub const PREDICT_CHUNK_ROWS: usize = 512;
+/// products, small enough that a pass stays well under 100 MB.
+pub const PREDICT_CHUNK_ROWS: usize = 256;
 
 /// A batch turned into model inputs: zero-filled history, masks and scene indices,
 /// built once and shared by every layer.
