@@ -191,7 +191,7 @@ pub fn run(args: Args) -> Result<()> {
                     targets.insert((s.recording.clone(), s.rows[0].clone()));
                 }
                 let batch = scene::to_batch(&scenes, &build, "eval");
-                evaluator.add(&batch).with_context(|| format!("evaluating {}", input.path.display()))
+                add_with_progress(&mut evaluator, &batch, &bar).with_context(|| format!("evaluating {}", input.path.display()))
             })?;
             bar.finish_and_clear();
             if evaluator.scenes() == 0 {
@@ -211,7 +211,7 @@ pub fn run(args: Args) -> Result<()> {
                 check_batch(&b, f, preset, l, t)?;
                 let meta = SceneMeta::of(&b, &inputs::stem(f))?;
                 targets.extend(meta.recordings.into_iter().zip(meta.target_ids));
-                evaluator.add(&b).with_context(|| format!("evaluating {}", f.display()))?;
+                add_with_progress(&mut evaluator, &b, &bar).with_context(|| format!("evaluating {}", f.display()))?;
                 bar.inc(1);
             }
             bar.finish_and_clear();
@@ -236,6 +236,20 @@ pub fn run(args: Args) -> Result<()> {
             inputs::elapsed(start.elapsed()),
             args.output.as_ref().map(|p| format!(" -> {}", p.display())).unwrap_or_default()
         );
+    }
+    Ok(())
+}
+
+/// Adds scenes a piece at a time, so the bar's message counts them (the evaluator cuts
+/// its chunks by scenes, whatever the pieces: the numbers do not change).
+fn add_with_progress(evaluator: &mut Evaluator, batch: &Batch, bar: &indicatif::ProgressBar) -> Result<()> {
+    let n = batch.num_scenes();
+    let mut start = 0;
+    while start < n {
+        let end = (start + eval::PREDICT_CHUNK).min(n);
+        evaluator.add(&eval::slice_scenes(batch, start..end))?;
+        bar.set_message(format!("{} scenes", evaluator.scenes()));
+        start = end;
     }
     Ok(())
 }

@@ -9,7 +9,7 @@ use mtft_core::data::scene;
 use mtft_core::data::Recording;
 use mtft_core::output::{Predictions, Unit};
 use mtft_core::plot::{self, PlotOptions};
-use mtft_core::{batch, Batch};
+use mtft_core::{batch, eval, Batch};
 
 use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 
@@ -229,15 +229,25 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         loaded.batch.future_len
     };
-    let bar = inputs::progress(resolved.predictors.len() as u64, "predicting", args.quiet);
+    let b = loaded.batch.num_scenes();
+    let bar = inputs::progress((resolved.predictors.len() * b) as u64, "predicting", args.quiet);
     let mut outputs = Vec::with_capacity(resolved.predictors.len());
     for p in &resolved.predictors {
         bar.set_message(p.name().to_string());
-        let pred = p
-            .predict(&loaded.batch, future_len)
-            .with_context(|| format!("predicting with `{}`", p.name()))?;
+        let mut pred = Vec::with_capacity(b * future_len * 2);
+        let mut start = 0;
+        while start < b {
+            // Pieces of scenes, for the progress bar (a whole small batch in one go).
+            let end = (start + eval::PREDICT_CHUNK).min(b);
+            let piece = (end - start < b).then(|| eval::slice_scenes(&loaded.batch, start..end));
+            let out = p
+                .predict(piece.as_ref().unwrap_or(&loaded.batch), future_len)
+                .with_context(|| format!("predicting with `{}`", p.name()))?;
+            pred.extend(out);
+            bar.inc((end - start) as u64);
+            start = end;
+        }
         outputs.push((p.name().to_string(), pred));
-        bar.inc(1);
     }
     bar.finish_and_clear();
     let mut predictions = Predictions::from_batch(&loaded.batch, &outputs, preset.rate_hz(), &loaded.name, args.plot.is_some())?;
