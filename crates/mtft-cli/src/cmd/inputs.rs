@@ -307,12 +307,8 @@ pub fn default_weights(preset: Preset) -> Result<PathBuf> {
         }
     }
     let searched = dirs.iter().map(|d| tidy(d).display().to_string()).collect::<Vec<_>>().join(", ");
-    let shipped = if preset == Preset::Argoverse {
-        "The argoverse model ships as models/argoverse.safetensors in the repository; it is missing here."
-            .to_string()
-    } else {
-        format!("No default {preset} model ships with mtft (only argoverse).")
-    };
+    // No trained default ships yet (issue 5): the files are looked up where one would go.
+    let shipped = format!("No trained {preset} model ships with mtft yet.");
     bail!(
         "no weights for the {preset} preset: give --weights FILE, or put {name} in one of: {searched} (or set MTFT_MODELS). \
          {shipped} Train one (`mtft prepare LOGS --preset {preset} -o prepared/` then `mtft train --data prepared/ -o models/{name}`), \
