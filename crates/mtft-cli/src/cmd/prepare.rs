@@ -70,7 +70,18 @@ pub struct Args {
     /// Force the reader: csv, highd, ngsim, argoverse, interaction or mcap (default: detected).
     #[arg(long, value_name = "FORMAT")]
     pub format: Option<Format>,
-    /// Targets: auto (the dataset's own, else all), dataset, all, or ids:ID,ID,...
+    /// Targets: auto (incomplete with --preset iargoverse; else the dataset's own, else
+    /// all), dataset, all, incomplete, or ids:ID,ID,...
+    ///
+    /// incomplete (IArgoverse, the paper's rule): OTHERS tracks (not AGENT/AV/EGO, not
+    /// the dataset target) whose L-step history ending at the prediction time misses
+    /// some but not all steps (real gaps, no random hiding), whose T future steps are
+    /// all observed, and that within the T steps move laterally more than
+    /// --min-lateral-m or change longitudinal speed more than --min-speed-change-kmh.
+    /// Heading: from the last observed history position back to the earliest observed
+    /// one within 5 steps before it (else the previous observed one); below 1 m/s it is
+    /// undefined: then speed at the prediction time counts as 0, the future speed is
+    /// the speed magnitude, and the lateral test is off. Speeds over 5-step windows.
     #[arg(long, value_name = "RULE", default_value = "auto")]
     pub targets: TargetRule,
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
@@ -94,6 +105,14 @@ pub struct Args {
     /// Observed history steps an `all` target needs (default: all L).
     #[arg(long, value_name = "N")]
     pub min_history: Option<usize>,
+    /// incomplete targets: lateral displacement (m, from the heading line at the
+    /// prediction time) a challenging target must exceed within the future.
+    #[arg(long, value_name = "M", default_value_t = 5.0)]
+    pub min_lateral_m: f64,
+    /// incomplete targets: change of longitudinal speed (km/h, from the speed at the
+    /// prediction time) a challenging target must exceed within the future.
+    #[arg(long, value_name = "KMH", default_value_t = 20.0)]
+    pub min_speed_change_kmh: f64,
     /// History steps L (default: the preset's).
     #[arg(long, value_name = "L")]
     pub history_len: Option<usize>,
@@ -150,6 +169,8 @@ pub fn run(args: Args) -> Result<()> {
     build.min_history = args.min_history;
     build.tolerance = args.tolerance;
     build.max_gap = args.max_gap;
+    build.min_lateral_m = args.min_lateral_m;
+    build.min_speed_change_kmh = args.min_speed_change_kmh;
     build.validate().map_err(anyhow::Error::msg).context("invalid options")?;
     let split = if args.split.eq_ignore_ascii_case("none") {
         None
@@ -214,6 +235,30 @@ pub fn run(args: Args) -> Result<()> {
                 "dropped: {} recordings without a dataset target, {} targets unobserved in the window, {} futures past the track's end",
                 b.without_dataset_target, b.target_unobserved, b.future_incomplete
             );
+        }
+        let sel = &b.selection;
+        if sel.examined() > 0 {
+            println!(
+                "incomplete targets: {} selected of {} tracks examined ({} with an undefined heading); rejected: {} not OTHERS, {} history empty, {} history complete, {} future incomplete, {} not challenging (lateral <= {} m and speed change <= {} km/h)",
+                sel.selected,
+                sel.examined(),
+                sel.heading_undefined,
+                sel.not_others,
+                sel.history_empty,
+                sel.history_complete,
+                sel.future_incomplete,
+                sel.not_challenging,
+                opts.build.min_lateral_m,
+                opts.build.min_speed_change_kmh
+            );
+            let hist = sel.share_histogram(opts.build.history_len);
+            let max = hist.iter().copied().max().unwrap_or(0).max(1);
+            println!("missing share of the selected histories:");
+            for (i, &c) in hist.iter().enumerate() {
+                let pct = 100.0 * c as f64 / sel.selected.max(1) as f64;
+                let bar = "#".repeat(((c * 50 + max - 1) / max) as usize);
+                println!("  {:>3}-{:<3}% {c:>7} {pct:5.1}% {bar}", i * 10, i * 10 + 10);
+            }
         }
         println!(
             "split by {}: {}",

@@ -15,7 +15,9 @@
 //!    * `all`: every track observed at the prediction time, observed at all T future
 //!      steps, and observed at `min_history` history steps or more (default L: complete).
 //!    * `ids`: the listed ids, with the `dataset` rule's requirements.
-//!    * `auto` (default): `dataset` when the recording has a dataset target, else `all`.
+//!    * `incomplete` (IArgoverse, the paper's Datasets section): see below.
+//!    * `auto` (default): `incomplete` with the `iargoverse` preset; else `dataset` when
+//!      the recording has a dataset target, else `all`.
 //! 4. Frame: positions relative to the target's last observed history position (the
 //!    position at the prediction time when observed), in metres, in the target's scene
 //!    axes ([`super::Track::axes`]: identity except for highD). Mapping back:
@@ -33,6 +35,48 @@
 //!    * At most `max_neighbours` (K, default 12) are kept.
 //!
 //! Missing history steps are `observed = 0` with position (0, 0).
+//!
+//! # The `incomplete` target rule (IArgoverse)
+//!
+//! Real gaps only (nothing is hidden at random): a track is a target at a prediction
+//! time `k0` (Argoverse: the 20th timestamp) when, checked in this order (the first
+//! failed test is the track's rejection reason, counted in [`SelectionStats`]):
+//! 1. `not_others`: it is an OTHERS track, i.e. not the dataset's target (Argoverse
+//!    AGENT) and its object type is not `AGENT`, `AV` or `EGO` (case-insensitive; any
+//!    log with an object type works the same way, an empty type counts as OTHERS);
+//! 2. `history_empty`: it is observed at one or more of the L history steps
+//!    `k0-L+1 ..= k0` (on the resampled grid, [`super::resample`]);
+//! 3. `history_complete`: it misses one or more of them (missing share strictly
+//!    between 0 and 100 %);
+//! 4. `future_incomplete`: it is observed at all T future steps `k0+1 ..= k0+T` (the
+//!    label; nothing is filled or extrapolated beyond the resampling tolerance);
+//! 5. `not_challenging`: within the T future steps its lateral displacement exceeds
+//!    `min_lateral_m` (default 5 m) or its longitudinal speed changes by more than
+//!    `min_speed_change_kmh` (default 20 km/h); both tests are strict (`>`).
+//!
+//! Heading, lateral and longitudinal: let `a` be the last observed history step
+//! (position `p_a`, the scene origin) and `b` the earliest observed step in
+//! `a-5 ..= a-1` within the history window (a 0.5 s baseline at 10 Hz), or, when none
+//! is observed there, the latest observed history step before `a`. The heading `h` is
+//! the unit vector of `p_a - p_b` and the speed at the prediction time is
+//! `v0 = |p_a - p_b| / ((a - b) dt)`. The heading is *undefined* when there is no such
+//! `b` (a single observed history step: `v0` is unknown too) or `v0` is below
+//! [`HEADING_MIN_SPEED`] (1 m/s: a stationary vehicle, whose displacement is position
+//! noise). With `f_0 .. f_{T-1}` the future positions and `w = min(5, T-1)` steps:
+//! * lateral displacement `= max_j |h x (f_j - p_a)|` (distance from the line through
+//!   `p_a` along `h`); it is 0 (never challenging) when the heading is undefined;
+//! * longitudinal speeds `v_j = (f_{j+w} - f_j) . h / (w dt)`, `j = 0 ..= T-1-w`
+//!   (0.5 s windows, so that position noise is not read as speed); with an undefined
+//!   heading `v_j = |f_{j+w} - f_j| / (w dt)` (speed magnitudes: a vehicle that starts
+//!   from standstill changes its speed by the speed it reaches);
+//! * speed change `= max_j |v_j - v0|`, in km/h (`x 3.6`); when `v0` is unknown (a
+//!   single observed history step), `max_j v_j - min_j v_j` (the change within the
+//!   future only: a vehicle first seen at the prediction time is not taken as starting
+//!   from standstill).
+//!
+//! The selected targets' numbers of missing history steps are counted in
+//! [`SelectionStats::missing_steps`] (`mtft prepare` prints them as a histogram of
+//! missing shares in 10 % bins).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -81,17 +125,22 @@ pub enum TargetRule {
     Auto,
     Dataset,
     All,
+    /// OTHERS tracks with real history gaps, a complete future and a challenging motion
+    /// (IArgoverse; see the module doc).
+    Incomplete,
     Ids(BTreeSet<String>),
 }
 
 impl FromStr for TargetRule {
     type Err = String;
-    /// `auto`, `dataset`, `all`, or `ids:7,12,...` (also a bare comma list).
+    /// `auto`, `dataset`, `all`, `incomplete` (also `iargoverse`), or `ids:7,12,...`
+    /// (also a bare comma list).
     fn from_str(s: &str) -> Result<Self, String> {
         Ok(match s.to_ascii_lowercase().as_str() {
             "auto" => TargetRule::Auto,
             "dataset" | "agent" => TargetRule::Dataset,
             "all" => TargetRule::All,
+            "incomplete" | "iargoverse" => TargetRule::Incomplete,
             _ => {
                 let list = s.strip_prefix("ids:").unwrap_or(s);
                 let ids: BTreeSet<String> = list
@@ -101,7 +150,7 @@ impl FromStr for TargetRule {
                     .map(str::to_string)
                     .collect();
                 if ids.is_empty() {
-                    return Err(format!("targets `{s}`: expected auto, dataset, all or ids:ID,ID,..."));
+                    return Err(format!("targets `{s}`: expected auto, dataset, all, incomplete or ids:ID,ID,..."));
                 }
                 TargetRule::Ids(ids)
             }
@@ -115,6 +164,7 @@ impl fmt::Display for TargetRule {
             TargetRule::Auto => f.write_str("auto"),
             TargetRule::Dataset => f.write_str("dataset"),
             TargetRule::All => f.write_str("all"),
+            TargetRule::Incomplete => f.write_str("incomplete"),
             TargetRule::Ids(ids) => write!(f, "ids:{}", ids.iter().cloned().collect::<Vec<_>>().join(",")),
         }
     }
@@ -165,7 +215,14 @@ pub struct BuildOptions {
     /// Resampling overrides, seconds (see [`super::resample`]).
     pub tolerance: Option<f64>,
     pub max_gap: Option<f64>,
+    /// `incomplete` rule: lateral displacement (m) a challenging target exceeds.
+    pub min_lateral_m: f64,
+    /// `incomplete` rule: longitudinal speed change (km/h) a challenging target exceeds.
+    pub min_speed_change_kmh: f64,
 }
+
+/// Below this speed (m/s) at the prediction time a target's heading is undefined.
+pub const HEADING_MIN_SPEED: f64 = 1.0;
 
 impl BuildOptions {
     pub fn new(preset: Preset) -> Self {
@@ -184,6 +241,18 @@ impl BuildOptions {
             min_history: None,
             tolerance: None,
             max_gap: None,
+            min_lateral_m: 5.0,
+            min_speed_change_kmh: 20.0,
+        }
+    }
+
+    /// The target rule in effect when the recording has (or not) a dataset target.
+    pub fn target_rule(&self, has_dataset_target: bool) -> TargetRule {
+        match &self.targets {
+            TargetRule::Auto if self.preset == Preset::Iargoverse => TargetRule::Incomplete,
+            TargetRule::Auto if has_dataset_target => TargetRule::Dataset,
+            TargetRule::Auto => TargetRule::All,
+            r => r.clone(),
         }
     }
 
@@ -211,6 +280,8 @@ impl BuildOptions {
             ("radius", self.radius),
             ("longitudinal range", self.longitudinal_range),
             ("lane width", self.lane_width),
+            ("min lateral displacement", self.min_lateral_m),
+            ("min speed change (km/h)", self.min_speed_change_kmh),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} must be a non-negative number of metres, got {v}"));
@@ -247,13 +318,18 @@ impl BuildOptions {
             min_history: usize,
             tolerance_s: Option<f64>,
             max_gap_s: Option<f64>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            min_lateral_m: Option<f64>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            min_speed_change_kmh: Option<f64>,
         }
+        let incomplete = self.target_rule(false) == TargetRule::Incomplete;
         serde_json::to_string(&J {
             preset: self.preset.name(),
             rate_hz: self.preset.rate_hz(),
             history_len: self.history_len,
             future_len: self.future_len,
-            targets: self.targets.to_string(),
+            targets: if incomplete { "incomplete".to_string() } else { self.targets.to_string() },
             neighbours: self.neighbour_rule(),
             max_neighbours: self.max_neighbours,
             radius_m: self.radius,
@@ -263,6 +339,8 @@ impl BuildOptions {
             min_history: self.min_history.unwrap_or(self.history_len),
             tolerance_s: self.tolerance,
             max_gap_s: self.max_gap,
+            min_lateral_m: incomplete.then_some(self.min_lateral_m),
+            min_speed_change_kmh: incomplete.then_some(self.min_speed_change_kmh),
         })
         .unwrap_or_default()
     }
@@ -305,6 +383,163 @@ pub struct BuildStats {
     pub future_incomplete: u64,
     /// Future steps filled by interpolation.
     pub future_filled: u64,
+    /// The `incomplete` rule's selection (all zero under other rules).
+    pub selection: SelectionStats,
+}
+
+/// What the `incomplete` target rule kept and why it rejected the rest (module doc):
+/// each track (Argoverse: per sequence; other logs: each track piece present around
+/// each prediction time) is counted once, under the first test it fails.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct SelectionStats {
+    pub selected: u64,
+    pub not_others: u64,
+    pub history_empty: u64,
+    pub history_complete: u64,
+    pub future_incomplete: u64,
+    pub not_challenging: u64,
+    /// Selected targets whose heading was undefined (speed test only).
+    pub heading_undefined: u64,
+    /// Selected targets by number of missing history steps (index = missing steps).
+    pub missing_steps: Vec<u64>,
+}
+
+impl SelectionStats {
+    pub fn add(&mut self, o: &SelectionStats) {
+        self.selected += o.selected;
+        self.not_others += o.not_others;
+        self.history_empty += o.history_empty;
+        self.history_complete += o.history_complete;
+        self.future_incomplete += o.future_incomplete;
+        self.not_challenging += o.not_challenging;
+        self.heading_undefined += o.heading_undefined;
+        if self.missing_steps.len() < o.missing_steps.len() {
+            self.missing_steps.resize(o.missing_steps.len(), 0);
+        }
+        for (a, b) in self.missing_steps.iter_mut().zip(&o.missing_steps) {
+            *a += b;
+        }
+    }
+
+    /// Tracks examined (selected + rejected).
+    pub fn examined(&self) -> u64 {
+        self.selected
+            + self.not_others
+            + self.history_empty
+            + self.history_complete
+            + self.future_incomplete
+            + self.not_challenging
+    }
+
+    /// Selected targets per missing share bin `[10 i %, 10 (i+1) %)`, for a history of
+    /// `l` steps (10 bins; a share of exactly 100 % cannot be selected).
+    pub fn share_histogram(&self, l: usize) -> [u64; 10] {
+        let mut h = [0u64; 10];
+        for (m, &c) in self.missing_steps.iter().enumerate() {
+            let bin = ((m * 10) / l.max(1)).min(9);
+            h[bin] += c;
+        }
+        h
+    }
+}
+
+/// True for an OTHERS track: not the dataset target, object type not AGENT/AV/EGO.
+pub fn is_others(tr: &super::Track) -> bool {
+    !tr.target && !["AGENT", "AV", "EGO"].iter().any(|k| tr.kind.eq_ignore_ascii_case(k))
+}
+
+/// Why the `incomplete` rule rejects a track that is observed in the history window.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reject {
+    HistoryComplete,
+    FutureIncomplete,
+    NotChallenging,
+}
+
+/// The motion facts the `incomplete` rule decides on (module doc).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Motion {
+    /// Observed history steps.
+    pub observed: usize,
+    /// `None` when the heading is undefined.
+    pub heading: Option<[f64; 2]>,
+    /// Max lateral displacement over the future, metres (0 without a heading).
+    pub lateral_m: f64,
+    /// Max change of longitudinal speed over the future, km/h.
+    pub speed_change_kmh: f64,
+}
+
+/// Steps of the heading baseline and of the future speed windows.
+const SPEED_WINDOW: i64 = 5;
+
+/// The motion facts of a resampled track at prediction step `k0` (history `k0-l+1 ..=
+/// k0`, future `k0+1 ..= k0+t`); `None` when it has no observed history step or its
+/// future is not observed at every step.
+pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Option<Motion> {
+    let w0 = k0 - l + 1;
+    let a = rs.last_observed_in(w0, k0)?;
+    let pa = rs.at(a)?;
+    let future: Option<Vec<[f64; 2]>> = (k0 + 1..=k0 + t).map(|k| rs.at(k)).collect();
+    let future = future?;
+    let b = (a - SPEED_WINDOW).max(w0)..a;
+    let b = b.clone().find(|&k| rs.is_observed(k)).or_else(|| rs.last_observed_in(w0, a - 1));
+    let mut heading = None;
+    // Speed at the prediction time; unknown with a single observed history step.
+    let mut v0 = None;
+    if let Some(pb) = b.and_then(|b| rs.at(b).map(|p| (b, p))) {
+        let d = [pa[0] - pb.1[0], pa[1] - pb.1[1]];
+        let n = d[0].hypot(d[1]);
+        let v = n / ((a - pb.0) as f64 * dt);
+        v0 = Some(v);
+        if v >= HEADING_MIN_SPEED && n > 0.0 {
+            heading = Some([d[0] / n, d[1] / n]);
+        }
+    }
+    let mut lateral: f64 = 0.0;
+    if let Some(h) = heading {
+        for f in &future {
+            lateral = lateral.max((h[0] * (f[1] - pa[1]) - h[1] * (f[0] - pa[0])).abs());
+        }
+    }
+    let w = SPEED_WINDOW.min(t - 1).max(1) as usize;
+    let speeds: Vec<f64> = (0..future.len().saturating_sub(w))
+        .map(|j| {
+            let d = [future[j + w][0] - future[j][0], future[j + w][1] - future[j][1]];
+            let v = match heading {
+                Some(h) => d[0] * h[0] + d[1] * h[1],
+                None => d[0].hypot(d[1]),
+            };
+            v / (w as f64 * dt)
+        })
+        .collect();
+    let change = match v0 {
+        Some(v0) => speeds.iter().fold(0.0f64, |m, v| m.max((v - v0).abs())),
+        None => {
+            let hi = speeds.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let lo = speeds.iter().copied().fold(f64::INFINITY, f64::min);
+            if speeds.is_empty() { 0.0 } else { hi - lo }
+        }
+    };
+    Some(Motion {
+        observed: rs.count_observed_in(w0, k0),
+        heading,
+        lateral_m: lateral,
+        speed_change_kmh: change * 3.6,
+    })
+}
+
+/// The `incomplete` rule's verdict on a track observed in the history window.
+fn incomplete_verdict(rs: &resample::Resampled, k0: i64, opts: &BuildOptions) -> Result<Motion, Reject> {
+    let (l, t) = (opts.history_len as i64, opts.future_len as i64);
+    if rs.count_observed_in(k0 - l + 1, k0) >= opts.history_len {
+        return Err(Reject::HistoryComplete);
+    }
+    let m = motion(rs, k0, l, t, opts.dt()).ok_or(Reject::FutureIncomplete)?;
+    if m.lateral_m > opts.min_lateral_m || m.speed_change_kmh > opts.min_speed_change_kmh {
+        Ok(m)
+    } else {
+        Err(Reject::NotChallenging)
+    }
 }
 
 impl BuildStats {
@@ -317,6 +552,7 @@ impl BuildStats {
         self.target_unobserved += o.target_unobserved;
         self.future_incomplete += o.future_incomplete;
         self.future_filled += o.future_filled;
+        self.selection.add(&o.selection);
     }
 }
 
@@ -417,11 +653,7 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
     }
     pieces.sort_by_key(|p| (p.rs.first, p.track));
     let has_dataset_target = rec.tracks.iter().any(|t| t.target);
-    let rule_t = match &opts.targets {
-        TargetRule::Auto if has_dataset_target => TargetRule::Dataset,
-        TargetRule::Auto => TargetRule::All,
-        r => r.clone(),
-    };
+    let rule_t = opts.target_rule(has_dataset_target);
     if rule_t == TargetRule::Dataset && !has_dataset_target {
         stats.without_dataset_target += 1;
         return Ok((Vec::new(), stats));
@@ -486,7 +718,41 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                         && (k0 + 1..=k0 + t_len).all(|k| rs.is_observed(k))
                         && rs.count_observed_in(w0, w1) >= min_hist
                 }
-                TargetRule::Auto => false, // resolved to Dataset or All above
+                TargetRule::Incomplete => {
+                    let sel = &mut stats.selection;
+                    if !is_others(tr) {
+                        sel.not_others += 1;
+                        false
+                    } else {
+                        match incomplete_verdict(rs, k0, opts) {
+                            Ok(m) => {
+                                sel.selected += 1;
+                                if m.heading.is_none() {
+                                    sel.heading_undefined += 1;
+                                }
+                                let missing = opts.history_len - m.observed;
+                                if sel.missing_steps.len() <= opts.history_len {
+                                    sel.missing_steps.resize(opts.history_len + 1, 0);
+                                }
+                                sel.missing_steps[missing] += 1;
+                                true
+                            }
+                            Err(Reject::HistoryComplete) => {
+                                sel.history_complete += 1;
+                                false
+                            }
+                            Err(Reject::FutureIncomplete) => {
+                                sel.future_incomplete += 1;
+                                false
+                            }
+                            Err(Reject::NotChallenging) => {
+                                sel.not_challenging += 1;
+                                false
+                            }
+                        }
+                    }
+                }
+                TargetRule::Auto => false, // resolved above
             };
             if !is_target {
                 continue;
@@ -586,6 +852,31 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                 future,
                 future_filled: filled,
             });
+        }
+        if rule_t == TargetRule::Incomplete {
+            // Tracks (Argoverse) or pieces (sliding prediction times) with no observed
+            // history step.
+            let sel = &mut stats.selection;
+            let mut count = |tr: &super::Track| {
+                if is_others(tr) {
+                    sel.history_empty += 1;
+                } else {
+                    sel.not_others += 1;
+                }
+            };
+            if rec.prediction_time.is_some() {
+                for (i, tr) in rec.tracks.iter().enumerate() {
+                    if !candidates.iter().any(|c| c.track == i) {
+                        count(tr);
+                    }
+                }
+            } else {
+                for &p in &active {
+                    if !candidates.iter().any(|c| c.piece == p) {
+                        count(&rec.tracks[pieces[p].track]);
+                    }
+                }
+            }
         }
         if matches!(rule_t, TargetRule::Dataset | TargetRule::Ids(_)) {
             let wanted = rec.tracks.iter().enumerate().filter(|(_, t)| match &rule_t {
