@@ -175,3 +175,55 @@ fn prepare_records_the_selection_in_the_manifest() {
     assert_eq!(m["builder"]["min_speed_change_kmh"], 20.0);
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Any log with an object type works the same way. A hand-made 10 Hz CSV, 50 frames
+/// (0-4.9 s: one prediction time, step 19 = 1.9 s, as Argoverse's 20th frame):
+/// E (type AV): not OTHERS; G (car, frames 5-9 missing: 15 of 20 observed) moves at
+/// 5 m/s along x and speeds up to 15 m/s after 1.9 s (a change of 36 km/h): selected;
+/// C (car, same gap) keeps 5 m/s: not challenging; W (car, same gap) keeps 5 m/s but
+/// drifts 0.3 m/step sideways in the future (9.0 m lateral by frame 49, the last future one, yet its future
+/// longitudinal speed stays 5 m/s): selected; F (car, complete history): history
+/// complete; P (car, from frame 25): not counted at all (without a dataset prediction
+/// time, only tracks whose span reaches into the history window are examined).
+#[test]
+fn generic_logs_with_an_object_type() {
+    let mut s = String::from("time,id,type,x,y\n");
+    let x_g = |k: i32| if k <= 19 { 0.5 * k as f64 } else { 9.5 + 1.5 * (k - 19) as f64 };
+    for k in 0..50 {
+        let t = k as f64 / 10.0;
+        s += &format!("{t},E,AV,{},50\n", 0.5 * k as f64);
+        if !(5..=9).contains(&k) {
+            s += &format!("{t},G,car,{},0\n", x_g(k));
+            s += &format!("{t},C,car,{},10\n", 0.5 * k as f64);
+            let y = if k > 19 { 0.3 * (k - 19) as f64 } else { 0.0 };
+            s += &format!("{t},W,car,{},{}\n", 0.5 * k as f64, 20.0 + y);
+        }
+        s += &format!("{t},F,car,{},30\n", 0.5 * k as f64);
+        if k >= 25 {
+            s += &format!("{t},P,car,{},40\n", 0.5 * k as f64);
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("mtft-iarg-generic-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("log.csv");
+    std::fs::write(&file, s).unwrap();
+    let input = discover(&file, None).unwrap().remove(0);
+    let rec = data::read_input(&input, &ReadOptions::default()).unwrap().remove(0);
+    let opts = BuildOptions::new(Preset::Iargoverse);
+    let (scenes, stats) = build_scenes(&rec, &opts).unwrap();
+    let t: BTreeSet<String> = targets(&scenes);
+    assert_eq!(t, ["G", "W"].iter().map(|s| s.to_string()).collect::<BTreeSet<_>>());
+    assert_eq!(counts(&stats.selection), [2, 1, 0, 1, 0, 1]);
+    assert_eq!(stats.selection.missing_steps[5], 2);
+    // W's lateral displacement is 9.0 m: above 8.9, not above 9.1.
+    let o = BuildOptions { min_lateral_m: 9.1, ..opts.clone() };
+    let (sc, _) = build_scenes(&rec, &o).unwrap();
+    assert_eq!(targets(&sc), ["G".to_string()].into_iter().collect::<BTreeSet<_>>());
+    let o = BuildOptions { min_lateral_m: 8.9, ..opts.clone() };
+    assert_eq!(build_scenes(&rec, &o).unwrap().0.len(), 2);
+    // G's speed change is 36 km/h.
+    let o = BuildOptions { min_speed_change_kmh: 36.5, ..opts };
+    let (sc, _) = build_scenes(&rec, &o).unwrap();
+    assert_eq!(targets(&sc), ["W".to_string()].into_iter().collect::<BTreeSet<_>>());
+    let _ = std::fs::remove_dir_all(&dir);
+}

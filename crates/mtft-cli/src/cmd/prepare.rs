@@ -256,7 +256,7 @@ pub fn run(args: Args) -> Result<()> {
             println!("missing share of the selected histories:");
             for (i, &c) in hist.iter().enumerate() {
                 let pct = 100.0 * c as f64 / sel.selected.max(1) as f64;
-                let bar = "#".repeat(((c * 50 + max - 1) / max) as usize);
+                let bar = "#".repeat((c * 50).div_ceil(max) as usize);
                 println!("  {:>3}-{:<3}% {c:>7} {pct:5.1}% {bar}", i * 10, i * 10 + 10);
             }
         }

@@ -388,8 +388,10 @@ pub struct BuildStats {
 }
 
 /// What the `incomplete` target rule kept and why it rejected the rest (module doc):
-/// each track (Argoverse: per sequence; other logs: each track piece present around
-/// each prediction time) is counted once, under the first test it fails.
+/// each track is counted once, under the first test it fails: with a dataset prediction
+/// time (Argoverse), every track of the recording; otherwise, at each prediction time,
+/// each track piece whose span reaches into the history window (a track that starts
+/// later is not counted there).
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct SelectionStats {
     pub selected: u64,
