@@ -79,9 +79,11 @@ pub struct Args {
     /// all observed, and that within the T steps move laterally more than
     /// --min-lateral-m or change longitudinal speed more than --min-speed-change-kmh.
     /// Heading: from the last observed history position back to the earliest observed
-    /// one within 5 steps before it (else the previous observed one); below 1 m/s it is
-    /// undefined: then speed at the prediction time counts as 0, the future speed is
-    /// the speed magnitude, and the lateral test is off. Speeds over 5-step windows.
+    /// one within 5 steps before it (else the previous observed one), which also gives
+    /// the speed at the prediction time. Below 1 m/s (stationary) the heading is
+    /// undefined: the lateral test is off and future speeds are speed magnitudes; with a
+    /// single observed history step the speed change is the range of the future speeds.
+    /// Future speeds over 5-step windows. Details: the mtft_core::data::scene docs.
     #[arg(long, value_name = "RULE", default_value = "auto")]
     pub targets: TargetRule,
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
