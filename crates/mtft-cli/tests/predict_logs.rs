@@ -260,7 +260,7 @@ fn default_weights_come_from_mtft_models_and_their_absence_is_explained() {
     let o = mtft_env(&args, &[("MTFT_MODELS", models.as_os_str())]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
-    for want in ["no weights for the highd preset", "--weights", "No default highd model ships", "mtft train", "mtft import", "--model cv"] {
+    for want in ["no weights for the highd preset", "--weights", "No trained highd model ships", "mtft train", "mtft import", "--model cv"] {
         assert!(e.contains(want), "missing `{want}` in: {e}");
     }
     assert!(!out.exists());

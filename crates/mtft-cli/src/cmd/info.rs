@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use std::io::Write;
+
 use anyhow::Result;
 use mtft_core::{weights, Batch};
 
@@ -19,13 +21,16 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    // writeln! rather than println!: a closed pipe (`mtft info ... | head`) is an error
+    // main treats as a clean exit, where println! would panic.
+    let mut out = std::io::stdout().lock();
     if let Some(path) = args.batch {
         let b = Batch::read(&path)?;
-        println!("{}: {} scenes, {} vehicles, L = {}, T = {}", path.display(), b.num_scenes(), b.num_rows(), b.history_len, b.future_len);
+        writeln!(out, "{}: {} scenes, {} vehicles, L = {}, T = {}", path.display(), b.num_scenes(), b.num_rows(), b.history_len, b.future_len)?;
         let observed = b.observed.iter().filter(|&&o| o == 1).count();
-        println!("observed history steps: {observed} of {}", b.observed.len());
+        writeln!(out, "observed history steps: {observed} of {}", b.observed.len())?;
         for (k, v) in &b.metadata {
-            println!("  {k} = {}", truncate(v));
+            writeln!(out, "  {k} = {}", truncate(v))?;
         }
         return Ok(());
     }
@@ -33,11 +38,11 @@ pub fn run(args: Args) -> Result<()> {
         anyhow::bail!("give --weights FILE or --batch FILE");
     };
     let (config, tensors) = weights::load(&w.weights, &w.options())?;
-    println!("{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}", w.weights.display(), config.variant, config.preset, config.history_len, config.future_len, config.hidden, config.heads);
-    println!("{} tensors, {} parameters", tensors.len(), config.parameter_count());
+    writeln!(out, "{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}", w.weights.display(), config.variant, config.preset, config.history_len, config.future_len, config.hidden, config.heads)?;
+    writeln!(out, "{} tensors, {} parameters", tensors.len(), config.parameter_count())?;
     for (name, shape) in config.tensor_shapes() {
         if tensors.contains_key(&name) {
-            println!("  {name} {shape:?}");
+            writeln!(out, "  {name} {shape:?}")?;
         }
     }
     Ok(())
