@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use std::io::Write;
+
 use anyhow::{bail, Result};
 use mtft_core::data::{self, Format, ReadOptions};
 
@@ -91,7 +93,10 @@ pub fn run(args: Args) -> Result<()> {
         }
         let tracks: usize = recordings.iter().map(|r| r.tracks.len()).sum();
         let samples: usize = recordings.iter().map(|r| r.num_samples()).sum();
-        println!(
+        // A locked stdout, not println!: a closed pipe must not panic.
+        let mut out = std::io::stdout().lock();
+        writeln!(
+            out,
             "{} ({}) -> {} ({}): {} recordings, {} tracks, {} samples; {} rows skipped, {} duplicates, {} missing coordinates",
             input.path.display(),
             input.format,
@@ -103,9 +108,9 @@ pub fn run(args: Args) -> Result<()> {
             stats.bad_rows,
             stats.duplicates,
             stats.non_finite
-        );
+        )?;
         if let Some(w) = warning {
-            println!("warning: {w}");
+            writeln!(out, "warning: {w}")?;
         }
     }
     Ok(())

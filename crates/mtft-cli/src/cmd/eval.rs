@@ -276,7 +276,8 @@ fn check_batch(b: &Batch, path: &Path, preset: mtft_core::Preset, l: usize, t: u
 }
 
 fn finish(args: &Args, table: &eval::EvalTable, format: Option<TableFormat>) -> Result<()> {
-    print!("{}", table.to_text());
+    // Through a locked stdout: a closed pipe is an error main treats as a clean exit.
+    std::io::Write::write_all(&mut std::io::stdout().lock(), table.to_text().as_bytes())?;
     if let (Some(path), Some(f)) = (&args.output, format) {
         let text = match f {
             TableFormat::Csv => table.to_csv(),
