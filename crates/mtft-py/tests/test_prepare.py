@@ -14,7 +14,8 @@ CASES = [
     ("highd/01_tracks.csv", "highd", []),
     ("ngsim/trajectories-0400-0415.txt", "ngsim", []),
     ("ngsim/combined.csv", "ngsim", []),
-    ("interaction/vehicle_tracks_000.csv", "iargoverse", []),
+    # iargoverse selects OTHERS with real gaps by default; the INTERACTION log has none.
+    ("interaction/vehicle_tracks_000.csv", "iargoverse", ["--targets", "all"]),
     ("generic/jittered.csv", "argoverse", ["--targets", "all", "-k", "3"]),
 ]
 
