@@ -79,10 +79,11 @@ def test_default_loads_from_mtft_models_then_dot_models(monkeypatch, tmp_path, t
         mtft.Model.default("ngsim")
 
 
-def test_shipped_default_models_load(monkeypatch, tmp_path):
+def test_the_package_ships_exactly_the_repositorys_default_models(monkeypatch, tmp_path):
+    # The set-up copies models/*.safetensors into the wheel (none ship yet: issue 5).
+    repo_models = pathlib.Path(__file__).resolve().parents[3] / "models"
     shipped = sorted((pathlib.Path(mtft.__file__).parent / "models").glob("*.safetensors"))
-    if not shipped:
-        pytest.skip("this build ships no default model (models/ was empty at build time)")
+    assert [f.name for f in shipped] == sorted(f.name for f in repo_models.glob("*.safetensors"))
     monkeypatch.delenv("MTFT_MODELS", raising=False)
     monkeypatch.chdir(tmp_path)
     for f in shipped:
