@@ -26,7 +26,7 @@ use crate::weights::{self, LoadOptions};
 
 /// Vehicles per forward pass in [`Mtft::predict`]: large enough for efficient matrix
 /// products, small enough that a pass stays well under 100 MB.
-pub const PREDICT_CHUNK_ROWS: usize = 256;
+pub const PREDICT_CHUNK_ROWS: usize = 128;
 
 /// A batch turned into model inputs: zero-filled history, masks and scene indices,
 /// built once and shared by every layer.
