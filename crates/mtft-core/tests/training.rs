@@ -110,7 +110,7 @@ fn gradients_match_finite_differences() {
             let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
             for &i in &[0, base.len() / 2, base.len() - 1] {
                 let eps = 1e-5;
-                let mut at = |delta: f64| {
+                let at = |delta: f64| {
                     let mut v = base.clone();
                     v[i] += delta;
                     var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap()).unwrap();
