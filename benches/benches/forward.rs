@@ -19,18 +19,30 @@ fn forward(c: &mut Criterion) {
     for preset in [Preset::Highd, Preset::Argoverse] {
         let config = Config::preset(preset);
         let init = weights::init(&config, 0).expect("init");
-        let model = Mtft::new(VarBuilder::from_tensors(init, DType::F32, &Device::Cpu), &config).expect("model");
+        let model = Mtft::new(
+            VarBuilder::from_tensors(init, DType::F32, &Device::Cpu),
+            &config,
+        )
+        .expect("model");
         let mut group = c.benchmark_group(format!("forward/{preset}/{threads}-threads"));
         group.sample_size(10);
         for scenes_per_batch in [1usize, 8, 32, 256] {
             let batch = scenes(&config, scenes_per_batch, 9, 0.3, 7);
-            let inputs = model.inputs(&batch.history, &batch.observed, &batch.scene_sizes).expect("inputs");
+            let inputs = model
+                .inputs(&batch.history, &batch.observed, &batch.scene_sizes)
+                .expect("inputs");
             group.throughput(Throughput::Elements(scenes_per_batch as u64));
-            group.bench_with_input(BenchmarkId::new("scenes", scenes_per_batch), &inputs, |b, inputs| {
-                b.iter(|| {
-                    Device::Cpu.with_context(|| model.forward(inputs, &mut Mode::Eval).expect("forward"))
-                })
-            });
+            group.bench_with_input(
+                BenchmarkId::new("scenes", scenes_per_batch),
+                &inputs,
+                |b, inputs| {
+                    b.iter(|| {
+                        Device::Cpu.with_context(|| {
+                            model.forward(inputs, &mut Mode::Eval).expect("forward")
+                        })
+                    })
+                },
+            );
         }
         group.finish();
     }

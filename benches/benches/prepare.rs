@@ -151,11 +151,17 @@ fn main() {
     }
     let ngsim = tmp.join("ngsim-1m.txt");
     let n = 1_000_000;
-    let lines = std::fs::read(&ngsim).map(|b| b.iter().filter(|&&c| c == b'\n').count()).unwrap_or(0);
+    let lines = std::fs::read(&ngsim)
+        .map(|b| b.iter().filter(|&&c| c == b'\n').count())
+        .unwrap_or(0);
     if lines != n {
         let t = Instant::now();
         let w = write_ngsim(&ngsim, n).expect("write the NGSIM file");
-        println!("wrote {w} NGSIM rows to {} in {:.1} s", ngsim.display(), t.elapsed().as_secs_f64());
+        println!(
+            "wrote {w} NGSIM rows to {} in {:.1} s",
+            ngsim.display(),
+            t.elapsed().as_secs_f64()
+        );
     }
     rows.push(run(
         "NGSIM 1M rows, stride 1 s",
@@ -175,10 +181,7 @@ fn main() {
         &tmp.join("out-ngsim-all"),
     ));
     println!();
-    println!(
-        "threads: {} (RAYON_NUM_THREADS to change)",
-        rayon_threads()
-    );
+    println!("threads: {} (RAYON_NUM_THREADS to change)", rayon_threads());
     println!("| case | inputs | rows | scenes | seconds | rows/s | peak RSS MiB | target |");
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for r in rows {

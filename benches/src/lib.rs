@@ -27,7 +27,8 @@ pub fn scenes(config: &Config, count: usize, vehicles: usize, missing: f64, seed
                 let k = j as f64 - (l - 1) as f64;
                 b.history.extend([(ox + speed * k) as f32, oy as f32]);
                 let last_target_step = row == 0 && j == l - 1;
-                b.observed.push(u8::from(last_target_step || rng.next_unit() >= missing));
+                b.observed
+                    .push(u8::from(last_target_step || rng.next_unit() >= missing));
             }
         }
         if let Some(f) = b.future.as_mut() {

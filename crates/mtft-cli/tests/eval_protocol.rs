@@ -38,7 +38,12 @@ fn stderr(o: &Output) -> String {
 }
 
 fn ok(o: &Output) {
-    assert!(o.status.success(), "exit {:?}: {}", o.status.code(), stderr(o));
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        stderr(o)
+    );
 }
 
 /// Rows of a table CSV keyed by (bucket, model).
@@ -48,7 +53,8 @@ fn table(path: &Path) -> BTreeMap<(String, String), BTreeMap<String, String>> {
     let head: Vec<&str> = lines.next().unwrap().split(',').collect();
     lines
         .map(|l| {
-            let row: BTreeMap<String, String> = head.iter().map(|h| h.to_string()).zip(split(l)).collect();
+            let row: BTreeMap<String, String> =
+                head.iter().map(|h| h.to_string()).zip(split(l)).collect();
             assert_eq!(row.len(), head.len(), "{l}");
             ((row["bucket"].clone(), row["model"].clone()), row)
         })
@@ -70,7 +76,9 @@ fn split(line: &str) -> Vec<String> {
 }
 
 fn num(row: &BTreeMap<String, String>, key: &str) -> f64 {
-    row[key].parse().unwrap_or_else(|_| panic!("{key} = {:?}", row[key]))
+    row[key]
+        .parse()
+        .unwrap_or_else(|_| panic!("{key} = {:?}", row[key]))
 }
 
 fn close(a: f64, b: f64) {
@@ -141,9 +149,13 @@ fn metrics_of_hand_made_predictions_equal_the_hand_computed_values() {
             close(num(r, "missing_share_mean"), 2.5 / 15.0); // scene 1 misses 5 of 15
             assert!(!t.keys().any(|k| k.1 != "theirs"));
         } else {
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
             let m = &v["rows"][0]["metrics"];
-            close(m["horizons"][1]["metrics"]["paper_rmse"].as_f64().unwrap(), rmse2);
+            close(
+                m["horizons"][1]["metrics"]["paper_rmse"].as_f64().unwrap(),
+                rmse2,
+            );
             close(m["overall"]["fde"].as_f64().unwrap(), 7.5);
             assert_eq!(v["rate_hz"], 5.0);
         }
@@ -155,13 +167,30 @@ fn cv_is_exact_on_constant_speed_logs_in_every_bucket_and_rule() {
     let dir = tempfile::tempdir().unwrap();
     for rule in ["released", "exact"] {
         let out = dir.path().join(format!("{rule}.csv"));
-        ok(&mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "--model", "cv,kf-cv,kf-ca", "--rule", rule, "-o", out]));
+        ok(&mtft(&args![
+            "eval",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "--model",
+            "cv,kf-cv,kf-ca",
+            "--rule",
+            rule,
+            "-o",
+            out
+        ]));
         let t = table(&out);
         assert_eq!(t.len(), 4 * 3, "as observed + 3 buckets, 3 models");
         for ((bucket, model), r) in &t {
             assert_eq!(r["rule"], rule);
             if bucket != "as observed" {
-                assert_eq!(format!("({},{}%]", num(r, "bucket_lo") * 100.0, num(r, "bucket_hi") * 100.0), *bucket);
+                assert_eq!(
+                    format!(
+                        "({},{}%]",
+                        num(r, "bucket_lo") * 100.0,
+                        num(r, "bucket_hi") * 100.0
+                    ),
+                    *bucket
+                );
             }
             if model == "cv" {
                 for k in ["paper_rmse_5s", "per_step_rmse_5s", "ade", "fde"] {
@@ -169,14 +198,26 @@ fn cv_is_exact_on_constant_speed_logs_in_every_bucket_and_rule() {
                 }
             }
             assert!(num(r, "mr") <= 1.0 && num(r, "ade").is_finite());
-            let (lo, hi, scenes) = (num(r, "missing_share_min"), num(r, "missing_share_max"), num(r, "scenes"));
+            let (lo, hi, scenes) = (
+                num(r, "missing_share_min"),
+                num(r, "missing_share_max"),
+                num(r, "scenes"),
+            );
             assert!(scenes > 0.0, "{bucket}");
             match (rule, bucket.as_str()) {
                 (_, "as observed") => assert_eq!(hi, 0.0, "highway fixture targets are complete"),
                 // The released rule hides k in int(L*lo)..int(L*hi)-1 of L = 15 steps.
-                ("released", "(0,30%]") => assert!(lo >= 0.0 && hi <= 3.0 / 15.0 + 1e-12, "{lo} {hi}"),
-                ("released", "(30,60%]") => assert!(lo >= 4.0 / 15.0 - 1e-12 && hi <= 8.0 / 15.0 + 1e-12, "{lo} {hi}"),
-                ("released", "(60,90%]") => assert!(lo >= 9.0 / 15.0 - 1e-12 && hi <= 12.0 / 15.0 + 1e-12, "{lo} {hi}"),
+                ("released", "(0,30%]") => {
+                    assert!(lo >= 0.0 && hi <= 3.0 / 15.0 + 1e-12, "{lo} {hi}")
+                }
+                ("released", "(30,60%]") => assert!(
+                    lo >= 4.0 / 15.0 - 1e-12 && hi <= 8.0 / 15.0 + 1e-12,
+                    "{lo} {hi}"
+                ),
+                ("released", "(60,90%]") => assert!(
+                    lo >= 9.0 / 15.0 - 1e-12 && hi <= 12.0 / 15.0 + 1e-12,
+                    "{lo} {hi}"
+                ),
                 // The exact rule lands in (lo, hi].
                 ("exact", "(0,30%]") => assert!(lo > 0.0 && hi <= 0.3 + 1e-12, "{lo} {hi}"),
                 ("exact", "(30,60%]") => assert!(lo > 0.3 && hi <= 0.6 + 1e-12, "{lo} {hi}"),
@@ -196,7 +237,17 @@ fn the_same_seed_gives_the_same_bytes_and_another_seed_other_masks() {
     let run = |seed: &str, name: &str| {
         let out = dir.path().join(name);
         let o = mtft(&args![
-            "eval", "-i", logs("ngsim/trajectories-0400-0415.txt"), "-w", tiny(), "--model", "mtft,kf-cv", "--seed", seed, "-o", out
+            "eval",
+            "-i",
+            logs("ngsim/trajectories-0400-0415.txt"),
+            "-w",
+            tiny(),
+            "--model",
+            "mtft,kf-cv",
+            "--seed",
+            seed,
+            "-o",
+            out
         ]);
         ok(&o);
         (o.stdout, std::fs::read(&out).unwrap())
@@ -207,35 +258,83 @@ fn the_same_seed_gives_the_same_bytes_and_another_seed_other_masks() {
     let c = run("8", "c.json");
     assert_ne!(a.1, c.1, "another seed hides other steps");
     let v: serde_json::Value = serde_json::from_slice(&a.1).unwrap();
-    assert_eq!(v["preset"], "highd", "the weights' preset (a 5 Hz highway model on NGSIM logs)");
+    assert_eq!(
+        v["preset"], "highd",
+        "the weights' preset (a 5 Hz highway model on NGSIM logs)"
+    );
     assert_eq!(v["models"], serde_json::json!(["mtft", "kf-cv"]));
-    assert_eq!(v["horizons_s"], serde_json::json!([1.0, 2.0, 3.0, 4.0, 5.0]));
+    assert_eq!(
+        v["horizons_s"],
+        serde_json::json!([1.0, 2.0, 3.0, 4.0, 5.0])
+    );
 }
 
 #[test]
 fn urban_presets_report_up_to_three_seconds() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("t.csv");
-    let o = mtft(&args!["eval", "-i", logs("argoverse1"), "--model", "cv,kf-ca", "--buckets", "0-30", "-o", out]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("argoverse1"),
+        "--model",
+        "cv,kf-ca",
+        "--buckets",
+        "0-30",
+        "-o",
+        out
+    ]);
     ok(&o);
     let head = std::fs::read_to_string(&out).unwrap();
     let head = head.lines().next().unwrap();
-    assert!(head.contains("paper_rmse_3s") && !head.contains("paper_rmse_4s"), "{head}");
+    assert!(
+        head.contains("paper_rmse_3s") && !head.contains("paper_rmse_4s"),
+        "{head}"
+    );
     let t = table(&out);
     assert_eq!(t.len(), 2 * 2);
-    assert_eq!(num(&t[&("(0,30%]".to_string(), "cv".to_string())], "scenes"), 4.0);
+    assert_eq!(
+        num(&t[&("(0,30%]".to_string(), "cv".to_string())], "scenes"),
+        4.0
+    );
     let err = stderr(&o);
-    assert!(err.contains("evaluated 4 scenes (4 targets) from 4 inputs") && err.contains("skipped: none"), "{err}");
+    assert!(
+        err.contains("evaluated 4 scenes (4 targets) from 4 inputs")
+            && err.contains("skipped: none"),
+        "{err}"
+    );
 }
 
 #[test]
 fn a_prepared_folder_gives_the_same_table_as_its_logs() {
     let dir = tempfile::tempdir().unwrap();
     let prepared = dir.path().join("prepared");
-    ok(&mtft(&args!["prepare", logs("highd/01_tracks.csv"), "--preset", "highd", "--split", "none", "-o", prepared, "-q"]));
+    ok(&mtft(&args![
+        "prepare",
+        logs("highd/01_tracks.csv"),
+        "--preset",
+        "highd",
+        "--split",
+        "none",
+        "-o",
+        prepared,
+        "-q"
+    ]));
     let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
-    ok(&mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "-m", "kf-cv", "--rule", "exact", "-o", a]));
-    ok(&mtft(&args!["eval", "-i", prepared, "-m", "kf-cv", "--rule", "exact", "-o", b]));
+    ok(&mtft(&args![
+        "eval",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-m",
+        "kf-cv",
+        "--rule",
+        "exact",
+        "-o",
+        a
+    ]));
+    ok(&mtft(&args![
+        "eval", "-i", prepared, "-m", "kf-cv", "--rule", "exact", "-o", b
+    ]));
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
 
@@ -245,27 +344,72 @@ fn errors_are_explained() {
     // The default models include mtft: without weights for highd, say what is needed.
     let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv")]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("no weights for the highd preset") && stderr(&o).contains("--model cv"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no weights for the highd preset") && stderr(&o).contains("--model cv"),
+        "{}",
+        stderr(&o)
+    );
     // Weights of another rate than the logs'.
-    let o = mtft(&args!["eval", "-i", logs("argoverse1"), "-w", tiny(), "--preset", "argoverse"]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("argoverse1"),
+        "-w",
+        tiny(),
+        "--preset",
+        "argoverse"
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("tiny.safetensors"), "{}", stderr(&o));
     // A table format we cannot tell, before any work.
-    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "-m", "cv", "-o", dir.path().join("t.xlsx")]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-m",
+        "cv",
+        "-o",
+        dir.path().join("t.xlsx")
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("t.xlsx"), "{}", stderr(&o));
     // Bad buckets and rules.
-    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "-m", "cv", "--buckets", "30-10"]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-m",
+        "cv",
+        "--buckets",
+        "30-10"
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--buckets `30-10`"), "{}", stderr(&o));
-    assert_eq!(mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "--rule", "sometimes"]).status.code(), Some(2));
+    assert_eq!(
+        mtft(&args![
+            "eval",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "--rule",
+            "sometimes"
+        ])
+        .status
+        .code(),
+        Some(2)
+    );
     // Nothing to evaluate: exit code 3.
     let short = dir.path().join("short.csv");
     std::fs::write(&short, "time,id,x,y\n0.0,a,1.0,2.0\n0.1,a,2.0,2.0\n").unwrap();
     let o = mtft(&args!["eval", "-i", short, "-m", "cv"]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
     // A batch without ground truth.
-    let o = mtft(&args!["eval", "-i", fixtures().join("tiny/tiny_case.safetensors"), "-m", "cv"]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        fixtures().join("tiny/tiny_case.safetensors"),
+        "-m",
+        "cv"
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no ground truth"), "{}", stderr(&o));
 }
@@ -276,17 +420,46 @@ fn ablations_named_on_the_command_line_share_one_table() {
     let dir = tempfile::tempdir().unwrap();
     let mut files = Vec::new();
     for (name, variant) in [("m-tf", Variant::MTf), ("v-tf", Variant::VTf)] {
-        let c = Config::preset(Preset::Highd).with_variant(variant).with_hidden(16);
+        let c = Config::preset(Preset::Highd)
+            .with_variant(variant)
+            .with_hidden(16);
         let path = dir.path().join(format!("{name}.safetensors"));
-        weights::save(&path, &weights::init(&c, 3).unwrap(), &c, &BTreeMap::new(), Storage::F32).unwrap();
+        weights::save(
+            &path,
+            &weights::init(&c, 3).unwrap(),
+            &c,
+            &BTreeMap::new(),
+            Storage::F32,
+        )
+        .unwrap();
         files.push(path);
     }
     let out = dir.path().join("t.csv");
-    let models = format!("mtft,m-tf={},v-tf={},cv", files[0].display(), files[1].display());
-    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "-w", tiny(), "--model", models, "--buckets", "60-90", "-o", out]);
+    let models = format!(
+        "mtft,m-tf={},v-tf={},cv",
+        files[0].display(),
+        files[1].display()
+    );
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-w",
+        tiny(),
+        "--model",
+        models,
+        "--buckets",
+        "60-90",
+        "-o",
+        out
+    ]);
     ok(&o);
     let t = table(&out);
-    let names: Vec<&str> = t.keys().filter(|k| k.0 == "(60,90%]").map(|k| k.1.as_str()).collect();
+    let names: Vec<&str> = t
+        .keys()
+        .filter(|k| k.0 == "(60,90%]")
+        .map(|k| k.1.as_str())
+        .collect();
     assert_eq!(names.len(), 4);
     for m in ["mtft", "m-tf", "v-tf", "cv"] {
         assert!(names.contains(&m), "{names:?}");
@@ -294,9 +467,18 @@ fn ablations_named_on_the_command_line_share_one_table() {
     // Different weights, different numbers; the same masks for all (same scenes, same shares).
     let row = |m: &str| &t[&("(60,90%]".to_string(), m.to_string())];
     assert_ne!(row("m-tf")["ade"], row("v-tf")["ade"]);
-    assert_eq!(row("m-tf")["missing_share_mean"], row("cv")["missing_share_mean"]);
+    assert_eq!(
+        row("m-tf")["missing_share_mean"],
+        row("cv")["missing_share_mean"]
+    );
     // A name given twice is refused.
-    let o = mtft(&args!["eval", "-i", logs("highd/01_tracks.csv"), "--model", "cv,cv"]);
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "--model",
+        "cv,cv"
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("`cv` is given twice"), "{}", stderr(&o));
 }

@@ -8,7 +8,10 @@ fn fixtures() -> PathBuf {
 }
 
 fn mtft(args: &[&std::ffi::OsStr]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mtft")).args(args).output().expect("run mtft")
+    Command::new(env!("CARGO_BIN_EXE_mtft"))
+        .args(args)
+        .output()
+        .expect("run mtft")
 }
 
 fn s(p: &std::path::Path) -> &std::ffi::OsStr {
@@ -53,7 +56,11 @@ fn predict_writes_the_reference_prediction() {
     let (pred, t) = mtft_core::batch::read_prediction(&out).unwrap();
     assert_eq!(t, 25);
     let want = expected_prediction(&case);
-    let diff = pred.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let diff = pred
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
     assert_eq!(pred.len(), want.len());
     assert!(diff < 1e-5, "{diff}");
 }
@@ -62,16 +69,34 @@ fn predict_writes_the_reference_prediction() {
 fn import_converts_a_pth_checkpoint_that_then_predicts() {
     let dir = tempfile::tempdir().unwrap();
     let st = dir.path().join("tiny.safetensors");
-    let o = mtft(&[arg("import"), s(&fixtures().join("tiny/tiny.pth")), arg("--preset"), arg("highd"), arg("-o"), s(&st)]);
+    let o = mtft(&[
+        arg("import"),
+        s(&fixtures().join("tiny/tiny.pth")),
+        arg("--preset"),
+        arg("highd"),
+        arg("-o"),
+        s(&st),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("48 tensors"), "{}", stderr(&o));
     // The imported file records its preset: no --preset needed any more.
     let o = mtft(&[arg("info"), arg("--weights"), s(&st)]);
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && stdout.contains("preset highd") && stdout.contains("D = 16"), "{stdout}");
+    assert!(
+        o.status.success() && stdout.contains("preset highd") && stdout.contains("D = 16"),
+        "{stdout}"
+    );
     let pred = dir.path().join("p.safetensors");
     let case = fixtures().join("tiny/tiny_case.safetensors");
-    let o = mtft(&[arg("predict"), arg("-w"), s(&st), arg("-i"), s(&case), arg("-o"), s(&pred)]);
+    let o = mtft(&[
+        arg("predict"),
+        arg("-w"),
+        s(&st),
+        arg("-i"),
+        s(&case),
+        arg("-o"),
+        s(&pred),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
@@ -79,11 +104,22 @@ fn import_converts_a_pth_checkpoint_that_then_predicts() {
 fn a_bad_checkpoint_fails_naming_the_tensor_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bad.safetensors");
-    let o = mtft(&[arg("import"), s(&fixtures().join("tiny/tiny_bad_shape.pth")), arg("--preset"), arg("highd"), arg("-o"), s(&out)]);
+    let o = mtft(&[
+        arg("import"),
+        s(&fixtures().join("tiny/tiny_bad_shape.pth")),
+        arg("--preset"),
+        arg("highd"),
+        arg("-o"),
+        s(&out),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("enc_l1.weight"), "{}", stderr(&o));
     assert!(!out.exists());
-    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "no temporary file left");
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        0,
+        "no temporary file left"
+    );
 }
 
 #[test]
@@ -99,13 +135,29 @@ fn predict_refuses_a_batch_of_another_preset() {
         s(&dir.path().join("p.safetensors")),
     ]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("argoverse preset, but the weights are a highd model"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("argoverse preset, but the weights are a highd model"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
 fn usage_errors_exit_2_and_missing_files_exit_1_naming_them() {
     assert_eq!(mtft(&[arg("predict")]).status.code(), Some(2));
-    let o = mtft(&[arg("predict"), arg("-w"), arg("/nonexistent/w.safetensors"), arg("-i"), arg("x"), arg("-o"), arg("y")]);
+    let o = mtft(&[
+        arg("predict"),
+        arg("-w"),
+        arg("/nonexistent/w.safetensors"),
+        arg("-i"),
+        arg("x"),
+        arg("-o"),
+        arg("y"),
+    ]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("/nonexistent/w.safetensors"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("/nonexistent/w.safetensors"),
+        "{}",
+        stderr(&o)
+    );
 }

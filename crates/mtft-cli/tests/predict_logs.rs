@@ -41,7 +41,12 @@ fn stderr(o: &Output) -> String {
 }
 
 fn ok(o: &Output) {
-    assert!(o.status.success(), "exit {:?}: {}", o.status.code(), stderr(o));
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        stderr(o)
+    );
 }
 
 /// A CSV written by `mtft predict`, as maps of column to text.
@@ -49,14 +54,24 @@ fn read_csv(path: &Path) -> Vec<BTreeMap<String, String>> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
     let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
-    assert_eq!(head.join(","), "recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y");
+    assert_eq!(
+        head.join(","),
+        "recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y"
+    );
     lines
-        .map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
         .collect()
 }
 
 fn num(row: &BTreeMap<String, String>, key: &str) -> f64 {
-    let v: f64 = row[key].parse().unwrap_or_else(|_| panic!("{key} = {:?} in {row:?}", row[key]));
+    let v: f64 = row[key]
+        .parse()
+        .unwrap_or_else(|_| panic!("{key} = {:?} in {row:?}", row[key]));
     assert!(v.is_finite(), "{key} not finite in {row:?}");
     v
 }
@@ -83,25 +98,48 @@ fn highd_truth(id: &str, time: f64) -> [f64; 2] {
 fn cv_on_highd_predicts_the_straight_path_in_the_log_frame() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p.csv");
-    let o = mtft(&args!["predict", "-i", logs("highd/01_tracks.csv"), "-o", out, "--model", "cv"]);
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        out,
+        "--model",
+        "cv"
+    ]);
     ok(&o);
     let err = stderr(&o);
-    assert!(err.contains("39 scenes") && err.contains("skipped: none") && err.contains("-> "), "{err}");
+    assert!(
+        err.contains("39 scenes") && err.contains("skipped: none") && err.contains("-> "),
+        "{err}"
+    );
     let rows = read_csv(&out);
     assert_eq!(rows.len(), 39 * 25);
     let mut towards_minus_x = 0;
     for r in &rows {
         let (t, x, y) = (num(r, "time"), num(r, "x"), num(r, "y"));
         let step = num(r, "step");
-        assert!((t - (num(r, "prediction_time") + step / 5.0)).abs() < 1e-6, "{r:?}");
+        assert!(
+            (t - (num(r, "prediction_time") + step / 5.0)).abs() < 1e-6,
+            "{r:?}"
+        );
         let want = highd_truth(&r["target_id"], t);
-        assert!((x - want[0]).abs() < 1e-3 && (y - want[1]).abs() < 1e-3, "{r:?} vs {want:?}");
-        assert!((num(r, "true_x") - x).abs() < 1e-3 && (num(r, "true_y") - y).abs() < 1e-3, "{r:?}");
+        assert!(
+            (x - want[0]).abs() < 1e-3 && (y - want[1]).abs() < 1e-3,
+            "{r:?} vs {want:?}"
+        );
+        assert!(
+            (num(r, "true_x") - x).abs() < 1e-3 && (num(r, "true_y") - y).abs() < 1e-3,
+            "{r:?}"
+        );
         if ["5", "6", "8"].contains(&r["target_id"].as_str()) {
             towards_minus_x += 1;
         }
     }
-    assert!(towards_minus_x > 0, "the upper lanes (scene axes flipped) are covered");
+    assert!(
+        towards_minus_x > 0,
+        "the upper lanes (scene axes flipped) are covered"
+    );
 }
 
 #[test]
@@ -111,21 +149,35 @@ fn ngsim_predictions_are_in_feet_unless_metres_are_asked_for() {
     let m = dir.path().join("m.csv");
     let input = logs("ngsim/trajectories-0400-0415.txt");
     ok(&mtft(&args!["predict", "-i", input, "-o", ft, "-m", "cv"]));
-    ok(&mtft(&args!["predict", "-i", input, "-o", m, "-m", "cv", "--units", "m"]));
+    ok(&mtft(&args![
+        "predict", "-i", input, "-o", m, "-m", "cv", "--units", "m"
+    ]));
     let (ft, m) = (read_csv(&ft), read_csv(&m));
     assert_eq!(ft.len(), m.len());
     // make_synthetic.py: Local_X = 6 + 12 (lane - 1) ft, Local_Y = y0 + v t ft, t from frame 1.
-    let vehicles: BTreeMap<&str, (f64, f64, f64)> =
-        [("11", (2.0, 100.0, 50.0)), ("12", (2.0, 160.0, 50.0)), ("13", (3.0, 80.0, 55.0)), ("14", (1.0, 130.0, 45.0)), ("15", (4.0, 120.0, 50.0)), ("16", (2.0, 20.0, 60.0))]
-            .into_iter()
-            .collect();
+    let vehicles: BTreeMap<&str, (f64, f64, f64)> = [
+        ("11", (2.0, 100.0, 50.0)),
+        ("12", (2.0, 160.0, 50.0)),
+        ("13", (3.0, 80.0, 55.0)),
+        ("14", (1.0, 130.0, 45.0)),
+        ("15", (4.0, 120.0, 50.0)),
+        ("16", (2.0, 20.0, 60.0)),
+    ]
+    .into_iter()
+    .collect();
     let t0 = 1_113_433_136.1;
     for (a, b) in ft.iter().zip(&m) {
         let (lane, y0, v) = vehicles[a["target_id"].as_str()];
         let t = num(a, "time") - t0;
-        assert!((num(a, "x") - (6.0 + 12.0 * (lane - 1.0))).abs() < 1e-3, "{a:?}");
+        assert!(
+            (num(a, "x") - (6.0 + 12.0 * (lane - 1.0))).abs() < 1e-3,
+            "{a:?}"
+        );
         assert!((num(a, "y") - (y0 + v * t)).abs() < 2e-3, "{a:?} (t = {t})");
-        assert!((num(b, "y") - num(a, "y") * 0.3048).abs() < 1e-3, "{a:?} {b:?}");
+        assert!(
+            (num(b, "y") - num(a, "y") * 0.3048).abs() < 1e-3,
+            "{a:?} {b:?}"
+        );
     }
 }
 
@@ -133,8 +185,17 @@ fn ngsim_predictions_are_in_feet_unless_metres_are_asked_for() {
 fn json_output_holds_history_truth_and_every_model() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p.json");
-    ok(&mtft(&args!["predict", "-i", logs("argoverse1"), "-o", out, "--model", "cv,kf-cv,kf-ca"]));
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    ok(&mtft(&args![
+        "predict",
+        "-i",
+        logs("argoverse1"),
+        "-o",
+        out,
+        "--model",
+        "cv,kf-cv,kf-ca"
+    ]));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
     assert_eq!(v["format"], "mtft.predictions");
     assert_eq!(v["unit"], "m");
     let scenes = v["scenes"].as_array().unwrap();
@@ -143,12 +204,20 @@ fn json_output_holds_history_truth_and_every_model() {
         assert_eq!(s["history"].as_array().unwrap().len(), 20);
         assert_eq!(s["truth"].as_array().unwrap().len(), 30);
         let preds = s["predictions"].as_array().unwrap();
-        assert_eq!(preds.iter().map(|p| p["model"].as_str().unwrap()).collect::<Vec<_>>(), ["cv", "kf-cv", "kf-ca"]);
+        assert_eq!(
+            preds
+                .iter()
+                .map(|p| p["model"].as_str().unwrap())
+                .collect::<Vec<_>>(),
+            ["cv", "kf-cv", "kf-ca"]
+        );
         for p in preds {
             let pts = p["points"].as_array().unwrap();
             assert_eq!(pts.len(), 30);
             // Argoverse maps are in city coordinates (thousands of metres): in the log frame.
-            assert!(pts.iter().all(|q| q[0].as_f64().unwrap().abs() > 100.0 && q[1].is_f64()));
+            assert!(pts
+                .iter()
+                .all(|q| q[0].as_f64().unwrap().abs() > 100.0 && q[1].is_f64()));
         }
     }
 }
@@ -159,7 +228,9 @@ fn outputs_are_deterministic_byte_for_byte() {
     for ext in ["csv", "json", "mcap", "svg"] {
         let mut runs = Vec::new();
         for k in 0..2 {
-            let out = dir.path().join(format!("p{k}.{}", if ext == "svg" { "csv" } else { ext }));
+            let out = dir
+                .path()
+                .join(format!("p{k}.{}", if ext == "svg" { "csv" } else { ext }));
             let svg = dir.path().join(format!("p{k}.svg"));
             let mut args: Vec<std::ffi::OsString> = args![
                 "predict",
@@ -171,7 +242,8 @@ fn outputs_are_deterministic_byte_for_byte() {
                 tiny(),
                 "-m",
                 "mtft,kf-ca",
-            ].to_vec();
+            ]
+            .to_vec();
             if ext == "svg" {
                 args.extend(args!["--plot", svg]);
             }
@@ -189,9 +261,22 @@ fn mcap_output_opens_in_python_with_one_scene_update_per_prediction_time() {
     let out = dir.path().join("p.mcap");
     let csv = dir.path().join("p.csv");
     for o in [&out, &csv] {
-        ok(&mtft(&args!["predict", "-i", logs("highd/01_tracks.csv"), "-o", o, "-w", tiny(), "-m", "mtft,cv"]));
+        ok(&mtft(&args![
+            "predict",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-o",
+            o,
+            "-w",
+            tiny(),
+            "-m",
+            "mtft,cv"
+        ]));
     }
-    let times: BTreeSet<String> = read_csv(&csv).iter().map(|r| r["prediction_time"].clone()).collect();
+    let times: BTreeSet<String> = read_csv(&csv)
+        .iter()
+        .map(|r| r["prediction_time"].clone())
+        .collect();
     let script = r#"
 import json, sys
 try:
@@ -220,16 +305,34 @@ with open(sys.argv[1], "rb") as f:
             assert all(len(t["predictions"]) == 2 for t in body["targets"])
 print(json.dumps({"counts": counts, "scene_updates": len(times), "distinct": len(set(times))}))
 "#;
-    let o = match Command::new("python3").arg("-c").arg(script).arg(&out).output() {
+    let o = match Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .arg(&out)
+        .output()
+    {
         Ok(o) => o,
-        Err(e) => panic!("this test needs python3 with the `mcap` package (requirements-dev.txt): {e}"),
+        Err(e) => {
+            panic!("this test needs python3 with the `mcap` package (requirements-dev.txt): {e}")
+        }
     };
-    assert!(o.status.success(), "python: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "python: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(v["scene_updates"].as_u64().unwrap() as usize, times.len(), "{v}");
+    assert_eq!(
+        v["scene_updates"].as_u64().unwrap() as usize,
+        times.len(),
+        "{v}"
+    );
     assert_eq!(v["distinct"], v["scene_updates"]);
     assert_eq!(v["counts"]["/mtft/tracks"], 300, "every frame of the log");
-    assert_eq!(v["counts"]["/mtft/predictions"].as_u64().unwrap() as usize, times.len());
+    assert_eq!(
+        v["counts"]["/mtft/predictions"].as_u64().unwrap() as usize,
+        times.len()
+    );
 }
 
 #[test]
@@ -239,11 +342,22 @@ fn the_mcap_output_reads_back_as_the_same_tracks() {
     let a = dir.path().join("a.csv");
     let b = dir.path().join("b.csv");
     let input = logs("interaction/vehicle_tracks_000.csv");
-    ok(&mtft(&args!["predict", "-i", input, "-o", mcap, "-m", "cv"]));
+    ok(&mtft(&args![
+        "predict", "-i", input, "-o", mcap, "-m", "cv"
+    ]));
     ok(&mtft(&args!["predict", "-i", input, "-o", a, "-m", "cv"]));
     ok(&mtft(&args!["predict", "-i", mcap, "-o", b, "-m", "cv"]));
     let strip = |p: &Path| -> Vec<String> {
-        read_csv(p).into_iter().map(|r| r.into_iter().filter(|(k, _)| k != "recording").map(|(_, v)| v).collect::<Vec<_>>().join(",")).collect()
+        read_csv(p)
+            .into_iter()
+            .map(|r| {
+                r.into_iter()
+                    .filter(|(k, _)| k != "recording")
+                    .map(|(_, v)| v)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect()
     };
     assert_eq!(strip(&a), strip(&b));
 }
@@ -260,7 +374,14 @@ fn default_weights_come_from_mtft_models_and_their_absence_is_explained() {
     let o = mtft_env(&args, &[("MTFT_MODELS", models.as_os_str())]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = stderr(&o);
-    for want in ["no weights for the highd preset", "--weights", "No trained highd model ships", "mtft train", "mtft import", "--model cv"] {
+    for want in [
+        "no weights for the highd preset",
+        "--weights",
+        "No trained highd model ships",
+        "mtft train",
+        "mtft import",
+        "--model cv",
+    ] {
         assert!(e.contains(want), "missing `{want}` in: {e}");
     }
     assert!(!out.exists());
@@ -268,19 +389,45 @@ fn default_weights_come_from_mtft_models_and_their_absence_is_explained() {
     std::fs::copy(tiny(), models.join("highd.safetensors")).unwrap();
     ok(&mtft_env(&args, &[("MTFT_MODELS", models.as_os_str())]));
     let explicit = dir.path().join("q.csv");
-    ok(&mtft(&args!["predict", "-i", input, "-o", explicit, "-w", tiny()]));
-    assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&explicit).unwrap());
+    ok(&mtft(&args![
+        "predict",
+        "-i",
+        input,
+        "-o",
+        explicit,
+        "-w",
+        tiny()
+    ]));
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        std::fs::read(&explicit).unwrap()
+    );
 }
 
 #[test]
 fn a_batch_file_in_gives_csv_in_the_scene_frame() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p.csv");
-    ok(&mtft(&args!["predict", "-w", tiny(), "-i", fixtures().join("tiny/tiny_case.safetensors"), "-o", out]));
+    ok(&mtft(&args![
+        "predict",
+        "-w",
+        tiny(),
+        "-i",
+        fixtures().join("tiny/tiny_case.safetensors"),
+        "-o",
+        out
+    ]));
     let rows = read_csv(&out);
     assert_eq!(rows.len(), 3 * 25);
-    assert_eq!(rows.iter().map(|r| r["target_id"].clone()).collect::<BTreeSet<_>>(), ["0", "1", "2"].map(String::from).into());
-    assert!(rows.iter().all(|r| r["true_x"].is_empty() && num(r, "x").abs() < 10.0));
+    assert_eq!(
+        rows.iter()
+            .map(|r| r["target_id"].clone())
+            .collect::<BTreeSet<_>>(),
+        ["0", "1", "2"].map(String::from).into()
+    );
+    assert!(rows
+        .iter()
+        .all(|r| r["true_x"].is_empty() && num(r, "x").abs() < 10.0));
 }
 
 #[test]
@@ -295,23 +442,54 @@ fn errors_name_the_file_and_write_nothing() {
     assert!(stderr(&o).contains("bad.csv:3"), "{}", stderr(&o));
     // A log too short for any scene: exit code 3.
     let short = dir.path().join("short.csv");
-    std::fs::write(&short, "time,id,x,y\n0.0,a,1.0,2.0\n0.1,a,2.0,2.0\n0.2,a,3.0,2.0\n").unwrap();
+    std::fs::write(
+        &short,
+        "time,id,x,y\n0.0,a,1.0,2.0\n0.1,a,2.0,2.0\n0.2,a,3.0,2.0\n",
+    )
+    .unwrap();
     let o = mtft(&args!["predict", "-i", short, "-o", out, "-m", "cv"]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
-    assert!(stderr(&o).contains("no scene could be built"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no scene could be built"),
+        "{}",
+        stderr(&o)
+    );
     // An output format we cannot tell.
-    let o = mtft(&args!["predict", "-i", short, "-o", dir.path().join("p.txt"), "-m", "cv"]);
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        short,
+        "-o",
+        dir.path().join("p.txt"),
+        "-m",
+        "cv"
+    ]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("p.txt") && stderr(&o).contains(".csv, .json, .mcap or .safetensors"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("p.txt") && stderr(&o).contains(".csv, .json, .mcap or .safetensors"),
+        "{}",
+        stderr(&o)
+    );
     // An output folder that does not exist: named, nothing left behind.
-    let o = mtft(&args!["predict", "-i", logs("highd/01_tracks.csv"), "-o", dir.path().join("no/such/p.csv"), "-m", "cv"]);
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        dir.path().join("no/such/p.csv"),
+        "-m",
+        "cv"
+    ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("no/such/p.csv"), "{}", stderr(&o));
     // Unknown model names are usage-level mistakes explained in words.
     let o = mtft(&args!["predict", "-i", short, "-o", out, "-m", "lstm"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("--model `lstm`"), "{}", stderr(&o));
-    let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(left.len(), 2, "only the two input logs: {left:?}");
 }
 
@@ -321,18 +499,45 @@ fn plots_draw_the_chosen_targets() {
     let json = dir.path().join("p.json");
     let svg = dir.path().join("p.svg");
     ok(&mtft(&args![
-        "predict", "-i", logs("highd/01_tracks.csv"), "-o", json,
-        "-m", "cv,kf-ca", "--plot", svg, "--plot-targets", "1,5",
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        json,
+        "-m",
+        "cv,kf-ca",
+        "--plot",
+        svg,
+        "--plot-targets",
+        "1,5",
     ]));
     let s = std::fs::read_to_string(&svg).unwrap();
-    assert!(s.starts_with("<svg") && s.contains("target 1") && s.contains("target 5") && !s.contains("target 7"));
+    assert!(
+        s.starts_with("<svg")
+            && s.contains("target 1")
+            && s.contains("target 5")
+            && !s.contains("target 7")
+    );
     let from_json = dir.path().join("q.svg");
-    ok(&mtft(&args!["plot", json, "-o", from_json, "--targets", "7", "--max", "2"]));
+    ok(&mtft(&args![
+        "plot",
+        json,
+        "-o",
+        from_json,
+        "--targets",
+        "7",
+        "--max",
+        "2"
+    ]));
     let s = std::fs::read_to_string(&from_json).unwrap();
     assert_eq!(s.matches("<clipPath").count(), 2);
     let o = mtft(&args!["plot", json, "-o", from_json, "--targets", "99"]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("no prediction for target 99"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no prediction for target 99"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -340,7 +545,15 @@ fn an_imported_pth_checkpoint_takes_the_preset_of_the_input() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
     let input = logs("highd/01_tracks.csv");
-    ok(&mtft(&args!["predict", "-i", input, "-o", a, "-w", fixtures().join("tiny/tiny.pth")]));
+    ok(&mtft(&args![
+        "predict",
+        "-i",
+        input,
+        "-o",
+        a,
+        "-w",
+        fixtures().join("tiny/tiny.pth")
+    ]));
     ok(&mtft(&args!["predict", "-i", input, "-o", b, "-w", tiny()]));
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }

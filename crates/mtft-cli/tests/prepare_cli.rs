@@ -48,14 +48,24 @@ fn prepare_argoverse_folder_writes_splits_and_manifest() {
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stdout}\n{stderr}");
     assert!(stdout.contains("4 inputs (argoverse)"), "{stdout}");
-    assert!(stdout.contains("split by sequence: train 2, val 0, test 2"), "{stdout}");
-    assert_eq!(batch_files(out.path()), ["manifest.json", "test.safetensors", "train.safetensors"]);
+    assert!(
+        stdout.contains("split by sequence: train 2, val 0, test 2"),
+        "{stdout}"
+    );
+    assert_eq!(
+        batch_files(out.path()),
+        ["manifest.json", "test.safetensors", "train.safetensors"]
+    );
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["report"]["build"]["scenes"], 4);
     assert_eq!(manifest["builder"]["history_len"], 20);
     // `mtft info` reads what prepare wrote.
-    let o = run(&["info", "--batch", out.path().join("train.safetensors").to_str().unwrap()]);
+    let o = run(&[
+        "info",
+        "--batch",
+        out.path().join("train.safetensors").to_str().unwrap(),
+    ]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(stdout.contains("2 scenes"), "{stdout}");
@@ -86,8 +96,16 @@ fn same_input_same_bytes() {
         assert!(o.status.success(), "{}", text(&o).1);
         assert!(o.stdout.is_empty(), "-q prints nothing");
     }
-    for f in ["train.safetensors", "val.safetensors", "test.safetensors", "manifest.json"] {
-        let (x, y) = (std::fs::read(a.path().join(f)).unwrap(), std::fs::read(b.path().join(f)).unwrap());
+    for f in [
+        "train.safetensors",
+        "val.safetensors",
+        "test.safetensors",
+        "manifest.json",
+    ] {
+        let (x, y) = (
+            std::fs::read(a.path().join(f)).unwrap(),
+            std::fs::read(b.path().join(f)).unwrap(),
+        );
         assert!(x == y, "{f} differs between runs");
     }
 }
@@ -97,19 +115,35 @@ fn bad_row_fails_with_file_line_column_and_leaves_no_output() {
     let dir = tempfile::tempdir().unwrap();
     let src = std::fs::read_to_string(logs().join("argoverse1/1.csv")).unwrap();
     let mut lines: Vec<&str> = src.lines().collect();
-    let bad_line = "315971499.0250085,00000000-0000-0000-0000-000000070303,OTHERS,12.5.3,1133.77,PIT";
+    let bad_line =
+        "315971499.0250085,00000000-0000-0000-0000-000000070303,OTHERS,12.5.3,1133.77,PIT";
     lines[9] = bad_line;
     let bad = dir.path().join("bad.csv");
     std::fs::write(&bad, lines.join("\n")).unwrap();
     let out = dir.path().join("out");
-    let o = run(&["prepare", bad.to_str().unwrap(), "--preset", "argoverse", "-o", out.to_str().unwrap(), "--split", "none"]);
+    let o = run(&[
+        "prepare",
+        bad.to_str().unwrap(),
+        "--preset",
+        "argoverse",
+        "-o",
+        out.to_str().unwrap(),
+        "--split",
+        "none",
+    ]);
     let (_, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(1), "{stderr}");
     assert!(
-        stderr.contains(&format!("{}:10:4 (column `X`): not a number: `12.5.3`", bad.display())),
+        stderr.contains(&format!(
+            "{}:10:4 (column `X`): not a number: `12.5.3`",
+            bad.display()
+        )),
         "{stderr}"
     );
-    assert!(!out.join("all.safetensors").exists(), "nothing written on error");
+    assert!(
+        !out.join("all.safetensors").exists(),
+        "nothing written on error"
+    );
     assert!(!out.join("manifest.json").exists());
     // --skip-bad-rows counts it and goes on.
     let o = run(&[
@@ -126,7 +160,10 @@ fn bad_row_fails_with_file_line_column_and_leaves_no_output() {
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(stdout.contains("rows: 1 skipped as malformed"), "{stdout}");
-    assert!(stdout.contains("skipped: ") && stdout.contains(":10:4"), "{stdout}");
+    assert!(
+        stdout.contains("skipped: ") && stdout.contains(":10:4"),
+        "{stdout}"
+    );
     assert!(out.join("all.safetensors").exists());
 }
 
@@ -135,13 +172,31 @@ fn empty_and_unusable_inputs_say_so() {
     let dir = tempfile::tempdir().unwrap();
     let empty = dir.path().join("empty.csv");
     std::fs::write(&empty, "").unwrap();
-    let o = run(&["prepare", empty.to_str().unwrap(), "--preset", "ngsim", "-o", dir.path().join("o").to_str().unwrap()]);
+    let o = run(&[
+        "prepare",
+        empty.to_str().unwrap(),
+        "--preset",
+        "ngsim",
+        "-o",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(text(&o).1.contains("empty.csv: the file is empty"), "{}", text(&o).1);
+    assert!(
+        text(&o).1.contains("empty.csv: the file is empty"),
+        "{}",
+        text(&o).1
+    );
     // A log too short for any window.
     let short = dir.path().join("short.csv");
     std::fs::write(&short, "time,id,x,y\n0,a,0,0\n0.1,a,1,0\n").unwrap();
-    let o = run(&["prepare", short.to_str().unwrap(), "--preset", "ngsim", "-o", dir.path().join("o").to_str().unwrap()]);
+    let o = run(&[
+        "prepare",
+        short.to_str().unwrap(),
+        "--preset",
+        "ngsim",
+        "-o",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
     let (_, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr.contains("no scene could be built"), "{stderr}");
@@ -161,12 +216,35 @@ fn empty_and_unusable_inputs_say_so() {
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(stdout.contains("1 inputs skipped as unusable"), "{stdout}");
-    assert!(stdout.contains("warning: skipped input: ") && stdout.contains("empty.csv: the file is empty"), "{stdout}");
-    assert!(stdout.contains("split by vehicle: all 1") || stdout.contains("all 1"), "{stdout}");
+    assert!(
+        stdout.contains("warning: skipped input: ")
+            && stdout.contains("empty.csv: the file is empty"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("split by vehicle: all 1") || stdout.contains("all 1"),
+        "{stdout}"
+    );
     // A usage error is exit code 2.
-    let o = run(&["prepare", short.to_str().unwrap(), "--preset", "nope", "-o", "x"]);
+    let o = run(&[
+        "prepare",
+        short.to_str().unwrap(),
+        "--preset",
+        "nope",
+        "-o",
+        "x",
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    let o = run(&["prepare", short.to_str().unwrap(), "--preset", "ngsim", "-o", "x", "--targets", "ids:"]);
+    let o = run(&[
+        "prepare",
+        short.to_str().unwrap(),
+        "--preset",
+        "ngsim",
+        "-o",
+        "x",
+        "--targets",
+        "ids:",
+    ]);
     assert_eq!(o.status.code(), Some(2));
 }
 

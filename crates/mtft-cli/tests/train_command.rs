@@ -8,7 +8,10 @@ fn fixtures() -> PathBuf {
 }
 
 fn mtft(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mtft")).args(args).output().expect("run mtft")
+    Command::new(env!("CARGO_BIN_EXE_mtft"))
+        .args(args)
+        .output()
+        .expect("run mtft")
 }
 
 fn ok(o: Output) -> Output {
@@ -20,44 +23,123 @@ fn ok(o: Output) -> Output {
 fn trains_keeps_the_best_model_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let d = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
-    let logs = fixtures().join("logs/argoverse1").to_string_lossy().into_owned();
+    let logs = fixtures()
+        .join("logs/argoverse1")
+        .to_string_lossy()
+        .into_owned();
     // Every track with a complete window is a target; no split, so train = val here.
-    ok(mtft(&["prepare", &logs, "--preset", "argoverse", "--targets", "all", "--split", "none", "-o", &d("prep"), "-q"]));
+    ok(mtft(&[
+        "prepare",
+        &logs,
+        "--preset",
+        "argoverse",
+        "--targets",
+        "all",
+        "--split",
+        "none",
+        "-o",
+        &d("prep"),
+        "-q",
+    ]));
     let all = d("prep/all.safetensors");
-    let common = ["train", "--train", &all, "--val", &all, "-o", &d("m.safetensors"), "--hidden", "8", "--batch-size", "4", "--lr", "1e-2"];
+    let common = [
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("m.safetensors"),
+        "--hidden",
+        "8",
+        "--batch-size",
+        "4",
+        "--lr",
+        "1e-2",
+    ];
     let o = ok(mtft(&[&common[..], &["--epochs", "2"]].concat()));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("epoch 2/2") && err.contains("best model"), "{err}");
+    assert!(
+        err.contains("epoch 2/2") && err.contains("best model"),
+        "{err}"
+    );
     let csv = std::fs::read_to_string(d("m.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
     assert!(csv.starts_with("epoch,learning_rate,train_loss,val_loss,val_ade,val_fde,seconds"));
     // The model records its config and training; predict loads it without flags.
     let info = ok(mtft(&["info", "--weights", &d("m.safetensors")]));
     assert!(String::from_utf8_lossy(&info.stdout).contains("preset argoverse"));
-    ok(mtft(&["predict", "-w", &d("m.safetensors"), "-i", &all, "-o", &d("p.safetensors")]));
+    ok(mtft(&[
+        "predict",
+        "-w",
+        &d("m.safetensors"),
+        "-i",
+        &all,
+        "-o",
+        &d("p.safetensors"),
+    ]));
 
     // Resume to four epochs: two more lines, epoch numbering continues.
-    let o = ok(mtft(&[&common[..], &["--resume", &d("m.state.safetensors"), "--epochs", "4"]].concat()));
+    let o = ok(mtft(
+        &[
+            &common[..],
+            &["--resume", &d("m.state.safetensors"), "--epochs", "4"],
+        ]
+        .concat(),
+    ));
     assert!(String::from_utf8_lossy(&o.stderr).contains("epochs 3..4"));
     let csv = std::fs::read_to_string(d("m.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5, "{csv}");
     assert!(csv.lines().last().unwrap().starts_with("4,"));
 
     // Fine-tuning from the model file: its config (D = 8) is taken over.
-    let o = ok(mtft(&["train", "--train", &all, "--val", &all, "-o", &d("f.safetensors"), "--init", &d("m.safetensors"), "--epochs", "1", "--batch-size", "4"]));
+    let o = ok(mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("f.safetensors"),
+        "--init",
+        &d("m.safetensors"),
+        "--epochs",
+        "1",
+        "--batch-size",
+        "4",
+    ]));
     assert!(String::from_utf8_lossy(&o.stderr).contains("D = 8"));
 }
 
 #[test]
 fn data_of_another_preset_or_without_future_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("m.safetensors").to_string_lossy().into_owned();
-    let tiny = fixtures().join("tiny/tiny_case.safetensors").to_string_lossy().into_owned();
+    let out = dir
+        .path()
+        .join("m.safetensors")
+        .to_string_lossy()
+        .into_owned();
+    let tiny = fixtures()
+        .join("tiny/tiny_case.safetensors")
+        .to_string_lossy()
+        .into_owned();
     // The tiny case is a highd batch without `future`.
-    let o = mtft(&["train", "--train", &tiny, "--val", &tiny, "-o", &out, "--hidden", "8"]);
+    let o = mtft(&[
+        "train", "--train", &tiny, "--val", &tiny, "-o", &out, "--hidden", "8",
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("no future"), "{err}");
-    let o = mtft(&["train", "--train", &tiny, "--val", &tiny, "-o", &out, "--preset", "argoverse"]);
+    let o = mtft(&[
+        "train",
+        "--train",
+        &tiny,
+        "--val",
+        &tiny,
+        "-o",
+        &out,
+        "--preset",
+        "argoverse",
+    ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("prepared for highd"));
 }

@@ -34,7 +34,10 @@ impl MultiScaleAttention {
     /// `x [N, S, D]`, `blocked` u8 broadcastable to `[N, H, S, S]` -> `[N, H, S, D]`.
     pub fn forward(&self, x: &Tensor, blocked: &Tensor, mode: &Mode) -> Result<Tensor> {
         let q = self.split_heads(&self.w_q.forward(x)?)?;
-        let k_t = self.split_heads(&self.w_k.forward(x)?)?.transpose(2, 3)?.contiguous()?;
+        let k_t = self
+            .split_heads(&self.w_k.forward(x)?)?
+            .transpose(2, 3)?
+            .contiguous()?;
         let v = self.split_heads(&self.w_v.forward(x)?)?;
         let scores = (q.matmul(&k_t)? / (self.hidden as f64).sqrt())?;
         let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
@@ -54,7 +57,12 @@ impl MultiScaleAttention {
     ) -> Result<Tensor> {
         let d = self.hidden;
         let q = self.w_q.rows(d)?.forward(query)?.unsqueeze(1)?; // [B, 1, D]
-        let k_t = self.w_k.rows(d)?.forward(keys)?.transpose(1, 2)?.contiguous()?; // [B, D, S]
+        let k_t = self
+            .w_k
+            .rows(d)?
+            .forward(keys)?
+            .transpose(1, 2)?
+            .contiguous()?; // [B, D, S]
         let v = self.w_v.rows(d)?.forward(keys)?; // [B, S, D]
         let scores = (q.matmul(&k_t)? / (d as f64).sqrt())?;
         let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
@@ -65,6 +73,8 @@ impl MultiScaleAttention {
     /// `[N, S, H*D]` -> `[N, H, S, D]` (head h takes features h*D .. h*D+D-1).
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
         let (n, s, _) = x.dims3()?;
-        x.reshape((n, s, self.heads, self.hidden))?.transpose(1, 2)?.contiguous()
+        x.reshape((n, s, self.heads, self.hidden))?
+            .transpose(1, 2)?
+            .contiguous()
     }
 }

@@ -102,7 +102,9 @@ impl Batch {
             return Err(Error::Input("history has 0 steps".into()));
         }
         if let Some(i) = self.scene_sizes.iter().position(|&s| s == 0) {
-            return Err(Error::Input(format!("scene {i} has no rows (scene_sizes[{i}] = 0)")));
+            return Err(Error::Input(format!(
+                "scene {i} has no rows (scene_sizes[{i}] = 0)"
+            )));
         }
         let n = self.num_rows();
         if self.history.len() != n * l * 2 {
@@ -163,7 +165,12 @@ impl Batch {
         }
         let observed = tensor(path, &st, "observed", Dtype::U8, 2)?;
         if observed.0 != [n, l] {
-            return Err(shape_error(path, "observed", &format!("[{n}, {l}]"), &observed.0));
+            return Err(shape_error(
+                path,
+                "observed",
+                &format!("[{n}, {l}]"),
+                &observed.0,
+            ));
         }
         let sizes = tensor(path, &st, "scene_sizes", Dtype::I64, 1)?;
         let scene_sizes = sizes
@@ -173,7 +180,10 @@ impl Batch {
             .map(|(i, c)| {
                 let v = i64::from_le_bytes(c.try_into().expect("chunk of 8"));
                 usize::try_from(v).ok().filter(|&v| v > 0).ok_or_else(|| {
-                    Error::Input(format!("{}: scene_sizes[{i}] = {v}, expected > 0", path.display()))
+                    Error::Input(format!(
+                        "{}: scene_sizes[{i}] = {v}, expected > 0",
+                        path.display()
+                    ))
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -223,9 +233,24 @@ impl Batch {
             .flat_map(|&s| (s as i64).to_le_bytes())
             .collect();
         let mut tensors = vec![
-            ("history".to_string(), Dtype::F32, vec![n, l, 2], f32_bytes(&self.history)),
-            ("observed".to_string(), Dtype::U8, vec![n, l], self.observed.clone()),
-            ("scene_sizes".to_string(), Dtype::I64, vec![self.num_scenes()], sizes),
+            (
+                "history".to_string(),
+                Dtype::F32,
+                vec![n, l, 2],
+                f32_bytes(&self.history),
+            ),
+            (
+                "observed".to_string(),
+                Dtype::U8,
+                vec![n, l],
+                self.observed.clone(),
+            ),
+            (
+                "scene_sizes".to_string(),
+                Dtype::I64,
+                vec![self.num_scenes()],
+                sizes,
+            ),
         ];
         if let Some(f) = &self.future {
             tensors.push((
@@ -334,7 +359,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -427,10 +455,18 @@ mod tests {
     fn inconsistent_shapes_are_refused() {
         let mut b = sample();
         b.scene_sizes = vec![1, 3];
-        assert!(b.validate().unwrap_err().to_string().contains("history has 24 values"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("history has 24 values"));
         let mut b = sample();
         b.observed[5] = 2;
-        assert!(b.validate().unwrap_err().to_string().contains("observed[1, 1] = 2"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("observed[1, 1] = 2"));
     }
 
     #[test]

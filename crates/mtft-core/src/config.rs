@@ -193,7 +193,9 @@ impl Config {
             )));
         }
         if !(0.0..1.0).contains(&dropout) {
-            return Err(Error::Config(format!("dropout {dropout} must be in [0, 1)")));
+            return Err(Error::Config(format!(
+                "dropout {dropout} must be in [0, 1)"
+            )));
         }
         Ok(())
     }
@@ -293,6 +295,9 @@ mod tests {
             Config::preset(p).validate().unwrap();
         }
         assert!("highway".parse::<Preset>().is_err());
-        assert!(Config::preset(Preset::Highd).with_hidden(6).validate().is_err());
+        assert!(Config::preset(Preset::Highd)
+            .with_hidden(6)
+            .validate()
+            .is_err());
     }
 }

@@ -63,6 +63,7 @@ impl TemporalHead {
     /// `[N, rows, D]` flattened row by row -> `e_temp [N, D]`.
     pub fn forward(&self, rows: &Tensor) -> Result<Tensor> {
         let flat = rows.flatten_from(1)?;
-        self.enc_l4.forward(&leaky_relu(&self.enc_l3.forward(&flat)?)?)
+        self.enc_l4
+            .forward(&leaky_relu(&self.enc_l3.forward(&flat)?)?)
     }
 }

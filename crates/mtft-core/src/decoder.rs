@@ -29,7 +29,10 @@ impl LstmCell {
         let gates = input
             .matmul(&self.weight_ih.t()?)?
             .broadcast_add(&self.bias_ih)?
-            .add(&h.matmul(&self.weight_hh.t()?)?.broadcast_add(&self.bias_hh)?)?;
+            .add(
+                &h.matmul(&self.weight_hh.t()?)?
+                    .broadcast_add(&self.bias_hh)?,
+            )?;
         let gates = gates.chunk(4, 1)?;
         let i = candle_nn::ops::sigmoid(&gates[0])?;
         let f = candle_nn::ops::sigmoid(&gates[1])?;

@@ -46,7 +46,11 @@ impl TemporalEncoder {
     /// `vb` at the model root: the layer is `TempEL.*`, the merge `enc_l2`.
     pub fn new(vb: VarBuilder, hidden: usize, heads: usize) -> Result<Self> {
         Ok(TemporalEncoder {
-            self_attn: MultiScaleAttention::new(vb.pp("TempEL").pp("enc_self_attn"), hidden, heads)?,
+            self_attn: MultiScaleAttention::new(
+                vb.pp("TempEL").pp("enc_self_attn"),
+                hidden,
+                heads,
+            )?,
             ffn: FeedForward::new(vb.pp("TempEL").pp("ffn"), hidden)?,
             merge: Linear::new(vb.pp("enc_l2"), heads * hidden, hidden)?,
         })
@@ -63,7 +67,8 @@ impl TemporalEncoder {
 
     /// One pass of `TempEL`: `[N, L, D]` -> `[N, H, L, D]`.
     fn layer(&self, x: &Tensor, observation: &Tensor, mode: &Mode) -> Result<Tensor> {
-        self.ffn.forward(&self.self_attn.forward(x, observation, mode)?, mode)
+        self.ffn
+            .forward(&self.self_attn.forward(x, observation, mode)?, mode)
     }
 
     /// `[N, H, L, D]` -> `enc_l2` of the heads concatenated per step (head-major) -> `[N, L, D]`.

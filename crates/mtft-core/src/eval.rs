@@ -88,7 +88,9 @@ impl FromStr for MaskRule {
         match s.to_ascii_lowercase().as_str() {
             "released" | "release" => Ok(MaskRule::Released),
             "exact" | "exact-interval" => Ok(MaskRule::Exact),
-            _ => Err(Error::Config(format!("unknown rule `{s}` (expected released or exact)"))),
+            _ => Err(Error::Config(format!(
+                "unknown rule `{s}` (expected released or exact)"
+            ))),
         }
     }
 }
@@ -140,7 +142,9 @@ impl Predictor {
                 }
                 out
             }
-            Predictor::Baseline { kind, rate_hz } => kind.build().predict_targets(batch, *rate_hz, future_len)?,
+            Predictor::Baseline { kind, rate_hz } => {
+                kind.build().predict_targets(batch, *rate_hz, future_len)?
+            }
         };
         let t2 = future_len * 2;
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
@@ -166,7 +170,10 @@ pub fn slice_scenes(batch: &Batch, range: Range<usize>) -> Batch {
         observed: batch.observed[r0 * l..r1 * l].to_vec(),
         scene_sizes: sizes,
         history_len: l,
-        future: batch.future.as_ref().map(|f| f[range.start * t * 2..range.end * t * 2].to_vec()),
+        future: batch
+            .future
+            .as_ref()
+            .map(|f| f[range.start * t * 2..range.end * t * 2].to_vec()),
         future_len: t,
         ..Batch::default()
     };
@@ -192,8 +199,10 @@ pub fn select_scenes(batch: &Batch, keep: &[bool]) -> Batch {
         if !keep.get(i).copied().unwrap_or(false) {
             continue;
         }
-        out.history.extend_from_slice(&batch.history[r.start * l * 2..r.end * l * 2]);
-        out.observed.extend_from_slice(&batch.observed[r.start * l..r.end * l]);
+        out.history
+            .extend_from_slice(&batch.history[r.start * l * 2..r.end * l * 2]);
+        out.observed
+            .extend_from_slice(&batch.observed[r.start * l..r.end * l]);
         out.scene_sizes.push(r.len());
         if let (Some(f), Some(g)) = (out.future.as_mut(), batch.future.as_ref()) {
             f.extend_from_slice(&g[i * t * 2..(i + 1) * t * 2]);
@@ -283,14 +292,23 @@ pub struct Evaluator {
 
 impl std::fmt::Debug for RowState {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RowState").field("label", &self.label).field("scenes", &self.scenes).finish()
+        f.debug_struct("RowState")
+            .field("label", &self.label)
+            .field("scenes", &self.scenes)
+            .finish()
     }
 }
 
 impl Evaluator {
     /// An evaluator of `models` on scenes of `history_len` and `future_len` steps at
     /// `rate_hz`.
-    pub fn new(opts: EvalOptions, models: Vec<Predictor>, history_len: usize, future_len: usize, rate_hz: f64) -> Result<Self> {
+    pub fn new(
+        opts: EvalOptions,
+        models: Vec<Predictor>,
+        history_len: usize,
+        future_len: usize,
+        rate_hz: f64,
+    ) -> Result<Self> {
         if models.is_empty() {
             return Err(Error::Config("no model to evaluate".into()));
         }
@@ -326,12 +344,21 @@ impl Evaluator {
             labels.push((bucket_label(lo, hi), Some((lo, hi))));
         }
         if labels.is_empty() {
-            return Err(Error::Config("no rows: give buckets or the as-observed row".into()));
+            return Err(Error::Config(
+                "no rows: give buckets or the as-observed row".into(),
+            ));
         }
         for (label, bounds) in labels {
             let accs = models
                 .iter()
-                .map(|_| MetricsAccumulator::new(future_len, rate_hz, &opts.horizons_s, opts.miss_threshold_m))
+                .map(|_| {
+                    MetricsAccumulator::new(
+                        future_len,
+                        rate_hz,
+                        &opts.horizons_s,
+                        opts.miss_threshold_m,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()?;
             rows.push(RowState {
                 label,
@@ -369,12 +396,19 @@ impl Evaluator {
     /// Adds scenes (with their `future`); full chunks are evaluated at once.
     pub fn add(&mut self, batch: &Batch) -> Result<()> {
         batch.validate()?;
-        if batch.history_len != self.history_len || batch.future_len != self.future_len || batch.future.is_none() {
+        if batch.history_len != self.history_len
+            || batch.future_len != self.future_len
+            || batch.future.is_none()
+        {
             return Err(Error::Input(format!(
                 "scenes with L = {}, T = {}{} cannot be evaluated with L = {}, T = {}",
                 batch.history_len,
                 batch.future_len,
-                if batch.future.is_none() { " and no ground truth" } else { "" },
+                if batch.future.is_none() {
+                    " and no ground truth"
+                } else {
+                    ""
+                },
                 self.history_len,
                 self.future_len
             )));
@@ -448,7 +482,10 @@ impl Evaluator {
             row.scenes += b as u64;
             for range in masked.scene_ranges() {
                 let t = range.start;
-                let missing = masked.observed[t * l..(t + 1) * l].iter().filter(|&&o| o == 0).count();
+                let missing = masked.observed[t * l..(t + 1) * l]
+                    .iter()
+                    .filter(|&&o| o == 0)
+                    .count();
                 let share = missing as f64 / l as f64;
                 row.missing_sum += share;
                 row.missing_max = row.missing_max.max(share);
@@ -475,14 +512,22 @@ impl Evaluator {
         let mut rows = Vec::new();
         for row in &self.rows {
             for (m, model) in self.models.iter().enumerate() {
-                let metrics = if row.scenes > 0 { Some(row.accs[m].finish()?) } else { None };
+                let metrics = if row.scenes > 0 {
+                    Some(row.accs[m].finish()?)
+                } else {
+                    None
+                };
                 rows.push(EvalRow {
                     bucket: row.label.clone(),
                     bounds: row.bounds.map(|(lo, hi)| [lo, hi]),
                     model: model.name().to_string(),
                     scenes: row.scenes,
                     excluded: row.excluded,
-                    missing_share_mean: if row.scenes > 0 { row.missing_sum / row.scenes as f64 } else { 0.0 },
+                    missing_share_mean: if row.scenes > 0 {
+                        row.missing_sum / row.scenes as f64
+                    } else {
+                        0.0
+                    },
                     missing_share_min: if row.scenes > 0 { row.missing_min } else { 0.0 },
                     missing_share_max: row.missing_max,
                     metrics,
@@ -511,10 +556,18 @@ impl Evaluator {
 /// The table of predictions made elsewhere (`[B, T, 2]` in the scenes' frames, for
 /// example by another implementation) against the ground truth of `batch`: one
 /// "as observed" row, since the hiding must happen before predicting.
-pub fn evaluate_predictions(batch: &Batch, name: &str, prediction: &[f32], opts: &EvalOptions, rate_hz: f64) -> Result<EvalTable> {
+pub fn evaluate_predictions(
+    batch: &Batch,
+    name: &str,
+    prediction: &[f32],
+    opts: &EvalOptions,
+    rate_hz: f64,
+) -> Result<EvalTable> {
     batch.validate()?;
     let Some(future) = batch.future.as_deref() else {
-        return Err(Error::Input("the batch has no ground truth (`future`)".into()));
+        return Err(Error::Input(
+            "the batch has no ground truth (`future`)".into(),
+        ));
     };
     if prediction.len() != future.len() {
         return Err(Error::Input(format!(
@@ -525,18 +578,30 @@ pub fn evaluate_predictions(batch: &Batch, name: &str, prediction: &[f32], opts:
             future.len()
         )));
     }
-    let mut acc = MetricsAccumulator::new(batch.future_len, rate_hz, &opts.horizons_s, opts.miss_threshold_m)?;
+    let mut acc = MetricsAccumulator::new(
+        batch.future_len,
+        rate_hz,
+        &opts.horizons_s,
+        opts.miss_threshold_m,
+    )?;
     acc.add(prediction, future)?;
     let l = batch.history_len;
     let shares: Vec<f64> = batch
         .scene_ranges()
         .into_iter()
-        .map(|r| batch.observed[r.start * l..(r.start + 1) * l].iter().filter(|&&o| o == 0).count() as f64 / l as f64)
+        .map(|r| {
+            batch.observed[r.start * l..(r.start + 1) * l]
+                .iter()
+                .filter(|&&o| o == 0)
+                .count() as f64
+                / l as f64
+        })
         .collect();
     let b = shares.len().max(1) as f64;
     Ok(EvalTable {
         rule: opts.rule,
-        rule_description: "not applied (predictions were given: the scenes are evaluated as observed)".into(),
+        rule_description:
+            "not applied (predictions were given: the scenes are evaluated as observed)".into(),
         seed: opts.seed,
         preset: None,
         rate_hz,
@@ -555,7 +620,11 @@ pub fn evaluate_predictions(batch: &Batch, name: &str, prediction: &[f32], opts:
             scenes: batch.num_scenes() as u64,
             excluded: 0,
             missing_share_mean: shares.iter().sum::<f64>() / b,
-            missing_share_min: shares.iter().copied().fold(f64::INFINITY, f64::min).min(1.0),
+            missing_share_min: shares
+                .iter()
+                .copied()
+                .fold(f64::INFINITY, f64::min)
+                .min(1.0),
             missing_share_max: shares.iter().copied().fold(0.0, f64::max),
             metrics: Some(acc.finish()?),
         }],
@@ -626,7 +695,10 @@ impl EvalTable {
             s,
             "{} scenes{}, {} Hz, L = {}, T = {} ({} ahead), seed {}",
             self.scenes,
-            self.preset.as_ref().map(|p| format!(" ({p} preset)")).unwrap_or_default(),
+            self.preset
+                .as_ref()
+                .map(|p| format!(" ({p} preset)"))
+                .unwrap_or_default(),
             self.rate_hz,
             self.history_len,
             self.future_len,
@@ -634,10 +706,26 @@ impl EvalTable {
             self.seed
         );
         let _ = writeln!(s, "rule {}: {}", self.rule, self.rule_description);
-        let bw = self.rows.iter().map(|r| r.bucket.len()).max().unwrap_or(6).max(7);
-        let mw = self.rows.iter().map(|r| r.model.len()).max().unwrap_or(5).max(5);
+        let bw = self
+            .rows
+            .iter()
+            .map(|r| r.bucket.len())
+            .max()
+            .unwrap_or(6)
+            .max(7);
+        let mw = self
+            .rows
+            .iter()
+            .map(|r| r.model.len())
+            .max()
+            .unwrap_or(5)
+            .max(5);
         let head = |s: &mut String, cols: &[String]| {
-            let _ = write!(s, "{:<bw$}  {:<mw$}  {:>6}  {:>8}", "missing", "model", "scenes", "missing%");
+            let _ = write!(
+                s,
+                "{:<bw$}  {:<mw$}  {:>6}  {:>8}",
+                "missing", "model", "scenes", "missing%"
+            );
             for c in cols {
                 let _ = write!(s, "  {c:>7}");
             }
@@ -656,8 +744,14 @@ impl EvalTable {
         let cols: Vec<String> = self.horizons_s.iter().map(|&h| secs(h)).collect();
         type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
         let tables: [(&str, Pick); 2] = [
-            ("Paper RMSE (m): cumulative over the first k seconds, per coordinate", |m| m.paper_rmse),
-            ("Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)", |m| m.per_step_rmse),
+            (
+                "Paper RMSE (m): cumulative over the first k seconds, per coordinate",
+                |m| m.paper_rmse,
+            ),
+            (
+                "Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)",
+                |m| m.per_step_rmse,
+            ),
         ];
         for (title, pick) in tables {
             let _ = writeln!(s, "\n{title}");
@@ -688,7 +782,11 @@ impl EvalTable {
             prefix(&mut s, r);
             match &r.metrics {
                 Some(m) => {
-                    let _ = write!(s, "  {:>7.3}  {:>7.3}  {:>7.3}", m.overall.ade, m.overall.fde, m.overall.miss_rate);
+                    let _ = write!(
+                        s,
+                        "  {:>7.3}  {:>7.3}  {:>7.3}",
+                        m.overall.ade, m.overall.fde, m.overall.miss_rate
+                    );
                 }
                 None => {
                     let _ = write!(s, "  {:>7}  {:>7}  {:>7}", "-", "-", "-");
@@ -763,7 +861,11 @@ impl EvalTable {
             }
             match &r.metrics {
                 Some(m) => {
-                    let _ = writeln!(s, ",{},{},{}", m.overall.ade, m.overall.fde, m.overall.miss_rate);
+                    let _ = writeln!(
+                        s,
+                        ",{},{},{}",
+                        m.overall.ade, m.overall.fde, m.overall.miss_rate
+                    );
                 }
                 None => s.push_str(",,,\n"),
             }
@@ -815,7 +917,10 @@ mod tests {
     }
 
     fn cv(rate: f64) -> Predictor {
-        Predictor::Baseline { kind: BaselineKind::Cv, rate_hz: rate }
+        Predictor::Baseline {
+            kind: BaselineKind::Cv,
+            rate_hz: rate,
+        }
     }
 
     #[test]
@@ -831,7 +936,10 @@ mod tests {
 
     #[test]
     fn cv_is_exact_on_straight_lines_in_every_row() {
-        let opts = EvalOptions { chunk_scenes: 3, ..EvalOptions::paper(25, 5.0) };
+        let opts = EvalOptions {
+            chunk_scenes: 3,
+            ..EvalOptions::paper(25, 5.0)
+        };
         let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
         e.add(&straight(7, 15, 25)).unwrap();
         let table = e.finish().unwrap();
@@ -851,7 +959,11 @@ mod tests {
     fn chunking_by_scenes_not_by_batches() {
         let b = straight(10, 15, 25);
         let run = |parts: &[Range<usize>]| {
-            let opts = EvalOptions { chunk_scenes: 4, rule: MaskRule::Exact, ..EvalOptions::paper(25, 5.0) };
+            let opts = EvalOptions {
+                chunk_scenes: 4,
+                rule: MaskRule::Exact,
+                ..EvalOptions::paper(25, 5.0)
+            };
             let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
             for p in parts {
                 e.add(&slice_scenes(&b, p.clone())).unwrap();

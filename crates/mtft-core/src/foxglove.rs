@@ -24,7 +24,14 @@ pub struct Color(pub f64, pub f64, pub f64, pub f64);
 
 impl Color {
     fn write(self, out: &mut String) {
-        let _ = write!(out, r#"{{"r":{},"g":{},"b":{},"a":{}}}"#, f(self.0), f(self.1), f(self.2), f(self.3));
+        let _ = write!(
+            out,
+            r#"{{"r":{},"g":{},"b":{},"a":{}}}"#,
+            f(self.0),
+            f(self.1),
+            f(self.2),
+            f(self.3)
+        );
     }
 }
 
@@ -86,7 +93,11 @@ pub fn line_strip(points: &[[f64; 2]], z: f64, color: Color, thickness_px: f64) 
     let mut o = String::with_capacity(120 + points.len() * 40);
     o.push_str(r#"{"type":0,"pose":"#);
     write_pose(&mut o, 0.0, 0.0, 0.0, 0.0);
-    let _ = write!(o, r#","thickness":{},"scale_invariant":true,"points":["#, f(thickness_px));
+    let _ = write!(
+        o,
+        r#","thickness":{},"scale_invariant":true,"points":["#,
+        f(thickness_px)
+    );
     for (i, p) in points.iter().enumerate() {
         if i > 0 {
             o.push(',');
@@ -105,7 +116,13 @@ pub fn cube(x: f64, y: f64, z: f64, yaw: f64, size: [f64; 3], color: Color) -> S
     let mut o = String::with_capacity(200);
     o.push_str(r#"{"pose":"#);
     write_pose(&mut o, x, y, z, yaw);
-    let _ = write!(o, r#","size":{{"x":{},"y":{},"z":{}}},"color":"#, f(size[0]), f(size[1]), f(size[2]));
+    let _ = write!(
+        o,
+        r#","size":{{"x":{},"y":{},"z":{}}},"color":"#,
+        f(size[0]),
+        f(size[1]),
+        f(size[2])
+    );
     color.write(&mut o);
     o.push('}');
     o
@@ -116,7 +133,11 @@ pub fn text(x: f64, y: f64, z: f64, text: &str, color: Color, font_px: f64) -> S
     let mut o = String::with_capacity(200);
     o.push_str(r#"{"pose":"#);
     write_pose(&mut o, x, y, z, 0.0);
-    let _ = write!(o, r#","billboard":true,"font_size":{},"scale_invariant":true,"color":"#, f(font_px));
+    let _ = write!(
+        o,
+        r#","billboard":true,"font_size":{},"scale_invariant":true,"color":"#,
+        f(font_px)
+    );
     color.write(&mut o);
     o.push_str(r#","text":"#);
     write_str(&mut o, text);
@@ -141,7 +162,15 @@ impl Entity {
         let list = |o: &mut String, name: &str, items: &[String]| {
             let _ = write!(o, r#","{name}":[{}]"#, items.join(","));
         };
-        let mut o = String::with_capacity(300 + self.lines.iter().chain(&self.cubes).chain(&self.texts).map(String::len).sum::<usize>());
+        let mut o = String::with_capacity(
+            300 + self
+                .lines
+                .iter()
+                .chain(&self.cubes)
+                .chain(&self.texts)
+                .map(String::len)
+                .sum::<usize>(),
+        );
         o.push_str(r#"{"timestamp":"#);
         write_time(&mut o, t);
         let _ = write!(o, r#","frame_id":"{FRAME_ID}","id":"#);
@@ -356,9 +385,28 @@ mod tests {
     fn primitives_are_valid_json() {
         let e = Entity {
             id: "a\"b".into(),
-            lines: vec![line_strip(&[[1.0, 2.0], [3.0, f64::NAN]], 0.1, Color(1.0, 0.0, 0.0, 1.0), 2.0)],
-            cubes: vec![cube(1.0, 2.0, 0.5, 0.3, [4.5, 1.8, 1.5], Color(0.0, 0.0, 1.0, 0.5))],
-            texts: vec![text(0.0, 0.0, 1.0, "id \u{e9}\n", Color(1.0, 1.0, 1.0, 1.0), 12.0)],
+            lines: vec![line_strip(
+                &[[1.0, 2.0], [3.0, f64::NAN]],
+                0.1,
+                Color(1.0, 0.0, 0.0, 1.0),
+                2.0,
+            )],
+            cubes: vec![cube(
+                1.0,
+                2.0,
+                0.5,
+                0.3,
+                [4.5, 1.8, 1.5],
+                Color(0.0, 0.0, 1.0, 0.5),
+            )],
+            texts: vec![text(
+                0.0,
+                0.0,
+                1.0,
+                "id \u{e9}\n",
+                Color(1.0, 1.0, 1.0, 1.0),
+                12.0,
+            )],
             metadata: vec![("k".into(), "v".into())],
         };
         let v: Value = serde_json::from_str(&scene_update(&[e.json(1.25, 0.5)])).unwrap();
@@ -367,7 +415,14 @@ mod tests {
         assert_eq!(ent["timestamp"], json!({"sec": 1, "nsec": 250_000_000}));
         assert_eq!(ent["lines"][0]["points"][1]["y"], 0, "NaN becomes 0");
         assert_eq!(ent["texts"][0]["text"], "id \u{e9}\n");
-        assert!((ent["cubes"][0]["pose"]["orientation"]["z"].as_f64().unwrap() - 0.15f64.sin()).abs() < 1e-12);
+        assert!(
+            (ent["cubes"][0]["pose"]["orientation"]["z"]
+                .as_f64()
+                .unwrap()
+                - 0.15f64.sin())
+            .abs()
+                < 1e-12
+        );
     }
 
     #[test]

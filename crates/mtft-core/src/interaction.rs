@@ -71,9 +71,11 @@ impl Interaction {
     pub fn forward(&self, e_temp: &Tensor, index: &SceneIndex, mode: &Mode) -> Result<Tensor> {
         let d = e_temp.dim(1)?;
         let query = e_temp.index_select(&index.targets, 0)?;
-        let keys = e_temp
-            .index_select(&index.members, 0)?
-            .reshape((index.scenes, index.max_size, d))?;
-        self.attention.forward_head0(&query, &keys, &index.padding, mode)
+        let keys =
+            e_temp
+                .index_select(&index.members, 0)?
+                .reshape((index.scenes, index.max_size, d))?;
+        self.attention
+            .forward_head0(&query, &keys, &index.padding, mode)
     }
 }

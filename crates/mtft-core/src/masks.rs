@@ -31,7 +31,11 @@ pub fn observation_mask(scale: &[u8], observed: &[u8], heads: usize, len: usize)
     for row in observed.chunks_exact(len) {
         for s_h in scale.chunks_exact(len * len) {
             for s_a in s_h.chunks_exact(len) {
-                o.extend(s_a.iter().zip(row).map(|(&s, &obs)| s.max(u8::from(obs == 0))));
+                o.extend(
+                    s_a.iter()
+                        .zip(row)
+                        .map(|(&s, &obs)| s.max(u8::from(obs == 0))),
+                );
             }
         }
     }
@@ -127,7 +131,14 @@ mod tests {
         let w = continuity_weights(&delta, 3);
         // Head 0: uniform. Head 1: e^2 / (2 e^2 + 1) for steps 0 and 2, 1 / (2 e^2 + 1) for 1.
         let e2 = (2.0f64).exp();
-        let expected = [1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0, e2 / (2.0 * e2 + 1.0), 1.0 / (2.0 * e2 + 1.0), e2 / (2.0 * e2 + 1.0)];
+        let expected = [
+            1.0 / 3.0,
+            1.0 / 3.0,
+            1.0 / 3.0,
+            e2 / (2.0 * e2 + 1.0),
+            1.0 / (2.0 * e2 + 1.0),
+            e2 / (2.0 * e2 + 1.0),
+        ];
         for (a, b) in w.iter().zip(expected) {
             assert!((*a as f64 - b).abs() < 1e-7, "{w:?}");
         }
@@ -141,7 +152,9 @@ mod tests {
         assert!(o.iter().all(|&m| m == 1));
         let delta = information_increment(&o, 4);
         assert!(delta.iter().all(|&d| d == 0));
-        assert!(continuity_weights(&delta, 4).iter().all(|&w| (w - 0.25).abs() < 1e-7));
+        assert!(continuity_weights(&delta, 4)
+            .iter()
+            .all(|&w| (w - 0.25).abs() < 1e-7));
         // Only step 3 observed: at head 1 the query rows 0 and 2 (odd distance) see nothing.
         let o = observation_mask(&s, &[0, 0, 0, 1], 5, 4);
         let delta = information_increment(&o, 4);

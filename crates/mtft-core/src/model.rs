@@ -110,7 +110,12 @@ impl Mtft {
     }
 
     /// Checks a batch's arrays and turns them into [`Inputs`].
-    pub fn inputs(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Inputs> {
+    pub fn inputs(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Inputs> {
         let filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, h) = (self.config.history_len, self.config.heads);
         let n = filled.len() / (2 * l);
@@ -124,7 +129,12 @@ impl Mtft {
     }
 
     /// Checks shapes and values; returns the history with 0 at missing steps.
-    fn inputs_check(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
+    fn inputs_check(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
         let l = self.config.history_len;
         let n: usize = scene_sizes.iter().sum();
         if scene_sizes.is_empty() {
@@ -169,8 +179,13 @@ impl Mtft {
     }
 
     pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
-        let embedded = self.enc_l1.forward(&inputs.history)?.broadcast_add(&self.positional)?;
-        let r_m = self.encoder.forward(&embedded, &inputs.masks.observation, mode)?;
+        let embedded = self
+            .enc_l1
+            .forward(&inputs.history)?
+            .broadcast_add(&self.positional)?;
+        let r_m = self
+            .encoder
+            .forward(&embedded, &inputs.masks.observation, mode)?;
         let rows = match &self.fusion {
             Some(fusion) => fusion.forward(&r_m, &inputs.masks.continuity)?,
             None => self.encoder.merge_heads(&r_m)?,
@@ -189,7 +204,12 @@ impl Mtft {
     ///
     /// Scenes are run in chunks of about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
-    pub fn predict(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Result<Vec<f32>> {
+    pub fn predict(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
         // Check the whole batch first, so that errors name rows of the caller's batch.
         self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
@@ -197,7 +217,9 @@ impl Mtft {
         let (mut first_scene, mut first_row) = (0, 0);
         while first_scene < scene_sizes.len() {
             let (mut end, mut rows) = (first_scene, 0);
-            while end < scene_sizes.len() && (end == first_scene || rows + scene_sizes[end] <= PREDICT_CHUNK_ROWS) {
+            while end < scene_sizes.len()
+                && (end == first_scene || rows + scene_sizes[end] <= PREDICT_CHUNK_ROWS)
+            {
                 rows += scene_sizes[end];
                 end += 1;
             }
@@ -208,7 +230,12 @@ impl Mtft {
                 &scene_sizes[first_scene..end],
             )?;
             let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
-            prediction.extend(out.prediction.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+            prediction.extend(
+                out.prediction
+                    .to_dtype(DType::F32)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
             (first_scene, first_row) = (end, range.end);
         }
         Ok(prediction)
@@ -229,7 +256,11 @@ impl Mtft {
 
 /// `PE[p, j] = sin(p / 1000^(j/D))` for even j, `cos(p / 1000^((j-1)/D))` for odd j.
 /// The released model uses base 1000 (not the usual 10000).
-pub fn positional_encoding(len: usize, hidden: usize, device: &Device) -> candle_core::Result<Tensor> {
+pub fn positional_encoding(
+    len: usize,
+    hidden: usize,
+    device: &Device,
+) -> candle_core::Result<Tensor> {
     let mut pe = Vec::with_capacity(len * hidden);
     for p in 0..len {
         for j in 0..hidden {

@@ -104,7 +104,9 @@ pub fn masked_fill(scores: &Tensor, blocked: &Tensor) -> Result<Tensor> {
     let fill = Tensor::new(-1e9f32, scores.device())?
         .to_dtype(scores.dtype())?
         .broadcast_as(scores.shape())?;
-    blocked.broadcast_as(scores.shape())?.where_cond(&fill, scores)
+    blocked
+        .broadcast_as(scores.shape())?
+        .where_cond(&fill, scores)
 }
 
 pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {
@@ -122,7 +124,13 @@ pub fn dropout(x: &Tensor, p: f64, mode: &mut Mode) -> Result<Tensor> {
     }
     let keep = 1.0 / (1.0 - p);
     let mask: Vec<f32> = (0..x.elem_count())
-        .map(|_| if rng.next_unit() >= p { keep as f32 } else { 0.0 })
+        .map(|_| {
+            if rng.next_unit() >= p {
+                keep as f32
+            } else {
+                0.0
+            }
+        })
         .collect();
     let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
     x.mul(&mask)

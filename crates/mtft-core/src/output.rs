@@ -136,8 +136,11 @@ fn meta_array<T: for<'de> Deserialize<'de>>(batch: &Batch, key: &str) -> Result<
     let Some(text) = batch.metadata.get(key) else {
         return Ok(None);
     };
-    let v: Vec<T> = serde_json::from_str(text)
-        .map_err(|e| Error::Input(format!("metadata `{key}` is not the expected JSON array: {e}")))?;
+    let v: Vec<T> = serde_json::from_str(text).map_err(|e| {
+        Error::Input(format!(
+            "metadata `{key}` is not the expected JSON array: {e}"
+        ))
+    })?;
     if v.len() != batch.num_scenes() {
         return Err(Error::Input(format!(
             "metadata `{key}` has {} entries for {} scenes",
@@ -153,21 +156,31 @@ impl SceneMeta {
     pub fn of(batch: &Batch, name: &str) -> Result<SceneMeta> {
         let b = batch.num_scenes();
         let identity = [0.0, 0.0, IDENTITY[0], IDENTITY[1], IDENTITY[2], IDENTITY[3]];
-        let frames: Vec<[f64; 6]> = meta_array(batch, keys::SCENE_FRAMES)?.unwrap_or_else(|| vec![identity; b]);
+        let frames: Vec<[f64; 6]> =
+            meta_array(batch, keys::SCENE_FRAMES)?.unwrap_or_else(|| vec![identity; b]);
         if let Some(i) = frames.iter().position(|f| f.iter().any(|v| !v.is_finite())) {
-            return Err(Error::Input(format!("metadata `{}`: scene {i} has a non-finite entry", keys::SCENE_FRAMES)));
+            return Err(Error::Input(format!(
+                "metadata `{}`: scene {i} has a non-finite entry",
+                keys::SCENE_FRAMES
+            )));
         }
-        let prediction_times: Vec<f64> = meta_array(batch, keys::PREDICTION_TIMES)?.unwrap_or_else(|| vec![0.0; b]);
-        let target_ids: Vec<String> =
-            meta_array(batch, keys::TARGET_IDS)?.unwrap_or_else(|| (0..b).map(|i| i.to_string()).collect());
-        let recordings: Vec<String> = meta_array(batch, keys::RECORDINGS)?.unwrap_or_else(|| vec![name.to_string(); b]);
+        let prediction_times: Vec<f64> =
+            meta_array(batch, keys::PREDICTION_TIMES)?.unwrap_or_else(|| vec![0.0; b]);
+        let target_ids: Vec<String> = meta_array(batch, keys::TARGET_IDS)?
+            .unwrap_or_else(|| (0..b).map(|i| i.to_string()).collect());
+        let recordings: Vec<String> =
+            meta_array(batch, keys::RECORDINGS)?.unwrap_or_else(|| vec![name.to_string(); b]);
         let row_ids: Vec<Vec<String>> = match meta_array(batch, keys::ROW_IDS)? {
             Some(v) => v,
             None => batch
                 .scene_sizes
                 .iter()
                 .zip(&target_ids)
-                .map(|(&n, t)| std::iter::once(t.clone()).chain((1..n).map(|r| format!("{t}/{r}"))).collect())
+                .map(|(&n, t)| {
+                    std::iter::once(t.clone())
+                        .chain((1..n).map(|r| format!("{t}/{r}")))
+                        .collect()
+                })
                 .collect(),
         };
         Ok(SceneMeta {
@@ -201,7 +214,11 @@ fn to_log(values: &[f32], frame: &[f64; 6]) -> Vec<[f64; 2]> {
 /// Rounds to `10^-decimals` (when the value allows it) and turns -0 into 0.
 fn round_to(v: f64, decimals: i32) -> f64 {
     let k = 10f64.powi(decimals);
-    let r = if (v * k).abs() < 9e15 { (v * k).round() / k } else { v };
+    let r = if (v * k).abs() < 9e15 {
+        (v * k).round() / k
+    } else {
+        v
+    };
     if r == 0.0 {
         0.0
     } else {
@@ -251,7 +268,10 @@ impl Predictions {
         for (i, range) in batch.scene_ranges().into_iter().enumerate() {
             let frame = &meta.frames[i];
             let truth = if truth_known {
-                batch.future.as_ref().map(|f| to_log(&f[i * t * 2..(i + 1) * t * 2], frame))
+                batch
+                    .future
+                    .as_ref()
+                    .map(|f| to_log(&f[i * t * 2..(i + 1) * t * 2], frame))
             } else {
                 None
             };
@@ -271,7 +291,10 @@ impl Predictions {
                 prediction_time: meta.prediction_times[i],
                 history: row_history(batch, range.start, frame),
                 truth,
-                predicted: models.iter().map(|(_, p)| to_log(&p[i * t * 2..(i + 1) * t * 2], frame)).collect(),
+                predicted: models
+                    .iter()
+                    .map(|(_, p)| to_log(&p[i * t * 2..(i + 1) * t * 2], frame))
+                    .collect(),
                 neighbours,
             });
         }
@@ -307,7 +330,8 @@ impl Predictions {
 
     /// The CSV of the module doc.
     pub fn to_csv(&self) -> String {
-        let mut s = String::from("recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y\n");
+        let mut s =
+            String::from("recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y\n");
         for sc in &self.scenes {
             let rec = csv_field(&sc.recording);
             let id = csv_field(&sc.target_id);
@@ -424,9 +448,13 @@ impl Predictions {
             model: String,
             points: Vec<[f64; 2]>,
         }
-        let doc: Doc = serde_json::from_str(text).map_err(|e| Error::Input(format!("not a predictions JSON file: {e}")))?;
+        let doc: Doc = serde_json::from_str(text)
+            .map_err(|e| Error::Input(format!("not a predictions JSON file: {e}")))?;
         if doc.format != "mtft.predictions" {
-            return Err(Error::Input(format!("`format` is `{}`, expected `mtft.predictions`", doc.format)));
+            return Err(Error::Input(format!(
+                "`format` is `{}`, expected `mtft.predictions`",
+                doc.format
+            )));
         }
         let k = doc.unit.metres();
         let m = |p: [f64; 2]| [p[0] * k, p[1] * k];
@@ -434,9 +462,13 @@ impl Predictions {
         for (i, s) in doc.scenes.into_iter().enumerate() {
             let mut predicted = Vec::new();
             for model in &doc.models {
-                let p = s.predictions.iter().find(|p| &p.model == model).ok_or_else(|| {
-                    Error::Input(format!("scene {i} has no prediction of model `{model}`"))
-                })?;
+                let p = s
+                    .predictions
+                    .iter()
+                    .find(|p| &p.model == model)
+                    .ok_or_else(|| {
+                        Error::Input(format!("scene {i} has no prediction of model `{model}`"))
+                    })?;
                 predicted.push(p.points.iter().copied().map(m).collect());
             }
             scenes.push(ScenePrediction {
@@ -462,10 +494,14 @@ impl Predictions {
 
     /// The MCAP file of the module doc, with the tracks of `recordings` (may be empty).
     pub fn to_mcap(&self, recordings: &[Recording]) -> Result<Vec<u8>> {
-        self.mcap_bytes(recordings).map_err(|e| Error::Input(format!("cannot write MCAP: {e}")))
+        self.mcap_bytes(recordings)
+            .map_err(|e| Error::Input(format!("cannot write MCAP: {e}")))
     }
 
-    fn mcap_bytes(&self, recordings: &[Recording]) -> std::result::Result<Vec<u8>, ::mcap::McapError> {
+    fn mcap_bytes(
+        &self,
+        recordings: &[Recording],
+    ) -> std::result::Result<Vec<u8>, ::mcap::McapError> {
         use crate::data::mcap::{SCHEMA_JSON, SCHEMA_NAME, TOPIC};
         let mut w = ::mcap::WriteOptions::new()
             .compression(Some(::mcap::Compression::Zstd))
@@ -474,19 +510,34 @@ impl Predictions {
             .create(Cursor::new(Vec::new()))?;
         let scene_schema_text = foxglove::scene_update_schema();
         let track_schema = w.add_schema(SCHEMA_NAME, "jsonschema", SCHEMA_JSON.as_bytes())?;
-        let pred_schema = w.add_schema(PREDICTION_SCHEMA_NAME, "jsonschema", PREDICTION_SCHEMA_JSON.as_bytes())?;
-        let scene_schema = w.add_schema(foxglove::SCENE_UPDATE, "jsonschema", scene_schema_text.as_bytes())?;
+        let pred_schema = w.add_schema(
+            PREDICTION_SCHEMA_NAME,
+            "jsonschema",
+            PREDICTION_SCHEMA_JSON.as_bytes(),
+        )?;
+        let scene_schema = w.add_schema(
+            foxglove::SCENE_UPDATE,
+            "jsonschema",
+            scene_schema_text.as_bytes(),
+        )?;
         let units = BTreeMap::from([("units".to_string(), "m".to_string())]);
 
         // Targets per recording, to colour them in the track view.
         let mut targets: HashMap<&str, BTreeSet<&str>> = HashMap::new();
         for s in &self.scenes {
-            targets.entry(s.recording.as_str()).or_default().insert(s.target_id.as_str());
+            targets
+                .entry(s.recording.as_str())
+                .or_default()
+                .insert(s.target_id.as_str());
         }
         // Messages are made in time order, one at a time, from these events:
         // (log time, topic order, serial, what). Memory holds indices, not message bodies.
         enum What {
-            Frame { rec: usize, frame: usize, channel: u16 },
+            Frame {
+                rec: usize,
+                frame: usize,
+                channel: u16,
+            },
             Group(usize),
         }
         let mut events: Vec<(u64, u8, usize, What)> = Vec::new();
@@ -509,7 +560,16 @@ impl Predictions {
             let channel = w.add_channel(track_schema, TOPIC, "json", &meta)?;
             let f = frames(rec);
             for (fi, frame) in f.iter().enumerate() {
-                events.push((foxglove::nanos(frame.0), 0, events.len(), What::Frame { rec: ri, frame: fi, channel }));
+                events.push((
+                    foxglove::nanos(frame.0),
+                    0,
+                    events.len(),
+                    What::Frame {
+                        rec: ri,
+                        frame: fi,
+                        channel,
+                    },
+                ));
             }
             rec_frames.push(f);
         }
@@ -523,24 +583,30 @@ impl Predictions {
         events.sort_by_key(|e| (e.0, e.1, e.2));
 
         let mut seq: HashMap<u16, u32> = HashMap::new();
-        let mut write = |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &str| {
-            let s = seq.entry(channel).or_insert(0);
-            let data = body.as_bytes();
-            let header = ::mcap::records::MessageHeader {
-                channel_id: channel,
-                sequence: *s,
-                log_time: ns,
-                publish_time: ns,
+        let mut write =
+            |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &str| {
+                let s = seq.entry(channel).or_insert(0);
+                let data = body.as_bytes();
+                let header = ::mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: *s,
+                    log_time: ns,
+                    publish_time: ns,
+                };
+                *s = s.wrapping_add(1);
+                w.write_to_known_channel(&header, data)
             };
-            *s = s.wrapping_add(1);
-            w.write_to_known_channel(&header, data)
-        };
         for (ns, _, _, what) in events {
             match what {
-                What::Frame { rec, frame, channel } => {
+                What::Frame {
+                    rec,
+                    frame,
+                    channel,
+                } => {
                     let r = &recordings[rec];
                     let (t, lifetime, objects) = &rec_frames[rec][frame];
-                    let (frame_msg, scene) = track_frame(r, *t, *lifetime, objects, targets.get(r.name.as_str()));
+                    let (frame_msg, scene) =
+                        track_frame(r, *t, *lifetime, objects, targets.get(r.name.as_str()));
                     write(&mut w, channel, ns, &frame_msg)?;
                     if let Some(c) = tracks_scene {
                         write(&mut w, c, ns, &scene)?;
@@ -559,7 +625,13 @@ impl Predictions {
     }
 
     /// The `/mtft/predictions` message and the SceneUpdate of one prediction time.
-    fn prediction_frame(&self, rec: &str, t: f64, lifetime: f64, idx: &[usize]) -> (String, String) {
+    fn prediction_frame(
+        &self,
+        rec: &str,
+        t: f64,
+        lifetime: f64,
+        idx: &[usize],
+    ) -> (String, String) {
         #[derive(Serialize)]
         struct Point {
             time: f64,
@@ -593,7 +665,11 @@ impl Predictions {
             let timed = |pts: &[[f64; 2]]| -> Vec<Point> {
                 pts.iter()
                     .enumerate()
-                    .map(|(k, p)| Point { time: self.step_time(sc, k + 1), x: p[0], y: p[1] })
+                    .map(|(k, p)| Point {
+                        time: self.step_time(sc, k + 1),
+                        x: p[0],
+                        y: p[1],
+                    })
                     .collect()
             };
             let l = sc.history.len();
@@ -617,7 +693,10 @@ impl Predictions {
                     .models
                     .iter()
                     .zip(&sc.predicted)
-                    .map(|(m, p)| ModelPoints { model: m, points: timed(p) })
+                    .map(|(m, p)| ModelPoints {
+                        model: m,
+                        points: timed(p),
+                    })
                     .collect(),
             });
 
@@ -635,12 +714,16 @@ impl Predictions {
                 let pts: Vec<[f64; 2]> = start.into_iter().chain(p.iter().copied()).collect();
                 lines.push(foxglove::line_strip(&pts, 0.3, model_color(m), 4.0));
             }
-            let anchor = start.or_else(|| sc.predicted.first().and_then(|p| p.first().copied())).unwrap_or([0.0; 2]);
+            let anchor = start
+                .or_else(|| sc.predicted.first().and_then(|p| p.first().copied()))
+                .unwrap_or([0.0; 2]);
             let label = format!("{} ({})", sc.target_id, self.models.join(", "));
             let ent = Entity {
                 id: format!("{}/{}", sc.recording, sc.target_id),
                 lines,
-                texts: vec![foxglove::text(anchor[0], anchor[1], 3.5, &label, LABEL, 14.0)],
+                texts: vec![foxglove::text(
+                    anchor[0], anchor[1], 3.5, &label, LABEL, 14.0,
+                )],
                 metadata: vec![
                     ("target_id".into(), sc.target_id.clone()),
                     ("prediction_time".into(), format!("{}", sc.prediction_time)),
@@ -650,8 +733,16 @@ impl Predictions {
             };
             entities.push(ent.json(t, lifetime));
         }
-        let body = Frame { timestamp: t, recording: rec, rate_hz: self.rate_hz, targets };
-        (serde_json::to_string(&body).unwrap_or_default(), foxglove::scene_update(&entities))
+        let body = Frame {
+            timestamp: t,
+            recording: rec,
+            rate_hz: self.rate_hz,
+            targets,
+        };
+        (
+            serde_json::to_string(&body).unwrap_or_default(),
+            foxglove::scene_update(&entities),
+        )
     }
 
     /// Scenes grouped by (recording, prediction time), in order of first appearance:
@@ -737,7 +828,11 @@ fn track_frame(
             kind: &tr.kind,
             length: tr.size.map(|s| s[0]),
             width: tr.size.map(|s| s[1]),
-            lane: tr.lane.get(si).copied().filter(|&l| l != crate::data::NO_LANE),
+            lane: tr
+                .lane
+                .get(si)
+                .copied()
+                .filter(|&l| l != crate::data::NO_LANE),
             target: tr.target.then_some(true),
             direction: (tr.direction != 0).then_some(tr.direction),
             axes: (tr.axes != IDENTITY).then_some(tr.axes),
@@ -747,15 +842,31 @@ fn track_frame(
         let color = if is_target { TARGET_BOX } else { OTHER_BOX };
         let ent = Entity {
             id: format!("{}/{}", rec.name, tr.id),
-            cubes: vec![foxglove::cube(x, y, 0.75, heading(tr, si), [len, wid, 1.5], color)],
+            cubes: vec![foxglove::cube(
+                x,
+                y,
+                0.75,
+                heading(tr, si),
+                [len, wid, 1.5],
+                color,
+            )],
             texts: vec![foxglove::text(x, y, 2.5, &tr.id, LABEL, 12.0)],
-            metadata: vec![("track_id".into(), tr.id.clone()), ("type".into(), tr.kind.clone())],
+            metadata: vec![
+                ("track_id".into(), tr.id.clone()),
+                ("type".into(), tr.kind.clone()),
+            ],
             ..Entity::default()
         };
         entities.push(ent.json(t, lifetime));
     }
-    let frame = Frame { timestamp: t, objects: objs };
-    (serde_json::to_string(&frame).unwrap_or_default(), foxglove::scene_update(&entities))
+    let frame = Frame {
+        timestamp: t,
+        objects: objs,
+    };
+    (
+        serde_json::to_string(&frame).unwrap_or_default(),
+        foxglove::scene_update(&entities),
+    )
 }
 
 /// One frame of a recording: time, lifetime until the next frame, (track, sample) of
@@ -878,11 +989,17 @@ mod tests {
             future_len: 2,
             ..Batch::default()
         };
-        b.metadata.insert(keys::TARGET_IDS.into(), r#"["a","b"]"#.into());
-        b.metadata.insert(keys::RECORDINGS.into(), r#"["r","r"]"#.into());
-        b.metadata.insert(keys::PREDICTION_TIMES.into(), "[10.0,11.0]".into());
+        b.metadata
+            .insert(keys::TARGET_IDS.into(), r#"["a","b"]"#.into());
+        b.metadata
+            .insert(keys::RECORDINGS.into(), r#"["r","r"]"#.into());
+        b.metadata
+            .insert(keys::PREDICTION_TIMES.into(), "[10.0,11.0]".into());
         // Scene 1 is turned: scene (lateral, longitudinal) -> log (y, x), origin (100, 5).
-        b.metadata.insert(keys::SCENE_FRAMES.into(), "[[0,0,1,0,0,1],[100,5,0,1,1,0]]".into());
+        b.metadata.insert(
+            keys::SCENE_FRAMES.into(),
+            "[[0,0,1,0,0,1],[100,5,0,1,1,0]]".into(),
+        );
         b
     }
 
@@ -892,7 +1009,10 @@ mod tests {
         let pred = vec![1.0, 0.0, 2.0, 0.0, 0.0, 2.0, 0.0, 4.0];
         let p = Predictions::from_batch(&b, &[("cv".into(), pred)], 5.0, "x", false).unwrap();
         assert_eq!(p.scenes[1].predicted[0], vec![[102.0, 5.0], [104.0, 5.0]]);
-        assert_eq!(p.scenes[1].history, vec![Some([98.0, 5.0]), Some([100.0, 5.0])]);
+        assert_eq!(
+            p.scenes[1].history,
+            vec![Some([98.0, 5.0]), Some([100.0, 5.0])]
+        );
         let csv = p.to_csv();
         assert!(csv.contains("r,b,11,cv,2,11.4,104,5,104,5\n"), "{csv}");
         let back = Predictions::from_json(&p.to_json()).unwrap();
@@ -903,19 +1023,28 @@ mod tests {
     #[test]
     fn feet_output_divides_and_nan_is_refused() {
         let b = batch();
-        let mut p = Predictions::from_batch(&b, &[("cv".into(), vec![0.3048; 8])], 5.0, "x", false).unwrap();
+        let mut p = Predictions::from_batch(&b, &[("cv".into(), vec![0.3048; 8])], 5.0, "x", false)
+            .unwrap();
         p.unit = Unit::Feet;
-        assert!(p.to_csv().lines().nth(1).unwrap().starts_with("r,a,10,cv,1,10.2,1,1,"));
+        assert!(p
+            .to_csv()
+            .lines()
+            .nth(1)
+            .unwrap()
+            .starts_with("r,a,10,cv,1,10.2,1,1,"));
         let mut bad = vec![0.0; 8];
         bad[5] = f32::NAN;
-        let e = Predictions::from_batch(&b, &[("m".into(), bad)], 5.0, "x", false).unwrap_err().to_string();
+        let e = Predictions::from_batch(&b, &[("m".into(), bad)], 5.0, "x", false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("scene 1") && e.contains("`b`"), "{e}");
     }
 
     #[test]
     fn one_scene_update_per_prediction_time() {
         let b = batch();
-        let p = Predictions::from_batch(&b, &[("cv".into(), vec![0.0; 8])], 5.0, "x", false).unwrap();
+        let p =
+            Predictions::from_batch(&b, &[("cv".into(), vec![0.0; 8])], 5.0, "x", false).unwrap();
         let bytes = p.to_mcap(&[]).unwrap();
         let mut scene_updates = 0;
         for m in ::mcap::MessageStream::new(&bytes).unwrap() {

@@ -40,12 +40,20 @@ impl Default for PlotOptions {
 }
 
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 fn rgb(m: usize) -> String {
     let (r, g, b) = MODEL_COLORS[m % MODEL_COLORS.len()];
-    format!("rgb({},{},{})", (r * 255.0).round(), (g * 255.0).round(), (b * 255.0).round())
+    format!(
+        "rgb({},{},{})",
+        (r * 255.0).round(),
+        (g * 255.0).round(),
+        (b * 255.0).round()
+    )
 }
 
 /// `text`, cut to `n` characters with an ellipsis.
@@ -63,7 +71,11 @@ fn clip_text(text: &str, n: usize) -> String {
 fn nice(span: f64) -> f64 {
     let raw = (span / 4.0).max(1e-9);
     let p = 10f64.powf(raw.log10().floor());
-    [5.0, 2.0, 1.0].into_iter().map(|m| m * p).find(|&v| v <= raw).unwrap_or(p)
+    [5.0, 2.0, 1.0]
+        .into_iter()
+        .map(|m| m * p)
+        .find(|&v| v <= raw)
+        .unwrap_or(p)
 }
 
 /// Renders the chosen scenes as one SVG document.
@@ -116,7 +128,12 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
         x += 36.0 + 6.5 * label.len() as f64;
     };
     item(&mut s, "history", "rgb(110,110,110)", "");
-    item(&mut s, "truth", "rgb(40,170,70)", r#" stroke-dasharray="5,3""#);
+    item(
+        &mut s,
+        "truth",
+        "rgb(40,170,70)",
+        r#" stroke-dasharray="5,3""#,
+    );
     for (m, name) in p.models.iter().enumerate() {
         item(&mut s, name, &rgb(m), "");
     }
@@ -128,9 +145,19 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
         let history: Vec<[f64; 2]> = pts(&sc.history.iter().flatten().copied().collect::<Vec<_>>());
         let truth: Vec<[f64; 2]> = sc.truth.as_deref().map(pts).unwrap_or_default();
         let preds: Vec<Vec<[f64; 2]>> = sc.predicted.iter().map(|v| pts(v)).collect();
-        let all: Vec<[f64; 2]> = history.iter().chain(&truth).chain(preds.iter().flatten()).copied().collect();
+        let all: Vec<[f64; 2]> = history
+            .iter()
+            .chain(&truth)
+            .chain(preds.iter().flatten())
+            .copied()
+            .collect();
         let (mut x0, mut x1, mut y0, mut y1): (f64, f64, f64, f64) = all.iter().fold(
-            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY),
+            (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ),
             |(a, b, c, d), p| (a.min(p[0]), b.max(p[0]), c.min(p[1]), d.max(p[1])),
         );
         if !x0.is_finite() {
@@ -193,22 +220,45 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
         for nb in &sc.neighbours {
             let v: Vec<[f64; 2]> = pts(&nb.history.iter().flatten().copied().collect::<Vec<_>>());
             if v.len() >= 2 {
-                let _ = writeln!(s, r#"<polyline points="{}" fill="none" stroke="rgb(200,200,200)" stroke-width="2"/>"#, path(&v));
+                let _ = writeln!(
+                    s,
+                    r#"<polyline points="{}" fill="none" stroke="rgb(200,200,200)" stroke-width="2"/>"#,
+                    path(&v)
+                );
             }
             if let Some(last) = v.last() {
-                let _ = writeln!(s, r#"<circle cx="{:.2}" cy="{:.2}" r="2.5" fill="rgb(200,200,200)"/>"#, tx(last[0]), ty(last[1]));
+                let _ = writeln!(
+                    s,
+                    r#"<circle cx="{:.2}" cy="{:.2}" r="2.5" fill="rgb(200,200,200)"/>"#,
+                    tx(last[0]),
+                    ty(last[1])
+                );
             }
         }
         let start: Option<[f64; 2]> = history.last().copied();
         if history.len() >= 2 {
-            let _ = writeln!(s, r#"<polyline points="{}" fill="none" stroke="rgb(110,110,110)" stroke-width="1.5"/>"#, path(&history));
+            let _ = writeln!(
+                s,
+                r#"<polyline points="{}" fill="none" stroke="rgb(110,110,110)" stroke-width="1.5"/>"#,
+                path(&history)
+            );
         }
         for p in &history {
-            let _ = writeln!(s, r#"<circle cx="{:.2}" cy="{:.2}" r="2.2" fill="rgb(110,110,110)"/>"#, tx(p[0]), ty(p[1]));
+            let _ = writeln!(
+                s,
+                r#"<circle cx="{:.2}" cy="{:.2}" r="2.2" fill="rgb(110,110,110)"/>"#,
+                tx(p[0]),
+                ty(p[1])
+            );
         }
         for (m, v) in preds.iter().enumerate() {
             let v: Vec<[f64; 2]> = start.into_iter().chain(v.iter().copied()).collect();
-            let _ = writeln!(s, r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#, path(&v), rgb(m));
+            let _ = writeln!(
+                s,
+                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
+                path(&v),
+                rgb(m)
+            );
         }
         if !truth.is_empty() {
             let v: Vec<[f64; 2]> = start.into_iter().chain(truth.iter().copied()).collect();
@@ -222,7 +272,11 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
         // Scale bar.
         let bar = nice(aw / scale);
         let (bx, by) = (ax + 4.0, ay + ah - 6.0);
-        let label = if bar.fract() == 0.0 { format!("{} {unit}", bar as i64) } else { format!("{bar} {unit}") };
+        let label = if bar.fract() == 0.0 {
+            format!("{} {unit}", bar as i64)
+        } else {
+            format!("{bar} {unit}")
+        };
         let _ = writeln!(
             s,
             r#"<line x1="{bx:.2}" y1="{by:.2}" x2="{:.2}" y2="{by:.2}" stroke="black" stroke-width="2"/><text x="{:.2}" y="{:.2}">{}</text>"#,
@@ -268,7 +322,11 @@ mod tests {
         assert!(s.starts_with("<svg") && s.ends_with("</svg>\n"));
         assert!(s.contains("a&lt;b") && !s.contains("a<b"));
         assert!(s.contains("1 of 3 history steps missing"));
-        assert_eq!(s.matches("<polyline").count(), 1 + 1 + 2, "truth, history, two models");
+        assert_eq!(
+            s.matches("<polyline").count(),
+            1 + 1 + 2,
+            "truth, history, two models"
+        );
         assert_eq!(s, svg(&preds(), &PlotOptions::default()).unwrap());
     }
 
@@ -279,7 +337,10 @@ mod tests {
             ..PlotOptions::default()
         };
         let e = svg(&preds(), &o).unwrap_err().to_string();
-        assert!(e.contains("no prediction for target 9") && e.contains("are 7"), "{e}");
+        assert!(
+            e.contains("no prediction for target 9") && e.contains("are 7"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -75,10 +75,15 @@ impl TrainOptions {
 
     pub fn validate(&self) -> Result<()> {
         if self.batch_size == 0 || self.halve_every == 0 || self.epoch_scenes == Some(0) {
-            return Err(Error::Config("batch size and --halve-every must be positive".into()));
+            return Err(Error::Config(
+                "batch size and --halve-every must be positive".into(),
+            ));
         }
         if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
-            return Err(Error::Config(format!("learning rate {} must be positive", self.learning_rate)));
+            return Err(Error::Config(format!(
+                "learning rate {} must be positive",
+                self.learning_rate
+            )));
         }
         if !(0.0 <= self.hide_lo && self.hide_lo <= self.hide_hi && self.hide_hi <= 1.0) {
             return Err(Error::Config(format!(
@@ -131,8 +136,14 @@ impl Adam {
     fn new(vars: &BTreeMap<String, Var>) -> Result<Self> {
         let zeros = |v: &Var| v.zeros_like();
         Ok(Adam {
-            m: vars.iter().map(|(k, v)| Ok((k.clone(), zeros(v)?))).collect::<Result<_>>()?,
-            v: vars.iter().map(|(k, v)| Ok((k.clone(), zeros(v)?))).collect::<Result<_>>()?,
+            m: vars
+                .iter()
+                .map(|(k, v)| Ok((k.clone(), zeros(v)?)))
+                .collect::<Result<_>>()?,
+            v: vars
+                .iter()
+                .map(|(k, v)| Ok((k.clone(), zeros(v)?)))
+                .collect::<Result<_>>()?,
             step: 0,
         })
     }
@@ -143,7 +154,9 @@ impl Adam {
         let c2 = 1.0 - Self::B2.powi(self.step as i32);
         for (name, var) in vars {
             // Unused tensors (enc_l5) get no gradient and stay as they are.
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             let m = ((&self.m[name] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
             let v = ((&self.v[name] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
             let denom = ((&v / c2)?.sqrt()? + Self::EPS)?;
@@ -183,15 +196,25 @@ impl Trainer {
     }
 
     /// Starts from given weights (fine-tuning, or a resumed run).
-    pub fn from_tensors(config: &Config, options: TrainOptions, tensors: HashMap<String, Tensor>) -> Result<Self> {
+    pub fn from_tensors(
+        config: &Config,
+        options: TrainOptions,
+        tensors: HashMap<String, Tensor>,
+    ) -> Result<Self> {
         options.validate()?;
         config.validate()?;
         let vars: BTreeMap<String, Var> = tensors
             .into_iter()
             .map(|(k, t)| Ok((k, Var::from_tensor(&t.to_dtype(DType::F32)?)?)))
             .collect::<Result<_>>()?;
-        let as_tensors = vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
-        let model = Mtft::new(VarBuilder::from_tensors(as_tensors, DType::F32, &Device::Cpu), config)?;
+        let as_tensors = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let model = Mtft::new(
+            VarBuilder::from_tensors(as_tensors, DType::F32, &Device::Cpu),
+            config,
+        )?;
         Ok(Trainer {
             config: config.clone(),
             adam: Adam::new(&vars)?,
@@ -213,7 +236,11 @@ impl Trainer {
 
     /// One epoch over `train` in shuffled batches; `progress(done, total, loss)` after
     /// each batch. Returns the mean training loss.
-    pub fn train_epoch(&mut self, train: &Batch, progress: &mut dyn FnMut(usize, usize, f64)) -> Result<f64> {
+    pub fn train_epoch(
+        &mut self,
+        train: &Batch,
+        progress: &mut dyn FnMut(usize, usize, f64),
+    ) -> Result<f64> {
         self.check_data(train, "training")?;
         let lr = self.options.learning_rate_at(self.epoch);
         let order = self.next_scenes(train.num_scenes());
@@ -221,12 +248,21 @@ impl Trainer {
         let (mut sum, mut count) = (0.0, 0);
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(train, &ranges, chunk);
-            hide_target_steps(&mut sub, self.options.hide_lo, self.options.hide_hi, &mut self.rng);
+            hide_target_steps(
+                &mut sub,
+                self.options.hide_lo,
+                self.options.hide_hi,
+                &mut self.rng,
+            );
             if self.options.rotate {
                 rotate_scenes(&mut sub, &mut self.rng);
             }
-            let inputs = self.model.inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
-            let out = self.model.forward(&inputs, &mut Mode::Train(&mut self.rng))?;
+            let inputs = self
+                .model
+                .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+            let out = self
+                .model
+                .forward(&inputs, &mut Mode::Train(&mut self.rng))?;
             let future = future_tensor(&sub)?;
             let loss = loss(self.options.loss, &out.prediction, &future)?;
             let value = f64::from(loss.to_scalar::<f32>()?);
@@ -275,11 +311,20 @@ impl Trainer {
         let t = self.config.future_len;
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(data, &ranges, chunk);
-            hide_target_steps(&mut sub, self.options.hide_lo, self.options.hide_hi, &mut rng);
-            let inputs = self.model.inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+            hide_target_steps(
+                &mut sub,
+                self.options.hide_lo,
+                self.options.hide_hi,
+                &mut rng,
+            );
+            let inputs = self
+                .model
+                .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
             let out = self.model.forward(&inputs, &mut Mode::Eval)?;
             let future = future_tensor(&sub)?;
-            loss_sum += f64::from(loss(self.options.loss, &out.prediction, &future)?.to_scalar::<f32>()?) * chunk.len() as f64;
+            loss_sum +=
+                f64::from(loss(self.options.loss, &out.prediction, &future)?.to_scalar::<f32>()?)
+                    * chunk.len() as f64;
             let pred = out.prediction.flatten_all()?.to_vec1::<f32>()?;
             let fut = sub.future.as_deref().unwrap_or_default();
             for (p, f) in pred.chunks_exact(t * 2).zip(fut.chunks_exact(t * 2)) {
@@ -302,7 +347,10 @@ impl Trainer {
 
     /// The weights as a map from checkpoint key to tensor.
     pub fn tensors(&self) -> HashMap<String, Tensor> {
-        self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+        self.vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect()
     }
 
     /// Writes the model with its config and training record in the metadata.
@@ -316,10 +364,24 @@ impl Trainer {
     /// Writes everything needed to resume: weights, Adam moments, epoch, generator.
     pub fn save_state(&self, path: &Path) -> Result<()> {
         let mut raw = Vec::new();
-        for (prefix, map) in [("weight", self.tensors()), ("adam_m", self.adam.m.clone()), ("adam_v", self.adam.v.clone())] {
+        for (prefix, map) in [
+            ("weight", self.tensors()),
+            ("adam_m", self.adam.m.clone()),
+            ("adam_v", self.adam.v.clone()),
+        ] {
             for (name, t) in map {
-                let data = t.flatten_all()?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect();
-                raw.push((format!("{prefix}/{name}"), safetensors::Dtype::F32, t.dims().to_vec(), data));
+                let data = t
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect();
+                raw.push((
+                    format!("{prefix}/{name}"),
+                    safetensors::Dtype::F32,
+                    t.dims().to_vec(),
+                    data,
+                ));
             }
         }
         raw.sort_by(|a, b| a.0.cmp(&b.0));
@@ -341,13 +403,19 @@ impl Trainer {
     /// Resumes from [`Trainer::save_state`]'s file. `epochs` may extend the run.
     pub fn resume(path: &Path, epochs: Option<usize>) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let bad = |reason: String| Error::Safetensors { path: path.into(), reason };
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let bad = |reason: String| Error::Safetensors {
+            path: path.into(),
+            reason,
+        };
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let json = meta
             .metadata()
             .as_ref()
             .and_then(|m| m.get("mtft.training.state"))
-            .ok_or_else(|| bad("no `mtft.training.state` metadata: not a training state file".into()))?;
+            .ok_or_else(|| {
+                bad("no `mtft.training.state` metadata: not a training state file".into())
+            })?;
         let state: ResumeState = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
         let all = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
         let part = |prefix: &str| -> HashMap<String, Tensor> {
@@ -375,7 +443,10 @@ impl Trainer {
     }
 
     fn check_data(&self, data: &Batch, what: &str) -> Result<()> {
-        if data.history_len != self.config.history_len || data.future_len != self.config.future_len || data.future.is_none() {
+        if data.history_len != self.config.history_len
+            || data.future_len != self.config.future_len
+            || data.future.is_none()
+        {
             return Err(Error::Input(format!(
                 "the {what} data has L = {}, T = {}{}; the {} model needs L = {}, T = {} and the future",
                 data.history_len,
@@ -424,7 +495,11 @@ pub fn loss(kind: Loss, prediction: &Tensor, future: &Tensor) -> candle_core::Re
 
 fn future_tensor(batch: &Batch) -> candle_core::Result<Tensor> {
     let future = batch.future.clone().unwrap_or_default();
-    Tensor::from_vec(future, (batch.num_scenes(), batch.future_len, 2), &Device::Cpu)
+    Tensor::from_vec(
+        future,
+        (batch.num_scenes(), batch.future_len, 2),
+        &Device::Cpu,
+    )
 }
 
 /// The scenes `chosen` of `data` as a batch of their own.
@@ -439,8 +514,10 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
     let future = data.future.as_deref().unwrap_or_default();
     for &s in chosen {
         let r = &ranges[s];
-        sub.history.extend_from_slice(&data.history[r.start * l * 2..r.end * l * 2]);
-        sub.observed.extend_from_slice(&data.observed[r.start * l..r.end * l]);
+        sub.history
+            .extend_from_slice(&data.history[r.start * l * 2..r.end * l * 2]);
+        sub.observed
+            .extend_from_slice(&data.observed[r.start * l..r.end * l]);
         sub.scene_sizes.push(r.len());
         if let Some(f) = sub.future.as_mut() {
             f.extend_from_slice(&future[s * t * 2..(s + 1) * t * 2]);
@@ -472,9 +549,13 @@ fn rotate_scenes(batch: &mut Batch, rng: &mut SplitMix64) {
             xy[0] = cos * x - sin * y;
             xy[1] = sin * x + cos * y;
         };
-        batch.history[start * l * 2..(start + size) * l * 2].chunks_exact_mut(2).for_each(turn);
+        batch.history[start * l * 2..(start + size) * l * 2]
+            .chunks_exact_mut(2)
+            .for_each(turn);
         if let Some(f) = batch.future.as_mut() {
-            f[s * t * 2..(s + 1) * t * 2].chunks_exact_mut(2).for_each(turn);
+            f[s * t * 2..(s + 1) * t * 2]
+                .chunks_exact_mut(2)
+                .for_each(turn);
         }
         start += size;
     }

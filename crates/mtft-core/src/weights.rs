@@ -120,7 +120,12 @@ fn read_safetensors(
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         tensors.insert(name, t);
     }
-    let metadata = meta.metadata().clone().unwrap_or_default().into_iter().collect();
+    let metadata = meta
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
     Ok((tensors, metadata))
 }
 
@@ -139,11 +144,14 @@ fn resolve_config(
     let config = if let Some(json) = metadata.get(CONFIG_KEY) {
         let c: Config = serde_json::from_str(json)
             .map_err(|e| meta_error(CONFIG_KEY, format!("not a valid config: {e}")))?;
-        c.validate().map_err(|e| meta_error(CONFIG_KEY, e.to_string()))?;
+        c.validate()
+            .map_err(|e| meta_error(CONFIG_KEY, e.to_string()))?;
         c
     } else {
         let preset = match (metadata.get(PRESET_KEY), options.preset) {
-            (Some(p), _) => p.parse().map_err(|e: Error| meta_error(PRESET_KEY, e.to_string()))?,
+            (Some(p), _) => p
+                .parse()
+                .map_err(|e: Error| meta_error(PRESET_KEY, e.to_string()))?,
             (None, Some(p)) => p,
             (None, None) => {
                 return Err(meta_error(
@@ -155,7 +163,9 @@ fn resolve_config(
             }
         };
         let variant = match (metadata.get(VARIANT_KEY), options.variant) {
-            (Some(v), _) => v.parse().map_err(|e: Error| meta_error(VARIANT_KEY, e.to_string()))?,
+            (Some(v), _) => v
+                .parse()
+                .map_err(|e: Error| meta_error(VARIANT_KEY, e.to_string()))?,
             (None, Some(v)) => v,
             (None, None) if tensors.contains_key("MultiScaleFus.W_Q.weight") => Variant::Mtft,
             (None, None) => {
@@ -174,8 +184,16 @@ fn resolve_config(
         c
     };
     for (given, found, key) in [
-        (options.preset.map(|p| p.to_string()), config.preset.to_string(), PRESET_KEY),
-        (options.variant.map(|v| v.to_string()), config.variant.to_string(), VARIANT_KEY),
+        (
+            options.preset.map(|p| p.to_string()),
+            config.preset.to_string(),
+            PRESET_KEY,
+        ),
+        (
+            options.variant.map(|v| v.to_string()),
+            config.variant.to_string(),
+            VARIANT_KEY,
+        ),
     ] {
         if let Some(given) = given.filter(|g| *g != found) {
             return Err(meta_error(
@@ -240,9 +258,19 @@ pub fn save(
     check(path, tensors, config)?;
     let mut raw = Vec::new();
     for (name, shape) in config.tensor_shapes() {
-        let Some(t) = tensors.get(&name) else { continue };
+        let Some(t) = tensors.get(&name) else {
+            continue;
+        };
         let (dtype, data) = match storage {
-            Storage::F32 => (Dtype::F32, to_f32(t)?.flatten_all()?.to_vec1::<f32>()?.iter().flat_map(|v| v.to_le_bytes()).collect()),
+            Storage::F32 => (
+                Dtype::F32,
+                to_f32(t)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            ),
             Storage::F16 => (
                 Dtype::F16,
                 t.to_dtype(DType::F16)?
@@ -280,13 +308,21 @@ pub fn init(config: &Config, seed: u64) -> Result<HashMap<String, Tensor>> {
                 config.hidden
             } else {
                 let weight = name.replace(".bias", ".weight");
-                shapes.iter().find(|(n, _)| *n == weight).map_or(1, |(_, s)| s[1])
+                shapes
+                    .iter()
+                    .find(|(n, _)| *n == weight)
+                    .map_or(1, |(_, s)| s[1])
             };
             let bound = 1.0 / (fan_in as f64).sqrt();
             let mut rng = crate::rng::SplitMix64::named(seed, name);
-            (0..count).map(|_| ((2.0 * rng.next_unit() - 1.0) * bound) as f32).collect()
+            (0..count)
+                .map(|_| ((2.0 * rng.next_unit() - 1.0) * bound) as f32)
+                .collect()
         };
-        out.insert(name.clone(), Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?);
+        out.insert(
+            name.clone(),
+            Tensor::from_vec(values, shape.as_slice(), &Device::Cpu)?,
+        );
     }
     Ok(out)
 }

@@ -28,23 +28,50 @@ fn make_seeds() -> Vec<(Format, Vec<u8>)> {
         b[..cut].to_vec()
     };
     let argo = head("argoverse1/148.csv", 12000);
-    let recs = read_from_bytes(Format::Argoverse, Path::new("a.csv"), &argo, &ReadOptions::default()).unwrap();
+    let recs = read_from_bytes(
+        Format::Argoverse,
+        Path::new("a.csv"),
+        &argo,
+        &ReadOptions::default(),
+    )
+    .unwrap();
     vec![
         (Format::Argoverse, head("argoverse1/148.csv", 2500)),
-        (Format::Ngsim, head("ngsim/trajectories-0400-0415.txt", 2500)),
+        (
+            Format::Ngsim,
+            head("ngsim/trajectories-0400-0415.txt", 2500),
+        ),
         (Format::Ngsim, head("ngsim/combined.csv", 2500)),
-        (Format::Interaction, head("interaction/vehicle_tracks_000.csv", 2500)),
+        (
+            Format::Interaction,
+            head("interaction/vehicle_tracks_000.csv", 2500),
+        ),
         (Format::Csv, head("generic/jittered.csv", 2500)),
         (Format::Mcap, mcap::to_bytes(&recs).unwrap()),
-        (Format::Mcap, mcap::to_bytes_with(&recs, None, Some(2048)).unwrap()),
-        (Format::Mcap, mcap::to_bytes_with(&recs, Some(::mcap::Compression::Lz4), Some(4096)).unwrap()),
+        (
+            Format::Mcap,
+            mcap::to_bytes_with(&recs, None, Some(2048)).unwrap(),
+        ),
+        (
+            Format::Mcap,
+            mcap::to_bytes_with(&recs, Some(::mcap::Compression::Lz4), Some(4096)).unwrap(),
+        ),
     ]
 }
 
-const READERS: [Format; 5] = [Format::Csv, Format::Ngsim, Format::Argoverse, Format::Interaction, Format::Mcap];
+const READERS: [Format; 5] = [
+    Format::Csv,
+    Format::Ngsim,
+    Format::Argoverse,
+    Format::Interaction,
+    Format::Mcap,
+];
 
 fn exercise(recs: &[Recording]) {
-    for (preset, targets) in [(Preset::Argoverse, TargetRule::Auto), (Preset::Highd, TargetRule::All)] {
+    for (preset, targets) in [
+        (Preset::Argoverse, TargetRule::Auto),
+        (Preset::Highd, TargetRule::All),
+    ] {
         {
             let opts = BuildOptions {
                 targets,
@@ -89,7 +116,16 @@ fn edit() -> impl Strategy<Value = Edit> {
         (
             any::<usize>(),
             prop::collection::vec(
-                prop_oneof![Just(b','), Just(b'\n'), Just(b'"'), Just(b'-'), Just(b'e'), Just(b'9'), Just(b' '), any::<u8>()],
+                prop_oneof![
+                    Just(b','),
+                    Just(b'\n'),
+                    Just(b'"'),
+                    Just(b'-'),
+                    Just(b'e'),
+                    Just(b'9'),
+                    Just(b' '),
+                    any::<u8>()
+                ],
                 1..16
             )
         )
@@ -176,6 +212,11 @@ fn every_truncation_of_an_mcap_is_handled() {
     let seeds = seed_files();
     let bytes = &seeds[6].1;
     for cut in (0..bytes.len()).step_by(13) {
-        let _ = read_from_bytes(Format::Mcap, Path::new("t.mcap"), &bytes[..cut], &ReadOptions::default());
+        let _ = read_from_bytes(
+            Format::Mcap,
+            Path::new("t.mcap"),
+            &bytes[..cut],
+            &ReadOptions::default(),
+        );
     }
 }

@@ -38,7 +38,9 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use mtft_core::data::prepare::{prepare, PrepareOptions};
-use mtft_core::data::scene::{build_scenes, BuildOptions, BuildStats, Scene, SelectionStats, TargetRule};
+use mtft_core::data::scene::{
+    build_scenes, BuildOptions, BuildStats, Scene, SelectionStats, TargetRule,
+};
 use mtft_core::data::{self, discover, ReadOptions, Recording};
 use mtft_core::Preset;
 
@@ -56,7 +58,9 @@ fn path(name: &str) -> PathBuf {
 
 fn read(name: &str) -> Recording {
     let input = discover(&path(name), None).unwrap().remove(0);
-    data::read_input(&input, &ReadOptions::default()).unwrap().remove(0)
+    data::read_input(&input, &ReadOptions::default())
+        .unwrap()
+        .remove(0)
 }
 
 fn id(n: &str) -> String {
@@ -77,7 +81,14 @@ fn set(ids: &[&str]) -> BTreeSet<String> {
 
 /// (selected, not OTHERS, history empty, history complete, future incomplete, not challenging)
 fn counts(s: &SelectionStats) -> [u64; 6] {
-    [s.selected, s.not_others, s.history_empty, s.history_complete, s.future_incomplete, s.not_challenging]
+    [
+        s.selected,
+        s.not_others,
+        s.history_empty,
+        s.history_complete,
+        s.future_incomplete,
+        s.not_challenging,
+    ]
 }
 
 #[test]
@@ -93,13 +104,24 @@ fn preset_selects_the_hand_checked_tracks() {
         let (scenes, stats) = build(file, &opts);
         assert_eq!(targets(&scenes), set(&selected), "{file}");
         assert_eq!(counts(&stats.selection), expect, "{file}");
-        assert_eq!(stats.selection.examined(), stats.tracks, "{file}: every track counted once");
+        assert_eq!(
+            stats.selection.examined(),
+            stats.tracks,
+            "{file}: every track counted once"
+        );
         assert_eq!(stats.scenes, selected.len() as u64);
         // Real gaps, complete labels: nothing filled, history partly observed.
         for s in &scenes {
             assert_eq!(s.future_filled, 0);
-            let obs: usize = s.observed[..opts.history_len].iter().map(|&o| usize::from(o)).sum();
-            assert!(obs > 0 && obs < opts.history_len, "{file} {}: {obs}", s.rows[0]);
+            let obs: usize = s.observed[..opts.history_len]
+                .iter()
+                .map(|&o| usize::from(o))
+                .sum();
+            assert!(
+                obs > 0 && obs < opts.history_len,
+                "{file} {}: {obs}",
+                s.rows[0]
+            );
         }
     }
     // The missing-step counts of 120.csv's targets: 001607 misses 2 steps, 001619 13.
@@ -108,7 +130,10 @@ fn preset_selects_the_hand_checked_tracks() {
     expect[2] = 1;
     expect[13] = 1;
     assert_eq!(stats.selection.missing_steps, expect);
-    assert_eq!(stats.selection.share_histogram(20), [0, 1, 0, 0, 0, 0, 1, 0, 0, 0]);
+    assert_eq!(
+        stats.selection.share_histogram(20),
+        [0, 1, 0, 0, 0, 0, 1, 0, 0, 0]
+    );
     let s = scenes.iter().find(|s| s.rows[0] == id("001619")).unwrap();
     assert_eq!(s.observed[..20].iter().filter(|&&o| o == 1).count(), 7);
     // The AGENT is not a target under this preset (it is under argoverse).
@@ -120,24 +145,40 @@ fn preset_selects_the_hand_checked_tracks() {
 #[test]
 fn thresholds_change_the_selection_as_documented() {
     let base = BuildOptions::new(Preset::Iargoverse);
-    let with = |lat: f64, kmh: f64| BuildOptions { min_lateral_m: lat, min_speed_change_kmh: kmh, ..base.clone() };
+    let with = |lat: f64, kmh: f64| BuildOptions {
+        min_lateral_m: lat,
+        min_speed_change_kmh: kmh,
+        ..base.clone()
+    };
     let sel = |file: &str, o: &BuildOptions| {
         let (sc, st) = build(file, o);
         (targets(&sc), st.selection)
     };
     // 001619's lateral 6.94 m: above 6.9, not above 7 (its speed change 13.3 < 20).
-    assert_eq!(sel("120.csv", &with(6.9, 20.0)).0, set(&["001607", "001619"]));
+    assert_eq!(
+        sel("120.csv", &with(6.9, 20.0)).0,
+        set(&["001607", "001619"])
+    );
     let (t, s) = sel("120.csv", &with(7.0, 20.0));
     assert_eq!(t, set(&["001607"]));
     assert_eq!(s.not_challenging, 4);
     // 001607's speed change 28.95 km/h: above 28.9, not above 29.
-    assert_eq!(sel("120.csv", &with(5.0, 28.9)).0, set(&["001607", "001619"]));
+    assert_eq!(
+        sel("120.csv", &with(5.0, 28.9)).0,
+        set(&["001607", "001619"])
+    );
     assert_eq!(sel("120.csv", &with(5.0, 29.0)).0, set(&["001619"]));
     // Speed only (lateral off), 13 km/h: 001607 28.95, 001611 15.14, 001628 13.70,
     // 001619 13.34 pass; 001621 4.39 does not.
-    assert_eq!(sel("120.csv", &with(1e9, 13.0)).0, set(&["001607", "001611", "001619", "001628"]));
+    assert_eq!(
+        sel("120.csv", &with(1e9, 13.0)).0,
+        set(&["001607", "001611", "001619", "001628"])
+    );
     // Lateral only, 1 m: 001607 1.82 and 001619 6.94 pass; 0.82, 0.52, 0.83 do not.
-    assert_eq!(sel("120.csv", &with(1.0, 1e9)).0, set(&["001607", "001619"]));
+    assert_eq!(
+        sel("120.csv", &with(1.0, 1e9)).0,
+        set(&["001607", "001619"])
+    );
     // Zero thresholds: every OTHERS track with real gaps and a complete future.
     let (t, s) = sel("120.csv", &with(0.0, 0.0));
     assert_eq!(t, set(&["001607", "001611", "001619", "001621", "001628"]));
@@ -147,7 +188,10 @@ fn thresholds_change_the_selection_as_documented() {
     // A single observed history step (10.csv 079815): the speed change is the range
     // within the future (16.60 km/h), not the speed from a standstill.
     let (t, s) = sel("10.csv", &with(5.0, 16.5));
-    assert!(t.contains(&id("079815")) && t.contains(&id("079794")), "{t:?}");
+    assert!(
+        t.contains(&id("079815")) && t.contains(&id("079794")),
+        "{t:?}"
+    );
     assert_eq!(s.heading_undefined, 1);
     let (t, _) = sel("10.csv", &with(5.0, 16.7));
     assert!(!t.contains(&id("079815")));
@@ -188,7 +232,13 @@ fn prepare_records_the_selection_in_the_manifest() {
 #[test]
 fn generic_logs_with_an_object_type() {
     let mut s = String::from("time,id,type,x,y\n");
-    let x_g = |k: i32| if k <= 19 { 0.5 * k as f64 } else { 9.5 + 1.5 * (k - 19) as f64 };
+    let x_g = |k: i32| {
+        if k <= 19 {
+            0.5 * k as f64
+        } else {
+            9.5 + 1.5 * (k - 19) as f64
+        }
+    };
     for k in 0..50 {
         let t = k as f64 / 10.0;
         s += &format!("{t},E,AV,{},50\n", 0.5 * k as f64);
@@ -208,22 +258,45 @@ fn generic_logs_with_an_object_type() {
     let file = dir.join("log.csv");
     std::fs::write(&file, s).unwrap();
     let input = discover(&file, None).unwrap().remove(0);
-    let rec = data::read_input(&input, &ReadOptions::default()).unwrap().remove(0);
+    let rec = data::read_input(&input, &ReadOptions::default())
+        .unwrap()
+        .remove(0);
     let opts = BuildOptions::new(Preset::Iargoverse);
     let (scenes, stats) = build_scenes(&rec, &opts).unwrap();
     let t: BTreeSet<String> = targets(&scenes);
-    assert_eq!(t, ["G", "W"].iter().map(|s| s.to_string()).collect::<BTreeSet<_>>());
+    assert_eq!(
+        t,
+        ["G", "W"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect::<BTreeSet<_>>()
+    );
     assert_eq!(counts(&stats.selection), [2, 1, 0, 1, 0, 1]);
     assert_eq!(stats.selection.missing_steps[5], 2);
     // W's lateral displacement is 9.0 m: above 8.9, not above 9.1.
-    let o = BuildOptions { min_lateral_m: 9.1, ..opts.clone() };
+    let o = BuildOptions {
+        min_lateral_m: 9.1,
+        ..opts.clone()
+    };
     let (sc, _) = build_scenes(&rec, &o).unwrap();
-    assert_eq!(targets(&sc), ["G".to_string()].into_iter().collect::<BTreeSet<_>>());
-    let o = BuildOptions { min_lateral_m: 8.9, ..opts.clone() };
+    assert_eq!(
+        targets(&sc),
+        ["G".to_string()].into_iter().collect::<BTreeSet<_>>()
+    );
+    let o = BuildOptions {
+        min_lateral_m: 8.9,
+        ..opts.clone()
+    };
     assert_eq!(build_scenes(&rec, &o).unwrap().0.len(), 2);
     // G's speed change is 36 km/h.
-    let o = BuildOptions { min_speed_change_kmh: 36.5, ..opts };
+    let o = BuildOptions {
+        min_speed_change_kmh: 36.5,
+        ..opts
+    };
     let (sc, _) = build_scenes(&rec, &o).unwrap();
-    assert_eq!(targets(&sc), ["W".to_string()].into_iter().collect::<BTreeSet<_>>());
+    assert_eq!(
+        targets(&sc),
+        ["W".to_string()].into_iter().collect::<BTreeSet<_>>()
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

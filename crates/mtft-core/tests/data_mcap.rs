@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use mtft_core::data::{self, discover, generic, mcap, read_from_bytes, Format, ReadOptions, Recording};
+use mtft_core::data::{
+    self, discover, generic, mcap, read_from_bytes, Format, ReadOptions, Recording,
+};
 
 fn logs() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/logs")
@@ -21,24 +23,52 @@ type Content = (String, Option<f64>, Option<f64>, Vec<data::Track>);
 /// read counts).
 fn content(recs: &[Recording]) -> Vec<Content> {
     recs.iter()
-        .map(|r| (r.name.clone(), r.prediction_time, r.frame_period, r.tracks.clone()))
+        .map(|r| {
+            (
+                r.name.clone(),
+                r.prediction_time,
+                r.frame_period,
+                r.tracks.clone(),
+            )
+        })
         .collect()
 }
 
 fn via_mcap(recs: &[Recording]) -> Vec<Recording> {
     let bytes = mcap::to_bytes(recs).unwrap();
-    read_from_bytes(Format::Mcap, Path::new("x.mcap"), &bytes, &ReadOptions::default()).unwrap()
+    read_from_bytes(
+        Format::Mcap,
+        Path::new("x.mcap"),
+        &bytes,
+        &ReadOptions::default(),
+    )
+    .unwrap()
 }
 
 #[test]
 fn csv_to_mcap_to_csv_round_trips_exactly() {
-    for f in ["argoverse1/148.csv", "generic/jittered.csv", "highd/01_tracks.csv", "ngsim/combined.csv"] {
+    for f in [
+        "argoverse1/148.csv",
+        "generic/jittered.csv",
+        "highd/01_tracks.csv",
+        "ngsim/combined.csv",
+    ] {
         let recs = read(&logs().join(f));
         let back = via_mcap(&recs);
-        assert_eq!(content(&back), content(&recs), "{f}: MCAP changed the tracks");
+        assert_eq!(
+            content(&back),
+            content(&recs),
+            "{f}: MCAP changed the tracks"
+        );
         // And through the generic CSV: the same text twice, and the same tracks.
         let csv1 = generic::to_csv_string(&back);
-        let again = read_from_bytes(Format::Csv, Path::new("y.csv"), csv1.as_bytes(), &ReadOptions::default()).unwrap();
+        let again = read_from_bytes(
+            Format::Csv,
+            Path::new("y.csv"),
+            csv1.as_bytes(),
+            &ReadOptions::default(),
+        )
+        .unwrap();
         let csv2 = generic::to_csv_string(&via_mcap(&again));
         assert_eq!(csv1, csv2, "{f}: CSV -> MCAP -> CSV is not stable");
         let tracks = |r: &[Recording]| r.iter().map(|r| r.tracks.clone()).collect::<Vec<_>>();
@@ -57,7 +87,10 @@ fn written_files_read_with_the_mcap_crate() {
         assert_eq!(m.channel.topic, mcap::TOPIC);
         assert_eq!(m.channel.message_encoding, "json");
         let schema = m.channel.schema.as_ref().unwrap();
-        assert_eq!((schema.name.as_str(), schema.encoding.as_str()), (mcap::SCHEMA_NAME, "jsonschema"));
+        assert_eq!(
+            (schema.name.as_str(), schema.encoding.as_str()),
+            (mcap::SCHEMA_NAME, "jsonschema")
+        );
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         let t = v["timestamp"].as_f64().unwrap();
         assert_eq!(m.log_time, (t * 1e9) as u64);
@@ -76,7 +109,13 @@ fn truncated_file_keeps_what_came_before_and_says_where() {
     // Small uncompressed chunks, so a cut leaves whole chunks before it.
     let bytes = mcap::to_bytes_with(&recs, None, Some(4096)).unwrap();
     let cut = bytes.len() / 2;
-    let e = read_from_bytes(Format::Mcap, Path::new("cut.mcap"), &bytes[..cut], &ReadOptions::default()).unwrap_err();
+    let e = read_from_bytes(
+        Format::Mcap,
+        Path::new("cut.mcap"),
+        &bytes[..cut],
+        &ReadOptions::default(),
+    )
+    .unwrap_err();
     let msg = e.to_string();
     assert!(msg.starts_with("cut.mcap: byte offset "), "{msg}");
     assert!(msg.contains("truncated"), "{msg}");
@@ -97,10 +136,21 @@ fn truncated_file_keeps_what_came_before_and_says_where() {
         assert_eq!(&o.t[..t.len()], t.t.as_slice());
     }
     // The strict reader says how much it had read.
-    let e = mcap::read(&p, &ReadOptions::default()).unwrap_err().to_string();
-    assert!(e.contains(&format!("({} messages read before it)", r.messages)), "{e}");
+    let e = mcap::read(&p, &ReadOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&format!("({} messages read before it)", r.messages)),
+        "{e}"
+    );
     // Cutting the end magic alone still reads every message (data end comes first).
-    let r = read_from_bytes(Format::Mcap, Path::new("c.mcap"), &bytes[..bytes.len() - 8], &ReadOptions::default()).unwrap();
+    let r = read_from_bytes(
+        Format::Mcap,
+        Path::new("c.mcap"),
+        &bytes[..bytes.len() - 8],
+        &ReadOptions::default(),
+    )
+    .unwrap();
     assert_eq!(r[0].num_samples(), orig.num_samples());
 }
 
@@ -111,27 +161,57 @@ fn bad_messages_name_their_offset_and_can_be_skipped() {
         .use_chunks(false)
         .create(std::io::Cursor::new(Vec::new()))
         .unwrap();
-    let schema = w.add_schema(mcap::SCHEMA_NAME, "jsonschema", mcap::SCHEMA_JSON.as_bytes()).unwrap();
-    let ch = w.add_channel(schema, mcap::TOPIC, "json", &Default::default()).unwrap();
-    let other = w.add_channel(0, "/camera", "raw", &Default::default()).unwrap();
+    let schema = w
+        .add_schema(
+            mcap::SCHEMA_NAME,
+            "jsonschema",
+            mcap::SCHEMA_JSON.as_bytes(),
+        )
+        .unwrap();
+    let ch = w
+        .add_channel(schema, mcap::TOPIC, "json", &Default::default())
+        .unwrap();
+    let other = w
+        .add_channel(0, "/camera", "raw", &Default::default())
+        .unwrap();
     let msgs = [
         r#"{"timestamp": 1.0, "objects": [{"id": 7, "x": 1.0, "y": 2.0, "type": "car"}]}"#,
         r#"{"timestamp": 1.1, "objects": [{"id": 7, "x": "far", "y": 2.0}]}"#,
         r#"{"timestamp": 1.2, "objects": [{"id": "7", "x": 1.5, "y": null}, {"id": 8, "x": 0, "y": 0, "lane": 2}]}"#,
     ];
     for (i, m) in msgs.iter().enumerate() {
-        let header = ::mcap::records::MessageHeader { channel_id: ch, sequence: i as u32, log_time: i as u64, publish_time: 0 };
+        let header = ::mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: i as u64,
+            publish_time: 0,
+        };
         w.write_to_known_channel(&header, m.as_bytes()).unwrap();
-        let header = ::mcap::records::MessageHeader { channel_id: other, ..header };
+        let header = ::mcap::records::MessageHeader {
+            channel_id: other,
+            ..header
+        };
         w.write_to_known_channel(&header, b"\x00\x01").unwrap();
     }
     w.finish().unwrap();
     let bytes = w.into_inner().into_inner();
-    let e = read_from_bytes(Format::Mcap, Path::new("m.mcap"), &bytes, &ReadOptions::default()).unwrap_err();
+    let e = read_from_bytes(
+        Format::Mcap,
+        Path::new("m.mcap"),
+        &bytes,
+        &ReadOptions::default(),
+    )
+    .unwrap_err();
     let msg = e.to_string();
     assert!(msg.starts_with("m.mcap: byte offset "), "{msg}");
-    assert!(msg.contains("message 1 is not a valid mtft.TrackFrame"), "{msg}");
-    let opts = ReadOptions { skip_bad_rows: true, ..ReadOptions::default() };
+    assert!(
+        msg.contains("message 1 is not a valid mtft.TrackFrame"),
+        "{msg}"
+    );
+    let opts = ReadOptions {
+        skip_bad_rows: true,
+        ..ReadOptions::default()
+    };
     let r = read_from_bytes(Format::Mcap, Path::new("m.mcap"), &bytes, &opts).unwrap();
     let rec = &r[0];
     assert_eq!(rec.stats.bad_rows, 1);
@@ -144,12 +224,32 @@ fn bad_messages_name_their_offset_and_can_be_skipped() {
 
 #[test]
 fn not_mcap_and_no_track_messages() {
-    let e = read_from_bytes(Format::Mcap, Path::new("n.mcap"), b"hello", &ReadOptions::default()).unwrap_err();
-    assert_eq!(e.to_string(), "n.mcap: byte offset 0: not an MCAP file (no MCAP magic at the start)");
-    let w = ::mcap::WriteOptions::new().create(std::io::Cursor::new(Vec::new())).unwrap();
+    let e = read_from_bytes(
+        Format::Mcap,
+        Path::new("n.mcap"),
+        b"hello",
+        &ReadOptions::default(),
+    )
+    .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "n.mcap: byte offset 0: not an MCAP file (no MCAP magic at the start)"
+    );
+    let w = ::mcap::WriteOptions::new()
+        .create(std::io::Cursor::new(Vec::new()))
+        .unwrap();
     let mut w = w;
     w.finish().unwrap();
     let bytes = w.into_inner().into_inner();
-    let e = read_from_bytes(Format::Mcap, Path::new("e.mcap"), &bytes, &ReadOptions::default()).unwrap_err();
-    assert!(e.to_string().contains("no `mtft.TrackFrame` messages"), "{e}");
+    let e = read_from_bytes(
+        Format::Mcap,
+        Path::new("e.mcap"),
+        &bytes,
+        &ReadOptions::default(),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string().contains("no `mtft.TrackFrame` messages"),
+        "{e}"
+    );
 }

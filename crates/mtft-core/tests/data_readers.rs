@@ -78,10 +78,25 @@ fn a_bad_argoverse_cell_names_file_line_and_column() {
     cells[3] = "12.5.3".into();
     lines[4] = cells.join(",");
     let bad = lines.join("\n");
-    let e = read_from_bytes(Format::Argoverse, Path::new("seq.csv"), bad.as_bytes(), &opts()).unwrap_err();
-    assert_eq!(e.to_string(), "seq.csv:5:4 (column `X`): not a number: `12.5.3`");
+    let e = read_from_bytes(
+        Format::Argoverse,
+        Path::new("seq.csv"),
+        bad.as_bytes(),
+        &opts(),
+    )
+    .unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "seq.csv:5:4 (column `X`): not a number: `12.5.3`"
+    );
     // Skipping: the malformed row is counted, the short row 8 is fine (CITY_NAME unused).
-    let r = read_from_bytes(Format::Argoverse, Path::new("seq.csv"), bad.as_bytes(), &skipping()).unwrap();
+    let r = read_from_bytes(
+        Format::Argoverse,
+        Path::new("seq.csv"),
+        bad.as_bytes(),
+        &skipping(),
+    )
+    .unwrap();
     assert_eq!(r[0].stats.bad_rows, 1);
     assert_eq!(r[0].num_samples(), text.lines().count() - 2);
     assert!(r[0].stats.bad_row_examples[0].starts_with("seq.csv:5:4"));
@@ -115,12 +130,24 @@ fn highd_centres_lanes_and_directions() {
 #[test]
 fn highd_without_its_meta_file_says_which() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::copy(logs().join("highd/01_tracks.csv"), dir.path().join("01_tracks.csv")).unwrap();
-    std::fs::copy(logs().join("highd/01_recordingMeta.csv"), dir.path().join("01_recordingMeta.csv")).unwrap();
-    let e = highd::read(&dir.path().join("01_tracks.csv"), &opts()).unwrap_err().to_string();
+    std::fs::copy(
+        logs().join("highd/01_tracks.csv"),
+        dir.path().join("01_tracks.csv"),
+    )
+    .unwrap();
+    std::fs::copy(
+        logs().join("highd/01_recordingMeta.csv"),
+        dir.path().join("01_recordingMeta.csv"),
+    )
+    .unwrap();
+    let e = highd::read(&dir.path().join("01_tracks.csv"), &opts())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("01_tracksMeta.csv does not exist"), "{e}");
     // A meta file given alone is refused with advice.
-    let e = discover(&dir.path().join("01_recordingMeta.csv"), None).unwrap_err().to_string();
+    let e = discover(&dir.path().join("01_recordingMeta.csv"), None)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("give the recording's XX_tracks.csv"), "{e}");
 }
 
@@ -142,7 +169,9 @@ fn ngsim_text_in_feet_becomes_metres() {
 
 #[test]
 fn ngsim_combined_csv_splits_locations_and_drops_duplicates() {
-    let input = discover(&logs().join("ngsim/combined.csv"), None).unwrap().remove(0);
+    let input = discover(&logs().join("ngsim/combined.csv"), None)
+        .unwrap()
+        .remove(0);
     let recs = data::read_input(&input, &opts()).unwrap();
     let names: Vec<&str> = recs.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["combined#i-80", "combined#us-101"]);
@@ -159,8 +188,12 @@ fn ngsim_errors_name_the_column() {
     let mut lines: Vec<&str> = text.lines().collect();
     lines[2] = "11 3 200 1113433136300 18";
     let bad = lines.join("\n");
-    let e = read_from_bytes(Format::Ngsim, Path::new("t.txt"), bad.as_bytes(), &opts()).unwrap_err();
-    assert_eq!(e.to_string(), "t.txt:3:6 (column `Local_Y`): the row has 5 fields, expected 18");
+    let e =
+        read_from_bytes(Format::Ngsim, Path::new("t.txt"), bad.as_bytes(), &opts()).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "t.txt:3:6 (column `Local_Y`): the row has 5 fields, expected 18"
+    );
 }
 
 #[test]
@@ -177,7 +210,10 @@ fn interaction_and_generic() {
     assert_eq!(rec.stats.non_finite, 1);
     let a = rec.track("car-a").unwrap();
     assert_eq!(a.len(), 60);
-    assert_eq!(a.x[40], 40.0, "the first of two rows at the same time is kept");
+    assert_eq!(
+        a.x[40], 40.0,
+        "the first of two rows at the same time is kept"
+    );
     assert_eq!(rec.track("car-b").unwrap().len(), 59);
 }
 
@@ -224,19 +260,35 @@ fn detection_of_every_fixture() {
     )
     .unwrap_err()
     .to_string();
-    assert!(e.contains("jittered.csv:1") && e.contains("no TIMESTAMP column"), "{e}");
+    assert!(
+        e.contains("jittered.csv:1") && e.contains("no TIMESTAMP column"),
+        "{e}"
+    );
 }
 
 #[test]
 fn empty_header_only_and_unusable_files_say_so() {
     let p = Path::new("x.csv");
-    for fmt in [Format::Csv, Format::Argoverse, Format::Ngsim, Format::Interaction, Format::Mcap] {
-        let e = read_from_bytes(fmt, p, b"", &opts()).unwrap_err().to_string();
+    for fmt in [
+        Format::Csv,
+        Format::Argoverse,
+        Format::Ngsim,
+        Format::Interaction,
+        Format::Mcap,
+    ] {
+        let e = read_from_bytes(fmt, p, b"", &opts())
+            .unwrap_err()
+            .to_string();
         assert_eq!(e, "x.csv: the file is empty", "{fmt}");
     }
-    let e = read_from_bytes(Format::Argoverse, p, b"TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n", &opts())
-        .unwrap_err()
-        .to_string();
+    let e = read_from_bytes(
+        Format::Argoverse,
+        p,
+        b"TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n",
+        &opts(),
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("no data rows"), "{e}");
     let e = read_from_bytes(
         Format::Argoverse,
@@ -247,7 +299,9 @@ fn empty_header_only_and_unusable_files_say_so() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("no usable track"), "{e}");
-    let e = read_from_bytes(Format::Csv, p, b"time,id,x,y\nq,a,1,1\n", &skipping()).unwrap_err().to_string();
+    let e = read_from_bytes(Format::Csv, p, b"time,id,x,y\nq,a,1,1\n", &skipping())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("all malformed and skipped"), "{e}");
     let _ = argoverse::OBSERVED_FRAMES;
 }

@@ -46,7 +46,13 @@ fn hand_made() -> String {
 
 #[test]
 fn hand_made_scene_neighbours_and_frame() {
-    let recs = read_from_bytes(Format::Csv, Path::new("hand.csv"), hand_made().as_bytes(), &ReadOptions::default()).unwrap();
+    let recs = read_from_bytes(
+        Format::Csv,
+        Path::new("hand.csv"),
+        hand_made().as_bytes(),
+        &ReadOptions::default(),
+    )
+    .unwrap();
     let opts = BuildOptions::new(Preset::Argoverse);
     let (scenes, stats) = build_scenes(&recs[0], &opts).unwrap();
     // Grid anchored at t = 0; one prediction time (k = 19): 50 steps = 20 + 30.
@@ -58,7 +64,12 @@ fn hand_made_scene_neighbours_and_frame() {
     assert_eq!(s.rows, ["T", "N1", "N4", "N2"]);
     assert_eq!(s.origin, [19.0, 0.0]);
     let l = 20;
-    let at = |row: usize, step: usize| (s.history[(row * l + step) * 2], s.history[(row * l + step) * 2 + 1]);
+    let at = |row: usize, step: usize| {
+        (
+            s.history[(row * l + step) * 2],
+            s.history[(row * l + step) * 2 + 1],
+        )
+    };
     for step in 0..l {
         let k = step as f64;
         assert!(close(at(0, step).0, k - 19.0) && close(at(0, step).1, 0.0));
@@ -76,21 +87,49 @@ fn hand_made_scene_neighbours_and_frame() {
         assert!(close(s.future[2 * i], i as f64 + 1.0) && close(s.future[2 * i + 1], 0.0));
     }
     // K = 2 keeps the two nearest; a 10 m radius keeps N1 only.
-    let (sc, _) = build_scenes(&recs[0], &BuildOptions { max_neighbours: 2, ..opts.clone() }).unwrap();
+    let (sc, _) = build_scenes(
+        &recs[0],
+        &BuildOptions {
+            max_neighbours: 2,
+            ..opts.clone()
+        },
+    )
+    .unwrap();
     assert_eq!(sc[0].rows, ["T", "N1", "N4"]);
-    let (sc, _) = build_scenes(&recs[0], &BuildOptions { radius: 10.0, ..opts.clone() }).unwrap();
+    let (sc, _) = build_scenes(
+        &recs[0],
+        &BuildOptions {
+            radius: 10.0,
+            ..opts.clone()
+        },
+    )
+    .unwrap();
     assert_eq!(sc[0].rows, ["T", "N1"]);
     // Every track as target: all but N2 (future gap? no: its gap is in the history, so it
     // lacks a complete history) and N5 (not there yet); N3 is parked but complete.
-    let (sc, _) = build_scenes(&recs[0], &BuildOptions { targets: TargetRule::All, ..opts.clone() }).unwrap();
+    let (sc, _) = build_scenes(
+        &recs[0],
+        &BuildOptions {
+            targets: TargetRule::All,
+            ..opts.clone()
+        },
+    )
+    .unwrap();
     let targets: Vec<&str> = sc.iter().map(|s| s.rows[0].as_str()).collect();
     assert_eq!(targets, ["T", "N1", "N4", "N3"]);
     let (sc, _) = build_scenes(
         &recs[0],
-        &BuildOptions { targets: TargetRule::All, min_history: Some(17), ..opts.clone() },
+        &BuildOptions {
+            targets: TargetRule::All,
+            min_history: Some(17),
+            ..opts.clone()
+        },
     )
     .unwrap();
-    assert_eq!(sc.iter().map(|s| s.rows[0].as_str()).collect::<Vec<_>>(), ["T", "N1", "N4", "N2", "N3"]);
+    assert_eq!(
+        sc.iter().map(|s| s.rows[0].as_str()).collect::<Vec<_>>(),
+        ["T", "N1", "N4", "N2", "N3"]
+    );
     // The batch keeps the frame: scene -> log.
     let b = scene::to_batch(&scenes, &opts, "all");
     let frames: Vec<[f64; 6]> = serde_json::from_str(&b.metadata[keys::SCENE_FRAMES]).unwrap();
@@ -128,7 +167,12 @@ fn highd_lanes_rule_direction_and_flipped_axes() {
     assert_eq!(s.axes, data::highd::AXES_TOWARDS_PLUS_X);
     assert!((s.origin[0] - 134.0).abs() < 1e-9 && (s.origin[1] - 24.5).abs() < 1e-9);
     let l = 15;
-    let last = |row: usize| (s.history[(row * l + l - 1) * 2], s.history[(row * l + l - 1) * 2 + 1]);
+    let last = |row: usize| {
+        (
+            s.history[(row * l + l - 1) * 2],
+            s.history[(row * l + l - 1) * 2 + 1],
+        )
+    };
     // Scene = (lateral, longitudinal) = (y - y0, x - x0).
     assert!(close(last(1).0, -3.5) && close(last(1).1, -10.0));
     assert!(close(last(2).0, 0.0) && close(last(2).1, 20.0));
@@ -153,9 +197,19 @@ fn highd_lanes_rule_direction_and_flipped_axes() {
     let obs6: Vec<u8> = s.observed[l..2 * l].to_vec();
     assert_eq!(obs6, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]);
     // Mapping the target's first future point back gives the log position.
-    let frame = [s.origin[0], s.origin[1], s.axes[0], s.axes[1], s.axes[2], s.axes[3]];
+    let frame = [
+        s.origin[0],
+        s.origin[1],
+        s.axes[0],
+        s.axes[1],
+        s.axes[2],
+        s.axes[3],
+    ];
     let p = scene::scene_to_log(&frame, [f64::from(s.future[0]), f64::from(s.future[1])]);
-    assert!((p[0] - (126.4 - 6.0)).abs() < 1e-4 && (p[1] - 3.5).abs() < 1e-4, "{p:?}");
+    assert!(
+        (p[0] - (126.4 - 6.0)).abs() < 1e-4 && (p[1] - 3.5).abs() < 1e-4,
+        "{p:?}"
+    );
     // Vehicle 3's occlusion (frames 101-110 = steps 20 and 21) in a later window.
     let t1 = 0.04 + 24.0 * 0.2;
     let s = find(&scenes, "9", t1);
@@ -223,7 +277,10 @@ fn splits_never_share_a_target_and_output_is_byte_identical() {
     let out1 = tempfile::tempdir().unwrap();
     let out2 = tempfile::tempdir().unwrap();
     let mut o = PrepareOptions::new(
-        vec![logs().join("ngsim/trajectories-0400-0415.txt"), logs().join("highd")],
+        vec![
+            logs().join("ngsim/trajectories-0400-0415.txt"),
+            logs().join("highd"),
+        ],
         out1.path().to_path_buf(),
         BuildOptions {
             stride: Some(1),
@@ -238,7 +295,12 @@ fn splits_never_share_a_target_and_output_is_byte_identical() {
     assert_eq!(r1.files.len(), r2.files.len());
     let mut seen: Vec<BTreeSet<(String, String)>> = Vec::new();
     for (a, b) in r1.files.iter().zip(&r2.files) {
-        assert_eq!(std::fs::read(&a.path).unwrap(), std::fs::read(&b.path).unwrap(), "{}", a.path.display());
+        assert_eq!(
+            std::fs::read(&a.path).unwrap(),
+            std::fs::read(&b.path).unwrap(),
+            "{}",
+            a.path.display()
+        );
         let batch = Batch::read(&a.path).unwrap();
         let recs: Vec<String> = batch_meta(&batch, keys::RECORDINGS);
         let ids: Vec<String> = batch_meta(&batch, keys::TARGET_IDS);
@@ -248,7 +310,10 @@ fn splits_never_share_a_target_and_output_is_byte_identical() {
     assert_eq!(seen.len(), 3, "train, val and test");
     for i in 0..3 {
         for j in i + 1..3 {
-            assert!(seen[i].is_disjoint(&seen[j]), "splits {i} and {j} share a vehicle");
+            assert!(
+                seen[i].is_disjoint(&seen[j]),
+                "splits {i} and {j} share a vehicle"
+            );
         }
     }
     // A different seed gives a different split.
@@ -267,16 +332,35 @@ fn splits_never_share_a_target_and_output_is_byte_identical() {
 #[test]
 fn argoverse_splits_by_sequence_and_shards() {
     let out = tempfile::tempdir().unwrap();
-    let mut o = PrepareOptions::new(vec![logs().join("argoverse1")], out.path().to_path_buf(), BuildOptions::new(Preset::Argoverse));
+    let mut o = PrepareOptions::new(
+        vec![logs().join("argoverse1")],
+        out.path().to_path_buf(),
+        BuildOptions::new(Preset::Argoverse),
+    );
     o.split = Some("50/0/50".parse().unwrap());
     o.shard_scenes = 1;
     let r = prepare(&o, &|_, _| {}).unwrap();
     assert_eq!(r.split_by, "sequence");
     assert_eq!(r.build.scenes, 4);
-    let mut names: Vec<String> = r.files.iter().map(|f| f.path.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    let mut names: Vec<String> = r
+        .files
+        .iter()
+        .map(|f| f.path.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
     names.sort();
-    assert_eq!(names, ["test-00000.safetensors", "test-00001.safetensors", "train-00000.safetensors", "train-00001.safetensors"]);
-    assert_eq!(r.scenes, vec![("train".into(), 2), ("val".into(), 0), ("test".into(), 2)]);
+    assert_eq!(
+        names,
+        [
+            "test-00000.safetensors",
+            "test-00001.safetensors",
+            "train-00000.safetensors",
+            "train-00001.safetensors"
+        ]
+    );
+    assert_eq!(
+        r.scenes,
+        vec![("train".into(), 2), ("val".into(), 0), ("test".into(), 2)]
+    );
     let mut recs = BTreeSet::new();
     for f in &r.files {
         let b = Batch::read(&f.path).unwrap();
@@ -294,7 +378,10 @@ fn argoverse_splits_by_sequence_and_shards() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     left.sort();
-    assert_eq!(left, ["manifest.json", "test.safetensors", "train.safetensors"]);
+    assert_eq!(
+        left,
+        ["manifest.json", "test.safetensors", "train.safetensors"]
+    );
     assert_eq!(r.files.len(), 2);
 }
 
@@ -304,29 +391,45 @@ fn masking_touches_targets_only() {
     let (scenes, _) = build_scenes(&recs[0], &BuildOptions::new(Preset::Ngsim)).unwrap();
     let opts = BuildOptions::new(Preset::Ngsim);
     let batch = scene::to_batch(&scenes, &opts, "all");
-    assert!(batch.num_rows() > batch.num_scenes(), "scenes have neighbours");
+    assert!(
+        batch.num_rows() > batch.num_scenes(),
+        "scenes have neighbours"
+    );
     let l = batch.history_len;
     let mut b = batch.clone();
     let ks = masking::mask_targets_released(&mut b, 0.0, 0.9, 42);
     let mut c = batch.clone();
-    assert_eq!(masking::mask_targets_released(&mut c, 0.0, 0.9, 42), ks, "seeded");
+    assert_eq!(
+        masking::mask_targets_released(&mut c, 0.0, 0.9, 42),
+        ks,
+        "seeded"
+    );
     assert_eq!(b, c);
     for (scene, range) in batch.scene_ranges().into_iter().enumerate() {
         let target = range.start;
         let hidden = (0..l)
             .filter(|&s| batch.observed[target * l + s] == 1 && b.observed[target * l + s] == 0)
             .count();
-        assert_eq!(hidden, ks[scene], "targets are complete, so k steps are hidden");
+        assert_eq!(
+            hidden, ks[scene],
+            "targets are complete, so k steps are hidden"
+        );
         assert!(ks[scene] <= 12);
         for row in range.skip(1) {
-            assert_eq!(batch.observed[row * l..(row + 1) * l], b.observed[row * l..(row + 1) * l]);
+            assert_eq!(
+                batch.observed[row * l..(row + 1) * l],
+                b.observed[row * l..(row + 1) * l]
+            );
         }
     }
     let mut e = batch.clone();
     let ms = masking::mask_targets_exact(&mut e, 0.6, 0.9, 1);
     for (scene, range) in batch.scene_ranges().into_iter().enumerate() {
         let m = ms[scene].unwrap();
-        let missing = e.observed[range.start * l..(range.start + 1) * l].iter().filter(|&&o| o == 0).count();
+        let missing = e.observed[range.start * l..(range.start + 1) * l]
+            .iter()
+            .filter(|&&o| o == 0)
+            .count();
         assert_eq!(missing, m);
         assert!((10..=13).contains(&m));
     }
@@ -334,20 +437,44 @@ fn masking_touches_targets_only() {
 
 #[test]
 fn a_stray_far_timestamp_costs_nothing_and_changes_nothing() {
-    let base = read_from_bytes(Format::Csv, Path::new("h.csv"), hand_made().as_bytes(), &ReadOptions::default()).unwrap();
+    let base = read_from_bytes(
+        Format::Csv,
+        Path::new("h.csv"),
+        hand_made().as_bytes(),
+        &ReadOptions::default(),
+    )
+    .unwrap();
     let text = hand_made() + "1000000000,Z,0,0,0\n1000000000.1,T,5,5,1\n";
-    let recs = read_from_bytes(Format::Csv, Path::new("h.csv"), text.as_bytes(), &ReadOptions::default()).unwrap();
+    let recs = read_from_bytes(
+        Format::Csv,
+        Path::new("h.csv"),
+        text.as_bytes(),
+        &ReadOptions::default(),
+    )
+    .unwrap();
     let opts = BuildOptions::new(Preset::Argoverse);
     let start = std::time::Instant::now();
     let (a, _) = build_scenes(&base[0], &opts).unwrap();
     let (b, _) = build_scenes(&recs[0], &opts).unwrap();
-    assert!(start.elapsed().as_secs_f64() < 5.0, "the empty 31-year stretch was walked");
+    assert!(
+        start.elapsed().as_secs_f64() < 5.0,
+        "the empty 31-year stretch was walked"
+    );
     assert_eq!(a.len(), 1);
     assert_eq!(a[0].rows, b[0].rows);
-    assert_eq!((&a[0].history, &a[0].observed, &a[0].future), (&b[0].history, &b[0].observed, &b[0].future));
+    assert_eq!(
+        (&a[0].history, &a[0].observed, &a[0].future),
+        (&b[0].history, &b[0].observed, &b[0].future)
+    );
     // A time beyond 2^50 steps from the rest is refused with the track's name.
     let text = hand_made() + "1e300,Z,0,0,0\n";
-    let recs = read_from_bytes(Format::Csv, Path::new("h.csv"), text.as_bytes(), &ReadOptions::default()).unwrap();
+    let recs = read_from_bytes(
+        Format::Csv,
+        Path::new("h.csv"),
+        text.as_bytes(),
+        &ReadOptions::default(),
+    )
+    .unwrap();
     let e = build_scenes(&recs[0], &opts).unwrap_err().to_string();
     assert!(e.contains("track `Z`") && e.contains("too far"), "{e}");
 }

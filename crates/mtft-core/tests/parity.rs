@@ -13,14 +13,19 @@ use mtft_core::nn::Mode;
 fn check_case(path: &std::path::Path) {
     let case = read_case(path);
     let model = fixture_model(&case.config, case.weight_seed);
-    let inputs = model.inputs(&case.history, &case.observed, &case.scene_sizes).unwrap();
+    let inputs = model
+        .inputs(&case.history, &case.observed, &case.scene_sizes)
+        .unwrap();
     let out = model.forward(&inputs, &mut Mode::Eval).unwrap();
     let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let (e, v, p) = (flat(&out.e_temp), flat(&out.v_tar), flat(&out.prediction));
     let de = max_abs_diff(&e, &case.e_temp);
     let dv = max_abs_diff(&v, &case.v_tar);
     let dp = max_abs_diff(&p, &case.prediction);
-    eprintln!("{}: max |diff| e_temp {de:.2e}, v_tar {dv:.2e}, prediction {dp:.2e}", case.name);
+    eprintln!(
+        "{}: max |diff| e_temp {de:.2e}, v_tar {dv:.2e}, prediction {dp:.2e}",
+        case.name
+    );
     assert!(de < 1e-4, "{}: e_temp differs by {de}", case.name);
     assert!(dv < 1e-4, "{}: v_tar differs by {dv}", case.name);
     assert!(dp < 1e-5, "{}: prediction differs by {dp}", case.name);

@@ -16,9 +16,17 @@ struct Scenes {
 /// Random scenes: positions within +-40 m, each step missing with probability `p_miss`.
 fn random_scenes(rng: &mut SplitMix64, l: usize, sizes: &[usize], p_miss: f64) -> Scenes {
     let n: usize = sizes.iter().sum();
-    let history = (0..n * l * 2).map(|_| (rng.next_unit() * 80.0 - 40.0) as f32).collect();
-    let observed = (0..n * l).map(|_| u8::from(rng.next_unit() >= p_miss)).collect();
-    Scenes { history, observed, sizes: sizes.to_vec() }
+    let history = (0..n * l * 2)
+        .map(|_| (rng.next_unit() * 80.0 - 40.0) as f32)
+        .collect();
+    let observed = (0..n * l)
+        .map(|_| u8::from(rng.next_unit() >= p_miss))
+        .collect();
+    Scenes {
+        history,
+        observed,
+        sizes: sizes.to_vec(),
+    }
 }
 
 fn predict(model: &Mtft, s: &Scenes) -> Vec<f32> {
@@ -28,8 +36,14 @@ fn predict(model: &Mtft, s: &Scenes) -> Vec<f32> {
 fn models() -> Vec<Mtft> {
     vec![
         fixture_model(&Config::preset(Preset::Argoverse), 11),
-        fixture_model(&Config::preset(Preset::Highd).with_variant(Variant::MTf), 12),
-        fixture_model(&Config::preset(Preset::Highd).with_variant(Variant::VTf), 13),
+        fixture_model(
+            &Config::preset(Preset::Highd).with_variant(Variant::MTf),
+            12,
+        ),
+        fixture_model(
+            &Config::preset(Preset::Highd).with_variant(Variant::VTf),
+            13,
+        ),
     ]
 }
 
@@ -40,7 +54,10 @@ fn values_at_missing_positions_do_not_change_the_prediction() {
         let l = model.config().history_len;
         let s = random_scenes(&mut rng, l, &[4, 1, 7], 0.4);
         let base = predict(&model, &s);
-        let mut garbage = Scenes { history: s.history.clone(), ..s };
+        let mut garbage = Scenes {
+            history: s.history.clone(),
+            ..s
+        };
         for (i, &o) in garbage.observed.iter().enumerate() {
             if o == 0 {
                 let v = [f32::NAN, f32::INFINITY, 1e30, -5.0][i % 4];
@@ -62,17 +79,33 @@ fn reordering_neighbours_does_not_change_the_prediction() {
         // Reverse the neighbours (rows 1..6) of scene 0, keep the target first.
         let order: Vec<usize> = [0, 5, 4, 3, 2, 1, 6, 7, 8].into();
         let permuted = Scenes {
-            history: order.iter().flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec()).collect(),
-            observed: order.iter().flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec()).collect(),
+            history: order
+                .iter()
+                .flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec())
+                .collect(),
+            observed: order
+                .iter()
+                .flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec())
+                .collect(),
             sizes: s.sizes.clone(),
         };
         let got = predict(&model, &permuted);
-        assert!(max_abs_diff(&got, &base) < 1e-6, "{}", max_abs_diff(&got, &base));
+        assert!(
+            max_abs_diff(&got, &base) < 1e-6,
+            "{}",
+            max_abs_diff(&got, &base)
+        );
         // The target's row does matter: moving a neighbour first changes the prediction.
         let swapped: Vec<usize> = [1, 0, 2, 3, 4, 5, 6, 7, 8].into();
         let other = Scenes {
-            history: swapped.iter().flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec()).collect(),
-            observed: swapped.iter().flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec()).collect(),
+            history: swapped
+                .iter()
+                .flat_map(|&r| s.history[r * l * 2..(r + 1) * l * 2].to_vec())
+                .collect(),
+            observed: swapped
+                .iter()
+                .flat_map(|&r| s.observed[r * l..(r + 1) * l].to_vec())
+                .collect(),
             sizes: s.sizes.clone(),
         };
         assert!(max_abs_diff(&predict(&model, &other), &base) > 1e-4);
@@ -95,7 +128,11 @@ fn a_scene_predicts_the_same_alone_and_inside_a_batch() {
             };
             let got = predict(&model, &alone);
             let want = &batch[b * t * 2..(b + 1) * t * 2];
-            assert!(max_abs_diff(&got, want) < 1e-6, "scene {b}: {}", max_abs_diff(&got, want));
+            assert!(
+                max_abs_diff(&got, want) < 1e-6,
+                "scene {b}: {}",
+                max_abs_diff(&got, want)
+            );
             row += size;
         }
     }
@@ -130,9 +167,15 @@ fn observed_non_finite_values_are_an_error_naming_the_place() {
     let model = fixture_model(&Config::preset(Preset::Argoverse).with_hidden(16), 5);
     let mut s = random_scenes(&mut SplitMix64::new(5), 20, &[2], 0.0);
     s.history[2 * (20 + 7)] = f32::NAN;
-    let e = model.predict(&s.history, &s.observed, &s.sizes).unwrap_err().to_string();
+    let e = model
+        .predict(&s.history, &s.observed, &s.sizes)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("history[1, 7]"), "{e}");
-    let e = model.predict(&s.history[..10], &s.observed, &s.sizes).unwrap_err().to_string();
+    let e = model
+        .predict(&s.history[..10], &s.observed, &s.sizes)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("expects history [N, 20, 2]"), "{e}");
 }
 
@@ -144,7 +187,18 @@ fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
     let s = random_scenes(&mut SplitMix64::new(6), 20, &sizes, 0.3);
     let chunked = predict(&model, &s);
     let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
-    let whole = model.forward(&inputs, &mut mtft_core::nn::Mode::Eval).unwrap();
-    let whole = whole.prediction.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    assert!(max_abs_diff(&chunked, &whole) < 1e-6, "{}", max_abs_diff(&chunked, &whole));
+    let whole = model
+        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
+        .unwrap();
+    let whole = whole
+        .prediction
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(
+        max_abs_diff(&chunked, &whole) < 1e-6,
+        "{}",
+        max_abs_diff(&chunked, &whole)
+    );
 }

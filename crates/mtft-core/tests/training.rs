@@ -13,7 +13,9 @@ use mtft_core::train::{loss, Loss, TrainOptions, Trainer};
 use mtft_core::{weights, Batch, Config, Mtft, Preset, Variant};
 
 fn small_config(variant: Variant) -> Config {
-    let mut c = Config::preset(Preset::Argoverse).with_variant(variant).with_hidden(8);
+    let mut c = Config::preset(Preset::Argoverse)
+        .with_variant(variant)
+        .with_hidden(8);
     c.history_len = 6;
     c.future_len = 4;
     c.heads = 3;
@@ -26,20 +28,34 @@ fn small_config(variant: Variant) -> Config {
 fn straight_scenes(config: &Config, scenes: usize, seed: u64) -> Batch {
     let (l, t) = (config.history_len, config.future_len);
     let mut rng = SplitMix64::new(seed);
-    let mut b = Batch { history_len: l, future_len: t, future: Some(Vec::new()), ..Batch::default() };
+    let mut b = Batch {
+        history_len: l,
+        future_len: t,
+        future: Some(Vec::new()),
+        ..Batch::default()
+    };
     for _ in 0..scenes {
         let size = 1 + rng.below(3) as usize;
         for row in 0..size {
             let (vx, vy) = (rng.next_unit() * 2.0 + 0.5, rng.next_unit() - 0.5);
-            let (ox, oy) = if row == 0 { (0.0, 0.0) } else { (rng.next_unit() * 20.0 - 10.0, rng.next_unit() * 6.0 - 3.0) };
+            let (ox, oy) = if row == 0 {
+                (0.0, 0.0)
+            } else {
+                (rng.next_unit() * 20.0 - 10.0, rng.next_unit() * 6.0 - 3.0)
+            };
             for j in 0..l {
                 let k = j as f64 - (l - 1) as f64;
-                b.history.extend([(ox + vx * k) as f32, (oy + vy * k) as f32]);
-                b.observed.push(u8::from(rng.next_unit() > 0.2 || j == l - 1));
+                b.history
+                    .extend([(ox + vx * k) as f32, (oy + vy * k) as f32]);
+                b.observed
+                    .push(u8::from(rng.next_unit() > 0.2 || j == l - 1));
             }
             if row == 0 {
                 for j in 1..=t {
-                    b.future.as_mut().unwrap().extend([(vx * j as f64) as f32, (vy * j as f64) as f32]);
+                    b.future
+                        .as_mut()
+                        .unwrap()
+                        .extend([(vx * j as f64) as f32, (vy * j as f64) as f32]);
                 }
             }
         }
@@ -71,16 +87,34 @@ fn gradients_match_finite_differences() {
         // f64 so that central differences are accurate to ~1e-8.
         let vars: HashMap<String, Var> = init
             .iter()
-            .map(|(k, t)| (k.clone(), Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap()))
+            .map(|(k, t)| {
+                (
+                    k.clone(),
+                    Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap(),
+                )
+            })
             .collect();
-        let tensors = vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
-        let model = Mtft::new(VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu), &config).unwrap();
+        let tensors = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let model = Mtft::new(
+            VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu),
+            &config,
+        )
+        .unwrap();
         let data = straight_scenes(&config, 3, 9);
-        let inputs = model.inputs(&data.history, &data.observed, &data.scene_sizes).unwrap();
-        let future = Tensor::from_vec(data.future.clone().unwrap(), (3, config.future_len, 2), &Device::Cpu)
-            .unwrap()
-            .to_dtype(DType::F64)
+        let inputs = model
+            .inputs(&data.history, &data.observed, &data.scene_sizes)
             .unwrap();
+        let future = Tensor::from_vec(
+            data.future.clone().unwrap(),
+            (3, config.future_len, 2),
+            &Device::Cpu,
+        )
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap();
         let mut rng = SplitMix64::new(0);
         let objective = |model: &Mtft, rng: &mut SplitMix64| {
             let out = model.forward(&inputs, &mut Mode::Train(rng)).unwrap();
@@ -105,21 +139,35 @@ fn gradients_match_finite_differences() {
                 assert_eq!(variant, Variant::MTf, "{name}");
                 continue;
             };
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
             let g = g.flatten_all().unwrap().to_vec1::<f64>().unwrap();
-            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let base = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap();
             for &i in &[0, base.len() / 2, base.len() - 1] {
                 let eps = 1e-5;
                 let at = |delta: f64| {
                     let mut v = base.clone();
                     v[i] += delta;
-                    var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap()).unwrap();
-                    objective(&model, &mut SplitMix64::new(0)).to_scalar::<f64>().unwrap()
+                    var.set(&Tensor::from_vec(v, var.shape(), &Device::Cpu).unwrap())
+                        .unwrap();
+                    objective(&model, &mut SplitMix64::new(0))
+                        .to_scalar::<f64>()
+                        .unwrap()
                 };
                 let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
                 at(0.0);
                 let err = (numeric - g[i]).abs();
-                assert!(err <= 1e-6 + 1e-4 * numeric.abs(), "{variant} {name}[{i}]: autograd {} vs numeric {numeric}", g[i]);
+                assert!(
+                    err <= 1e-6 + 1e-4 * numeric.abs(),
+                    "{variant} {name}[{i}]: autograd {} vs numeric {numeric}",
+                    g[i]
+                );
                 checked += 1;
             }
         }
@@ -154,7 +202,10 @@ fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     let state = dir.path().join("state.safetensors");
 
     // Epochs of 7 of the 20 scenes: the resumed run must continue the same pass.
-    let opts = TrainOptions { epoch_scenes: Some(7), ..options(1) };
+    let opts = TrainOptions {
+        epoch_scenes: Some(7),
+        ..options(1)
+    };
     let mut straight = Trainer::new(&config, opts.clone()).unwrap();
     for _ in 0..3 {
         straight.train_epoch(&data, &mut |_, _, _| {}).unwrap();
@@ -169,13 +220,25 @@ fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     }
     let (a, b) = (straight.tensors(), resumed.tensors());
     for (name, t) in &a {
-        let d = (t - &b[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (t - &b[name])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert_eq!(d, 0.0, "{name}");
     }
     // Another seed is another run.
     let mut other = Trainer::new(&config, options(2)).unwrap();
     other.train_epoch(&data, &mut |_, _, _| {}).unwrap();
-    let d = (&other.tensors()["enc_l3.weight"] - &a["enc_l3.weight"]).unwrap().abs().unwrap().max_all().unwrap();
+    let d = (&other.tensors()["enc_l3.weight"] - &a["enc_l3.weight"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
     assert!(d.to_scalar::<f32>().unwrap() > 0.0);
 }
 
@@ -189,7 +252,12 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
     let p = dir.path().join("m.safetensors");
     trainer.save_model(&p, mtft_core::Storage::F32).unwrap();
     let loaded = Mtft::load(&p, &Default::default()).unwrap();
-    let a = loaded.predict(&data.history, &data.observed, &data.scene_sizes).unwrap();
-    let b = trainer.model().predict(&data.history, &data.observed, &data.scene_sizes).unwrap();
+    let a = loaded
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    let b = trainer
+        .model()
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
     assert_eq!(a, b);
 }

@@ -192,7 +192,12 @@ pub fn write_batch(
             if let Some(p) = get(d, "preset")? {
                 meta.insert(PRESET_KEY.to_string(), p.extract::<String>()?);
             }
-            (need("history")?, need("observed")?, need("scene_sizes")?, get(d, "future")?)
+            (
+                need("history")?,
+                need("observed")?,
+                need("scene_sizes")?,
+                get(d, "future")?,
+            )
         }
         Err(_) => {
             let missing = |name: &str| value_error(format!("write_batch needs `{name}`"));

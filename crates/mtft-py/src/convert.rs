@@ -41,8 +41,12 @@ fn dtype_name(a: &Bound<'_, PyUntypedArray>) -> String {
 }
 
 /// `a.astype(dtype)` as a typed array.
-fn astype<'py, T: Element>(a: &Bound<'py, PyUntypedArray>, dtype: &str) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
-    Ok(a.call_method1("astype", (dtype,))?.cast_into::<PyArrayDyn<T>>()?)
+fn astype<'py, T: Element>(
+    a: &Bound<'py, PyUntypedArray>,
+    dtype: &str,
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    Ok(a.call_method1("astype", (dtype,))?
+        .cast_into::<PyArrayDyn<T>>()?)
 }
 
 /// Copies a typed array in logical (C) order.
@@ -122,7 +126,9 @@ pub fn sizes_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<usize>> {
         )));
     }
     if a.len() == 0 {
-        return Err(value_error(format!("{name} is empty: a batch needs at least one scene")));
+        return Err(value_error(format!(
+            "{name} is empty: a batch needs at least one scene"
+        )));
     }
     if !matches!(a.dtype().kind(), b'i' | b'u') {
         return Err(value_error(format!(
@@ -136,7 +142,9 @@ pub fn sizes_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<usize>> {
         .enumerate()
         .map(|(i, &s)| {
             usize::try_from(s).ok().filter(|&s| s > 0).ok_or_else(|| {
-                value_error(format!("{name}[{i}] = {s}, expected a positive number of rows"))
+                value_error(format!(
+                    "{name}[{i}] = {s}, expected a positive number of rows"
+                ))
             })
         })
         .collect()
@@ -148,7 +156,11 @@ pub fn shape_str(shape: &[usize]) -> String {
         [d] => format!("({d},)"),
         _ => format!(
             "({})",
-            shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     }
 }
@@ -163,12 +175,21 @@ pub fn index(flat: usize, shape: &[usize]) -> String {
             rest /= d;
         }
     }
-    idx.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(", ")
+    idx.iter()
+        .map(|i| i.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// A new numpy array of `shape` owning `data` (row-major).
-pub fn array_out<'py, T: Element>(py: Python<'py>, data: Vec<T>, shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
-    Ok(PyArray1::from_vec(py, data).reshape(shape.to_vec())?.into_any())
+pub fn array_out<'py, T: Element>(
+    py: Python<'py>,
+    data: Vec<T>,
+    shape: &[usize],
+) -> PyResult<Bound<'py, PyAny>> {
+    Ok(PyArray1::from_vec(py, data)
+        .reshape(shape.to_vec())?
+        .into_any())
 }
 
 /// JSON (a serialised core report) as Python dicts, lists, numbers and strings.

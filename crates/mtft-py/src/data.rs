@@ -22,7 +22,9 @@ use crate::batch::{batch_dict, str_list};
 use crate::error::{data_to_py, to_py, value_error};
 
 fn parse<T: std::str::FromStr<Err = String>>(value: Option<&str>) -> PyResult<Option<T>> {
-    value.map(|v| v.parse::<T>().map_err(value_error)).transpose()
+    value
+        .map(|v| v.parse::<T>().map_err(value_error))
+        .transpose()
 }
 
 /// `path` as one path or a list of them.
@@ -34,7 +36,9 @@ fn paths(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PathBuf>> {
         .extract()
         .map_err(|_| value_error("path must be a path (str or os.PathLike) or a list of paths"))?;
     if list.is_empty() {
-        return Err(value_error("path is an empty list: give at least one log file or folder"));
+        return Err(value_error(
+            "path is an empty list: give at least one log file or folder",
+        ));
     }
     Ok(list)
 }
@@ -45,7 +49,9 @@ fn targets(obj: &Bound<'_, PyAny>) -> PyResult<TargetRule> {
         return s.to_cow()?.parse::<TargetRule>().map_err(value_error);
     }
     let ids: Vec<String> = obj.extract().map_err(|_| {
-        value_error("targets must be auto, dataset, all, ids:ID,ID,... or a list of track ids (str)")
+        value_error(
+            "targets must be auto, dataset, all, ids:ID,ID,... or a list of track ids (str)",
+        )
     })?;
     let ids: BTreeSet<String> = ids.into_iter().collect();
     if ids.is_empty() {
@@ -208,10 +214,16 @@ pub fn prepare<'py>(
         for p in &inputs_given {
             inputs.extend(discover(p, format)?);
         }
-        let units: Vec<DataResult<Unit>> =
-            inputs.par_iter().map(|i| process(i, &read, &build)).collect();
-        let (mut scenes, mut read_stats, mut build_stats, mut warnings) =
-            (Vec::new(), ReadStats::default(), BuildStats::default(), Vec::new());
+        let units: Vec<DataResult<Unit>> = inputs
+            .par_iter()
+            .map(|i| process(i, &read, &build))
+            .collect();
+        let (mut scenes, mut read_stats, mut build_stats, mut warnings) = (
+            Vec::new(),
+            ReadStats::default(),
+            BuildStats::default(),
+            Vec::new(),
+        );
         for u in units {
             let u = u?;
             read_stats.add(&u.read);
@@ -226,7 +238,14 @@ pub fn prepare<'py>(
         formats.sort();
         formats.dedup();
         let batch = scene::to_batch(&scenes, &build, "all");
-        Ok((batch, inputs.len(), formats, read_stats, build_stats, warnings))
+        Ok((
+            batch,
+            inputs.len(),
+            formats,
+            read_stats,
+            build_stats,
+            warnings,
+        ))
     });
     let (batch, inputs, formats, read_stats, build_stats, warnings) = result.map_err(data_to_py)?;
     let out = batch_dict(py, &batch, "prepare")?;
@@ -235,7 +254,10 @@ pub fn prepare<'py>(
     stats.set_item("formats", str_list(py, &formats)?)?;
     stats.set_item("rows", read_stats.rows)?;
     stats.set_item("bad_rows", read_stats.bad_rows)?;
-    stats.set_item("bad_row_examples", str_list(py, &read_stats.bad_row_examples)?)?;
+    stats.set_item(
+        "bad_row_examples",
+        str_list(py, &read_stats.bad_row_examples)?,
+    )?;
     stats.set_item("duplicates", read_stats.duplicates)?;
     stats.set_item("non_finite", read_stats.non_finite)?;
     stats.set_item("ignored_messages", read_stats.ignored_messages)?;

@@ -49,24 +49,23 @@ pub fn metrics<'py>(
             shape_str(&f.shape)
         )));
     }
-    let rate = match (preset, rate_hz) {
-        (None, None) => {
-            return Err(value_error(
+    let rate =
+        match (preset, rate_hz) {
+            (None, None) => return Err(value_error(
                 "give preset= or rate_hz= (the sampling rate of the future, to place the horizons)",
-            ))
-        }
-        (None, Some(r)) => r,
-        (Some(name), r) => {
-            let from_preset = name.parse::<Preset>().map_err(to_py)?.rate_hz();
-            if r.is_some_and(|r| r != from_preset) {
-                return Err(value_error(format!(
-                    "rate_hz = {} disagrees with the {name} preset ({from_preset} Hz)",
-                    r.unwrap_or_default()
-                )));
+            )),
+            (None, Some(r)) => r,
+            (Some(name), r) => {
+                let from_preset = name.parse::<Preset>().map_err(to_py)?.rate_hz();
+                if r.is_some_and(|r| r != from_preset) {
+                    return Err(value_error(format!(
+                        "rate_hz = {} disagrees with the {name} preset ({from_preset} Hz)",
+                        r.unwrap_or_default()
+                    )));
+                }
+                from_preset
             }
-            from_preset
-        }
-    };
+        };
     let t = p.shape[1];
     let horizons = horizons.unwrap_or_else(|| {
         let whole = (t as f64 / rate).floor().max(0.0) as usize;

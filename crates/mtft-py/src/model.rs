@@ -27,11 +27,15 @@ pub struct Model {
 }
 
 fn parse_preset(preset: Option<&str>) -> PyResult<Option<Preset>> {
-    preset.map(|p| p.parse::<Preset>().map_err(to_py)).transpose()
+    preset
+        .map(|p| p.parse::<Preset>().map_err(to_py))
+        .transpose()
 }
 
 fn parse_variant(variant: Option<&str>) -> PyResult<Option<Variant>> {
-    variant.map(|v| v.parse::<Variant>().map_err(to_py)).transpose()
+    variant
+        .map(|v| v.parse::<Variant>().map_err(to_py))
+        .transpose()
 }
 
 impl Model {
@@ -66,7 +70,12 @@ impl Model {
     /// ``OSError`` (``FileNotFoundError``, ...).
     #[staticmethod]
     #[pyo3(signature = (path, preset=None, variant=None))]
-    fn load(py: Python<'_>, path: PathBuf, preset: Option<&str>, variant: Option<&str>) -> PyResult<Self> {
+    fn load(
+        py: Python<'_>,
+        path: PathBuf,
+        preset: Option<&str>,
+        variant: Option<&str>,
+    ) -> PyResult<Self> {
         let options = LoadOptions {
             preset: parse_preset(preset)?,
             variant: parse_variant(variant)?,
@@ -137,8 +146,12 @@ impl Model {
         scene_sizes: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let config = self.inner.config();
-        let (history, observed, sizes) =
-            checked_arrays(history, observed, scene_sizes, Some((config.history_len, config.preset)))?;
+        let (history, observed, sizes) = checked_arrays(
+            history,
+            observed,
+            scene_sizes,
+            Some((config.history_len, config.preset)),
+        )?;
         let model = &self.inner;
         let prediction = py
             .detach(|| model.predict(&history.data, &observed.data, &sizes))

@@ -56,7 +56,12 @@ pub struct Args {
     #[command(flatten)]
     pub weights: ModelArgs,
     /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
-    #[arg(long = "model", short = 'm', value_name = "MODEL", default_value = "mtft,cv,kf-cv,kf-ca")]
+    #[arg(
+        long = "model",
+        short = 'm',
+        value_name = "MODEL",
+        default_value = "mtft,cv,kf-cv,kf-ca"
+    )]
     pub models: Vec<String>,
     /// Hiding rule: released or exact.
     #[arg(long, value_name = "RULE", default_value = "released")]
@@ -97,10 +102,18 @@ enum TableFormat {
 }
 
 fn table_format(path: &Path) -> Result<TableFormat> {
-    match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+    match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
         Some("csv") => Ok(TableFormat::Csv),
         Some("json") => Ok(TableFormat::Json),
-        _ => bail!("{}: cannot tell the table format from the extension: use .csv or .json", path.display()),
+        _ => bail!(
+            "{}: cannot tell the table format from the extension: use .csv or .json",
+            path.display()
+        ),
     }
 }
 
@@ -119,9 +132,17 @@ fn parse_buckets(s: &str) -> Result<Vec<(f64, f64)>> {
             let (a, b) = item
                 .trim_end_matches('%')
                 .split_once('-')
-                .with_context(|| format!("--buckets `{item}`: expected LO-HI in percent, e.g. 0-30"))?;
-            let lo: f64 = a.trim().parse().with_context(|| format!("--buckets `{item}`: `{a}` is not a number"))?;
-            let hi: f64 = b.trim().parse().with_context(|| format!("--buckets `{item}`: `{b}` is not a number"))?;
+                .with_context(|| {
+                    format!("--buckets `{item}`: expected LO-HI in percent, e.g. 0-30")
+                })?;
+            let lo: f64 = a
+                .trim()
+                .parse()
+                .with_context(|| format!("--buckets `{item}`: `{a}` is not a number"))?;
+            let hi: f64 = b
+                .trim()
+                .parse()
+                .with_context(|| format!("--buckets `{item}`: `{b}` is not a number"))?;
             if !(0.0 <= lo && lo < hi && hi < 100.0) {
                 bail!("--buckets `{item}`: expected 0 <= LO < HI < 100");
             }
@@ -135,7 +156,10 @@ pub fn run(args: Args) -> Result<()> {
     let format = args.output.as_deref().map(table_format).transpose()?;
     let buckets = parse_buckets(&args.buckets)?;
     if !(args.miss_threshold.is_finite() && args.miss_threshold >= 0.0) {
-        bail!("--miss-threshold {}: expected a number of metres >= 0", args.miss_threshold);
+        bail!(
+            "--miss-threshold {}: expected a number of metres >= 0",
+            args.miss_threshold
+        );
     }
     let read = args.scene.read_options();
 
@@ -169,7 +193,11 @@ pub fn run(args: Args) -> Result<()> {
         seed: args.seed,
         buckets,
         as_observed: !args.no_observed_row,
-        horizons_s: if args.horizons.is_empty() { eval::default_horizons(t, rate) } else { args.horizons.clone() },
+        horizons_s: if args.horizons.is_empty() {
+            eval::default_horizons(t, rate)
+        } else {
+            args.horizons.clone()
+        },
         miss_threshold_m: args.miss_threshold,
         ..EvalOptions::paper(t, rate)
     };
@@ -191,7 +219,8 @@ pub fn run(args: Args) -> Result<()> {
                     targets.insert((s.recording.clone(), s.rows[0].clone()));
                 }
                 let batch = scene::to_batch(&scenes, &build, "eval");
-                add_with_progress(&mut evaluator, &batch, &bar).with_context(|| format!("evaluating {}", input.path.display()))
+                add_with_progress(&mut evaluator, &batch, &bar)
+                    .with_context(|| format!("evaluating {}", input.path.display()))
             })?;
             bar.finish_and_clear();
             if evaluator.scenes() == 0 {
@@ -211,7 +240,8 @@ pub fn run(args: Args) -> Result<()> {
                 check_batch(&b, f, preset, l, t)?;
                 let meta = SceneMeta::of(&b, &inputs::stem(f))?;
                 targets.extend(meta.recordings.into_iter().zip(meta.target_ids));
-                add_with_progress(&mut evaluator, &b, &bar).with_context(|| format!("evaluating {}", f.display()))?;
+                add_with_progress(&mut evaluator, &b, &bar)
+                    .with_context(|| format!("evaluating {}", f.display()))?;
                 bar.inc(1);
             }
             bar.finish_and_clear();
@@ -234,7 +264,10 @@ pub fn run(args: Args) -> Result<()> {
             args.rule,
             args.seed,
             inputs::elapsed(start.elapsed()),
-            args.output.as_ref().map(|p| format!(" -> {}", p.display())).unwrap_or_default()
+            args.output
+                .as_ref()
+                .map(|p| format!(" -> {}", p.display()))
+                .unwrap_or_default()
         );
     }
     Ok(())
@@ -242,7 +275,11 @@ pub fn run(args: Args) -> Result<()> {
 
 /// Adds scenes a piece at a time, so the bar's message counts them (the evaluator cuts
 /// its chunks by scenes, whatever the pieces: the numbers do not change).
-fn add_with_progress(evaluator: &mut Evaluator, batch: &Batch, bar: &indicatif::ProgressBar) -> Result<()> {
+fn add_with_progress(
+    evaluator: &mut Evaluator,
+    batch: &Batch,
+    bar: &indicatif::ProgressBar,
+) -> Result<()> {
     let n = batch.num_scenes();
     let mut start = 0;
     while start < n {
@@ -254,15 +291,27 @@ fn add_with_progress(evaluator: &mut Evaluator, batch: &Batch, bar: &indicatif::
     Ok(())
 }
 
-fn check_batch(b: &Batch, path: &Path, preset: mtft_core::Preset, l: usize, t: usize) -> Result<()> {
+fn check_batch(
+    b: &Batch,
+    path: &Path,
+    preset: mtft_core::Preset,
+    l: usize,
+    t: usize,
+) -> Result<()> {
     if let Some(p) = b.preset() {
         let p = p.with_context(|| format!("reading {}", path.display()))?;
         if !inputs::compatible(p, preset) {
-            bail!("{} was prepared for the {p} preset, but the models are {preset} models", path.display());
+            bail!(
+                "{} was prepared for the {p} preset, but the models are {preset} models",
+                path.display()
+            );
         }
     }
     if b.future.is_none() {
-        bail!("{}: the batch has no ground truth (`future`) to evaluate against", path.display());
+        bail!(
+            "{}: the batch has no ground truth (`future`) to evaluate against",
+            path.display()
+        );
     }
     if (b.history_len, b.future_len) != (l, t) {
         bail!(
@@ -289,7 +338,12 @@ fn finish(args: &Args, table: &eval::EvalTable, format: Option<TableFormat>) -> 
 }
 
 /// `--predictions`: someone else's predictions against one batch file.
-fn run_fixed(args: &Args, pred_path: &Path, format: Option<TableFormat>, start: Instant) -> Result<()> {
+fn run_fixed(
+    args: &Args,
+    pred_path: &Path,
+    format: Option<TableFormat>,
+    start: Instant,
+) -> Result<()> {
     let files = match inputs::classify(&args.input, None)? {
         Inputs::Batches(f) if f.len() == 1 => f,
         _ => bail!("--predictions takes exactly one input batch file (with `future`)"),
@@ -298,11 +352,17 @@ fn run_fixed(args: &Args, pred_path: &Path, format: Option<TableFormat>, start: 
     let preset = match (args.weights.preset, b.preset()) {
         (Some(p), _) => p,
         (None, Some(p)) => p.with_context(|| format!("reading {}", files[0].display()))?,
-        (None, None) => bail!("{} records no preset (its rate fixes the horizons): give --preset", files[0].display()),
+        (None, None) => bail!(
+            "{} records no preset (its rate fixes the horizons): give --preset",
+            files[0].display()
+        ),
     };
     let (pred, t) = mtft_core::batch::read_prediction(pred_path)?;
     if b.future.is_none() {
-        bail!("{}: the batch has no ground truth (`future`) to evaluate against", files[0].display());
+        bail!(
+            "{}: the batch has no ground truth (`future`) to evaluate against",
+            files[0].display()
+        );
     }
     if t != b.future_len || pred.len() != b.num_scenes() * t * 2 {
         bail!(
@@ -317,15 +377,28 @@ fn run_fixed(args: &Args, pred_path: &Path, format: Option<TableFormat>, start: 
     let rate = preset.rate_hz();
     let opts = EvalOptions {
         seed: args.seed,
-        horizons_s: if args.horizons.is_empty() { eval::default_horizons(t, rate) } else { args.horizons.clone() },
+        horizons_s: if args.horizons.is_empty() {
+            eval::default_horizons(t, rate)
+        } else {
+            args.horizons.clone()
+        },
         miss_threshold_m: args.miss_threshold,
         ..EvalOptions::paper(t, rate)
     };
     let name = inputs::stem(pred_path);
-    let mut table = eval::evaluate_predictions(&b, &name, &pred, &opts, rate)
-        .with_context(|| format!("evaluating {} against {}", pred_path.display(), files[0].display()))?;
+    let mut table =
+        eval::evaluate_predictions(&b, &name, &pred, &opts, rate).with_context(|| {
+            format!(
+                "evaluating {} against {}",
+                pred_path.display(),
+                files[0].display()
+            )
+        })?;
     table.preset = Some(preset.to_string());
-    table.inputs = vec![files[0].display().to_string(), pred_path.display().to_string()];
+    table.inputs = vec![
+        files[0].display().to_string(),
+        pred_path.display().to_string(),
+    ];
     finish(args, &table, format)?;
     if !args.quiet {
         eprintln!(
@@ -334,7 +407,10 @@ fn run_fixed(args: &Args, pred_path: &Path, format: Option<TableFormat>, start: 
             pred_path.display(),
             files[0].display(),
             inputs::elapsed(start.elapsed()),
-            args.output.as_ref().map(|p| format!(" -> {}", p.display())).unwrap_or_default()
+            args.output
+                .as_ref()
+                .map(|p| format!(" -> {}", p.display()))
+                .unwrap_or_default()
         );
     }
     Ok(())

@@ -26,9 +26,21 @@ pub fn run(args: Args) -> Result<()> {
     let mut out = std::io::stdout().lock();
     if let Some(path) = args.batch {
         let b = Batch::read(&path)?;
-        writeln!(out, "{}: {} scenes, {} vehicles, L = {}, T = {}", path.display(), b.num_scenes(), b.num_rows(), b.history_len, b.future_len)?;
+        writeln!(
+            out,
+            "{}: {} scenes, {} vehicles, L = {}, T = {}",
+            path.display(),
+            b.num_scenes(),
+            b.num_rows(),
+            b.history_len,
+            b.future_len
+        )?;
         let observed = b.observed.iter().filter(|&&o| o == 1).count();
-        writeln!(out, "observed history steps: {observed} of {}", b.observed.len())?;
+        writeln!(
+            out,
+            "observed history steps: {observed} of {}",
+            b.observed.len()
+        )?;
         for (k, v) in &b.metadata {
             writeln!(out, "  {k} = {}", truncate(v))?;
         }
@@ -38,8 +50,23 @@ pub fn run(args: Args) -> Result<()> {
         anyhow::bail!("give --weights FILE or --batch FILE");
     };
     let (config, tensors) = weights::load(&w.weights, &w.options())?;
-    writeln!(out, "{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}", w.weights.display(), config.variant, config.preset, config.history_len, config.future_len, config.hidden, config.heads)?;
-    writeln!(out, "{} tensors, {} parameters", tensors.len(), config.parameter_count())?;
+    writeln!(
+        out,
+        "{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}",
+        w.weights.display(),
+        config.variant,
+        config.preset,
+        config.history_len,
+        config.future_len,
+        config.hidden,
+        config.heads
+    )?;
+    writeln!(
+        out,
+        "{} tensors, {} parameters",
+        tensors.len(),
+        config.parameter_count()
+    )?;
     for (name, shape) in config.tensor_shapes() {
         if tensors.contains_key(&name) {
             writeln!(out, "  {name} {shape:?}")?;

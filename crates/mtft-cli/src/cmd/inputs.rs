@@ -99,7 +99,12 @@ impl SceneArgs {
         }
     }
 
-    pub fn build_options(&self, preset: Preset, history_len: usize, future_len: usize) -> Result<BuildOptions> {
+    pub fn build_options(
+        &self,
+        preset: Preset,
+        history_len: usize,
+        future_len: usize,
+    ) -> Result<BuildOptions> {
         let mut b = BuildOptions::new(preset);
         b.history_len = history_len;
         b.future_len = future_len;
@@ -113,7 +118,9 @@ impl SceneArgs {
         b.min_history = self.min_history;
         b.tolerance = self.tolerance;
         b.max_gap = self.max_gap;
-        b.validate().map_err(anyhow::Error::msg).context("invalid scene options")?;
+        b.validate()
+            .map_err(anyhow::Error::msg)
+            .context("invalid scene options")?;
         Ok(b)
     }
 }
@@ -181,14 +188,21 @@ pub enum Inputs {
 }
 
 fn is_safetensors(path: &Path) -> bool {
-    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("safetensors")) {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("safetensors"))
+    {
         return true;
     }
     // 8-byte little-endian header length, then `{"`.
     let mut head = [0u8; 10];
     std::fs::File::open(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok_and(|_| head[8] == b'{' && head[9] == b'"' && u64::from_le_bytes(head[..8].try_into().unwrap_or_default()) < 100_000_000)
+        .is_ok_and(|_| {
+            head[8] == b'{'
+                && head[9] == b'"'
+                && u64::from_le_bytes(head[..8].try_into().unwrap_or_default()) < 100_000_000
+        })
 }
 
 /// Sorts inputs into batch files (files, or a folder written by `mtft prepare`: its test
@@ -205,8 +219,12 @@ pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs> {
                     .with_context(|| format!("{}: cannot list", p.display()))?
                     .filter_map(|e| e.ok().map(|e| e.path()))
                     .filter(|q| {
-                        let n = q.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                        n == format!("{split}.safetensors") || (n.starts_with(&format!("{split}-")) && n.ends_with(".safetensors"))
+                        let n = q
+                            .file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_default();
+                        n == format!("{split}.safetensors")
+                            || (n.starts_with(&format!("{split}-")) && n.ends_with(".safetensors"))
                     })
                     .collect();
                 f.sort();
@@ -216,7 +234,10 @@ pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs> {
                 }
             }
             if files.is_empty() {
-                bail!("{}: a folder of `mtft prepare` without test*.safetensors or all*.safetensors", p.display());
+                bail!(
+                    "{}: a folder of `mtft prepare` without test*.safetensors or all*.safetensors",
+                    p.display()
+                );
             }
             batches.extend(files);
         } else if meta.is_file() && format.is_none() && is_safetensors(p) {
@@ -241,7 +262,11 @@ pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
             Format::Ngsim => Preset::Ngsim,
             Format::Mcap => {
                 let recs = data::read_input(input, read)?;
-                if recs.iter().flat_map(|r| &r.tracks).any(|t| t.direction != 0) {
+                if recs
+                    .iter()
+                    .flat_map(|r| &r.tracks)
+                    .any(|t| t.direction != 0)
+                {
                     Preset::Highd
                 } else {
                     Preset::Argoverse
@@ -267,7 +292,10 @@ pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
 pub fn log_unit(inputs: &[Input], read: &ReadOptions) -> (Unit, Option<String>) {
     let feet: Vec<bool> = inputs
         .iter()
-        .map(|i| i.format == Format::Ngsim || (i.format == Format::Csv && read.layout.length_unit == LengthUnit::Feet))
+        .map(|i| {
+            i.format == Format::Ngsim
+                || (i.format == Format::Csv && read.layout.length_unit == LengthUnit::Feet)
+        })
         .collect();
     if feet.iter().all(|&f| f) {
         (Unit::Feet, None)
@@ -288,7 +316,10 @@ pub fn model_dirs() -> Vec<PathBuf> {
         dirs.push(PathBuf::from(d));
     }
     dirs.push(PathBuf::from("models"));
-    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
         // target/release/mtft -> the repository's models/; bin/mtft -> share/mtft/models.
         dirs.push(exe_dir.join("../../models"));
         dirs.push(exe_dir.join("../share/mtft/models"));
@@ -306,7 +337,11 @@ pub fn default_weights(preset: Preset) -> Result<PathBuf> {
             return Ok(p);
         }
     }
-    let searched = dirs.iter().map(|d| tidy(d).display().to_string()).collect::<Vec<_>>().join(", ");
+    let searched = dirs
+        .iter()
+        .map(|d| tidy(d).display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
     // No trained default ships yet (issue 5): the files are looked up where one would go.
     let shipped = format!("No trained {preset} model ships with mtft yet.");
     bail!(
@@ -382,7 +417,11 @@ pub struct Resolved {
 /// Loads the models of `specs`. Weights named on the command line are loaded first, so
 /// their errors come before any input is read; `input_preset` is called (once) only when
 /// no flag or weight file fixes the preset, or for a `.pth` checkpoint without --preset.
-pub fn resolve(specs: &[ModelSpec], args: &ModelArgs, input_preset: impl FnOnce() -> Result<Preset>) -> Result<Resolved> {
+pub fn resolve(
+    specs: &[ModelSpec],
+    args: &ModelArgs,
+    input_preset: impl FnOnce() -> Result<Preset>,
+) -> Result<Resolved> {
     // The input's preset, asked for at most once.
     let mut ask = Some(input_preset);
     let mut from_input: Option<Preset> = None;
@@ -414,7 +453,10 @@ pub fn resolve(specs: &[ModelSpec], args: &ModelArgs, input_preset: impl FnOnce(
         (None, None) => input()?,
     };
     if specs.contains(&ModelSpec::Mtft) && args.weights.is_none() {
-        let i = specs.iter().position(|s| *s == ModelSpec::Mtft).unwrap_or(0);
+        let i = specs
+            .iter()
+            .position(|s| *s == ModelSpec::Mtft)
+            .unwrap_or(0);
         let path = default_weights(preset)?;
         loaded.push((i, load(&path, args)?));
     }
@@ -479,7 +521,9 @@ pub fn resolve(specs: &[ModelSpec], args: &ModelArgs, input_preset: impl FnOnce(
 pub fn batch_preset(path: &Path) -> Result<Option<Preset>> {
     let b = Batch::read(path)?;
     match b.preset() {
-        Some(p) => Ok(Some(p.with_context(|| format!("reading {}", path.display()))?)),
+        Some(p) => Ok(Some(
+            p.with_context(|| format!("reading {}", path.display()))?,
+        )),
         None => Ok(None),
     }
 }
@@ -509,7 +553,9 @@ pub fn for_each_log(
                 if r.recordings.is_empty() {
                     return Err(e.into());
                 }
-                stats.warnings.push(format!("{e} (kept the {} messages before it)", r.messages));
+                stats
+                    .warnings
+                    .push(format!("{e} (kept the {} messages before it)", r.messages));
             }
             r.recordings
         } else {
@@ -533,13 +579,22 @@ pub fn for_each_log(
 pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
     let mut parts = Vec::new();
     if b.without_dataset_target > 0 {
-        parts.push(format!("{} recordings without a dataset target (try --targets all)", b.without_dataset_target));
+        parts.push(format!(
+            "{} recordings without a dataset target (try --targets all)",
+            b.without_dataset_target
+        ));
     }
     if b.target_unobserved > 0 {
-        parts.push(format!("{} targets unobserved in the history window", b.target_unobserved));
+        parts.push(format!(
+            "{} targets unobserved in the history window",
+            b.target_unobserved
+        ));
     }
     if b.future_incomplete > 0 {
-        parts.push(format!("{} targets whose future runs past the track's end", b.future_incomplete));
+        parts.push(format!(
+            "{} targets whose future runs past the track's end",
+            b.future_incomplete
+        ));
     }
     if read.bad_rows > 0 {
         parts.push(format!("{} malformed rows", read.bad_rows));
@@ -554,7 +609,10 @@ pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
 /// Why no scene came out of the logs.
 pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> NoScenes {
     let why = if b.without_dataset_target > 0 && b.without_dataset_target == b.recordings {
-        format!("{} recordings have no dataset target (use --targets all)", b.without_dataset_target)
+        format!(
+            "{} recordings have no dataset target (use --targets all)",
+            b.without_dataset_target
+        )
     } else {
         format!(
             "{} recordings, {} prediction times: no track has {} history + {} future steps at {} Hz observed, \
@@ -587,12 +645,15 @@ pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
 
 /// Writes `bytes` to `path` whole or not at all.
 pub fn write_output(path: &Path, bytes: &[u8]) -> Result<()> {
-    mtft_core::batch::write_atomically(path, bytes).with_context(|| format!("writing {}", path.display()))
+    mtft_core::batch::write_atomically(path, bytes)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The file stem, for the recording name of a batch file without metadata.
 pub fn stem(path: &Path) -> String {
-    path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// `1.23 s` or `45 ms`.

@@ -5,8 +5,8 @@ pub mod info;
 pub mod inputs;
 pub mod plot;
 pub mod predict;
-pub mod train;
 pub mod prepare;
+pub mod train;
 
 use mtft_core::{LoadOptions, Preset, Variant};
 

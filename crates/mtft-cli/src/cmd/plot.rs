@@ -38,15 +38,18 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let text = std::fs::read_to_string(&args.input).with_context(|| format!("reading {}", args.input.display()))?;
-    let predictions = Predictions::from_json(&text).with_context(|| format!("reading {}", args.input.display()))?;
+    let text = std::fs::read_to_string(&args.input)
+        .with_context(|| format!("reading {}", args.input.display()))?;
+    let predictions = Predictions::from_json(&text)
+        .with_context(|| format!("reading {}", args.input.display()))?;
     let opts = PlotOptions {
         targets: args.targets.clone(),
         max_panels: args.max,
         columns: args.columns,
         ..PlotOptions::default()
     };
-    let svg = plot::svg(&predictions, &opts).with_context(|| format!("plotting {}", args.input.display()))?;
+    let svg = plot::svg(&predictions, &opts)
+        .with_context(|| format!("plotting {}", args.input.display()))?;
     inputs::write_output(&args.output, svg.as_bytes())?;
     eprintln!(
         "drew {} of {} scenes -> {}",

@@ -58,7 +58,12 @@ pub struct Args {
     #[command(flatten)]
     pub weights: ModelArgs,
     /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
-    #[arg(long = "model", short = 'm', value_name = "MODEL", default_value = "mtft")]
+    #[arg(
+        long = "model",
+        short = 'm',
+        value_name = "MODEL",
+        default_value = "mtft"
+    )]
     pub models: Vec<String>,
     /// Unit of positions in CSV and JSON: log (the log's own: ft for NGSIM), m or ft.
     #[arg(long, value_name = "UNIT", default_value = "log", value_parser = ["log", "m", "ft"])]
@@ -92,7 +97,10 @@ impl OutputKind {
         if path.as_os_str() == "-" {
             return Ok(OutputKind::Csv);
         }
-        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
         Ok(match ext.as_deref() {
             Some("csv") => OutputKind::Csv,
             Some("json") => OutputKind::Json,
@@ -135,7 +143,10 @@ pub fn run(args: Args) -> Result<()> {
     })?;
     let kind = OutputKind::of(&args.output)?;
     if kind == OutputKind::Safetensors && specs.len() != 1 {
-        bail!("{}: a safetensors output holds one model's predictions; give one --model", args.output.display());
+        bail!(
+            "{}: a safetensors output holds one model's predictions; give one --model",
+            args.output.display()
+        );
     }
     let classified = match classified {
         Some(c) => c,
@@ -146,20 +157,32 @@ pub fn run(args: Args) -> Result<()> {
     let loaded = match classified {
         Inputs::Batches(files) => {
             if files.len() != 1 && kind == OutputKind::Safetensors {
-                bail!("a safetensors output takes one input batch file, not {}", files.len());
+                bail!(
+                    "a safetensors output takes one input batch file, not {}",
+                    files.len()
+                );
             }
             let mut batches = Vec::new();
             for f in &files {
                 let b = Batch::read(f)?;
                 if let Some(p) = b.preset() {
                     let p = p.with_context(|| format!("reading {}", f.display()))?;
-                    let expected = resolved.predictors.iter().find_map(|m| m.model()).map(|m| m.config().preset).unwrap_or(preset);
+                    let expected = resolved
+                        .predictors
+                        .iter()
+                        .find_map(|m| m.model())
+                        .map(|m| m.config().preset)
+                        .unwrap_or(preset);
                     if !inputs::compatible(p, expected) {
                         bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
                     }
                 }
                 if b.history_len != l {
-                    bail!("{}: the batch has {} history steps, the {preset} models expect {l}", f.display(), b.history_len);
+                    bail!(
+                        "{}: the batch has {} history steps, the {preset} models expect {l}",
+                        f.display(),
+                        b.history_len
+                    );
                 }
                 batches.push(b);
             }
@@ -224,13 +247,19 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
     };
-    let future_len = if resolved.predictors.iter().any(|p| p.model().is_some()) || loaded.batch.future_len == 0 {
+    let future_len = if resolved.predictors.iter().any(|p| p.model().is_some())
+        || loaded.batch.future_len == 0
+    {
         t
     } else {
         loaded.batch.future_len
     };
     let b = loaded.batch.num_scenes();
-    let bar = inputs::progress((resolved.predictors.len() * b) as u64, "predicting", args.quiet);
+    let bar = inputs::progress(
+        (resolved.predictors.len() * b) as u64,
+        "predicting",
+        args.quiet,
+    );
     let mut outputs = Vec::with_capacity(resolved.predictors.len());
     for p in &resolved.predictors {
         bar.set_message(p.name().to_string());
@@ -250,7 +279,13 @@ pub fn run(args: Args) -> Result<()> {
         outputs.push((p.name().to_string(), pred));
     }
     bar.finish_and_clear();
-    let mut predictions = Predictions::from_batch(&loaded.batch, &outputs, preset.rate_hz(), &loaded.name, args.plot.is_some())?;
+    let mut predictions = Predictions::from_batch(
+        &loaded.batch,
+        &outputs,
+        preset.rate_hz(),
+        &loaded.name,
+        args.plot.is_some(),
+    )?;
     if predictions.preset.is_empty() {
         predictions.preset = preset.to_string();
     }
@@ -275,9 +310,15 @@ pub fn run(args: Args) -> Result<()> {
         OutputKind::Safetensors => {
             let mut metadata = loaded.batch.metadata.clone();
             metadata.insert(batch::PRESET_KEY.into(), preset.to_string());
-            let variant = resolved.predictors[0].model().map_or_else(|| resolved.predictors[0].name().to_string(), |m| m.config().variant.to_string());
+            let variant = resolved.predictors[0].model().map_or_else(
+                || resolved.predictors[0].name().to_string(),
+                |m| m.config().variant.to_string(),
+            );
             metadata.insert("mtft.variant".into(), variant);
-            metadata.insert("mtft.model".into(), resolved.predictors[0].name().to_string());
+            metadata.insert(
+                "mtft.model".into(),
+                resolved.predictors[0].name().to_string(),
+            );
             batch::write_prediction(out, &outputs[0].1, future_len, &metadata)
                 .with_context(|| format!("writing {}", out.display()))?;
         }
@@ -288,7 +329,8 @@ pub fn run(args: Args) -> Result<()> {
             max_panels: args.plot_max,
             ..PlotOptions::default()
         };
-        let svg = plot::svg(&predictions, &opts).with_context(|| format!("plotting {}", svg_path.display()))?;
+        let svg = plot::svg(&predictions, &opts)
+            .with_context(|| format!("plotting {}", svg_path.display()))?;
         inputs::write_output(svg_path, svg.as_bytes())?;
     }
     if !args.quiet {
@@ -296,14 +338,21 @@ pub fn run(args: Args) -> Result<()> {
             eprintln!("warning: {w}");
         }
         let models: Vec<&str> = resolved.predictors.iter().map(|p| p.name()).collect();
-        let dest = if out.as_os_str() == "-" { "stdout".to_string() } else { out.display().to_string() };
+        let dest = if out.as_os_str() == "-" {
+            "stdout".to_string()
+        } else {
+            out.display().to_string()
+        };
         eprintln!(
             "predicted {} in {}; models {}; {} -> {dest}{} ({})",
             inputs::plural(predictions.num_targets(), "target"),
             loaded.summary,
             models.join(", "),
             inputs::elapsed(start.elapsed()),
-            args.plot.as_ref().map(|p| format!(", {}", p.display())).unwrap_or_default(),
+            args.plot
+                .as_ref()
+                .map(|p| format!(", {}", p.display()))
+                .unwrap_or_default(),
             match kind {
                 OutputKind::Mcap => "m".to_string(),
                 OutputKind::Safetensors => "m, scene frames".to_string(),
@@ -321,17 +370,38 @@ fn concat_with_metadata(batches: Vec<Batch>, files: &[PathBuf]) -> Result<Batch>
     use mtft_core::output::SceneMeta;
     let mut metas = Vec::new();
     for (b, f) in batches.iter().zip(files) {
-        metas.push(SceneMeta::of(b, &inputs::stem(f)).with_context(|| format!("reading {}", f.display()))?);
+        metas.push(
+            SceneMeta::of(b, &inputs::stem(f))
+                .with_context(|| format!("reading {}", f.display()))?,
+        );
     }
     let mut out = Batch::concat(batches).context("concatenating the batch files")?;
     let json = |v: serde_json::Value| v.to_string();
     let cat = |f: &dyn Fn(&SceneMeta) -> serde_json::Value| {
-        json(serde_json::Value::Array(metas.iter().flat_map(|m| f(m).as_array().cloned().unwrap_or_default()).collect()))
+        json(serde_json::Value::Array(
+            metas
+                .iter()
+                .flat_map(|m| f(m).as_array().cloned().unwrap_or_default())
+                .collect(),
+        ))
     };
-    out.metadata.insert(keys::TARGET_IDS.into(), cat(&|m| serde_json::json!(m.target_ids)));
-    out.metadata.insert(keys::RECORDINGS.into(), cat(&|m| serde_json::json!(m.recordings)));
-    out.metadata.insert(keys::ROW_IDS.into(), cat(&|m| serde_json::json!(m.row_ids)));
-    out.metadata.insert(keys::PREDICTION_TIMES.into(), cat(&|m| serde_json::json!(m.prediction_times)));
-    out.metadata.insert(keys::SCENE_FRAMES.into(), cat(&|m| serde_json::json!(m.frames)));
+    out.metadata.insert(
+        keys::TARGET_IDS.into(),
+        cat(&|m| serde_json::json!(m.target_ids)),
+    );
+    out.metadata.insert(
+        keys::RECORDINGS.into(),
+        cat(&|m| serde_json::json!(m.recordings)),
+    );
+    out.metadata
+        .insert(keys::ROW_IDS.into(), cat(&|m| serde_json::json!(m.row_ids)));
+    out.metadata.insert(
+        keys::PREDICTION_TIMES.into(),
+        cat(&|m| serde_json::json!(m.prediction_times)),
+    );
+    out.metadata.insert(
+        keys::SCENE_FRAMES.into(),
+        cat(&|m| serde_json::json!(m.frames)),
+    );
     Ok(out)
 }

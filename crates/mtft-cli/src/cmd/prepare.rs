@@ -173,11 +173,18 @@ pub fn run(args: Args) -> Result<()> {
     build.max_gap = args.max_gap;
     build.min_lateral_m = args.min_lateral_m;
     build.min_speed_change_kmh = args.min_speed_change_kmh;
-    build.validate().map_err(anyhow::Error::msg).context("invalid options")?;
+    build
+        .validate()
+        .map_err(anyhow::Error::msg)
+        .context("invalid options")?;
     let split = if args.split.eq_ignore_ascii_case("none") {
         None
     } else {
-        Some(args.split.parse::<Fractions>().map_err(anyhow::Error::msg)?)
+        Some(
+            args.split
+                .parse::<Fractions>()
+                .map_err(anyhow::Error::msg)?,
+        )
     };
     let opts = PrepareOptions {
         inputs: args.inputs.clone(),
@@ -218,7 +225,10 @@ pub fn run(args: Args) -> Result<()> {
             report.rows
         );
         if report.skipped_inputs > 0 {
-            println!("{} inputs skipped as unusable (see the warnings below)", report.skipped_inputs);
+            println!(
+                "{} inputs skipped as unusable (see the warnings below)",
+                report.skipped_inputs
+            );
         }
         println!(
             "rows: {} skipped as malformed, {} duplicates dropped, {} with NaN/inf/empty coordinates (missing)",
@@ -259,7 +269,11 @@ pub fn run(args: Args) -> Result<()> {
             for (i, &c) in hist.iter().enumerate() {
                 let pct = 100.0 * c as f64 / sel.selected.max(1) as f64;
                 let bar = "#".repeat((c * 50).div_ceil(max) as usize);
-                println!("  {:>3}-{:<3}% {c:>7} {pct:5.1}% {bar}", i * 10, i * 10 + 10);
+                println!(
+                    "  {:>3}-{:<3}% {c:>7} {pct:5.1}% {bar}",
+                    i * 10,
+                    i * 10 + 10
+                );
             }
         }
         println!(
@@ -273,7 +287,12 @@ pub fn run(args: Args) -> Result<()> {
                 .join(", ")
         );
         for f in &report.files {
-            println!("  {} ({} scenes, {} rows)", f.path.display(), f.scenes, f.rows);
+            println!(
+                "  {} ({} scenes, {} rows)",
+                f.path.display(),
+                f.scenes,
+                f.rows
+            );
         }
         for w in &report.warnings {
             println!("warning: {w}");

@@ -101,7 +101,10 @@ fn parse_loss(s: &str) -> Result<Loss, String> {
 }
 
 fn sibling(path: &Path, suffix: &str) -> PathBuf {
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!("{stem}{suffix}"))
 }
 
@@ -111,7 +114,10 @@ fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             name == format!("{split}.safetensors")
                 || (name.starts_with(&format!("{split}-")) && name.ends_with(".safetensors"))
         })
@@ -124,7 +130,10 @@ fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
 }
 
 fn read_all(files: &[PathBuf]) -> Result<Batch> {
-    let batches = files.iter().map(Batch::read).collect::<Result<Vec<_>, _>>()?;
+    let batches = files
+        .iter()
+        .map(Batch::read)
+        .collect::<Result<Vec<_>, _>>()?;
     Ok(Batch::concat(batches)?)
 }
 
@@ -135,25 +144,42 @@ pub fn run(args: Args) -> Result<()> {
     };
     let train = read_all(&train_files)?;
     let val = read_all(&val_files)?;
-    let state_path = args.state.clone().unwrap_or_else(|| sibling(&args.output, ".state.safetensors"));
-    let log_path = args.log.clone().unwrap_or_else(|| sibling(&args.output, ".csv"));
+    let state_path = args
+        .state
+        .clone()
+        .unwrap_or_else(|| sibling(&args.output, ".state.safetensors"));
+    let log_path = args
+        .log
+        .clone()
+        .unwrap_or_else(|| sibling(&args.output, ".csv"));
 
     let mut trainer = match &args.resume {
-        Some(path) => Trainer::resume(path, args.epochs).with_context(|| format!("resuming from {}", path.display()))?,
+        Some(path) => Trainer::resume(path, args.epochs)
+            .with_context(|| format!("resuming from {}", path.display()))?,
         None => {
             let preset = match (args.preset, train.preset().transpose()?) {
-                (Some(p), Some(q)) if p != q => bail!("the data was prepared for {q}, but --preset {p} was given"),
+                (Some(p), Some(q)) if p != q => {
+                    bail!("the data was prepared for {q}, but --preset {p} was given")
+                }
                 (Some(p), _) | (None, Some(p)) => p,
                 (None, None) => bail!("the batch files do not record a preset: give --preset"),
             };
             let (config, init) = match &args.init {
                 Some(path) => {
-                    let options = mtft_core::LoadOptions { preset: Some(preset), variant: None };
+                    let options = mtft_core::LoadOptions {
+                        preset: Some(preset),
+                        variant: None,
+                    };
                     let (config, tensors) = weights::load(path, &options)
                         .with_context(|| format!("loading --init {}", path.display()))?;
                     (config, Some(tensors))
                 }
-                None => (Config::preset(preset).with_variant(args.variant).with_hidden(args.hidden), None),
+                None => (
+                    Config::preset(preset)
+                        .with_variant(args.variant)
+                        .with_hidden(args.hidden),
+                    None,
+                ),
             };
             let mut options = TrainOptions::released(&config);
             options.epochs = args.epochs.unwrap_or(options.epochs);
@@ -186,16 +212,25 @@ pub fn run(args: Args) -> Result<()> {
         epochs
     );
     if trainer.epoch == 0 || !log_path.exists() {
-        std::fs::write(&log_path, "epoch,learning_rate,train_loss,val_loss,val_ade,val_fde,seconds\n")
-            .with_context(|| format!("writing {}", log_path.display()))?;
+        std::fs::write(
+            &log_path,
+            "epoch,learning_rate,train_loss,val_loss,val_ade,val_fde,seconds\n",
+        )
+        .with_context(|| format!("writing {}", log_path.display()))?;
     }
     let storage = if args.f16 { Storage::F16 } else { Storage::F32 };
-    let per_epoch = trainer.options.epoch_scenes.unwrap_or(train.num_scenes()).min(train.num_scenes());
+    let per_epoch = trainer
+        .options
+        .epoch_scenes
+        .unwrap_or(train.num_scenes())
+        .min(train.num_scenes());
     let bar = ProgressBar::new(per_epoch as u64);
     bar.set_style(
-        ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} scenes, loss {msg}, {per_sec}, ETA {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "epoch {prefix} [{bar:30}] {pos}/{len} scenes, loss {msg}, {per_sec}, ETA {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     while trainer.epoch < epochs {
         let started = std::time::Instant::now();
@@ -209,7 +244,11 @@ pub fn run(args: Args) -> Result<()> {
             bar.set_position(done as u64);
             bar.set_message(format!("{loss:.4}"));
             if hidden && (done >= next_line || done == total) {
-                eprintln!("  epoch {}: {done}/{total} scenes, loss {loss:.4}, {:.0} s", epoch + 1, started.elapsed().as_secs_f64());
+                eprintln!(
+                    "  epoch {}: {done}/{total} scenes, loss {loss:.4}, {:.0} s",
+                    epoch + 1,
+                    started.elapsed().as_secs_f64()
+                );
                 next_line = done + step;
             }
         })?;
@@ -234,7 +273,13 @@ pub fn run(args: Args) -> Result<()> {
         writeln!(
             log,
             "{},{},{:.6},{:.6},{:.6},{:.6},{:.1}",
-            record.epoch, record.learning_rate, record.train_loss, record.val_loss, record.val_ade, record.val_fde, record.seconds
+            record.epoch,
+            record.learning_rate,
+            record.train_loss,
+            record.val_loss,
+            record.val_ade,
+            record.val_fde,
+            record.seconds
         )?;
         bar.suspend(|| {
             eprintln!(
@@ -250,6 +295,11 @@ pub fn run(args: Args) -> Result<()> {
         });
     }
     bar.finish_and_clear();
-    eprintln!("best model -> {} (state {}, curves {})", args.output.display(), state_path.display(), log_path.display());
+    eprintln!(
+        "best model -> {} (state {}, curves {})",
+        args.output.display(),
+        state_path.display(),
+        log_path.display()
+    );
     Ok(())
 }

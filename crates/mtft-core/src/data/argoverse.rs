@@ -13,7 +13,10 @@
 use std::path::Path;
 
 use super::csvutil::{self, Cells, Header};
-use super::{read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, NO_LANE};
+use super::{
+    read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
+    NO_LANE,
+};
 
 /// Number of observed frames of an Argoverse 1 sequence.
 pub const OBSERVED_FRAMES: usize = 20;
@@ -35,7 +38,10 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
     let mut rdr = csvutil::reader(bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let h = Header::new(&rec);
@@ -82,7 +88,12 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             Err(e) => b.stats.skip(opts, e)?,
         }
     }
-    let mut r = b.finish(path, stem(path), Format::Argoverse, vec![path.to_path_buf()])?;
+    let mut r = b.finish(
+        path,
+        stem(path),
+        Format::Argoverse,
+        vec![path.to_path_buf()],
+    )?;
     times.sort_by(f64::total_cmp);
     times.dedup();
     r.prediction_time = times.get(OBSERVED_FRAMES - 1).copied();

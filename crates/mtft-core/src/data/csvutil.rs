@@ -107,7 +107,11 @@ impl<'a> Cells<'a> {
     }
 
     pub fn err(&self, i: usize, msg: impl Into<String>) -> DataError {
-        DataError::new(self.path, Location::cell(self.line, i + 1, self.name(i)), msg)
+        DataError::new(
+            self.path,
+            Location::cell(self.line, i + 1, self.name(i)),
+            msg,
+        )
     }
 
     /// Fails unless the row has at least `n` fields.
@@ -124,9 +128,16 @@ impl<'a> Cells<'a> {
     }
 
     pub fn bytes(&self, i: usize) -> DataResult<&'a [u8]> {
-        self.rec
-            .get(i)
-            .ok_or_else(|| self.err(i, format!("the row has {} fields, column {} is missing", self.rec.len(), i + 1)))
+        self.rec.get(i).ok_or_else(|| {
+            self.err(
+                i,
+                format!(
+                    "the row has {} fields, column {} is missing",
+                    self.rec.len(),
+                    i + 1
+                ),
+            )
+        })
     }
 
     pub fn str(&self, i: usize) -> DataResult<&'a str> {

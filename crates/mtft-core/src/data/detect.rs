@@ -91,7 +91,10 @@ pub fn discover(path: &Path, forced: Option<Format>) -> DataResult<Vec<Input>> {
         out.push(Input { path: f, format });
     }
     if out.is_empty() {
-        return Err(DataError::file(path, "the folder holds no .csv, .txt or .mcap file"));
+        return Err(DataError::file(
+            path,
+            "the folder holds no .csv, .txt or .mcap file",
+        ));
     }
     Ok(out)
 }
@@ -110,7 +113,11 @@ fn collect(dir: &Path, out: &mut Vec<PathBuf>) -> DataResult<()> {
         if ft.is_dir() {
             collect(&p, out)?;
         } else {
-            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+            let ext = p
+                .extension()
+                .and_then(|e| e.to_str())
+                .unwrap_or("")
+                .to_ascii_lowercase();
             if matches!(ext.as_str(), "csv" | "txt" | "mcap") {
                 out.push(p);
             }
@@ -132,7 +139,9 @@ fn natural_key(p: &Path) -> Vec<(String, u128)> {
                 if !d.is_ascii_digit() {
                     break;
                 }
-                n = n.saturating_mul(10).saturating_add(u128::from(d as u8 - b'0'));
+                n = n
+                    .saturating_mul(10)
+                    .saturating_add(u128::from(d as u8 - b'0'));
                 chars.next();
             }
             key.push((std::mem::take(&mut text), n));
@@ -151,10 +160,22 @@ mod tests {
 
     #[test]
     fn detects_each_layout_from_its_first_line() {
-        assert_eq!(detect_bytes(b"TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n1,2"), Format::Argoverse);
-        assert_eq!(detect_bytes(b"frame,id,x,y,width,height,xVelocity,laneId\n"), Format::Highd);
-        assert_eq!(detect_bytes(b"track_id,frame_id,timestamp_ms,agent_type,x,y,vx\n"), Format::Interaction);
-        assert_eq!(detect_bytes(b"Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y\n"), Format::Ngsim);
+        assert_eq!(
+            detect_bytes(b"TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME\n1,2"),
+            Format::Argoverse
+        );
+        assert_eq!(
+            detect_bytes(b"frame,id,x,y,width,height,xVelocity,laneId\n"),
+            Format::Highd
+        );
+        assert_eq!(
+            detect_bytes(b"track_id,frame_id,timestamp_ms,agent_type,x,y,vx\n"),
+            Format::Interaction
+        );
+        assert_eq!(
+            detect_bytes(b"Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y\n"),
+            Format::Ngsim
+        );
         assert_eq!(
             detect_bytes(b"1 12 884 1118846980200 16.884 48.213 6042842.1 2133118.0 14.3 6.4 2 12.5 0 2 0 0 0 0\n"),
             Format::Ngsim
@@ -165,8 +186,19 @@ mod tests {
 
     #[test]
     fn natural_order() {
-        let mut v = vec![PathBuf::from("d/10.csv"), PathBuf::from("d/2.csv"), PathBuf::from("d/1.csv")];
+        let mut v = vec![
+            PathBuf::from("d/10.csv"),
+            PathBuf::from("d/2.csv"),
+            PathBuf::from("d/1.csv"),
+        ];
         v.sort_by_cached_key(|p| natural_key(p));
-        assert_eq!(v, vec![PathBuf::from("d/1.csv"), PathBuf::from("d/2.csv"), PathBuf::from("d/10.csv")]);
+        assert_eq!(
+            v,
+            vec![
+                PathBuf::from("d/1.csv"),
+                PathBuf::from("d/2.csv"),
+                PathBuf::from("d/10.csv")
+            ]
+        );
     }
 }

@@ -114,10 +114,20 @@ mod tests {
 
     #[test]
     fn display_names_file_line_column() {
-        let e = DataError::new(Path::new("a/b.csv"), Location::cell(7, 4, "X"), "not a number: `abc`");
-        assert_eq!(e.to_string(), "a/b.csv:7:4 (column `X`): not a number: `abc`");
+        let e = DataError::new(
+            Path::new("a/b.csv"),
+            Location::cell(7, 4, "X"),
+            "not a number: `abc`",
+        );
+        assert_eq!(
+            e.to_string(),
+            "a/b.csv:7:4 (column `X`): not a number: `abc`"
+        );
         let e = DataError::new(Path::new("t.mcap"), Location::offset(1234), "truncated");
         assert_eq!(e.to_string(), "t.mcap: byte offset 1234: truncated");
-        assert_eq!(DataError::file(Path::new("e.csv"), "empty").to_string(), "e.csv: empty");
+        assert_eq!(
+            DataError::file(Path::new("e.csv"), "empty").to_string(),
+            "e.csv: empty"
+        );
     }
 }

@@ -49,7 +49,11 @@ impl FromStr for TimeUnit {
             "us" | "micros" | "microseconds" => TimeUnit::Micros,
             "ns" | "nanos" | "nanoseconds" => TimeUnit::Nanos,
             "frame" | "frames" => TimeUnit::Frames,
-            _ => return Err(format!("unknown time unit `{s}` (expected s, ms, us, ns or frame)")),
+            _ => {
+                return Err(format!(
+                    "unknown time unit `{s}` (expected s, ms, us, ns or frame)"
+                ))
+            }
         })
     }
 }
@@ -208,20 +212,35 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Vec<Recording>> {
     read_bytes_as(path, &bytes, opts)
 }
 
-pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Vec<Recording>> {
+pub(crate) fn read_bytes_as(
+    path: &Path,
+    bytes: &[u8],
+    opts: &ReadOptions,
+) -> DataResult<Vec<Recording>> {
     let delim = sniff_delimiter(csvutil::first_line(bytes));
     let mut rdr = csvutil::reader(bytes, delim, false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let header = Header::new(&rec);
     let cols = columns(path, &header, &opts.layout)?;
     let metres = opts.layout.length_unit.to_metres();
     let mut needed = cols.time.max(cols.id).max(cols.x).max(cols.y);
-    for c in [cols.kind, cols.length, cols.width, cols.lane, cols.target, cols.direction, cols.recording]
-        .into_iter()
-        .flatten()
+    for c in [
+        cols.kind,
+        cols.length,
+        cols.width,
+        cols.lane,
+        cols.target,
+        cols.direction,
+        cols.recording,
+    ]
+    .into_iter()
+    .flatten()
     {
         needed = needed.max(c);
     }
@@ -263,9 +282,9 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
                 None => b"",
             };
             let lane = match cols.lane {
-                Some(l) => cells
-                    .opt_int(l)?
-                    .map_or(NO_LANE, |v| v.clamp(i32::MIN as i64 + 1, i32::MAX as i64) as i32),
+                Some(l) => cells.opt_int(l)?.map_or(NO_LANE, |v| {
+                    v.clamp(i32::MIN as i64 + 1, i32::MAX as i64) as i32
+                }),
                 None => NO_LANE,
             };
             let target = match cols.target {
@@ -273,7 +292,13 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
                     "" | "0" | "false" | "no" => false,
                     "1" | "true" | "yes" => true,
                     other => {
-                        return Err(cells.err(c, format!("expected 0/1 or true/false, found `{}`", csvutil::truncate(other))))
+                        return Err(cells.err(
+                            c,
+                            format!(
+                                "expected 0/1 or true/false, found `{}`",
+                                csvutil::truncate(other)
+                            ),
+                        ))
                     }
                 },
                 None => false,
@@ -290,7 +315,9 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
                     None | Some(0) => 0,
                     Some(1) => 1,
                     Some(2) => 2,
-                    Some(v) => return Err(cells.err(c, format!("expected 1 or 2 (or empty), found {v}"))),
+                    Some(v) => {
+                        return Err(cells.err(c, format!("expected 1 or 2 (or empty), found {v}")))
+                    }
                 },
                 None => 0,
             };
@@ -318,7 +345,10 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
         }
     }
     if builders.is_empty() {
-        return Err(DataError::file(path, "no data rows (the file has only a header)"));
+        return Err(DataError::file(
+            path,
+            "no data rows (the file has only a header)",
+        ));
     }
     let base = stem(path);
     let multi = builders.len() > 1 || cols.recording.is_some();
@@ -329,7 +359,10 @@ pub(crate) fn read_bytes_as(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Da
         } else {
             base.clone()
         };
-        out.push((ord, b.finish(path, name, Format::Csv, vec![path.to_path_buf()])?));
+        out.push((
+            ord,
+            b.finish(path, name, Format::Csv, vec![path.to_path_buf()])?,
+        ));
     }
     out.sort_by_key(|(o, _)| *o);
     Ok(out.into_iter().map(|(_, r)| r).collect())
@@ -372,7 +405,15 @@ pub fn to_csv_string(recordings: &[Recording]) -> String {
     for rec in recordings {
         for (ti, i) in frame_order(rec) {
             let tr = &rec.tracks[ti];
-            let _ = write!(s, "{},{},{},{},{}", tr.t[i], quote(&tr.id), quote(&tr.kind), tr.x[i], tr.y[i]);
+            let _ = write!(
+                s,
+                "{},{},{},{},{}",
+                tr.t[i],
+                quote(&tr.id),
+                quote(&tr.kind),
+                tr.x[i],
+                tr.y[i]
+            );
             if with_size {
                 match tr.size {
                     Some([l, w]) => {
@@ -400,7 +441,10 @@ pub fn to_csv_string(recordings: &[Recording]) -> String {
                 }
             }
             if with_recording {
-                let name = rec.name.rsplit_once('#').map_or(rec.name.as_str(), |(_, n)| n);
+                let name = rec
+                    .name
+                    .rsplit_once('#')
+                    .map_or(rec.name.as_str(), |(_, n)| n);
                 s.push(',');
                 s.push_str(&quote(name));
             }
@@ -440,19 +484,36 @@ mod tests {
 
     #[test]
     fn reads_defaults_and_sorts_tracks() {
-        let r = read_str("time,id,x,y\n0.2,a,1,2\n0.1,a,0,1\n0.1,b,5,5\n", &ReadOptions::default()).unwrap();
+        let r = read_str(
+            "time,id,x,y\n0.2,a,1,2\n0.1,a,0,1\n0.1,b,5,5\n",
+            &ReadOptions::default(),
+        )
+        .unwrap();
         assert_eq!(r.len(), 1);
         let a = &r[0].tracks[0];
-        assert_eq!((a.id.as_str(), a.t.clone(), a.x.clone()), ("a", vec![0.1, 0.2], vec![0.0, 1.0]));
+        assert_eq!(
+            (a.id.as_str(), a.t.clone(), a.x.clone()),
+            ("a", vec![0.1, 0.2], vec![0.0, 1.0])
+        );
         assert_eq!(r[0].tracks[1].id, "b");
     }
 
     #[test]
     fn bad_cell_names_line_and_column() {
-        let e = read_str("time,id,x,y\n0.1,a,0,1\n0.2,a,zz,1\n", &ReadOptions::default()).unwrap_err();
-        assert_eq!(e.to_string(), "mem.csv:3:3 (column `x`): not a number: `zz`");
+        let e = read_str(
+            "time,id,x,y\n0.1,a,0,1\n0.2,a,zz,1\n",
+            &ReadOptions::default(),
+        )
+        .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "mem.csv:3:3 (column `x`): not a number: `zz`"
+        );
         let e = read_str("time,id,x,y\n0.1,a,0\n", &ReadOptions::default()).unwrap_err();
-        assert_eq!(e.to_string(), "mem.csv:2:4 (column `y`): the row has 3 fields, expected 4");
+        assert_eq!(
+            e.to_string(),
+            "mem.csv:2:4 (column `y`): the row has 3 fields, expected 4"
+        );
     }
 
     #[test]
@@ -469,7 +530,11 @@ mod tests {
 
     #[test]
     fn nan_is_missing_and_duplicates_keep_the_first() {
-        let r = read_str("t,id,x,y\n0,a,1,1\n0,a,9,9\n1,a,nan,2\n2,a,inf,1\n3,a,3,3\n", &ReadOptions::default()).unwrap();
+        let r = read_str(
+            "t,id,x,y\n0,a,1,1\n0,a,9,9\n1,a,nan,2\n2,a,inf,1\n3,a,3,3\n",
+            &ReadOptions::default(),
+        )
+        .unwrap();
         let a = &r[0].tracks[0];
         assert_eq!(a.t, vec![0.0, 3.0]);
         assert_eq!(a.x, vec![1.0, 3.0]);

@@ -14,7 +14,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::csvutil::{self, Cells, Header};
-use super::{read_bytes, DataError, DataResult, Format, Location, ReadOptions, Recording, RecordingBuilder};
+use super::{
+    read_bytes, DataError, DataResult, Format, Location, ReadOptions, Recording, RecordingBuilder,
+};
 
 pub const AXES_TOWARDS_PLUS_X: [f64; 4] = [0.0, 1.0, 1.0, 0.0];
 pub const AXES_TOWARDS_MINUS_X: [f64; 4] = [0.0, -1.0, -1.0, 0.0];
@@ -53,7 +55,10 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let bytes = read_bytes(path)?;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let h = Header::new(&rec);
@@ -63,7 +68,10 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let names = h.names.clone();
     let mut out = HashMap::new();
     let mut skipped = super::ReadStats::default();
-    while rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    while rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         let cells = Cells::new(path, &rec, &names);
         let row = (|| -> DataResult<_> {
             cells.expect_len(ci.max(cd).max(cc.unwrap_or(0)) + 1)?;
@@ -72,7 +80,13 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
                 Some(1) => 1,
                 Some(2) => 2,
                 other => {
-                    return Err(cells.err(cd, format!("expected 1 or 2, found {}", other.map_or("nothing".into(), |v| v.to_string()))))
+                    return Err(cells.err(
+                        cd,
+                        format!(
+                            "expected 1 or 2, found {}",
+                            other.map_or("nothing".into(), |v| v.to_string())
+                        ),
+                    ))
                 }
             };
             let class = match cc {
@@ -95,13 +109,23 @@ fn read_frame_rate(path: &Path) -> DataResult<f64> {
     let bytes = read_bytes(path)?;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let h = Header::new(&rec);
     let cf = h.require(path, "frameRate", &["framerate"])?;
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
-        return Err(DataError::new(path, Location::line(2), "no data row after the header"));
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
+        return Err(DataError::new(
+            path,
+            Location::line(2),
+            "no data row after the header",
+        ));
     }
     let cells = Cells::new(path, &rec, &h.names);
     let r = cells.finite(cf)?;
@@ -118,7 +142,10 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
         if !p.exists() {
             return Err(DataError::file(
                 tracks,
-                format!("highD tracks file without its meta file: {} does not exist", p.display()),
+                format!(
+                    "highD tracks file without its meta file: {} does not exist",
+                    p.display()
+                ),
             ));
         }
     }
@@ -128,7 +155,10 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
     let path = tracks;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let h = Header::new(&rec);
@@ -166,9 +196,24 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
                 .opt_int(cl)?
                 .map_or(super::NO_LANE, |v| v.clamp(-1_000_000, 1_000_000) as i32);
             let Some(m) = meta.get(id) else {
-                return Err(cells.err(ci, format!("track id `{}` is not in {}", String::from_utf8_lossy(id), meta_path.display())));
+                return Err(cells.err(
+                    ci,
+                    format!(
+                        "track id `{}` is not in {}",
+                        String::from_utf8_lossy(id),
+                        meta_path.display()
+                    ),
+                ));
             };
-            Ok((frame / rate, id, x + w / 2.0, y + hh / 2.0, [w, hh], lane, m))
+            Ok((
+                frame / rate,
+                id,
+                x + w / 2.0,
+                y + hh / 2.0,
+                [w, hh],
+                lane,
+                m,
+            ))
         })();
         match row {
             Ok((t, id, x, y, size, lane, m)) => {
@@ -176,7 +221,11 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
                 let info = &mut b.tracks[tr as usize];
                 if info.direction == 0 {
                     info.direction = m.direction;
-                    info.axes = if m.direction == 1 { AXES_TOWARDS_MINUS_X } else { AXES_TOWARDS_PLUS_X };
+                    info.axes = if m.direction == 1 {
+                        AXES_TOWARDS_MINUS_X
+                    } else {
+                        AXES_TOWARDS_PLUS_X
+                    };
                 }
                 if info.size.is_none() && size.iter().all(|v| v.is_finite()) {
                     info.size = Some(size);
@@ -187,7 +236,12 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
         }
     }
     let name = recording_id(tracks).unwrap_or_else(|| super::stem(tracks));
-    let mut r = b.finish(path, name, Format::Highd, vec![tracks.to_path_buf(), meta_path, rec_path])?;
+    let mut r = b.finish(
+        path,
+        name,
+        Format::Highd,
+        vec![tracks.to_path_buf(), meta_path, rec_path],
+    )?;
     r.frame_period = Some(1.0 / rate);
     Ok(r)
 }

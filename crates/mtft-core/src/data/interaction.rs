@@ -6,15 +6,25 @@
 use std::path::Path;
 
 use super::csvutil::{self, Cells, Header};
-use super::{read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, NO_LANE};
+use super::{
+    read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
+    NO_LANE,
+};
 
 /// True when the header is an INTERACTION track file's.
 pub fn is_header(line: &[u8]) -> bool {
     let l = String::from_utf8_lossy(line).to_ascii_lowercase();
     let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y"]
-        .iter()
-        .all(|c| cols.contains(c))
+    [
+        "track_id",
+        "frame_id",
+        "timestamp_ms",
+        "agent_type",
+        "x",
+        "y",
+    ]
+    .iter()
+    .all(|c| cols.contains(c))
 }
 
 pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
@@ -25,7 +35,10 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
     let mut rdr = csvutil::reader(bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))? {
+    if !rdr
+        .read_byte_record(&mut rec)
+        .map_err(|e| csvutil::csv_error(path, e))?
+    {
         return Err(DataError::file(path, "the file is empty"));
     }
     let h = Header::new(&rec);
@@ -77,7 +90,12 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             Err(e) => b.stats.skip(opts, e)?,
         }
     }
-    let mut r = b.finish(path, stem(path), Format::Interaction, vec![path.to_path_buf()])?;
+    let mut r = b.finish(
+        path,
+        stem(path),
+        Format::Interaction,
+        vec![path.to_path_buf()],
+    )?;
     r.frame_period = Some(0.1);
     Ok(r)
 }

@@ -111,7 +111,14 @@ pub fn mask_targets_released(batch: &mut Batch, lo: f64, hi: f64, seed: u64) -> 
     let mut rng = SplitMix64::named(seed, "mask/released");
     target_rows(batch)
         .into_iter()
-        .map(|row| hide_released(&mut rng, &mut batch.observed[row * l..(row + 1) * l], lo, hi))
+        .map(|row| {
+            hide_released(
+                &mut rng,
+                &mut batch.observed[row * l..(row + 1) * l],
+                lo,
+                hi,
+            )
+        })
         .collect()
 }
 
@@ -122,7 +129,14 @@ pub fn mask_targets_exact(batch: &mut Batch, lo: f64, hi: f64, seed: u64) -> Vec
     let mut rng = SplitMix64::named(seed, &format!("mask/exact/{lo}/{hi}"));
     target_rows(batch)
         .into_iter()
-        .map(|row| hide_exact(&mut rng, &mut batch.observed[row * l..(row + 1) * l], lo, hi))
+        .map(|row| {
+            hide_exact(
+                &mut rng,
+                &mut batch.observed[row * l..(row + 1) * l],
+                lo,
+                hi,
+            )
+        })
         .collect()
 }
 
@@ -133,10 +147,14 @@ mod tests {
     #[test]
     fn released_range_matches_model_md() {
         let mut rng = SplitMix64::new(1);
-        let ks: Vec<usize> = (0..2000).map(|_| draw_hidden_count(&mut rng, 15, 0.0, 0.9)).collect();
+        let ks: Vec<usize> = (0..2000)
+            .map(|_| draw_hidden_count(&mut rng, 15, 0.0, 0.9))
+            .collect();
         assert_eq!(*ks.iter().min().unwrap(), 0);
         assert_eq!(*ks.iter().max().unwrap(), 12); // int(13.5) - 1
-        let ks: Vec<usize> = (0..2000).map(|_| draw_hidden_count(&mut rng, 15, 0.0, 0.3)).collect();
+        let ks: Vec<usize> = (0..2000)
+            .map(|_| draw_hidden_count(&mut rng, 15, 0.0, 0.3))
+            .collect();
         assert_eq!(*ks.iter().max().unwrap(), 3); // the released "(0,30%]" is 0..20%
     }
 
@@ -166,7 +184,10 @@ mod tests {
                 let missing = o.iter().filter(|&&v| v == 0).count();
                 assert_eq!(missing, m);
                 let share = missing as f64 / 15.0;
-                assert!(share > lo && share <= hi + 1e-12, "{share} not in ({lo}, {hi}]");
+                assert!(
+                    share > lo && share <= hi + 1e-12,
+                    "{share} not in ({lo}, {hi}]"
+                );
                 assert_eq!(o[3], 0);
             }
         }

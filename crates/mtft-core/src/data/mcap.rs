@@ -195,7 +195,11 @@ impl Walker<'_> {
                         Ok(frame) => {
                             b.stats.rows += frame.objects.len().saturating_sub(1) as u64;
                             if !frame.timestamp.is_finite() {
-                                let e = DataError::new(self.path, at.clone(), "message timestamp is not finite");
+                                let e = DataError::new(
+                                    self.path,
+                                    at.clone(),
+                                    "message timestamp is not finite",
+                                );
                                 b.stats.skip(self.opts, e)?;
                                 return Ok(());
                             }
@@ -205,13 +209,17 @@ impl Walker<'_> {
                                     Id::Int(v) => v.to_string(),
                                     Id::UInt(v) => v.to_string(),
                                 };
-                                let tr = b.track(id.as_bytes(), o.kind.as_deref().unwrap_or("").as_bytes());
+                                let tr = b.track(
+                                    id.as_bytes(),
+                                    o.kind.as_deref().unwrap_or("").as_bytes(),
+                                );
                                 let info = &mut b.tracks[tr as usize];
                                 info.target |= o.target.unwrap_or(false);
                                 if let Some(d) = o.direction {
                                     info.direction = d;
                                 }
-                                if let Some(a) = o.axes.filter(|a| a.iter().all(|v| v.is_finite())) {
+                                if let Some(a) = o.axes.filter(|a| a.iter().all(|v| v.is_finite()))
+                                {
                                     info.axes = a;
                                 }
                                 if let (None, Some(l), Some(w)) = (info.size, o.length, o.width) {
@@ -237,7 +245,10 @@ impl Walker<'_> {
                             let err = DataError::new(
                                 self.path,
                                 at.clone(),
-                                format!("message {} is not a valid {SCHEMA_NAME}: {e}", header.sequence),
+                                format!(
+                                    "message {} is not a valid {SCHEMA_NAME}: {e}",
+                                    header.sequence
+                                ),
                             );
                             b.stats.skip(self.opts, err)?;
                         }
@@ -248,7 +259,10 @@ impl Walker<'_> {
                     return Err(DataError::new(
                         self.path,
                         at.clone(),
-                        format!("message on channel {} which was never defined", header.channel_id),
+                        format!(
+                            "message on channel {} which was never defined",
+                            header.channel_id
+                        ),
                     ))
                 }
             },
@@ -257,7 +271,12 @@ impl Walker<'_> {
         Ok(())
     }
 
-    fn chunk(&mut self, header: ::mcap::records::ChunkHeader, data: &[u8], offset: u64) -> DataResult<()> {
+    fn chunk(
+        &mut self,
+        header: ::mcap::records::ChunkHeader,
+        data: &[u8],
+        offset: u64,
+    ) -> DataResult<()> {
         let at = Location::offset(offset);
         let path = self.path;
         let limit = MAX_CHUNK.min(MAX_RATIO * data.len() as u64 + (1 << 20));
@@ -279,15 +298,19 @@ impl Walker<'_> {
                     return Err(DataError::new(
                         path,
                         at,
-                        format!("uncompressed chunk claims {size} bytes but holds {}", data.len()),
+                        format!(
+                            "uncompressed chunk claims {size} bytes but holds {}",
+                            data.len()
+                        ),
                     ));
                 }
                 std::borrow::Cow::Borrowed(data)
             }
-            "zstd" => std::borrow::Cow::Owned(
-                zstd::bulk::decompress(data, size)
-                    .map_err(|e| DataError::new(path, at.clone(), format!("bad zstd chunk: {e}")))?,
-            ),
+            "zstd" => {
+                std::borrow::Cow::Owned(zstd::bulk::decompress(data, size).map_err(|e| {
+                    DataError::new(path, at.clone(), format!("bad zstd chunk: {e}"))
+                })?)
+            }
             "lz4" => {
                 use std::io::Read;
                 let mut out = Vec::with_capacity(size);
@@ -297,14 +320,21 @@ impl Walker<'_> {
                 std::borrow::Cow::Owned(out)
             }
             other => {
-                return Err(DataError::new(path, at, format!("chunk compressed with unsupported `{other}`")))
+                return Err(DataError::new(
+                    path,
+                    at,
+                    format!("chunk compressed with unsupported `{other}`"),
+                ))
             }
         };
         if plain.len() != size {
             return Err(DataError::new(
                 path,
                 at,
-                format!("chunk decompresses to {} bytes, its header says {size}", plain.len()),
+                format!(
+                    "chunk decompresses to {} bytes, its header says {size}",
+                    plain.len()
+                ),
             ));
         }
         // The chunk's records, with the same bounds checks as the top level.
@@ -315,12 +345,25 @@ impl Walker<'_> {
             let mut inner = at.clone();
             inner.column_name = Some(format!("chunk record {n}"));
             let Some((opcode, body)) = record_at(&plain, pos) else {
-                return Err(DataError::new(path, inner, "chunk ends in the middle of a record"));
+                return Err(DataError::new(
+                    path,
+                    inner,
+                    "chunk ends in the middle of a record",
+                ));
             };
             pos += 9 + body.len();
-            if matches!(opcode, ::mcap::records::op::SCHEMA | ::mcap::records::op::CHANNEL | ::mcap::records::op::MESSAGE) {
+            if matches!(
+                opcode,
+                ::mcap::records::op::SCHEMA
+                    | ::mcap::records::op::CHANNEL
+                    | ::mcap::records::op::MESSAGE
+            ) {
                 let rec = ::mcap::read::parse_record(opcode, body).map_err(|e| {
-                    DataError::new(path, inner.clone(), format!("malformed record (opcode {opcode:#04x}): {e}"))
+                    DataError::new(
+                        path,
+                        inner.clone(),
+                        format!("malformed record (opcode {opcode:#04x}): {e}"),
+                    )
                 })?;
                 self.record(rec, &inner)?;
             }
@@ -340,7 +383,11 @@ fn record_at(bytes: &[u8], pos: usize) -> Option<(u8, &[u8])> {
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<McapRead> {
     if !bytes.starts_with(MAGIC) {
-        return Err(DataError::new(path, Location::offset(0), "not an MCAP file (no MCAP magic at the start)"));
+        return Err(DataError::new(
+            path,
+            Location::offset(0),
+            "not an MCAP file (no MCAP magic at the start)",
+        ));
     }
     let mut w = Walker {
         path,
@@ -352,7 +399,10 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
         base: stem(path),
     };
     let error = walk(&mut w, bytes).err();
-    let mut states: Vec<ChannelState> = std::mem::take(&mut w.channels).into_values().flatten().collect();
+    let mut states: Vec<ChannelState> = std::mem::take(&mut w.channels)
+        .into_values()
+        .flatten()
+        .collect();
     states.sort_by_key(|s| s.order);
     let mut recordings = Vec::new();
     let mut error = error;
@@ -360,9 +410,15 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
         if s.builder.stats.rows == 0 {
             continue;
         }
-        match s.builder.finish(path, s.name, Format::Mcap, vec![path.to_path_buf()]) {
+        match s
+            .builder
+            .finish(path, s.name, Format::Mcap, vec![path.to_path_buf()])
+        {
             Ok(mut r) => {
-                r.prediction_time = s.metadata.get("prediction_time").and_then(|v| v.parse().ok());
+                r.prediction_time = s
+                    .metadata
+                    .get("prediction_time")
+                    .and_then(|v| v.parse().ok());
                 r.frame_period = s.metadata.get("frame_period").and_then(|v| v.parse().ok());
                 r.stats.ignored_messages = w.ignored;
                 recordings.push(r);
@@ -378,7 +434,10 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
         error = Some(DataError::file(
             path,
             if w.ignored > 0 {
-                format!("no `{SCHEMA_NAME}` messages ({} messages of other schemas ignored)", w.ignored)
+                format!(
+                    "no `{SCHEMA_NAME}` messages ({} messages of other schemas ignored)",
+                    w.ignored
+                )
             } else {
                 format!("no `{SCHEMA_NAME}` messages")
             },
@@ -409,7 +468,10 @@ fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
             return Err(DataError::new(
                 path,
                 Location::offset(pos),
-                format!("truncated: {} bytes left, a record header needs 9", len - pos),
+                format!(
+                    "truncated: {} bytes left, a record header needs 9",
+                    len - pos
+                ),
             ));
         }
         let p = pos as usize;
@@ -429,7 +491,13 @@ fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
         }
         let body = &bytes[p + 9..p + 9 + rlen as usize];
         let at = Location::offset(pos);
-        let bad = |e: ::mcap::McapError| DataError::new(path, Location::offset(pos), format!("malformed record (opcode {opcode:#04x}): {e}"));
+        let bad = |e: ::mcap::McapError| {
+            DataError::new(
+                path,
+                Location::offset(pos),
+                format!("malformed record (opcode {opcode:#04x}): {e}"),
+            )
+        };
         match opcode {
             op::SCHEMA | op::CHANNEL | op::MESSAGE => {
                 let rec = ::mcap::read::parse_record(opcode, body).map_err(bad)?;
@@ -449,7 +517,8 @@ fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
 /// Writes recordings to an MCAP file of this schema (zstd chunks), one channel per
 /// recording, one message per distinct timestamp. Written whole or not at all.
 pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
-    let bytes = to_bytes(recordings).map_err(|e| DataError::file(path, format!("cannot write MCAP: {e}")))?;
+    let bytes = to_bytes(recordings)
+        .map_err(|e| DataError::file(path, format!("cannot write MCAP: {e}")))?;
     super::write_file(path, &bytes)
 }
 
@@ -502,15 +571,23 @@ pub fn to_bytes_with(
                     kind: (!tr.kind.is_empty()).then(|| tr.kind.clone()),
                     length: tr.size.map(|s| s[0]),
                     width: tr.size.map(|s| s[1]),
-                    lane: tr.lane.get(si).copied().filter(|&l| l != NO_LANE).map(i64::from),
+                    lane: tr
+                        .lane
+                        .get(si)
+                        .copied()
+                        .filter(|&l| l != NO_LANE)
+                        .map(i64::from),
                     target: tr.target.then_some(true),
                     direction: (tr.direction != 0).then_some(tr.direction),
                     axes: (tr.axes != IDENTITY).then_some(tr.axes),
                 });
                 i += 1;
             }
-            let data = serde_json::to_vec(&FrameMsg { timestamp: t, objects })
-                .map_err(|e| ::mcap::McapError::Io(std::io::Error::other(e)))?;
+            let data = serde_json::to_vec(&FrameMsg {
+                timestamp: t,
+                objects,
+            })
+            .map_err(|e| ::mcap::McapError::Io(std::io::Error::other(e)))?;
             let ns = (t * 1e9).clamp(0.0, u64::MAX as f64) as u64;
             w.write_to_known_channel(
                 &::mcap::records::MessageHeader {

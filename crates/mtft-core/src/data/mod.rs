@@ -236,8 +236,18 @@ impl Recording {
 
     /// Earliest and latest sample time.
     pub fn time_span(&self) -> Option<(f64, f64)> {
-        let lo = self.tracks.iter().filter_map(|t| t.t.first()).copied().reduce(f64::min)?;
-        let hi = self.tracks.iter().filter_map(|t| t.t.last()).copied().reduce(f64::max)?;
+        let lo = self
+            .tracks
+            .iter()
+            .filter_map(|t| t.t.first())
+            .copied()
+            .reduce(f64::min)?;
+        let hi = self
+            .tracks
+            .iter()
+            .filter_map(|t| t.t.last())
+            .copied()
+            .reduce(f64::max)?;
         Some((lo, hi))
     }
 }
@@ -293,7 +303,13 @@ impl RecordingBuilder {
     }
 
     pub fn push(&mut self, track: u32, t: f64, x: f64, y: f64, lane: i32) {
-        self.rows.push(RawRow { t, x, y, track, lane });
+        self.rows.push(RawRow {
+            t,
+            x,
+            y,
+            track,
+            lane,
+        });
     }
 
     /// Groups, sorts and de-duplicates; fails when no usable position remains.
@@ -310,7 +326,10 @@ impl RecordingBuilder {
                 if self.stats.rows == 0 {
                     "no data rows (the file is empty or has only a header)".to_string()
                 } else {
-                    format!("no usable row ({} rows, all malformed and skipped)", self.stats.rows)
+                    format!(
+                        "no usable row ({} rows, all malformed and skipped)",
+                        self.stats.rows
+                    )
                 },
             ));
         }
@@ -348,7 +367,10 @@ impl RecordingBuilder {
                     m += 1;
                 }
                 let group = &rows[k..m];
-                let finite = group.iter().filter(|r| r.x.is_finite() && r.y.is_finite()).count();
+                let finite = group
+                    .iter()
+                    .filter(|r| r.x.is_finite() && r.y.is_finite())
+                    .count();
                 stats.non_finite += (group.len() - finite) as u64;
                 if let Some(r) = group.iter().find(|r| r.x.is_finite() && r.y.is_finite()) {
                     stats.duplicates += (finite - 1) as u64;
@@ -404,7 +426,12 @@ pub fn read_input(input: &Input, opts: &ReadOptions) -> DataResult<Vec<Recording
 
 /// Parses in-memory bytes as `format`; `path` only names the source in errors and
 /// recording names. highD needs its meta files and is read from disk only.
-pub fn read_from_bytes(format: Format, path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Vec<Recording>> {
+pub fn read_from_bytes(
+    format: Format,
+    path: &Path,
+    bytes: &[u8],
+    opts: &ReadOptions,
+) -> DataResult<Vec<Recording>> {
     if bytes.is_empty() {
         return Err(DataError::file(path, "the file is empty"));
     }
@@ -420,7 +447,10 @@ pub fn read_from_bytes(format: Format, path: &Path, bytes: &[u8], opts: &ReadOpt
                 None => Ok(r.recordings),
             }
         }
-        Format::Highd => Err(DataError::file(path, "highD is read from its three files on disk")),
+        Format::Highd => Err(DataError::file(
+            path,
+            "highD is read from its three files on disk",
+        )),
     }
 }
 

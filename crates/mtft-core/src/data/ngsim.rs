@@ -22,13 +22,30 @@ use std::path::Path;
 use csv::{ByteRecord, Position};
 
 use super::csvutil::{self, Cells, Header};
-use super::{read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, FEET};
+use super::{
+    read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, FEET,
+};
 
 /// Column names of the 18-column layout, in order.
 pub const COLUMNS: [&str; 18] = [
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
-    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
-    "Following", "Space_Headway", "Time_Headway",
+    "Vehicle_ID",
+    "Frame_ID",
+    "Total_Frames",
+    "Global_Time",
+    "Local_X",
+    "Local_Y",
+    "Global_X",
+    "Global_Y",
+    "v_Length",
+    "v_Width",
+    "v_Class",
+    "v_Vel",
+    "v_Acc",
+    "Lane_ID",
+    "Preceding",
+    "Following",
+    "Space_Headway",
+    "Time_Headway",
 ];
 
 /// True when the first line is an NGSIM CSV header.
@@ -50,7 +67,9 @@ fn split_fields(line: &[u8]) -> Vec<&[u8]> {
     if line.contains(&b',') {
         line.split(|&c| c == b',').map(|f| f.trim_ascii()).collect()
     } else {
-        line.split(|c| c.is_ascii_whitespace()).filter(|f| !f.is_empty()).collect()
+        line.split(|c| c.is_ascii_whitespace())
+            .filter(|f| !f.is_empty())
+            .collect()
     }
 }
 
@@ -77,7 +96,13 @@ const FIXED: Cols = Cols {
     lane: 13,
 };
 
-fn row(b: &mut RecordingBuilder, cells: &Cells, c: Cols, needed: usize, opts: &ReadOptions) -> DataResult<()> {
+fn row(
+    b: &mut RecordingBuilder,
+    cells: &Cells,
+    c: Cols,
+    needed: usize,
+    opts: &ReadOptions,
+) -> DataResult<()> {
     b.stats.rows += 1;
     let parsed = (|| -> DataResult<_> {
         cells.expect_len(needed)?;
@@ -113,7 +138,11 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Vec<Recording>> {
     read_from(path, &bytes, opts)
 }
 
-pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Vec<Recording>> {
+pub(crate) fn read_from(
+    path: &Path,
+    bytes: &[u8],
+    opts: &ReadOptions,
+) -> DataResult<Vec<Recording>> {
     let first = csvutil::first_line(bytes);
     let mut builders: BTreeMap<Vec<u8>, (usize, RecordingBuilder)> = BTreeMap::new();
     let mut order = 0usize;
@@ -121,7 +150,8 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
     if is_header(first) {
         let mut rdr = csvutil::reader(bytes, b',', false);
         let mut rec = ByteRecord::new();
-        rdr.read_byte_record(&mut rec).map_err(|e| csvutil::csv_error(path, e))?;
+        rdr.read_byte_record(&mut rec)
+            .map_err(|e| csvutil::csv_error(path, e))?;
         let h = Header::new(&rec);
         let c = Cols {
             id: h.require(path, "Vehicle_ID", &["vehicle_id"])?,
@@ -135,10 +165,20 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
         };
         let loc = h.find(&["location"]);
         has_location = loc.is_some();
-        let needed = [c.id, c.time, c.x, c.y, c.length, c.width, c.class, c.lane, loc.unwrap_or(0)]
-            .into_iter()
-            .max()
-            .unwrap_or(0)
+        let needed = [
+            c.id,
+            c.time,
+            c.x,
+            c.y,
+            c.length,
+            c.width,
+            c.class,
+            c.lane,
+            loc.unwrap_or(0),
+        ]
+        .into_iter()
+        .max()
+        .unwrap_or(0)
             + 1;
         let names: Vec<String> = h
             .names
@@ -164,7 +204,13 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
                 order += 1;
                 (order, lanes())
             });
-            row(&mut entry.1, &Cells::new(path, &rec, &names), c, needed, opts)?;
+            row(
+                &mut entry.1,
+                &Cells::new(path, &rec, &names),
+                c,
+                needed,
+                opts,
+            )?;
         }
     } else {
         let names: Vec<String> = COLUMNS.iter().map(|c| c.to_string()).collect();
@@ -191,7 +237,10 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
         builders.insert(Vec::new(), (1, b));
     }
     if builders.values().all(|(_, b)| b.stats.rows == 0) {
-        return Err(DataError::file(path, "no data rows (the file is empty or has only a header)"));
+        return Err(DataError::file(
+            path,
+            "no data rows (the file is empty or has only a header)",
+        ));
     }
     let base = stem(path);
     let mut out = Vec::new();
@@ -232,6 +281,9 @@ mod tests {
         assert_eq!(t.kind, "2");
         let bad = text.replace("103.0", "1o3.0");
         let e = read_from(Path::new("t.txt"), bad.as_bytes(), &ReadOptions::default()).unwrap_err();
-        assert_eq!(e.to_string(), "t.txt:2:6 (column `Local_Y`): not a number: `1o3.0`");
+        assert_eq!(
+            e.to_string(),
+            "t.txt:2:6 (column `Local_Y`): not a number: `1o3.0`"
+        );
     }
 }

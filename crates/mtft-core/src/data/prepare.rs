@@ -126,10 +126,19 @@ fn process(input: &Input, seq_split: Option<u8>, opts: &PrepareOptions) -> DataR
         unit.build.add(&stats);
         let vehicle_split = match (opts.split, seq_split) {
             (Some(f), None) => {
-                let mut ids: Vec<(&str, usize)> =
-                    rec.tracks.iter().enumerate().map(|(i, t)| (t.id.as_str(), i)).collect();
+                let mut ids: Vec<(&str, usize)> = rec
+                    .tracks
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| (t.id.as_str(), i))
+                    .collect();
                 ids.sort();
-                let a = split::assign(ids.len(), f, opts.seed, &format!("split/vehicle/{}", rec.name));
+                let a = split::assign(
+                    ids.len(),
+                    f,
+                    opts.seed,
+                    &format!("split/vehicle/{}", rec.name),
+                );
                 let mut by_track = vec![0u8; rec.tracks.len()];
                 for (rank, &(_, i)) in ids.iter().enumerate() {
                     by_track[i] = a[rank];
@@ -177,7 +186,10 @@ impl Writer<'_> {
             .write(&path)
             .map_err(|e| DataError::file(&path, format!("cannot write the batch: {e}")))?;
         self.files.push(OutputFile {
-            file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+            file: path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
             path,
             split: name.to_string(),
             scenes: scenes.len(),
@@ -200,7 +212,10 @@ fn is_batch_name(name: &str) -> bool {
 }
 
 /// Runs the whole preparation. `progress(done, total)` is called after each group.
-pub fn prepare(opts: &PrepareOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> DataResult<PrepareReport> {
+pub fn prepare(
+    opts: &PrepareOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> DataResult<PrepareReport> {
     opts.build
         .validate()
         .map_err(|e| DataError::file(Path::new("options"), e))?;
@@ -326,7 +341,11 @@ pub fn prepare(opts: &PrepareOptions, progress: &(dyn Fn(usize, usize) + Sync)) 
         .map(|n| {
             (
                 n.to_string(),
-                w.files.iter().filter(|f| f.split == *n).map(|f| f.scenes).sum(),
+                w.files
+                    .iter()
+                    .filter(|f| f.split == *n)
+                    .map(|f| f.scenes)
+                    .sum(),
             )
         })
         .collect();
@@ -367,12 +386,17 @@ fn write_manifest(opts: &PrepareOptions, report: &PrepareReport) -> DataResult<(
     let path = opts.out_dir.join("manifest.json");
     let m = Manifest {
         mtft_version: crate::VERSION,
-        inputs: opts.inputs.iter().map(|p| p.display().to_string()).collect(),
+        inputs: opts
+            .inputs
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect(),
         split: opts.split.map(|f| f.to_string()),
         seed: opts.seed,
         builder: serde_json::from_str(&opts.build.to_json()).unwrap_or_default(),
         report,
     };
-    let text = serde_json::to_string_pretty(&m).map_err(|e| DataError::file(&path, e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(&m).map_err(|e| DataError::file(&path, e.to_string()))?;
     super::write_file(&path, format!("{text}\n").as_bytes())
 }

@@ -71,7 +71,12 @@ pub fn frame_period(rec: &Recording) -> Option<f64> {
 
 impl Rule {
     /// The default rule for a recording resampled at step `dt`, with overrides.
-    pub fn for_recording(rec: &Recording, dt: f64, tolerance: Option<f64>, max_gap: Option<f64>) -> Rule {
+    pub fn for_recording(
+        rec: &Recording,
+        dt: f64,
+        tolerance: Option<f64>,
+        max_gap: Option<f64>,
+    ) -> Rule {
         let p = frame_period(rec).unwrap_or(dt);
         Rule {
             tolerance: tolerance.unwrap_or((0.25 * dt).min(0.5 * p)),
@@ -106,7 +111,9 @@ impl Resampled {
 
     /// Position at step `k` when observed.
     pub fn at(&self, k: i64) -> Option<[f64; 2]> {
-        self.idx(k).filter(|&i| self.observed[i]).map(|i| [self.x[i], self.y[i]])
+        self.idx(k)
+            .filter(|&i| self.observed[i])
+            .map(|i| [self.x[i], self.y[i]])
     }
 
     pub fn lane_at(&self, k: i64) -> i32 {
@@ -251,22 +258,40 @@ mod tests {
     #[test]
     fn downsamples_exactly_and_marks_gaps() {
         // 25 Hz with frames 10..=14 missing, resampled to 5 Hz.
-        let t: Vec<f64> = (0..40).filter(|f| !(10..15).contains(f)).map(|f| f as f64 / 25.0).collect();
+        let t: Vec<f64> = (0..40)
+            .filter(|f| !(10..15).contains(f))
+            .map(|f| f as f64 / 25.0)
+            .collect();
         let tr = track(&t);
-        let grid = Grid { anchor: 0.0, dt: 0.2 };
-        let rule = Rule { tolerance: 0.02, max_gap: 0.06 };
+        let grid = Grid {
+            anchor: 0.0,
+            dt: 0.2,
+        };
+        let rule = Rule {
+            tolerance: 0.02,
+            max_gap: 0.06,
+        };
         let r = resample(&tr, grid, rule).unwrap();
         assert_eq!(r.first, 0);
         // grid steps 0..=7 are frames 0,5,10,15,...; frame 10 is missing.
-        assert_eq!(r.observed, vec![true, true, false, true, true, true, true, true]);
+        assert_eq!(
+            r.observed,
+            vec![true, true, false, true, true, true, true, true]
+        );
         assert!((r.x[1] - 2.0).abs() < 1e-12);
     }
 
     #[test]
     fn jitter_is_interpolated_and_gaps_are_not_bridged() {
         let tr = track(&[0.0, 0.103, 0.198, 0.5, 0.61]);
-        let grid = Grid { anchor: 0.0, dt: 0.1 };
-        let rule = Rule { tolerance: 0.025, max_gap: 0.15 };
+        let grid = Grid {
+            anchor: 0.0,
+            dt: 0.1,
+        };
+        let rule = Rule {
+            tolerance: 0.025,
+            max_gap: 0.15,
+        };
         let r = resample(&tr, grid, rule).unwrap();
         assert_eq!(r.first, 0);
         assert_eq!(r.observed, vec![true, true, true, false, false, true, true]);

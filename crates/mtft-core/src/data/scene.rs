@@ -150,7 +150,9 @@ impl FromStr for TargetRule {
                     .map(str::to_string)
                     .collect();
                 if ids.is_empty() {
-                    return Err(format!("targets `{s}`: expected auto, dataset, all, incomplete or ids:ID,ID,..."));
+                    return Err(format!(
+                        "targets `{s}`: expected auto, dataset, all, incomplete or ids:ID,ID,..."
+                    ));
                 }
                 TargetRule::Ids(ids)
             }
@@ -165,7 +167,11 @@ impl fmt::Display for TargetRule {
             TargetRule::Dataset => f.write_str("dataset"),
             TargetRule::All => f.write_str("all"),
             TargetRule::Incomplete => f.write_str("incomplete"),
-            TargetRule::Ids(ids) => write!(f, "ids:{}", ids.iter().cloned().collect::<Vec<_>>().join(",")),
+            TargetRule::Ids(ids) => write!(
+                f,
+                "ids:{}",
+                ids.iter().cloned().collect::<Vec<_>>().join(",")
+            ),
         }
     }
 }
@@ -188,7 +194,9 @@ impl FromStr for NeighbourRule {
             "auto" => Ok(NeighbourRule::Auto),
             "lanes" | "lane" => Ok(NeighbourRule::Lanes),
             "radius" => Ok(NeighbourRule::Radius),
-            _ => Err(format!("unknown neighbour rule `{s}` (expected auto, lanes or radius)")),
+            _ => Err(format!(
+                "unknown neighbour rule `{s}` (expected auto, lanes or radius)"
+            )),
         }
     }
 }
@@ -261,7 +269,9 @@ impl BuildOptions {
     }
 
     pub fn stride_steps(&self) -> usize {
-        self.stride.unwrap_or(self.preset.rate_hz().round() as usize).max(1)
+        self.stride
+            .unwrap_or(self.preset.rate_hz().round() as usize)
+            .max(1)
     }
 
     pub fn neighbour_rule(&self) -> NeighbourRule {
@@ -284,18 +294,25 @@ impl BuildOptions {
             ("min speed change (km/h)", self.min_speed_change_kmh),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("{name} must be a non-negative number of metres, got {v}"));
+                return Err(format!(
+                    "{name} must be a non-negative number of metres, got {v}"
+                ));
             }
         }
         for (name, v) in [("tolerance", self.tolerance), ("max gap", self.max_gap)] {
             if let Some(v) = v {
                 if !(v.is_finite() && v >= 0.0) {
-                    return Err(format!("{name} must be a non-negative number of seconds, got {v}"));
+                    return Err(format!(
+                        "{name} must be a non-negative number of seconds, got {v}"
+                    ));
                 }
             }
         }
         if self.min_history.is_some_and(|m| m > self.history_len) {
-            return Err(format!("min history exceeds the history length {}", self.history_len));
+            return Err(format!(
+                "min history exceeds the history length {}",
+                self.history_len
+            ));
         }
         Ok(())
     }
@@ -329,7 +346,11 @@ impl BuildOptions {
             rate_hz: self.preset.rate_hz(),
             history_len: self.history_len,
             future_len: self.future_len,
-            targets: if incomplete { "incomplete".to_string() } else { self.targets.to_string() },
+            targets: if incomplete {
+                "incomplete".to_string()
+            } else {
+                self.targets.to_string()
+            },
             neighbours: self.neighbour_rule(),
             max_neighbours: self.max_neighbours,
             radius_m: self.radius,
@@ -447,7 +468,10 @@ impl SelectionStats {
 
 /// True for an OTHERS track: not the dataset target, object type not AGENT/AV/EGO.
 pub fn is_others(tr: &super::Track) -> bool {
-    !tr.target && !["AGENT", "AV", "EGO"].iter().any(|k| tr.kind.eq_ignore_ascii_case(k))
+    !tr.target
+        && !["AGENT", "AV", "EGO"]
+            .iter()
+            .any(|k| tr.kind.eq_ignore_ascii_case(k))
 }
 
 /// Why the `incomplete` rule rejects a track that is observed in the history window.
@@ -484,7 +508,10 @@ pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Opt
     let future: Option<Vec<[f64; 2]>> = (k0 + 1..=k0 + t).map(|k| rs.at(k)).collect();
     let future = future?;
     let b = (a - SPEED_WINDOW).max(w0)..a;
-    let b = b.clone().find(|&k| rs.is_observed(k)).or_else(|| rs.last_observed_in(w0, a - 1));
+    let b = b
+        .clone()
+        .find(|&k| rs.is_observed(k))
+        .or_else(|| rs.last_observed_in(w0, a - 1));
     let mut heading = None;
     // Speed at the prediction time; unknown with a single observed history step.
     let mut v0 = None;
@@ -506,7 +533,10 @@ pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Opt
     let w = SPEED_WINDOW.min(t - 1).max(1) as usize;
     let speeds: Vec<f64> = (0..future.len().saturating_sub(w))
         .map(|j| {
-            let d = [future[j + w][0] - future[j][0], future[j + w][1] - future[j][1]];
+            let d = [
+                future[j + w][0] - future[j][0],
+                future[j + w][1] - future[j][1],
+            ];
             let v = match heading {
                 Some(h) => d[0] * h[0] + d[1] * h[1],
                 None => d[0].hypot(d[1]),
@@ -519,7 +549,11 @@ pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Opt
         None => {
             let hi = speeds.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let lo = speeds.iter().copied().fold(f64::INFINITY, f64::min);
-            if speeds.is_empty() { 0.0 } else { hi - lo }
+            if speeds.is_empty() {
+                0.0
+            } else {
+                hi - lo
+            }
         }
     };
     Some(Motion {
@@ -531,7 +565,11 @@ pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Opt
 }
 
 /// The `incomplete` rule's verdict on a track observed in the history window.
-fn incomplete_verdict(rs: &resample::Resampled, k0: i64, opts: &BuildOptions) -> Result<Motion, Reject> {
+fn incomplete_verdict(
+    rs: &resample::Resampled,
+    k0: i64,
+    opts: &BuildOptions,
+) -> Result<Motion, Reject> {
     let (l, t) = (opts.history_len as i64, opts.future_len as i64);
     if rs.count_observed_in(k0 - l + 1, k0) >= opts.history_len {
         return Err(Reject::HistoryComplete);
@@ -581,7 +619,11 @@ fn sub_track(tr: &super::Track, a: usize, b: usize) -> super::Track {
         t: tr.t[a..b].to_vec(),
         x: tr.x[a..b].to_vec(),
         y: tr.y[a..b].to_vec(),
-        lane: if tr.lane.len() == tr.t.len() { tr.lane[a..b].to_vec() } else { Vec::new() },
+        lane: if tr.lane.len() == tr.t.len() {
+            tr.lane[a..b].to_vec()
+        } else {
+            Vec::new()
+        },
     }
 }
 
@@ -669,7 +711,11 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
     let (start, end, stride) = if rec.prediction_time.is_some() {
         (0i64, 0i64, 1i64)
     } else {
-        (k_first.saturating_add(l - 1), k_last.saturating_sub(t_len), opts.stride_steps() as i64)
+        (
+            k_first.saturating_add(l - 1),
+            k_last.saturating_sub(t_len),
+            opts.stride_steps() as i64,
+        )
     };
     let min_hist = opts.min_history.unwrap_or(opts.history_len);
     let neighbour_rule = opts.neighbour_rule();
@@ -814,10 +860,16 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
                     }
                 }
             }
-            chosen.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.cmp(&y.2)));
+            chosen.sort_by(|x, y| {
+                x.0.total_cmp(&y.0)
+                    .then(x.1.total_cmp(&y.1))
+                    .then(x.2.cmp(&y.2))
+            });
             chosen.truncate(opts.max_neighbours);
             // (track, piece) of each row, target first.
-            let rows: Vec<(usize, usize)> = std::iter::once((ti, c.piece)).chain(chosen.iter().map(|c| (c.2, c.3))).collect();
+            let rows: Vec<(usize, usize)> = std::iter::once((ti, c.piece))
+                .chain(chosen.iter().map(|c| (c.2, c.3)))
+                .collect();
             let lu = opts.history_len;
             let mut history = vec![0f32; rows.len() * lu * 2];
             let mut observed = vec![0u8; rows.len() * lu];
@@ -844,7 +896,10 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             scenes.push(Scene {
                 recording: rec.name.clone(),
                 source: source.clone(),
-                rows: rows.iter().map(|&(i, _)| rec.tracks[i].id.clone()).collect(),
+                rows: rows
+                    .iter()
+                    .map(|&(i, _)| rec.tracks[i].id.clone())
+                    .collect(),
                 target_index: ti,
                 time: grid.time(k0),
                 origin,
@@ -881,11 +936,15 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
             }
         }
         if matches!(rule_t, TargetRule::Dataset | TargetRule::Ids(_)) {
-            let wanted = rec.tracks.iter().enumerate().filter(|(_, t)| match &rule_t {
-                TargetRule::Dataset => t.target,
-                TargetRule::Ids(ids) => ids.contains(&t.id),
-                _ => false,
-            });
+            let wanted = rec
+                .tracks
+                .iter()
+                .enumerate()
+                .filter(|(_, t)| match &rule_t {
+                    TargetRule::Dataset => t.target,
+                    TargetRule::Ids(ids) => ids.contains(&t.id),
+                    _ => false,
+                });
             for (i, _) in wanted {
                 if !candidates.iter().any(|c| c.track == i) && rec.prediction_time.is_some() {
                     stats.target_unobserved += 1;
@@ -931,11 +990,21 @@ pub fn to_batch(scenes: &[Scene], opts: &BuildOptions, split: &str) -> Batch {
     m.insert(keys::SCENE_SOURCES.to_string(), json(&scene_sources));
     m.insert(
         keys::RECORDINGS.to_string(),
-        json(&scenes.iter().map(|s| s.recording.as_str()).collect::<Vec<_>>()),
+        json(
+            &scenes
+                .iter()
+                .map(|s| s.recording.as_str())
+                .collect::<Vec<_>>(),
+        ),
     );
     m.insert(
         keys::TARGET_IDS.to_string(),
-        json(&scenes.iter().map(|s| s.rows[0].as_str()).collect::<Vec<_>>()),
+        json(
+            &scenes
+                .iter()
+                .map(|s| s.rows[0].as_str())
+                .collect::<Vec<_>>(),
+        ),
     );
     m.insert(
         keys::ROW_IDS.to_string(),
@@ -950,7 +1019,16 @@ pub fn to_batch(scenes: &[Scene], opts: &BuildOptions, split: &str) -> Batch {
         json(
             &scenes
                 .iter()
-                .map(|s| [s.origin[0], s.origin[1], s.axes[0], s.axes[1], s.axes[2], s.axes[3]])
+                .map(|s| {
+                    [
+                        s.origin[0],
+                        s.origin[1],
+                        s.axes[0],
+                        s.axes[1],
+                        s.axes[2],
+                        s.axes[3],
+                    ]
+                })
                 .collect::<Vec<_>>(),
         ),
     );

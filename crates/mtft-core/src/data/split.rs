@@ -78,7 +78,9 @@ impl FromStr for SplitBy {
             "auto" => Ok(SplitBy::Auto),
             "vehicle" | "track" => Ok(SplitBy::Vehicle),
             "sequence" | "file" => Ok(SplitBy::Sequence),
-            _ => Err(format!("unknown split key `{s}` (expected auto, vehicle or sequence)")),
+            _ => Err(format!(
+                "unknown split key `{s}` (expected auto, vehicle or sequence)"
+            )),
         }
     }
 }
@@ -113,7 +115,10 @@ mod tests {
         assert_eq!((count(0), count(1), count(2)), (70, 10, 20));
         assert_eq!(a, assign(100, Fractions::default(), 7, "s"));
         assert_ne!(a, assign(100, Fractions::default(), 8, "s"));
-        assert_eq!("70/10/20".parse::<Fractions>().unwrap(), Fractions::default());
+        assert_eq!(
+            "70/10/20".parse::<Fractions>().unwrap(),
+            Fractions::default()
+        );
         assert!("70/30".parse::<Fractions>().is_err());
     }
 }

@@ -21,7 +21,11 @@ pub fn fixture_weights(config: &Config, seed: u64) -> HashMap<String, Tensor> {
     let shapes = config.tensor_shapes();
     let fan_in = |name: &str| -> usize {
         let weight = name.replace(".bias", ".weight");
-        let shape = &shapes.iter().find(|(n, _)| *n == weight).expect("weight of bias").1;
+        let shape = &shapes
+            .iter()
+            .find(|(n, _)| *n == weight)
+            .expect("weight of bias")
+            .1;
         shape[1]
     };
     shapes
@@ -30,7 +34,11 @@ pub fn fixture_weights(config: &Config, seed: u64) -> HashMap<String, Tensor> {
             let s = seed ^ fnv1a64(name);
             let count: usize = shape.iter().product();
             let (offset, scale) = if name.contains("layer_norm") {
-                if name.ends_with(".weight") { (1.0, 0.2) } else { (0.0, 0.1) }
+                if name.ends_with(".weight") {
+                    (1.0, 0.2)
+                } else {
+                    (0.0, 0.1)
+                }
             } else if name.starts_with("dec_LT.") {
                 (0.0, 1.0 / (config.hidden as f64).sqrt())
             } else {
@@ -43,7 +51,10 @@ pub fn fixture_weights(config: &Config, seed: u64) -> HashMap<String, Tensor> {
                     (offset + r * scale) as f32
                 })
                 .collect();
-            (name.clone(), Tensor::from_vec(values, shape.as_slice(), &Device::Cpu).unwrap())
+            (
+                name.clone(),
+                Tensor::from_vec(values, shape.as_slice(), &Device::Cpu).unwrap(),
+            )
         })
         .collect()
 }
@@ -77,7 +88,11 @@ pub fn read_case(path: &std::path::Path) -> Case {
         config: serde_json::from_str(&meta["mtft.config"]).unwrap(),
         weight_seed: meta["weight_seed"].parse().unwrap(),
         history: f32s("history"),
-        observed: tensors["observed"].flatten_all().unwrap().to_vec1::<u8>().unwrap(),
+        observed: tensors["observed"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<u8>()
+            .unwrap(),
         scene_sizes: tensors["scene_sizes"]
             .to_vec1::<i64>()
             .unwrap()
@@ -92,5 +107,8 @@ pub fn read_case(path: &std::path::Path) -> Case {
 
 pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "length mismatch");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
