@@ -143,6 +143,13 @@ fn metrics_of_hand_made_predictions_equal_the_hand_computed_values() {
             // Per-step at step 5: sqrt((25 + 0) / 2); at step 10: sqrt((25 + 100) / 2).
             close(num(r, "per_step_rmse_1s"), step1);
             close(num(r, "per_step_rmse_2s"), step2);
+            // ADE, FDE, MR over the first 1 s: scene 0 is off by 5 m, scene 1 exact.
+            close(num(r, "ade_1s"), 2.5);
+            close(num(r, "fde_1s"), 2.5);
+            close(num(r, "mr_1s"), 0.5);
+            close(num(r, "ade_2s"), 5.0);
+            close(num(r, "fde_2s"), 7.5);
+            close(num(r, "mr_2s"), 1.0);
             close(num(r, "ade"), 5.0); // (5 + (0 * 5 + 10 * 5) / 10) / 2
             close(num(r, "fde"), 7.5); // (5 + 10) / 2
             close(num(r, "mr"), 1.0); // both above 2 m

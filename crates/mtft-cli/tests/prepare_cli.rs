@@ -287,3 +287,54 @@ fn generic_csv_flags_choose_columns_and_units() {
     // 3 ft per 0.1 s: the first future step is 0.9144 m ahead.
     assert!((b.future.as_ref().unwrap()[0] - 0.9144).abs() < 1e-5);
 }
+
+#[test]
+fn iargoverse_plot_draws_the_missing_share_histogram() {
+    let out = tempfile::tempdir().unwrap();
+    let svg = out.path().join("fig4.svg");
+    let dir = out.path().join("prepared");
+    let argoverse = logs().join("argoverse1");
+    let o = run(&[
+        "prepare",
+        argoverse.to_str().unwrap(),
+        "--preset",
+        "iargoverse",
+        "-o",
+        dir.to_str().unwrap(),
+        "--split",
+        "none",
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    let drawn = std::fs::read_to_string(&svg).unwrap();
+    // The fixture gives one incomplete target, in the 0-10% bin (its text histogram too).
+    assert!(
+        stdout.contains("1 selected of 201 tracks examined"),
+        "{stdout}"
+    );
+    assert!(
+        drawn.starts_with("<svg") && drawn.contains(">1 (100.0%)<") && drawn.contains(">0-10%<"),
+        "{drawn}"
+    );
+    // Another target rule has no such histogram: refused before anything is written.
+    let other = out.path().join("other");
+    let o = run(&[
+        "prepare",
+        argoverse.to_str().unwrap(),
+        "--preset",
+        "argoverse",
+        "-o",
+        other.to_str().unwrap(),
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        text(&o).1.contains("--plot draws the missing shares"),
+        "{}",
+        text(&o).1
+    );
+    assert!(!other.exists());
+}

@@ -140,6 +140,11 @@ pub struct Config {
     pub heads: usize,
     /// Dropout probability of the decoder MLP (training only).
     pub dropout: f64,
+    /// Rotate each scene to its target's heading before the forward pass and the
+    /// prediction back after it ([`crate::heading`]). Ours, not the release's: false
+    /// for the authors' checkpoints, true for the models this project trains.
+    #[serde(default)]
+    pub align_heading: bool,
 }
 
 impl Config {
@@ -159,11 +164,17 @@ impl Config {
             hidden: 128,
             heads: 5,
             dropout,
+            align_heading: false,
         }
     }
 
     pub fn with_variant(mut self, variant: Variant) -> Self {
         self.variant = variant;
+        self
+    }
+
+    pub fn with_align_heading(mut self, align: bool) -> Self {
+        self.align_heading = align;
         self
     }
 

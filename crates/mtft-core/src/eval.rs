@@ -743,15 +743,12 @@ impl EvalTable {
         };
         let cols: Vec<String> = self.horizons_s.iter().map(|&h| secs(h)).collect();
         type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
-        let tables: [(&str, Pick); 2] = [
-            (
-                "Paper RMSE (m): cumulative over the first k seconds, per coordinate",
-                |m| m.paper_rmse,
-            ),
-            (
-                "Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)",
-                |m| m.per_step_rmse,
-            ),
+        let tables: [(&str, Pick); 5] = [
+            ("Paper RMSE (m): cumulative over the first k seconds, per coordinate", |m| m.paper_rmse),
+            ("Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)", |m| m.per_step_rmse),
+            ("ADE (m) over the first k seconds (the paper's Table II, IArgoverse rows)", |m| m.ade),
+            ("FDE (m) at k seconds", |m| m.fde),
+            ("MR at k seconds: share of scenes whose error at k seconds exceeds the miss threshold", |m| m.miss_rate),
         ];
         for (title, pick) in tables {
             let _ = writeln!(s, "\n{title}");
@@ -809,7 +806,7 @@ impl EvalTable {
 
     /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,seed,model,scenes,
     /// excluded,missing_share_mean,_min,_max,paper_rmse_1s,...,per_step_rmse_1s,...,
-    /// ade,fde,mr`. `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
+    /// ade_1s,...,fde_1s,...,mr_1s,...,ade,fde,mr` (the last three over the whole future). `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
     /// and `bucket_hi` its shares (empty for the as-observed row). Full precision; empty
     /// cells where a row has no scene or a horizon is beyond the future.
     pub fn to_csv(&self) -> String {
@@ -825,8 +822,10 @@ impl EvalTable {
         for &h in &self.horizons_s {
             let _ = write!(s, ",paper_rmse_{}", tag(h));
         }
-        for &h in &self.horizons_s {
-            let _ = write!(s, ",per_step_rmse_{}", tag(h));
+        for name in ["per_step_rmse", "ade", "fde", "mr"] {
+            for &h in &self.horizons_s {
+                let _ = write!(s, ",{name}_{}", tag(h));
+            }
         }
         s.push_str(",ade,fde,mr\n");
         for r in &self.rows {
@@ -848,7 +847,13 @@ impl EvalTable {
                 r.missing_share_max
             );
             type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
-            let picks: [Pick; 2] = [|m| m.paper_rmse, |m| m.per_step_rmse];
+            let picks: [Pick; 5] = [
+                |m| m.paper_rmse,
+                |m| m.per_step_rmse,
+                |m| m.ade,
+                |m| m.fde,
+                |m| m.miss_rate,
+            ];
             for pick in picks {
                 for &h in &self.horizons_s {
                     match r.metrics.as_ref().and_then(|m| m.at(h)) {

@@ -22,6 +22,7 @@ pub mod encoder;
 pub mod error;
 pub mod eval;
 pub mod foxglove;
+pub mod heading;
 pub mod interaction;
 pub mod masks;
 pub mod metrics;

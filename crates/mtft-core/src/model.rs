@@ -19,6 +19,7 @@ use crate::crmf::{MultiScaleFusion, TemporalHead};
 use crate::decoder::Decoder;
 use crate::encoder::TemporalEncoder;
 use crate::error::{Error, Result};
+use crate::heading;
 use crate::interaction::{Interaction, SceneIndex};
 use crate::masks::{scale_mask, BatchMasks};
 use crate::nn::{Linear, Mode};
@@ -213,6 +214,15 @@ impl Mtft {
         // Check the whole batch first, so that errors name rows of the caller's batch.
         self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
+        // A heading-aligned model sees each scene turned to its target's heading.
+        let aligned = self.config.align_heading.then(|| {
+            let mut turned = history.to_vec();
+            let headings = heading::align(&mut turned, observed, scene_sizes, l, None);
+            (turned, headings)
+        });
+        let history = aligned
+            .as_ref()
+            .map_or(history, |(turned, _)| turned.as_slice());
         let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
         let (mut first_scene, mut first_row) = (0, 0);
         while first_scene < scene_sizes.len() {
@@ -237,6 +247,9 @@ impl Mtft {
                     .to_vec1::<f32>()?,
             );
             (first_scene, first_row) = (end, range.end);
+        }
+        if let Some((_, headings)) = &aligned {
+            heading::restore(&mut prediction, headings);
         }
         Ok(prediction)
     }

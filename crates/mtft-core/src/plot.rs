@@ -291,6 +291,79 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
     Ok(s)
 }
 
+/// A bar chart of counts per bin (the paper's Fig. 4: selected targets per missing
+/// share), one bar per `labels[i]`, with each bar's count and share above it.
+pub fn histogram_svg(title: &str, labels: &[String], counts: &[u64]) -> String {
+    let (w, h) = (640.0, 360.0);
+    let (left, right, top, bottom) = (56.0, 16.0, 40.0, 56.0);
+    let total: u64 = counts.iter().sum();
+    let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
+    let n = counts.len().max(1) as f64;
+    let slot = (w - left - right) / n;
+    let plot_h = h - top - bottom;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" viewBox="0 0 {w:.0} {h:.0}" font-family="sans-serif" font-size="11">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    let _ = writeln!(
+        s,
+        r#"<text x="{:.2}" y="22" text-anchor="middle" font-size="13">{}</text>"#,
+        w / 2.0,
+        esc(title)
+    );
+    let base = top + plot_h;
+    let _ = writeln!(
+        s,
+        r#"<line x1="{left:.2}" y1="{base:.2}" x2="{:.2}" y2="{base:.2}" stroke="black"/><line x1="{left:.2}" y1="{top:.2}" x2="{left:.2}" y2="{base:.2}" stroke="black"/>"#,
+        w - right
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="16" y="{:.2}" transform="rotate(-90 16 {:.2})" text-anchor="middle">scenes</text>"#,
+        top + plot_h / 2.0,
+        top + plot_h / 2.0
+    );
+    for (i, (&c, label)) in counts.iter().zip(labels).enumerate() {
+        let bh = plot_h * c as f64 / max;
+        let x = left + slot * i as f64;
+        let _ = writeln!(
+            s,
+            r#"<rect x="{:.2}" y="{:.2}" width="{:.2}" height="{bh:.2}" fill="rgb(70,120,190)"/>"#,
+            x + slot * 0.1,
+            base - bh,
+            slot * 0.8
+        );
+        let share = if total > 0 {
+            100.0 * c as f64 / total as f64
+        } else {
+            0.0
+        };
+        let _ = writeln!(
+            s,
+            r#"<text x="{:.2}" y="{:.2}" text-anchor="middle">{c} ({share:.1}%)</text>"#,
+            x + slot / 2.0,
+            base - bh - 4.0
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{:.2}" y="{:.2}" text-anchor="middle">{}</text>"#,
+            x + slot / 2.0,
+            base + 16.0,
+            esc(label)
+        );
+    }
+    let _ = writeln!(
+        s,
+        r#"<text x="{:.2}" y="{:.2}" text-anchor="middle">missing share of the history ({total} scenes)</text>"#,
+        left + (w - left - right) / 2.0,
+        h - 14.0
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -348,5 +421,22 @@ mod tests {
         assert_eq!(nice(40.0), 10.0);
         assert_eq!(nice(9.0), 2.0);
         assert_eq!(nice(300.0), 50.0);
+    }
+
+    #[test]
+    fn histogram_bars_scale_with_counts() {
+        let labels: Vec<String> = ["0-10%", "10-20%", "20-30%"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let svg = histogram_svg("Fig. 4", &labels, &[2, 6, 0]);
+        assert!(svg.starts_with("<svg") && svg.ends_with("</svg>\n"));
+        // The tallest bar spans the plot height (264 px); the first a third of it.
+        assert!(svg.contains(r#"height="264.00""#), "{svg}");
+        assert!(svg.contains(r#"height="88.00""#), "{svg}");
+        assert!(
+            svg.contains(">6 (75.0%)<") && svg.contains(">0 (0.0%)<") && svg.contains(">10-20%<")
+        );
+        assert!(svg.contains("(8 scenes)"));
     }
 }

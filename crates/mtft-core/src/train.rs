@@ -18,6 +18,7 @@ use crate::batch::{write_tensors, Batch};
 use crate::config::Config;
 use crate::data::masking;
 use crate::error::{Error, Result};
+use crate::heading;
 use crate::model::Mtft;
 use crate::nn::Mode;
 use crate::rng::SplitMix64;
@@ -54,6 +55,10 @@ pub struct TrainOptions {
     /// shuffled pass over the data, reshuffled when it is used up.
     #[serde(default)]
     pub epoch_scenes: Option<usize>,
+    /// Added to the forget-gate rows of `dec_LT.bias_ih` at initialisation (0: PyTorch's
+    /// initialisation, as in the release).
+    #[serde(default)]
+    pub forget_bias: f64,
 }
 
 impl TrainOptions {
@@ -70,6 +75,7 @@ impl TrainOptions {
             hide_hi: 0.9,
             seed: 0,
             epoch_scenes: None,
+            forget_bias: 0.0,
         }
     }
 
@@ -191,7 +197,21 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh model initialised from `options.seed`.
     pub fn new(config: &Config, options: TrainOptions) -> Result<Self> {
-        let init = weights::init(config, options.seed)?;
+        let mut init = weights::init(config, options.seed)?;
+        if options.forget_bias != 0.0 {
+            let d = config.hidden;
+            let bias = &init["dec_LT.bias_ih"];
+            let shift = Tensor::cat(
+                &[
+                    Tensor::zeros(d, DType::F32, &Device::Cpu)?,
+                    Tensor::full(options.forget_bias as f32, d, &Device::Cpu)?,
+                    Tensor::zeros(2 * d, DType::F32, &Device::Cpu)?,
+                ],
+                0,
+            )?;
+            let shifted = (bias + shift)?;
+            init.insert("dec_LT.bias_ih".into(), shifted);
+        }
         Trainer::from_tensors(config, options, init)
     }
 
@@ -254,7 +274,9 @@ impl Trainer {
                 self.options.hide_hi,
                 &mut self.rng,
             );
-            if self.options.rotate {
+            if self.config.align_heading {
+                align_scenes(&mut sub);
+            } else if self.options.rotate {
                 rotate_scenes(&mut sub, &mut self.rng);
             }
             let inputs = self
@@ -317,6 +339,9 @@ impl Trainer {
                 self.options.hide_hi,
                 &mut rng,
             );
+            if self.config.align_heading {
+                align_scenes(&mut sub);
+            }
             let inputs = self
                 .model
                 .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
@@ -534,6 +559,27 @@ fn hide_target_steps(batch: &mut Batch, lo: f64, hi: f64, rng: &mut SplitMix64) 
         let row = range.start;
         masking::hide_released(rng, &mut batch.observed[row * l..(row + 1) * l], lo, hi);
     }
+}
+
+/// Rotates every scene (history and future) to its target's heading, as
+/// [`Mtft::predict`] does for a model with `align_heading` (random rotation would be
+/// undone by it, so it is not applied on top).
+fn align_scenes(batch: &mut Batch) {
+    let Batch {
+        history,
+        observed,
+        scene_sizes,
+        future,
+        history_len,
+        ..
+    } = batch;
+    heading::align(
+        history,
+        observed,
+        scene_sizes,
+        *history_len,
+        future.as_deref_mut(),
+    );
 }
 
 /// Rotates every scene (history and future) by its own random angle about the origin,

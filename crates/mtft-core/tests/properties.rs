@@ -202,3 +202,52 @@ fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
         max_abs_diff(&chunked, &whole)
     );
 }
+
+fn rotated(points: &[f32], angle: f64) -> Vec<f32> {
+    let (sin, cos) = (angle.sin() as f32, angle.cos() as f32);
+    points
+        .chunks_exact(2)
+        .flat_map(|p| [cos * p[0] - sin * p[1], sin * p[0] + cos * p[1]])
+        .collect()
+}
+
+#[test]
+fn a_heading_aligned_model_turns_its_predictions_with_the_scene() {
+    // `align_heading` makes the prediction equivariant: turn a scene, and the prediction
+    // turns with it. Without it the model sees absolute directions, so it does not.
+    let mut rng = SplitMix64::new(7);
+    let aligned = fixture_model(
+        &Config::preset(Preset::Argoverse).with_align_heading(true),
+        11,
+    );
+    let plain = fixture_model(&Config::preset(Preset::Argoverse), 11);
+    let l = aligned.config().history_len;
+    let s = random_scenes(&mut rng, l, &[3, 5, 1], 0.3);
+    let base = predict(&aligned, &s);
+    for angle in [0.7, 2.0, -2.9] {
+        let turned = Scenes {
+            history: rotated(&s.history, angle),
+            observed: s.observed.clone(),
+            sizes: s.sizes.clone(),
+        };
+        let want = rotated(&base, angle);
+        let got = predict(&aligned, &turned);
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-3, "angle {angle}: off by {worst} m");
+        let plain_got = predict(&plain, &turned);
+        let plain_want = rotated(&predict(&plain, &s), angle);
+        let plain_worst = plain_got
+            .iter()
+            .zip(&plain_want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            plain_worst > 1e-2,
+            "the plain model should see the turn (off by {plain_worst})"
+        );
+    }
+}

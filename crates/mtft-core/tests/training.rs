@@ -76,6 +76,7 @@ fn options(seed: u64) -> TrainOptions {
         hide_hi: 0.5,
         seed,
         epoch_scenes: None,
+        forget_bias: 0.0,
     }
 }
 
@@ -192,6 +193,60 @@ fn a_few_steps_on_a_fixed_batch_lower_the_loss() {
     let after = trainer.evaluate(&data, 0).unwrap();
     assert!(after.loss < 0.7 * before.loss, "{before:?} -> {after:?}");
     assert!(after.ade < before.ade);
+}
+
+#[test]
+fn a_heading_aligned_model_learns_straight_driving_in_any_direction() {
+    // Straight scenes turned by random angles: an aligned model sees them all heading
+    // along +x, so a few steps suffice. Also checks the forget-gate bias at start.
+    let config = small_config(Variant::Mtft)
+        .with_hidden(16)
+        .with_align_heading(true);
+    let mut data = straight_scenes(&config, 16, 2);
+    let mut rng = SplitMix64::new(9);
+    let (l, t) = (config.history_len, config.future_len);
+    let mut row = 0;
+    for (s, &size) in data.scene_sizes.clone().iter().enumerate() {
+        let a = rng.next_unit() * std::f64::consts::TAU;
+        let turned = |p: &mut [f32]| {
+            let (x, y) = (p[0], p[1]);
+            p[0] = (a.cos() as f32) * x - (a.sin() as f32) * y;
+            p[1] = (a.sin() as f32) * x + (a.cos() as f32) * y;
+        };
+        data.history[row * l * 2..(row + size) * l * 2]
+            .chunks_exact_mut(2)
+            .for_each(turned);
+        data.future.as_mut().unwrap()[s * t * 2..(s + 1) * t * 2]
+            .chunks_exact_mut(2)
+            .for_each(turned);
+        row += size;
+    }
+    let mut opts = options(6);
+    opts.hide_hi = 0.0;
+    opts.batch_size = 16;
+    opts.learning_rate = 1e-2;
+    opts.forget_bias = 2.0;
+    let mut trainer = Trainer::new(&config, opts).unwrap();
+    let plain = Trainer::new(
+        &config,
+        TrainOptions {
+            forget_bias: 0.0,
+            ..trainer.options.clone()
+        },
+    )
+    .unwrap();
+    let bias = |tr: &Trainer| tr.tensors()["dec_LT.bias_ih"].to_vec1::<f32>().unwrap();
+    let (shifted, base) = (bias(&trainer), bias(&plain));
+    for (i, (a, b)) in shifted.iter().zip(&base).enumerate() {
+        let want = if (16..32).contains(&i) { 2.0 } else { 0.0 };
+        assert!((a - b - want).abs() < 1e-6, "row {i}: {a} vs {b}");
+    }
+    let before = trainer.evaluate(&data, 0).unwrap();
+    for _ in 0..25 {
+        trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    }
+    let after = trainer.evaluate(&data, 0).unwrap();
+    assert!(after.loss < 0.5 * before.loss, "{before:?} -> {after:?}");
 }
 
 #[test]

@@ -140,6 +140,22 @@ fn save_records_the_config_and_loads_back_exactly_f32_and_closely_f16() {
         (f16_len as f64) < 0.55 * f32_len as f64,
         "{f16_len} vs {f32_len}"
     );
+    // Heading alignment is part of the recorded config, and changes the prediction.
+    let p = dir.path().join("aligned.safetensors");
+    weights::save(
+        &p,
+        &t,
+        &config.clone().with_align_heading(true),
+        &extra,
+        Storage::F32,
+    )
+    .unwrap();
+    let aligned = Mtft::load(&p, &LoadOptions::default()).unwrap();
+    assert!(aligned.config().align_heading);
+    let pred = aligned
+        .predict(&case.history, &case.observed, &case.scene_sizes)
+        .unwrap();
+    assert!(max_abs_diff(&pred, &case.prediction) > 1e-4);
 }
 
 #[test]

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use mtft_core::data::prepare::{prepare, PrepareOptions};
 use mtft_core::data::scene::{BuildOptions, NeighbourRule, TargetRule};
 use mtft_core::data::split::{Fractions, SplitBy};
@@ -145,6 +145,10 @@ pub struct Args {
     /// (with a warning) inputs that give nothing usable.
     #[arg(long)]
     pub skip_bad_rows: bool,
+    /// Write the missing-share histogram of the selected incomplete targets (the
+    /// paper's Fig. 4) to this SVG file (`--targets incomplete` / `--preset iargoverse`).
+    #[arg(long, value_name = "FILE.svg")]
+    pub plot: Option<PathBuf>,
     /// Print nothing but errors.
     #[arg(long, short = 'q')]
     pub quiet: bool,
@@ -177,6 +181,14 @@ pub fn run(args: Args) -> Result<()> {
         .validate()
         .map_err(anyhow::Error::msg)
         .context("invalid options")?;
+    let incomplete = match build.targets {
+        TargetRule::Incomplete => true,
+        TargetRule::Auto => args.preset == Preset::Iargoverse,
+        _ => false,
+    };
+    if args.plot.is_some() && !incomplete {
+        bail!("--plot draws the missing shares of incomplete targets: use it with --preset iargoverse or --targets incomplete");
+    }
     let split = if args.split.eq_ignore_ascii_case("none") {
         None
     } else {
@@ -216,6 +228,23 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    let sel = &report.build.selection;
+    if let Some(path) = &args.plot {
+        let labels: Vec<String> = (0..10)
+            .map(|i| format!("{}-{}%", i * 10, i * 10 + 10))
+            .collect();
+        let title = format!(
+            "Missing share of the selected incomplete targets ({} tracks examined)",
+            sel.examined()
+        );
+        let svg = mtft_core::plot::histogram_svg(
+            &title,
+            &labels,
+            &sel.share_histogram(opts.build.history_len),
+        );
+        mtft_core::batch::write_atomically(path, svg.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     if !quiet {
         let secs = start.elapsed().as_secs_f64();
         println!(
@@ -248,7 +277,6 @@ pub fn run(args: Args) -> Result<()> {
                 b.without_dataset_target, b.target_unobserved, b.future_incomplete
             );
         }
-        let sel = &b.selection;
         if sel.examined() > 0 {
             println!(
                 "incomplete targets: {} selected of {} tracks examined ({} with an undefined heading); rejected: {} not OTHERS, {} history empty, {} history complete, {} future incomplete, {} not challenging (lateral <= {} m and speed change <= {} km/h)",

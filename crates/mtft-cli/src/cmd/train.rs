@@ -68,6 +68,17 @@ pub struct Args {
     pub hide_lo: f64,
     #[arg(long, default_value_t = 0.9)]
     pub hide_hi: f64,
+    /// Rotate every scene to its target's heading, in training and in every later
+    /// prediction of the model (recorded in its config). Not in the release: it makes
+    /// an urban model learnable on a CPU budget, where random rotation alone leaves it
+    /// predicting the mean future. Replaces --rotate.
+    #[arg(long)]
+    pub align_heading: bool,
+    /// Initial bias of the decoder LSTM's forget gate (dec_LT.bias_ih, rows D..2D).
+    /// 0 is PyTorch's initialisation, as in the release; a positive value keeps more
+    /// of v_tar over the T steps at the start of training.
+    #[arg(long, default_value_t = 0.0)]
+    pub forget_bias: f64,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -177,7 +188,8 @@ pub fn run(args: Args) -> Result<()> {
                 None => (
                     Config::preset(preset)
                         .with_variant(args.variant)
-                        .with_hidden(args.hidden),
+                        .with_hidden(args.hidden)
+                        .with_align_heading(args.align_heading),
                     None,
                 ),
             };
@@ -192,6 +204,7 @@ pub fn run(args: Args) -> Result<()> {
             options.hide_hi = args.hide_hi;
             options.seed = args.seed;
             options.epoch_scenes = args.epoch_scenes;
+            options.forget_bias = args.forget_bias;
             match init {
                 Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
                 None => Trainer::new(&config, options)?,
