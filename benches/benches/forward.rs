@@ -14,6 +14,10 @@ use mtft_benches::scenes;
 use mtft_core::nn::Mode;
 use mtft_core::{weights, Config, Mtft, Preset};
 
+/// As the `mtft` binary and the Python module.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn forward(c: &mut Criterion) {
     let threads = candle_core::utils::get_num_threads();
     for preset in [Preset::Highd, Preset::Argoverse] {

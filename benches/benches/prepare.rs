@@ -20,6 +20,10 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// As the `mtft` binary and the Python module.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use mtft_core::data::prepare::{prepare, PrepareOptions};
 use mtft_core::data::scene::BuildOptions;
 use mtft_core::rng::SplitMix64;

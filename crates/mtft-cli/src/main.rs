@@ -9,6 +9,12 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
+/// mimalloc keeps freed memory for reuse: with the system allocator every large tensor
+/// of a forward pass came from fresh pages, and their page faults cost about a sixth of
+/// the time of a one-scene prediction (issue 7).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// MTFT trajectory prediction: predict where vehicles drive next from incomplete tracks.
 #[derive(Debug, Parser)]
 #[command(name = "mtft", version, about, long_about = None, propagate_version = true)]

@@ -30,13 +30,20 @@ impl Mode<'_> {
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    /// `W^T` stored contiguously, for weights that are not being trained. candle's gemm
+    /// wants the weight operand with unit row stride; `W.t()` of a row-major `W` has not,
+    /// so every product would first copy (pack) the whole weight: at one scene that copy
+    /// of `enc_l3` (5 M values) cost a third of the forward pass. Trained weights (`Var`s,
+    /// updated in place) keep the plain `W.t()`, which follows the updates.
+    weight_t: Option<Tensor>,
 }
 
 impl Linear {
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = vb.get(out_dim, "bias")?;
-        Ok(Linear { weight, bias })
+        let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
+        Ok(Linear { weight, bias, weight_t })
     }
 
     /// The first `rows` output features only (head 0 of a multi-head projection).
@@ -44,6 +51,7 @@ impl Linear {
         Ok(Linear {
             weight: self.weight.narrow(0, 0, rows)?,
             bias: self.bias.narrow(0, 0, rows)?,
+            weight_t: self.weight_t.as_ref().map(|w| w.narrow(1, 0, rows)).transpose()?,
         })
     }
 }
@@ -53,10 +61,11 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let y = x
-            .reshape((rows, in_dim))?
-            .matmul(&self.weight.t()?)?
-            .broadcast_add(&self.bias)?;
+        let weight_t = match &self.weight_t {
+            Some(w) => w.clone(),
+            None => self.weight.t()?,
+        };
+        let y = x.reshape((rows, in_dim))?.matmul(&weight_t)?.broadcast_add(&self.bias)?;
         let mut out_dims = dims.to_vec();
         *out_dims.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
         y.reshape(out_dims)

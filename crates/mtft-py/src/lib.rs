@@ -27,6 +27,12 @@ mod error;
 mod metrics;
 mod model;
 
+/// mimalloc keeps freed memory for reuse: with the system allocator every large tensor
+/// of a forward pass came from fresh pages, and their page faults cost about a sixth of
+/// the time of a one-scene prediction (issue 7).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[pymodule]
 fn _mtft(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", mtft_core::VERSION)?;
