@@ -13,15 +13,26 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let preset: Preset = args.first().map_or("argoverse", String::as_str).parse().expect("preset");
+    let preset: Preset = args
+        .first()
+        .map_or("argoverse", String::as_str)
+        .parse()
+        .expect("preset");
     let count: usize = args.get(1).map_or(1, |s| s.parse().expect("scenes"));
     let iterations: usize = args.get(2).map_or(100, |s| s.parse().expect("iterations"));
     let config = Config::preset(preset);
     let init = weights::init(&config, 0).expect("init");
-    let model = Mtft::new(VarBuilder::from_tensors(init, DType::F32, &Device::Cpu), &config).expect("model");
+    let model = Mtft::new(
+        VarBuilder::from_tensors(init, DType::F32, &Device::Cpu),
+        &config,
+    )
+    .expect("model");
     let batch = scenes(&config, count, 9, 0.3, 7);
-    let inputs = model.inputs(&batch.history, &batch.observed, &batch.scene_sizes).expect("inputs");
-    let run = || Device::Cpu.with_context(|| model.forward(&inputs, &mut Mode::Eval).expect("forward"));
+    let inputs = model
+        .inputs(&batch.history, &batch.observed, &batch.scene_sizes)
+        .expect("inputs");
+    let run =
+        || Device::Cpu.with_context(|| model.forward(&inputs, &mut Mode::Eval).expect("forward"));
     run();
     // The best of 5 rounds: the least disturbed by whatever else the machine runs.
     let ms = (0..5)
@@ -33,5 +44,8 @@ fn main() {
             start.elapsed().as_secs_f64() * 1e3 / iterations as f64
         })
         .fold(f64::INFINITY, f64::min);
-    println!("{preset}, {count} scenes, {} threads: {ms:.3} ms per forward (best of 5 rounds)", candle_core::utils::get_num_threads());
+    println!(
+        "{preset}, {count} scenes, {} threads: {ms:.3} ms per forward (best of 5 rounds)",
+        candle_core::utils::get_num_threads()
+    );
 }

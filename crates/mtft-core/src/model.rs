@@ -29,6 +29,9 @@ use crate::weights::{self, LoadOptions};
 /// products, small enough that a pass stays well under 100 MB.
 pub const PREDICT_CHUNK_ROWS: usize = 128;
 
+/// Below twice this many vehicles a forward pass runs on one thread.
+const MIN_SPLIT_ROWS: usize = 16;
+
 /// A batch turned into model inputs: zero-filled history, masks and scene indices,
 /// built once and shared by every layer.
 #[derive(Clone, Debug)]
@@ -180,18 +183,29 @@ impl Mtft {
     }
 
     pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
-        let embedded = self
-            .enc_l1
-            .forward(&inputs.history)?
-            .broadcast_add(&self.positional)?;
-        let r_m = self
-            .encoder
-            .forward(&embedded, &inputs.masks.observation, mode)?;
-        let rows = match &self.fusion {
-            Some(fusion) => fusion.forward(&r_m, &inputs.masks.continuity)?,
-            None => self.encoder.merge_heads(&r_m)?,
+        let (history, masks) = (&inputs.history, &inputs.masks);
+        let n = history.dim(0)?;
+        // Everything up to e_temp is per vehicle. At inference the vehicles are split
+        // between two threads: the matrix products of a small batch (one scene: 9
+        // vehicles) are too small for gemm to share out itself (issue 7).
+        let parallel = !mode.is_train()
+            && candle_core::utils::get_num_threads() > 1
+            && n >= 2 * MIN_SPLIT_ROWS;
+        let e_temp = if parallel {
+            let half = n / 2;
+            let part = |start: usize, len: usize| {
+                self.temporal(
+                    &history.narrow(0, start, len)?,
+                    &masks.observation.narrow(0, start, len)?,
+                    &masks.continuity.narrow(0, start, len)?,
+                    &Mode::Eval,
+                )
+            };
+            let (a, b) = rayon::join(|| part(0, half), || part(half, n - half));
+            Tensor::cat(&[a?, b?], 0)?
+        } else {
+            self.temporal(history, &masks.observation, &masks.continuity, mode)?
         };
-        let e_temp = self.temporal_head.forward(&rows)?;
         let v_tar = self.interaction.forward(&e_temp, &inputs.scenes, mode)?;
         let prediction = self.decoder.forward(&v_tar, mode)?;
         Ok(Outputs {
@@ -199,6 +213,27 @@ impl Mtft {
             e_temp,
             v_tar,
         })
+    }
+
+    /// The temporal feature `e_temp [N, D]` of each vehicle: embedding, the four encoder
+    /// passes, CRMF (or the ablations' merge) and `enc_l3`/`enc_l4`.
+    fn temporal(
+        &self,
+        history: &Tensor,
+        observation: &Tensor,
+        continuity: &Tensor,
+        mode: &Mode,
+    ) -> candle_core::Result<Tensor> {
+        let embedded = self
+            .enc_l1
+            .forward(history)?
+            .broadcast_add(&self.positional)?;
+        let r_m = self.encoder.forward(&embedded, observation, mode)?;
+        let rows = match &self.fusion {
+            Some(fusion) => fusion.forward(&r_m, continuity)?,
+            None => self.encoder.merge_heads(&r_m)?,
+        };
+        self.temporal_head.forward(&rows)
     }
 
     /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.

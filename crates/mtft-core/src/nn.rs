@@ -42,8 +42,16 @@ impl Linear {
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = vb.get(out_dim, "bias")?;
-        let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
-        Ok(Linear { weight, bias, weight_t })
+        let weight_t = if weight.is_variable() {
+            None
+        } else {
+            Some(weight.t()?.contiguous()?)
+        };
+        Ok(Linear {
+            weight,
+            bias,
+            weight_t,
+        })
     }
 
     /// The first `rows` output features only (head 0 of a multi-head projection).
@@ -51,7 +59,11 @@ impl Linear {
         Ok(Linear {
             weight: self.weight.narrow(0, 0, rows)?,
             bias: self.bias.narrow(0, 0, rows)?,
-            weight_t: self.weight_t.as_ref().map(|w| w.narrow(1, 0, rows)).transpose()?,
+            weight_t: self
+                .weight_t
+                .as_ref()
+                .map(|w| w.narrow(1, 0, rows))
+                .transpose()?,
         })
     }
 }
@@ -65,7 +77,10 @@ impl Module for Linear {
             Some(w) => w.clone(),
             None => self.weight.t()?,
         };
-        let y = x.reshape((rows, in_dim))?.matmul(&weight_t)?.broadcast_add(&self.bias)?;
+        let y = x
+            .reshape((rows, in_dim))?
+            .matmul(&weight_t)?
+            .broadcast_add(&self.bias)?;
         let mut out_dims = dims.to_vec();
         *out_dims.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
         y.reshape(out_dims)

@@ -59,6 +59,30 @@ pub struct TrainOptions {
     /// initialisation, as in the release).
     #[serde(default)]
     pub forget_bias: f64,
+    /// `enc_l1.weight` is initialised at this multiple of PyTorch's scale (1: as in the
+    /// release). Positions run to tens of metres; at full scale `enc_l1(x)` swamps the
+    /// positional encoding and bias, and the first layer norm keeps little but the
+    /// direction of each position, so a model starts blind to speed.
+    #[serde(default = "one")]
+    pub embed_init_scale: f64,
+    /// Scale the learning rate of each weight matrix with more than D inputs by
+    /// D / inputs (not in the release). Adam moves every weight by about the learning
+    /// rate, so a layer's output moves in proportion to its inputs: `enc_l3` has L*D + D
+    /// of them, and at 1e-3 its output (a constant part swamping the rest) grows by
+    /// metres per step while the 128-input layers barely move.
+    #[serde(default)]
+    pub lr_fan_in: bool,
+    /// Start the last decoder layer (`dec_l3.weight`) at zero (not in the release). At
+    /// PyTorch's initialisation the prediction varies across scenes at random, which
+    /// only adds to the loss; the first thing training learns is then to make `v_tar` the
+    /// same for every scene, and it never unlearns it. From zero, the readout grows along
+    /// the features that do predict the future.
+    #[serde(default)]
+    pub zero_init_output: bool,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl TrainOptions {
@@ -76,6 +100,9 @@ impl TrainOptions {
             seed: 0,
             epoch_scenes: None,
             forget_bias: 0.0,
+            embed_init_scale: 1.0,
+            lr_fan_in: false,
+            zero_init_output: false,
         }
     }
 
@@ -154,7 +181,15 @@ impl Adam {
         })
     }
 
-    fn update(&mut self, vars: &BTreeMap<String, Var>, grads: &GradStore, lr: f64) -> Result<()> {
+    /// One step. With `fan_in_base = Some(D)` a weight matrix with more than D inputs
+    /// takes the learning rate times D / inputs ([`TrainOptions::lr_fan_in`]).
+    fn update(
+        &mut self,
+        vars: &BTreeMap<String, Var>,
+        grads: &GradStore,
+        lr: f64,
+        fan_in_base: Option<usize>,
+    ) -> Result<()> {
         self.step += 1;
         let c1 = 1.0 - Self::B1.powi(self.step as i32);
         let c2 = 1.0 - Self::B2.powi(self.step as i32);
@@ -167,7 +202,11 @@ impl Adam {
             let v = ((&self.v[name] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
             let denom = ((&v / c2)?.sqrt()? + Self::EPS)?;
             let delta = ((&m / c1)? / denom)?;
-            var.set(&(var.as_tensor() - (delta * lr)?)?)?;
+            let scale = match (fan_in_base, var.dims()) {
+                (Some(base), &[_, inputs]) if inputs > base => base as f64 / inputs as f64,
+                _ => 1.0,
+            };
+            var.set(&(var.as_tensor() - (delta * (lr * scale))?)?)?;
             self.m.insert(name.clone(), m);
             self.v.insert(name.clone(), v);
         }
@@ -211,6 +250,14 @@ impl Trainer {
             )?;
             let shifted = (bias + shift)?;
             init.insert("dec_LT.bias_ih".into(), shifted);
+        }
+        if options.embed_init_scale != 1.0 {
+            let scaled = (&init["enc_l1.weight"] * options.embed_init_scale)?;
+            init.insert("enc_l1.weight".into(), scaled);
+        }
+        if options.zero_init_output {
+            let zeros = init["dec_l3.weight"].zeros_like()?;
+            init.insert("dec_l3.weight".into(), zeros);
         }
         Trainer::from_tensors(config, options, init)
     }
@@ -295,7 +342,8 @@ impl Trainer {
                 )));
             }
             let grads = loss.backward()?;
-            self.adam.update(&self.vars, &grads, lr)?;
+            let base = self.options.lr_fan_in.then_some(self.config.hidden);
+            self.adam.update(&self.vars, &grads, lr, base)?;
             sum += value * chunk.len() as f64;
             count += chunk.len();
             progress(count, order.len(), sum / count as f64);

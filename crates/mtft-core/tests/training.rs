@@ -77,6 +77,9 @@ fn options(seed: u64) -> TrainOptions {
         seed,
         epoch_scenes: None,
         forget_bias: 0.0,
+        embed_init_scale: 1.0,
+        lr_fan_in: false,
+        zero_init_output: false,
     }
 }
 
@@ -250,6 +253,65 @@ fn a_heading_aligned_model_learns_straight_driving_in_any_direction() {
 }
 
 #[test]
+fn the_cpu_budget_options_change_the_start_and_the_steps_as_documented() {
+    let config = small_config(Variant::Mtft).with_hidden(16);
+    let data = straight_scenes(&config, 8, 4);
+    let plain = Trainer::new(&config, options(8)).unwrap();
+    let mut opts = options(8);
+    opts.embed_init_scale = 0.05;
+    opts.zero_init_output = true;
+    let trainer = Trainer::new(&config, opts).unwrap();
+    let get = |t: &Trainer, k: &str| {
+        t.tensors()[k]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    for (a, b) in get(&trainer, "enc_l1.weight")
+        .iter()
+        .zip(get(&plain, "enc_l1.weight"))
+    {
+        assert!((a - 0.05 * b).abs() < 1e-7);
+    }
+    assert!(get(&trainer, "dec_l3.weight").iter().all(|&w| w == 0.0));
+    assert_eq!(get(&trainer, "enc_l2.weight"), get(&plain, "enc_l2.weight"));
+    // Adam's first step moves every weight with a gradient by exactly the learning rate;
+    // with lr_fan_in a matrix of more than D inputs moves by lr * D / inputs. (Not
+    // combined with zero_init_output here: its first step moves dec_l3 alone.)
+    let mut opts = options(8);
+    opts.lr_fan_in = true;
+    opts.batch_size = 8;
+    let mut trainer = Trainer::new(&config, opts).unwrap();
+    // Copies: the trainer's tensors are its variables, which a step updates in place.
+    let before: std::collections::HashMap<String, candle_core::Tensor> = trainer
+        .tensors()
+        .into_iter()
+        .map(|(k, t)| (k, t.copy().unwrap()))
+        .collect();
+    trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    let moved = |k: &str| {
+        (&trainer.tensors()[k] - &before[k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let lr = trainer.options.learning_rate as f32;
+    let inputs = before["enc_l3.weight"].dim(1).unwrap();
+    assert!(inputs > 16);
+    assert!(
+        (moved("enc_l3.weight") - lr * 16.0 / inputs as f32).abs() < 1e-3 * lr,
+        "{}",
+        moved("enc_l3.weight")
+    );
+    assert!((moved("TempEL.enc_self_attn.W_Q.weight") - lr).abs() < 1e-3 * lr);
+}
+
+#[test]
 fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     let config = small_config(Variant::Mtft);
     let data = straight_scenes(&config, 20, 2);
@@ -316,6 +378,10 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
         .unwrap();
     // Not bit for bit: a loaded model multiplies by a stored W^T, the trainer by a view
     // of its W (nn::Linear), and the two sum in different orders.
-    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
     assert!(worst < 1e-5, "{worst}");
 }

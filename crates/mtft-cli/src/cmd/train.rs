@@ -79,6 +79,21 @@ pub struct Args {
     /// of v_tar over the T steps at the start of training.
     #[arg(long, default_value_t = 0.0)]
     pub forget_bias: f64,
+    /// Initialise enc_l1.weight at this multiple of PyTorch's scale (1: the release).
+    /// Below 1 (e.g. 0.05) positions of tens of metres no longer swamp the positional
+    /// encoding before the first layer norm, which otherwise keeps only their direction.
+    #[arg(long, default_value_t = 1.0)]
+    pub embed_init_scale: f64,
+    /// Scale each weight matrix's learning rate by D / inputs when it has more than D
+    /// inputs (enc_l3: L*D + D). Not in the release: at CPU learning rates Adam otherwise
+    /// grows enc_l3's output into a constant that drowns the per-scene part.
+    #[arg(long)]
+    pub lr_fan_in: bool,
+    /// Start the last decoder layer (dec_l3.weight) at zero. Not in the release: from
+    /// PyTorch's random start, training first makes every scene's v_tar the same and
+    /// then predicts the mean future whatever the input.
+    #[arg(long)]
+    pub zero_init_output: bool,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -205,6 +220,9 @@ pub fn run(args: Args) -> Result<()> {
             options.seed = args.seed;
             options.epoch_scenes = args.epoch_scenes;
             options.forget_bias = args.forget_bias;
+            options.embed_init_scale = args.embed_init_scale;
+            options.lr_fan_in = args.lr_fan_in;
+            options.zero_init_output = args.zero_init_output;
             match init {
                 Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
                 None => Trainer::new(&config, options)?,
