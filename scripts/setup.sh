@@ -25,14 +25,11 @@ python3 -m pip install --quiet --disable-pip-version-check --force-reinstall --n
   target/wheels/setup/mtft-*.whl
 python3 -c "import mtft; print('mtft', mtft.__version__, 'from', mtft.__file__)"
 
-echo "== mtft predict: real Argoverse logs (Kalman and constant-velocity baselines), then MTFT on a batch"
+echo "== mtft predict: real Argoverse logs with the shipped default model and a Kalman baseline"
 mkdir -p target/example
-# No trained MTFT default ships yet (README, Training): the logs are predicted with the
-# baselines, and the model runs with the small test weights of fixtures/tiny.
-./target/release/mtft predict -i fixtures/logs/argoverse1 -m kf-cv,cv -o target/example/predictions.csv
+# models/argoverse.safetensors is the default for urban logs (README, "The default model").
+./target/release/mtft predict -i fixtures/logs/argoverse1 -m mtft,kf-cv -o target/example/predictions.csv \
+  --plot target/example/predictions.svg
 head -3 target/example/predictions.csv
-./target/release/mtft predict \
-  --weights fixtures/tiny/tiny.safetensors \
-  --input fixtures/tiny/tiny_case.safetensors \
-  --output target/example/prediction.safetensors
-./target/release/mtft info --batch fixtures/tiny/tiny_case.safetensors
+./target/release/mtft eval -i fixtures/logs/argoverse1 -m mtft,kf-cv --buckets none
+./target/release/mtft info --weights models/argoverse.safetensors

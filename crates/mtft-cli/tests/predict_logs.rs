@@ -557,3 +557,26 @@ fn an_imported_pth_checkpoint_takes_the_preset_of_the_input() {
     ok(&mtft(&args!["predict", "-i", input, "-o", b, "-w", tiny()]));
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
+
+#[test]
+fn urban_logs_use_the_shipped_default_model_without_weights() {
+    // models/argoverse.safetensors ships: found beside the binary (target/release/../../models).
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("p.csv");
+    ok(&mtft(&args![
+        "predict",
+        "-i",
+        logs("argoverse1"),
+        "-o",
+        out
+    ]));
+    let rows = read_csv(&out);
+    assert_eq!(rows.len(), 4 * 30, "4 AGENT scenes, 30 steps each");
+    assert!(rows.iter().all(|r| r["model"] == "mtft"));
+    // Positions are in the log's frame (map coordinates in the thousands of metres), and
+    // the 3 s prediction of each scene ends within 30 m of the truth.
+    for r in rows.iter().filter(|r| r["step"] == "30") {
+        let miss = (num(r, "x") - num(r, "true_x")).hypot(num(r, "y") - num(r, "true_y"));
+        assert!(num(r, "x").abs() > 100.0 && miss < 30.0, "{r:?}");
+    }
+}

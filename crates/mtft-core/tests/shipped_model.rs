@@ -14,20 +14,36 @@ fn repo() -> std::path::PathBuf {
 
 #[test]
 fn the_shipped_argoverse_model_predicts_as_the_reference() {
-    let model = Mtft::load(repo().join("models/argoverse.safetensors"), &LoadOptions::default())
-        .expect("models/argoverse.safetensors ships with the repository");
+    let model = Mtft::load(
+        repo().join("models/argoverse.safetensors"),
+        &LoadOptions::default(),
+    )
+    .expect("models/argoverse.safetensors ships with the repository");
     assert_eq!(model.config().preset, Preset::Argoverse);
     assert!(model.config().align_heading);
     let case = Batch::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let bytes = std::fs::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).unwrap();
-    let expected = tensors["expected_prediction"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let expected = tensors["expected_prediction"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let got = model.predict_batch(&case).unwrap();
     let d = max_abs_diff(&got, &expected);
-    println!("shipped argoverse model vs reference: max |diff| {d:.2e} m over {} scenes", case.num_scenes());
+    println!(
+        "shipped argoverse model vs reference: max |diff| {d:.2e} m over {} scenes",
+        case.num_scenes()
+    );
     assert!(d < 1e-4, "{d}");
     // The case exercises the model: predictions differ between scenes by metres.
-    let finals: Vec<f32> = expected.chunks_exact(2).skip(29).step_by(30).map(|p| p[0].hypot(p[1])).collect();
-    let spread = finals.iter().cloned().fold(f32::MIN, f32::max) - finals.iter().cloned().fold(f32::MAX, f32::min);
+    let finals: Vec<f32> = expected
+        .chunks_exact(2)
+        .skip(29)
+        .step_by(30)
+        .map(|p| p[0].hypot(p[1]))
+        .collect();
+    let spread = finals.iter().cloned().fold(f32::MIN, f32::max)
+        - finals.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > 1.0, "{finals:?}");
 }

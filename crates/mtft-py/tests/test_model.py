@@ -80,7 +80,7 @@ def test_default_loads_from_mtft_models_then_dot_models(monkeypatch, tmp_path, t
 
 
 def test_the_package_ships_exactly_the_repositorys_default_models(monkeypatch, tmp_path):
-    # The set-up copies models/*.safetensors into the wheel (none ship yet: issue 5).
+    # The set-up copies models/*.safetensors (argoverse, iargoverse) into the wheel.
     repo_models = pathlib.Path(__file__).resolve().parents[3] / "models"
     shipped = sorted((pathlib.Path(mtft.__file__).parent / "models").glob("*.safetensors"))
     assert [f.name for f in shipped] == sorted(f.name for f in repo_models.glob("*.safetensors"))

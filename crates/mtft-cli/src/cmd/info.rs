@@ -67,6 +67,15 @@ pub fn run(args: Args) -> Result<()> {
         tensors.len(),
         config.parameter_count()
     )?;
+    if config.align_heading {
+        writeln!(
+            out,
+            "inputs turned to each target's heading before the forward pass (align_heading)"
+        )?;
+    }
+    if let Some(summary) = training_summary(&w.weights) {
+        writeln!(out, "{summary}")?;
+    }
     for (name, shape) in config.tensor_shapes() {
         if tensors.contains_key(&name) {
             writeln!(out, "  {name} {shape:?}")?;
@@ -81,4 +90,30 @@ fn truncate(s: &str) -> String {
     } else {
         s.to_string()
     }
+}
+
+/// One line on how a model file written by `mtft train` was trained, from its metadata.
+fn training_summary(path: &std::path::Path) -> Option<String> {
+    let bytes = std::fs::read(path).ok()?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
+    let record: serde_json::Value =
+        serde_json::from_str(meta.metadata().as_ref()?.get("mtft.training.record")?).ok()?;
+    let epochs = record.as_array()?;
+    let best = epochs
+        .iter()
+        .filter_map(|e| {
+            Some((
+                e["epoch"].as_u64()?,
+                e["val_loss"].as_f64()?,
+                e["val_ade"].as_f64()?,
+            ))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    Some(format!(
+        "trained {} epochs (mtft train); kept epoch {}: validation loss {:.3}, ADE {:.3} m",
+        epochs.len(),
+        best.0,
+        best.1,
+        best.2
+    ))
 }
