@@ -28,42 +28,41 @@ impl Mode<'_> {
 /// `y = x W^T + b` over the last axis of an input of any rank.
 #[derive(Clone, Debug)]
 pub struct Linear {
+    /// `W [out, in]` for weights being trained; `W^T [in, out]`, stored contiguously, for
+    /// the others. candle's gemm wants the weight operand with unit row stride; `W.t()` of
+    /// a row-major `W` has not, so every product would first copy (pack) the whole weight:
+    /// at one scene that copy of `enc_l3` (5 M values) cost a third of the forward pass.
+    /// Trained weights (`Var`s, updated in place) keep `W`, whose view follows the updates.
     weight: Tensor,
+    transposed: bool,
     bias: Tensor,
-    /// `W^T` stored contiguously, for weights that are not being trained. candle's gemm
-    /// wants the weight operand with unit row stride; `W.t()` of a row-major `W` has not,
-    /// so every product would first copy (pack) the whole weight: at one scene that copy
-    /// of `enc_l3` (5 M values) cost a third of the forward pass. Trained weights (`Var`s,
-    /// updated in place) keep the plain `W.t()`, which follows the updates.
-    weight_t: Option<Tensor>,
 }
 
 impl Linear {
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = vb.get(out_dim, "bias")?;
-        let weight_t = if weight.is_variable() {
-            None
+        let transposed = !weight.is_variable();
+        let weight = if transposed {
+            weight.t()?.contiguous()?
         } else {
-            Some(weight.t()?.contiguous()?)
+            weight
         };
         Ok(Linear {
             weight,
+            transposed,
             bias,
-            weight_t,
         })
     }
 
     /// The first `rows` output features only (head 0 of a multi-head projection).
     pub fn rows(&self, rows: usize) -> Result<Linear> {
         Ok(Linear {
-            weight: self.weight.narrow(0, 0, rows)?,
+            weight: self
+                .weight
+                .narrow(if self.transposed { 1 } else { 0 }, 0, rows)?,
+            transposed: self.transposed,
             bias: self.bias.narrow(0, 0, rows)?,
-            weight_t: self
-                .weight_t
-                .as_ref()
-                .map(|w| w.narrow(1, 0, rows))
-                .transpose()?,
         })
     }
 }
@@ -73,16 +72,17 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let weight_t = match &self.weight_t {
-            Some(w) => w.clone(),
-            None => self.weight.t()?,
+        let weight_t = if self.transposed {
+            self.weight.clone()
+        } else {
+            self.weight.t()?
         };
         let y = x
             .reshape((rows, in_dim))?
             .matmul(&weight_t)?
             .broadcast_add(&self.bias)?;
         let mut out_dims = dims.to_vec();
-        *out_dims.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
+        *out_dims.last_mut().expect("rank >= 1") = self.bias.dim(0)?;
         y.reshape(out_dims)
     }
 }
