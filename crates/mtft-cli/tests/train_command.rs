@@ -109,6 +109,45 @@ fn trains_keeps_the_best_model_and_resumes() {
         "4",
     ]));
     assert!(String::from_utf8_lossy(&o.stderr).contains("D = 8"));
+    // The argoverse model fine-tunes as iargoverse (same L and T); a highd one cannot.
+    ok(mtft(&[
+        "prepare",
+        &logs,
+        "--preset",
+        "iargoverse",
+        "--split",
+        "none",
+        "-o",
+        &d("iarg"),
+        "-q",
+    ]));
+    let iarg = d("iarg/all.safetensors");
+    let fine_tune = |init: &str| {
+        mtft(&[
+            "train",
+            "--train",
+            &iarg,
+            "--val",
+            &iarg,
+            "-o",
+            &d("i.safetensors"),
+            "--init",
+            init,
+            "--epochs",
+            "1",
+        ])
+    };
+    ok(fine_tune(&d("m.safetensors")));
+    let o = ok(mtft(&["info", "--weights", &d("i.safetensors")]));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("preset iargoverse"));
+    let highd = fixtures()
+        .join("tiny/tiny.safetensors")
+        .to_string_lossy()
+        .into_owned();
+    let o = fine_tune(&highd);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("is a highd model (L = 15, T = 25)"), "{err}");
 }
 
 #[test]

@@ -67,7 +67,7 @@ pub struct TrainOptions {
     pub embed_init_scale: f64,
     /// Scale the learning rate of each weight matrix with more than D inputs by
     /// D / inputs (not in the release). Adam moves every weight by about the learning
-    /// rate, so a layer's output moves in proportion to its inputs: `enc_l3` has L*D + D
+    /// rate, so a layer's output moves in proportion to its inputs: `enc_l3` has (L + H) * D
     /// of them, and at 1e-3 its output (a constant part swamping the rest) grows by
     /// metres per step while the 128-input layers barely move.
     #[serde(default)]
@@ -111,6 +111,14 @@ impl TrainOptions {
             return Err(Error::Config(
                 "batch size and --halve-every must be positive".into(),
             ));
+        }
+        if !(self.embed_init_scale > 0.0 && self.embed_init_scale.is_finite())
+            || !self.forget_bias.is_finite()
+        {
+            return Err(Error::Config(format!(
+                "--embed-init-scale {} must be positive and --forget-bias {} finite",
+                self.embed_init_scale, self.forget_bias
+            )));
         }
         if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
             return Err(Error::Config(format!(

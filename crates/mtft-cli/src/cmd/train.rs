@@ -22,7 +22,10 @@ use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 ///
 /// Example:
 ///   mtft prepare /data/argoverse1 --preset argoverse -o prepared/
-///   mtft train --data prepared/ -o model.safetensors --lr 1e-3 --epochs 30
+///   mtft train --data prepared/ -o model.safetensors --batch-size 8 --lr 1e-3 \
+///     --align-heading --forget-bias 2 --lr-fan-in --embed-init-scale 0.05 --zero-init-output
+///     (the CPU-budget options: see the README, "On a CPU budget"; --init keeps the
+///     file's config and weights, so the initialisation options do not apply to it)
 ///   mtft train --data prepared/ -o model.safetensors --resume model.state.safetensors --epochs 60
 #[derive(Debug, clap::Args)]
 #[command(verbatim_doc_comment)]
@@ -85,7 +88,7 @@ pub struct Args {
     #[arg(long, default_value_t = 1.0)]
     pub embed_init_scale: f64,
     /// Scale each weight matrix's learning rate by D / inputs when it has more than D
-    /// inputs (enc_l3: L*D + D). Not in the release: at CPU learning rates Adam otherwise
+    /// inputs (enc_l3: (L + H) * D). Not in the release: at CPU learning rates Adam otherwise
     /// grows enc_l3's output into a constant that drowns the per-scene part.
     #[arg(long)]
     pub lr_fan_in: bool,
@@ -192,12 +195,36 @@ pub fn run(args: Args) -> Result<()> {
             };
             let (config, init) = match &args.init {
                 Some(path) => {
-                    let options = mtft_core::LoadOptions {
+                    // The file's own config; a file without one (an imported .pth) is read
+                    // as the data's preset.
+                    let as_data = mtft_core::LoadOptions {
                         preset: Some(preset),
                         variant: None,
                     };
-                    let (config, tensors) = weights::load(path, &options)
-                        .with_context(|| format!("loading --init {}", path.display()))?;
+                    let (mut config, tensors) =
+                        weights::load(path, &mtft_core::LoadOptions::default())
+                            .or_else(|_| weights::load(path, &as_data))
+                            .with_context(|| format!("loading --init {}", path.display()))?;
+                    // A model of another preset with the same L and T (argoverse and
+                    // iargoverse) is fine-tuned as the data's preset, with its dropout.
+                    let wanted = Config::preset(preset);
+                    if config.preset != preset {
+                        if (config.history_len, config.future_len)
+                            != (wanted.history_len, wanted.future_len)
+                        {
+                            bail!(
+                                "--init {} is a {} model (L = {}, T = {}); the data is {preset} (L = {}, T = {})",
+                                path.display(),
+                                config.preset,
+                                config.history_len,
+                                config.future_len,
+                                wanted.history_len,
+                                wanted.future_len
+                            );
+                        }
+                        config.preset = preset;
+                        config.dropout = wanted.dropout;
+                    }
                     (config, Some(tensors))
                 }
                 None => (
