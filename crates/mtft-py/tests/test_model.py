@@ -15,7 +15,7 @@ def test_config_properties(tiny_model):
     assert (m.history_len, m.future_len, m.rate_hz) == (15, 25, 5.0)
     assert m.config == {
         "preset": "highd", "variant": "mtft", "history_len": 15, "future_len": 25,
-        "hidden": 16, "heads": 5, "dropout": 0.15,
+        "hidden": 16, "heads": 5, "dropout": 0.15, "align_heading": False,
     }
     assert m.parameter_count > 0
     assert pathlib.Path(m.path) == TINY_WEIGHTS
@@ -89,6 +89,7 @@ def test_the_package_ships_exactly_the_repositorys_default_models(monkeypatch, t
     for f in shipped:
         m = mtft.Model.default(f.stem)
         assert m.preset == f.stem and pathlib.Path(m.path) == f
+        assert m.config["align_heading"] is True  # trained here (README, "The default model")
 
 
 def test_typed_package():

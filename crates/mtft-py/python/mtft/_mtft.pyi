@@ -142,7 +142,7 @@ class Model:
     @property
     def config(self) -> Dict[str, Union[str, int, float]]:
         """The whole config (``preset``, ``variant``, ``history_len``, ``future_len``,
-        ``hidden``, ``heads``, ``dropout``)."""
+        ``hidden``, ``heads``, ``dropout``, ``align_heading``)."""
 
 def read_batch(path: _PathLike) -> _Batch:
     """Reads a batch file (``OSError`` if unreadable, ``ValueError`` if invalid)."""
