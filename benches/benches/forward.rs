@@ -7,12 +7,11 @@
 //!   cargo bench -p mtft-benches --bench forward          # or: cargo bench --workspace
 //!   RAYON_NUM_THREADS=1 cargo bench --workspace --bench forward
 
-use candle_core::{DType, Device};
-use candle_nn::VarBuilder;
+use candle_core::Device;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use mtft_benches::scenes;
+use mtft_benches::{scenes, seeded_model};
 use mtft_core::nn::Mode;
-use mtft_core::{weights, Config, Mtft, Preset};
+use mtft_core::{Config, Preset};
 
 /// As the `mtft` binary and the Python module.
 #[global_allocator]
@@ -22,12 +21,7 @@ fn forward(c: &mut Criterion) {
     let threads = candle_core::utils::get_num_threads();
     for preset in [Preset::Highd, Preset::Argoverse] {
         let config = Config::preset(preset);
-        let init = weights::init(&config, 0).expect("init");
-        let model = Mtft::new(
-            VarBuilder::from_tensors(init, DType::F32, &Device::Cpu),
-            &config,
-        )
-        .expect("model");
+        let model = seeded_model(&config);
         let mut group = c.benchmark_group(format!("forward/{preset}/{threads}-threads"));
         group.sample_size(10);
         for scenes_per_batch in [1usize, 8, 32, 256] {

@@ -1,11 +1,10 @@
 //! Mean forward latency of one preset at one batch size, for profiling
 //! (`perf record cargo run --release --example latency -- argoverse 1 200`).
 
-use candle_core::{DType, Device};
-use candle_nn::VarBuilder;
-use mtft_benches::scenes;
+use candle_core::Device;
+use mtft_benches::{scenes, seeded_model};
 use mtft_core::nn::Mode;
-use mtft_core::{weights, Config, Mtft, Preset};
+use mtft_core::{Config, Preset};
 
 /// As the `mtft` binary and the Python module.
 #[global_allocator]
@@ -21,12 +20,7 @@ fn main() {
     let count: usize = args.get(1).map_or(1, |s| s.parse().expect("scenes"));
     let iterations: usize = args.get(2).map_or(100, |s| s.parse().expect("iterations"));
     let config = Config::preset(preset);
-    let init = weights::init(&config, 0).expect("init");
-    let model = Mtft::new(
-        VarBuilder::from_tensors(init, DType::F32, &Device::Cpu),
-        &config,
-    )
-    .expect("model");
+    let model = seeded_model(&config);
     let batch = scenes(&config, count, 9, 0.3, 7);
     let inputs = model
         .inputs(&batch.history, &batch.observed, &batch.scene_sizes)

@@ -1,7 +1,20 @@
 //! Inputs shared by the benchmarks.
 
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
 use mtft_core::rng::SplitMix64;
-use mtft_core::{Batch, Config};
+use mtft_core::{weights, Batch, Config, Mtft};
+
+/// The model of `config` at a seeded initialisation (latency does not depend on the
+/// weights' values).
+pub fn seeded_model(config: &Config) -> Mtft {
+    let init = weights::init(config, 0).expect("init");
+    Mtft::new(
+        VarBuilder::from_tensors(init, DType::F32, &Device::Cpu),
+        config,
+    )
+    .expect("model")
+}
 
 /// `count` scenes of `vehicles` rows each: straight tracks at random speeds and
 /// offsets in the target's frame, each history step missing with probability `missing`

@@ -232,19 +232,11 @@ fn a_heading_aligned_model_turns_its_predictions_with_the_scene() {
         };
         let want = rotated(&base, angle);
         let got = predict(&aligned, &turned);
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = max_abs_diff(&got, &want);
         assert!(worst < 1e-3, "angle {angle}: off by {worst} m");
         let plain_got = predict(&plain, &turned);
         let plain_want = rotated(&predict(&plain, &s), angle);
-        let plain_worst = plain_got
-            .iter()
-            .zip(&plain_want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let plain_worst = max_abs_diff(&plain_got, &plain_want);
         assert!(
             plain_worst > 1e-2,
             "the plain model should see the turn (off by {plain_worst})"

@@ -378,10 +378,6 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
         .unwrap();
     // Not bit for bit: a loaded model multiplies by a stored W^T, the trainer by a view
     // of its W (nn::Linear), and the two sum in different orders.
-    let worst = a
-        .iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0f32, f32::max);
+    let worst = common::max_abs_diff(&a, &b);
     assert!(worst < 1e-5, "{worst}");
 }
