@@ -1,5 +1,7 @@
-//! Mean forward latency of one preset at one batch size, for profiling
-//! (`perf record cargo run --release --example latency -- argoverse 1 200`).
+//! Mean latency of one preset at one batch size, for profiling:
+//! `cargo run --release -p mtft-benches --example latency -- PRESET SCENES ITERATIONS [PATH]`
+//! with PATH `predict` (the inference path users run, the default) or `graph` (the candle
+//! forward pass training uses). Threads: `RAYON_NUM_THREADS`.
 
 use candle_core::Device;
 use mtft_benches::{scenes, seeded_model};
@@ -19,14 +21,22 @@ fn main() {
         .expect("preset");
     let count: usize = args.get(1).map_or(1, |s| s.parse().expect("scenes"));
     let iterations: usize = args.get(2).map_or(100, |s| s.parse().expect("iterations"));
+    let path = args.get(3).map_or("predict", String::as_str);
     let config = Config::preset(preset);
     let model = seeded_model(&config);
     let batch = scenes(&config, count, 9, 0.3, 7);
     let inputs = model
         .inputs(&batch.history, &batch.observed, &batch.scene_sizes)
         .expect("inputs");
-    let run =
-        || Device::Cpu.with_context(|| model.forward(&inputs, &mut Mode::Eval).expect("forward"));
+    let run = || match path {
+        "predict" => {
+            model.predict_batch(&batch).expect("predict");
+        }
+        "graph" => {
+            Device::Cpu.with_context(|| model.forward(&inputs, &mut Mode::Eval).expect("forward"));
+        }
+        other => panic!("PATH is predict or graph, not {other}"),
+    };
     run();
     // The best of 5 rounds: the least disturbed by whatever else the machine runs.
     let ms = (0..5)
@@ -39,7 +49,7 @@ fn main() {
         })
         .fold(f64::INFINITY, f64::min);
     println!(
-        "{preset}, {count} scenes, {} threads: {ms:.3} ms per forward (best of 5 rounds)",
-        candle_core::utils::get_num_threads()
+        "{preset}, {count} scenes, {} threads, {path}: {ms:.3} ms per batch (best of 5 rounds)",
+        rayon::current_num_threads()
     );
 }

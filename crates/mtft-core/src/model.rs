@@ -9,6 +9,7 @@
 //! [`Variant`]). Training and inference share this forward pass; only [`Mode`] differs.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
@@ -20,6 +21,7 @@ use crate::decoder::Decoder;
 use crate::encoder::TemporalEncoder;
 use crate::error::{Error, Result};
 use crate::heading;
+use crate::infer::Plan;
 use crate::interaction::{Interaction, SceneIndex};
 use crate::masks::{scale_mask, BatchMasks};
 use crate::nn::{Linear, Mode};
@@ -69,6 +71,9 @@ pub struct Mtft {
     temporal_head: TemporalHead,
     interaction: Interaction,
     decoder: Decoder,
+    /// The inference path's copy of the weights, for frozen f32 models (loaded, not
+    /// being trained: a copy would not follow training's in-place updates).
+    plan: Option<Arc<Plan>>,
 }
 
 impl Mtft {
@@ -83,8 +88,14 @@ impl Mtft {
             ..
         } = *config;
         let (device, dtype) = (vb.device().clone(), vb.dtype());
+        let enc_l1 = Linear::new(vb.pp("enc_l1"), 2, d)?;
+        let plan = if dtype == DType::F32 && enc_l1.is_frozen() {
+            Some(Arc::new(Plan::new(&vb, config)?))
+        } else {
+            None
+        };
         Ok(Mtft {
-            enc_l1: Linear::new(vb.pp("enc_l1"), 2, d)?,
+            enc_l1,
             positional: positional_encoding(l, d, &device)?.to_dtype(dtype)?,
             scale_mask: scale_mask(h, l, config.variant.has_scale_masks()),
             encoder: TemporalEncoder::new(vb.clone(), d, h)?,
@@ -95,6 +106,7 @@ impl Mtft {
             temporal_head: TemporalHead::new(vb.clone(), config.temporal_rows(), d)?,
             interaction: Interaction::new(vb.clone(), d, h)?,
             decoder: Decoder::new(vb, d, t, config.dropout)?,
+            plan,
             config: config.clone(),
             device,
             dtype,
@@ -111,6 +123,11 @@ impl Mtft {
 
     pub fn config(&self) -> &Config {
         &self.config
+    }
+
+    /// The inference path [`Mtft::predict`] runs on, when the model is frozen f32.
+    pub fn plan(&self) -> Option<&Plan> {
+        self.plan.as_deref()
     }
 
     /// Checks a batch's arrays and turns them into [`Inputs`].
@@ -258,6 +275,15 @@ impl Mtft {
         let history = aligned
             .as_ref()
             .map_or(history, |(turned, _)| turned.as_slice());
+        // The inference path's input: 0 at missing steps (already checked).
+        let filled: Vec<f32> = match &self.plan {
+            Some(_) => history
+                .chunks_exact(2)
+                .zip(observed)
+                .flat_map(|(xy, &obs)| if obs == 1 { [xy[0], xy[1]] } else { [0.0; 2] })
+                .collect(),
+            None => Vec::new(),
+        };
         let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
         let (mut first_scene, mut first_row) = (0, 0);
         while first_scene < scene_sizes.len() {
@@ -269,18 +295,22 @@ impl Mtft {
                 end += 1;
             }
             let range = first_row..first_row + rows;
-            let inputs = self.inputs(
-                &history[range.start * l * 2..range.end * l * 2],
-                &observed[range.start * l..range.end * l],
-                &scene_sizes[first_scene..end],
-            )?;
-            let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
-            prediction.extend(
-                out.prediction
-                    .to_dtype(DType::F32)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-            );
+            let sizes = &scene_sizes[first_scene..end];
+            let observed = &observed[range.start * l..range.end * l];
+            if let Some(plan) = &self.plan {
+                let history = &filled[range.start * l * 2..range.end * l * 2];
+                prediction.extend(plan.forward(history, observed, sizes).prediction);
+            } else {
+                let history = &history[range.start * l * 2..range.end * l * 2];
+                let inputs = self.inputs(history, observed, sizes)?;
+                let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
+                prediction.extend(
+                    out.prediction
+                        .to_dtype(DType::F32)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                );
+            }
             (first_scene, first_row) = (end, range.end);
         }
         if let Some((_, headings)) = &aligned {

@@ -55,6 +55,11 @@ impl Linear {
         })
     }
 
+    /// Not a training variable (its values cannot change).
+    pub fn is_frozen(&self) -> bool {
+        self.transposed
+    }
+
     /// The first `rows` output features only (head 0 of a multi-head projection).
     pub fn rows(&self, rows: usize) -> Result<Linear> {
         Ok(Linear {

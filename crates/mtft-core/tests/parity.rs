@@ -29,6 +29,35 @@ fn check_case(path: &std::path::Path) {
     assert!(de < 1e-4, "{}: e_temp differs by {de}", case.name);
     assert!(dv < 1e-4, "{}: v_tar differs by {dv}", case.name);
     assert!(dp < 1e-5, "{}: prediction differs by {dp}", case.name);
+
+    // The inference path (what `Mtft::predict` runs), at the same tolerances.
+    let history: Vec<f32> = case
+        .history
+        .chunks_exact(2)
+        .zip(&case.observed)
+        .flat_map(|(xy, &o)| if o == 1 { [xy[0], xy[1]] } else { [0.0; 2] })
+        .collect();
+    let plan = model
+        .plan()
+        .expect("a frozen f32 model has an inference path");
+    for threads in [1, 2] {
+        let out = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| plan.forward(&history, &case.observed, &case.scene_sizes));
+        let de = max_abs_diff(&out.e_temp, &case.e_temp);
+        let dv = max_abs_diff(&out.v_tar, &case.v_tar);
+        let dp = max_abs_diff(&out.prediction, &case.prediction);
+        eprintln!(
+            "{} (inference path, {threads} threads): e_temp {de:.2e}, v_tar {dv:.2e}, \
+             prediction {dp:.2e}",
+            case.name
+        );
+        assert!(de < 1e-4, "{}: e_temp differs by {de}", case.name);
+        assert!(dv < 1e-4, "{}: v_tar differs by {dv}", case.name);
+        assert!(dp < 1e-5, "{}: prediction differs by {dp}", case.name);
+    }
 }
 
 #[test]

@@ -1,0 +1,678 @@
+//! The inference path: the forward pass of MODEL.md on plain f32 buffers, with the
+//! weights rearranged once at load. [`crate::Mtft::predict`] uses it; training, and the
+//! f64 gradient checks, use the candle graph in [`crate::model`]. Both compute the same
+//! function, and both are checked against the NumPy reference (tests/parity.rs).
+//!
+//! Why a second path: at one scene (9 vehicles) candle's per-op tensors (allocation,
+//! dispatch, a contiguous copy per head split) and its single-threaded small matrix
+//! products cost more than the arithmetic (issue 7). Here:
+//! - the vehicles are split between threads for everything up to the flattened
+//!   `[F; R_c]` rows (all of it is per vehicle), and `enc_l3`/`enc_l4` are split by
+//!   `enc_l3`'s output columns, so both threads work even on one scene;
+//! - Q, K and V are one product (`D -> 3HD`), read per head through strided views, and the
+//!   encoder's buffers are laid out `[n, L, H, D]` so `enc_l2` needs no transpose;
+//! - exact rewrites of linear algebra (they change rounding only, ~1e-7 relative):
+//!   pass 1's Q/K/V fold `enc_l1` and PE into a `2 -> 3HD` map plus a per-step bias; CRMF
+//!   applies `W_K` to the query instead of to the H x L keys (`<q, W k + b> = <W^T q, k> +
+//!   <q, b>`), and `W_V` after the mix over scales (the weights `alpha` sum to 1); the
+//!   decoder's cell input is its state, so `W_ih + W_hh` is one matrix.
+
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use rayon::prelude::*;
+
+use crate::config::Config;
+use crate::encoder::PASSES;
+use crate::masks::{continuity_weights, information_increment, observation_mask, scale_mask};
+use crate::matmul::{matmul, Mat, MatMut};
+use crate::model::positional_encoding;
+use crate::nn::LayerNorm;
+
+/// The forward pass's outputs, row-major.
+#[derive(Clone, Debug)]
+pub struct Output {
+    /// `[B, T, 2]`, metres in each scene's frame.
+    pub prediction: Vec<f32>,
+    /// `[N, D]`.
+    pub e_temp: Vec<f32>,
+    /// `[B, D]`.
+    pub v_tar: Vec<f32>,
+}
+
+/// `y = x W^T + b` with `W^T [in, out]` stored row-major.
+#[derive(Clone, Debug)]
+struct Dense {
+    w_t: Vec<f32>,
+    bias: Vec<f32>,
+    inputs: usize,
+    outputs: usize,
+}
+
+impl Dense {
+    fn load(
+        vb: &VarBuilder,
+        name: &str,
+        inputs: usize,
+        outputs: usize,
+    ) -> candle_core::Result<Self> {
+        let w = values(vb, (outputs, inputs), &format!("{name}.weight"))?;
+        Ok(Dense {
+            w_t: transpose(&w, outputs, inputs),
+            bias: values(vb, outputs, &format!("{name}.bias"))?,
+            inputs,
+            outputs,
+        })
+    }
+
+    /// Several layers with the same input side by side: `[in, out_1 + out_2 + ...]`.
+    fn concat(parts: &[Dense]) -> Dense {
+        let inputs = parts[0].inputs;
+        let outputs = parts.iter().map(|p| p.outputs).sum();
+        let mut w_t = Vec::with_capacity(inputs * outputs);
+        for r in 0..inputs {
+            for p in parts {
+                w_t.extend_from_slice(&p.w_t[r * p.outputs..(r + 1) * p.outputs]);
+            }
+        }
+        Dense {
+            w_t,
+            bias: parts.iter().flat_map(|p| p.bias.iter().copied()).collect(),
+            inputs,
+            outputs,
+        }
+    }
+
+    /// The first `n` outputs only.
+    fn first_outputs(&self, n: usize) -> Dense {
+        Dense {
+            w_t: self
+                .w_t
+                .chunks_exact(self.outputs)
+                .flat_map(|row| row[..n].iter().copied())
+                .collect(),
+            bias: self.bias[..n].to_vec(),
+            inputs: self.inputs,
+            outputs: n,
+        }
+    }
+
+    /// `y [rows, out] = x [rows, in] W^T + b`.
+    fn apply(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        fill_rows(y, &self.bias, rows);
+        self.accumulate(x, rows, y);
+    }
+
+    /// `y += x W^T` (no bias).
+    fn accumulate(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        let (i, o) = (self.inputs, self.outputs);
+        matmul(
+            MatMut::new(y, rows, o, o),
+            Mat::new(x, rows, i, i),
+            Mat::new(&self.w_t, i, o, o),
+            true,
+        );
+    }
+}
+
+#[derive(Clone, Debug)]
+struct Norm {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl Norm {
+    fn load(vb: &VarBuilder, name: &str, dim: usize) -> candle_core::Result<Self> {
+        Ok(Norm {
+            weight: values(vb, dim, &format!("{name}.weight"))?,
+            bias: values(vb, dim, &format!("{name}.bias"))?,
+        })
+    }
+
+    /// Layer norm of every row of `x` in place (biased variance, eps 1e-5).
+    fn apply(&self, x: &mut [f32]) {
+        let d = self.weight.len();
+        for row in x.chunks_exact_mut(d) {
+            let mean = row.iter().sum::<f32>() / d as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let inv = 1.0 / (var + LayerNorm::EPS).sqrt();
+            for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
+                *v = (*v - mean) * inv * w + b;
+            }
+        }
+    }
+}
+
+/// CRMF's `MultiScaleFus` in the rewritten form (module docs).
+#[derive(Clone, Debug)]
+struct Fusion {
+    w_q: Dense,
+    /// `W_K [out, in]` as stored: `q W_K` is `W_K^T q`.
+    w_k: Vec<f32>,
+    b_k: Vec<f32>,
+    w_v: Dense,
+}
+
+/// The model's weights, arranged for [`Plan::forward`].
+#[derive(Clone, Debug)]
+pub struct Plan {
+    l: usize,
+    t: usize,
+    d: usize,
+    h: usize,
+    temporal_rows: usize,
+    scale_mask: Vec<u8>,
+    /// Pass 1's Q/K/V: `x [2] -> 3HD` (enc_l1 folded in) ...
+    embed_qkv: Vec<f32>,
+    /// ... plus this per-step term `[L, 3HD]` (PE and the biases).
+    embed_qkv_bias: Vec<f32>,
+    /// `TempEL.enc_self_attn` W_Q, W_K, W_V side by side: `D -> 3HD`.
+    qkv: Dense,
+    attn_norm: Norm,
+    ffn1: Dense,
+    ffn2: Dense,
+    ffn_norm: Norm,
+    enc_l2: Dense,
+    fusion: Option<Fusion>,
+    enc_l3: Dense,
+    enc_l4: Dense,
+    /// `GlobalSocial` head 0 of W_Q, W_K, W_V side by side: `D -> 3D`.
+    social_qkv: Dense,
+    social_norm: Norm,
+    /// `dec_LT` with `W_ih + W_hh` (its input is its state): `D -> 4D`.
+    lstm: Dense,
+    dec_l1: Dense,
+    dec_l2: Dense,
+    dec_l3: Dense,
+}
+
+impl Plan {
+    /// From a VarBuilder whose names are the checkpoint keys (any stored dtype).
+    pub fn new(vb: &VarBuilder, config: &Config) -> candle_core::Result<Self> {
+        let (l, t, d, h) = (
+            config.history_len,
+            config.future_len,
+            config.hidden,
+            config.heads,
+        );
+        let attn = |prefix: &str| -> candle_core::Result<[Dense; 3]> {
+            Ok([
+                Dense::load(vb, &format!("{prefix}.W_Q"), d, h * d)?,
+                Dense::load(vb, &format!("{prefix}.W_K"), d, h * d)?,
+                Dense::load(vb, &format!("{prefix}.W_V"), d, h * d)?,
+            ])
+        };
+        let qkv = Dense::concat(&attn("TempEL.enc_self_attn")?);
+        let social = attn("GlobalSocial")?.map(|p| p.first_outputs(d));
+
+        // Pass 1: E = x W1^T + b1 + PE, so E W^T + b = x (W1^T W^T) + ((b1 + PE) W^T + b).
+        let enc_l1 = Dense::load(vb, "enc_l1", 2, d)?;
+        let mut embed_qkv = vec![0.0; 2 * qkv.outputs];
+        qkv.accumulate(&enc_l1.w_t, 2, &mut embed_qkv);
+        let mut pe = positional_encoding(l, d, &Device::Cpu)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        for row in pe.chunks_exact_mut(d) {
+            row.iter_mut().zip(&enc_l1.bias).for_each(|(v, b)| *v += b);
+        }
+        let mut embed_qkv_bias = vec![0.0; l * qkv.outputs];
+        qkv.apply(&pe, l, &mut embed_qkv_bias);
+
+        let fusion = if config.variant.has_crmf() {
+            let k = "MultiScaleFus.W_K";
+            Some(Fusion {
+                w_q: Dense::load(vb, "MultiScaleFus.W_Q", d, d)?,
+                w_k: values(vb, (d, d), &format!("{k}.weight"))?,
+                b_k: values(vb, d, &format!("{k}.bias"))?,
+                w_v: Dense::load(vb, "MultiScaleFus.W_V", d, d)?,
+            })
+        } else {
+            None
+        };
+        let flat = config.temporal_rows() * d;
+
+        let cell = |name: &str| values(vb, (4 * d, d), &format!("dec_LT.{name}"));
+        let w = cell("weight_ih")?
+            .iter()
+            .zip(cell("weight_hh")?)
+            .map(|(a, b)| a + b)
+            .collect::<Vec<_>>();
+        let bias = |name: &str| values(vb, 4 * d, &format!("dec_LT.{name}"));
+        let lstm = Dense {
+            w_t: transpose(&w, 4 * d, d),
+            bias: bias("bias_ih")?
+                .iter()
+                .zip(bias("bias_hh")?)
+                .map(|(a, b)| a + b)
+                .collect(),
+            inputs: d,
+            outputs: 4 * d,
+        };
+
+        Ok(Plan {
+            l,
+            t,
+            d,
+            h,
+            temporal_rows: config.temporal_rows(),
+            scale_mask: scale_mask(h, l, config.variant.has_scale_masks()),
+            embed_qkv,
+            embed_qkv_bias,
+            qkv,
+            attn_norm: Norm::load(vb, "TempEL.enc_self_attn.layer_norm", d)?,
+            ffn1: Dense::load(vb, "TempEL.ffn.Linear1", d, 2 * d)?,
+            ffn2: Dense::load(vb, "TempEL.ffn.Linear2", 2 * d, d)?,
+            ffn_norm: Norm::load(vb, "TempEL.ffn.layer_norm", d)?,
+            enc_l2: Dense::load(vb, "enc_l2", h * d, d)?,
+            fusion,
+            enc_l3: Dense::load(vb, "enc_l3", flat, flat / 2)?,
+            enc_l4: Dense::load(vb, "enc_l4", flat / 2, d)?,
+            social_qkv: Dense::concat(&social),
+            social_norm: Norm::load(vb, "GlobalSocial.layer_norm", d)?,
+            lstm,
+            dec_l1: Dense::load(vb, "dec_l1", d, d / 2)?,
+            dec_l2: Dense::load(vb, "dec_l2", d / 2, d / 4)?,
+            dec_l3: Dense::load(vb, "dec_l3", d / 4, 2)?,
+        })
+    }
+
+    /// One batch: zero-filled `history [N, L, 2]`, `observed [N, L]` (0/1), and the scene
+    /// sizes (already checked by the caller). Uses the current rayon pool's threads.
+    pub fn forward(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
+        let (l, d) = (self.l, self.d);
+        let n = observed.len() / l;
+        let width = self.temporal_rows * d;
+        let threads = rayon::current_num_threads().clamp(1, n);
+
+        // Per vehicle up to the flattened rows, in one group of vehicles per thread.
+        let group = n.div_ceil(threads);
+        let mut flat = vec![0.0; n * width];
+        flat.par_chunks_mut(group * width)
+            .zip(history.par_chunks(group * l * 2))
+            .zip(observed.par_chunks(group * l))
+            .for_each(|((out, hist), obs)| self.temporal_rows(hist, obs, out));
+
+        let e_temp = self.temporal_head(&flat, n, threads);
+        let v_tar = self.interaction(&e_temp, scene_sizes);
+        let prediction = self.decoder(&v_tar, scene_sizes.len());
+        Output {
+            prediction,
+            e_temp,
+            v_tar,
+        }
+    }
+
+    /// Embedding, the four encoder passes and CRMF (or the ablations' merge) for `n`
+    /// vehicles: `out [n, temporal_rows * D]`.
+    fn temporal_rows(&self, history: &[f32], observed: &[u8], out: &mut [f32]) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let n = observed.len() / l;
+        let steps = n * l;
+        let blocked = observation_mask(&self.scale_mask, observed, h, l);
+        let mut qkv = vec![0.0; steps * self.qkv.outputs];
+        let mut y = vec![0.0; steps * h * d]; // [n, L, H, D]
+        let mut hidden = vec![0.0; steps * h * 2 * d];
+        let mut x = vec![0.0; steps * d];
+        for pass in 0..PASSES {
+            if pass == 0 {
+                self.embed(history, &mut qkv);
+            } else {
+                self.qkv.apply(&x, steps, &mut qkv);
+            }
+            self.attention(&qkv, &blocked, n, &mut y);
+            // FFN(Y) = LN(Linear2(relu(Linear1(Y))) + Y), on each head's rows, in place.
+            self.ffn1.apply(&y, steps * h, &mut hidden);
+            hidden.iter_mut().for_each(|v| *v = v.max(0.0));
+            add_rows(&mut y, &self.ffn2.bias);
+            self.ffn2.accumulate(&hidden, steps * h, &mut y);
+            self.ffn_norm.apply(&mut y);
+            if pass + 1 < PASSES {
+                self.enc_l2.apply(&y, steps, &mut x);
+            }
+        }
+        match &self.fusion {
+            Some(fusion) => self.crmf(fusion, &y, &blocked, n, out),
+            None => self.enc_l2.apply(&y, steps, out),
+        }
+    }
+
+    /// Pass 1's Q/K/V straight from the positions.
+    fn embed(&self, history: &[f32], qkv: &mut [f32]) {
+        let width = self.qkv.outputs;
+        let (wx, wy) = self.embed_qkv.split_at(width);
+        for (s, (row, xy)) in qkv
+            .chunks_exact_mut(width)
+            .zip(history.chunks_exact(2))
+            .enumerate()
+        {
+            let base = &self.embed_qkv_bias[(s % self.l) * width..][..width];
+            for (((v, b), a), c) in row.iter_mut().zip(base).zip(wx).zip(wy) {
+                *v = b + xy[0] * a + xy[1] * c;
+            }
+        }
+    }
+
+    /// Multi-scale attention of every vehicle and head: `LN(softmax(masked(Q K^T / sqrt(D)))
+    /// V + Q)` into `y [n, L, H, D]`.
+    fn attention(&self, qkv: &[f32], blocked: &[u8], n: usize, y: &mut [f32]) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let width = self.qkv.outputs;
+        let scale = (d as f32).sqrt();
+        let mut scores = vec![0.0; l * l];
+        for i in 0..n {
+            let rows = &qkv[i * l * width..(i + 1) * l * width];
+            let out = &mut y[i * l * h * d..(i + 1) * l * h * d];
+            for head in 0..h {
+                let q = Mat::new(&rows[head * d..], l, d, width);
+                let k = Mat::new(&rows[(h + head) * d..], l, d, width);
+                let v = Mat::new(&rows[(2 * h + head) * d..], l, d, width);
+                matmul(MatMut::new(&mut scores, l, l, l), q, k.t(), false);
+                let mask = &blocked[(i * h + head) * l * l..][..l * l];
+                for (row, keys) in scores.chunks_exact_mut(l).zip(mask.chunks_exact(l)) {
+                    masked_softmax(row, keys, scale);
+                }
+                // The residual is the projected query of the head.
+                for a in 0..l {
+                    out[(a * h + head) * d..][..d]
+                        .copy_from_slice(&rows[a * width + head * d..][..d]);
+                }
+                matmul(
+                    MatMut::new(&mut out[head * d..], l, d, h * d),
+                    Mat::new(&scores, l, l, l),
+                    v,
+                    true,
+                );
+            }
+        }
+        self.attn_norm.apply(y);
+    }
+
+    /// CRMF: `[F; R_c]` of every vehicle into `out [n, (L + H) D]`, from `R_m` in `y`.
+    fn crmf(&self, fusion: &Fusion, y: &[f32], blocked: &[u8], n: usize, out: &mut [f32]) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let weights = continuity_weights(&information_increment(blocked, l), l); // [n, H, L]
+        let scale = (d as f32).sqrt();
+        // R_c[i, h] = sum_a w[i, h, a] R_m[i, a, h].
+        let mut r_c = vec![0.0; n * h * d];
+        for i in 0..n {
+            for head in 0..h {
+                let acc = &mut r_c[(i * h + head) * d..][..d];
+                for a in 0..l {
+                    let w = weights[(i * h + head) * l + a];
+                    let r = &y[((i * l + a) * h + head) * d..][..d];
+                    acc.iter_mut().zip(r).for_each(|(c, v)| *c += w * v);
+                }
+            }
+        }
+        let mut q = vec![0.0; n * h * d];
+        fusion.w_q.apply(&r_c, n * h, &mut q);
+        // score[a, h] = <q, W_K r + b_K> = <W_K^T q, r> + <q, b_K>.
+        let mut q_k = vec![0.0; n * h * d];
+        matmul(
+            MatMut::new(&mut q_k, n * h, d, d),
+            Mat::new(&q, n * h, d, d),
+            Mat::new(&fusion.w_k, d, d, d),
+            false,
+        );
+        let q_b: Vec<f32> = q.chunks_exact(d).map(|q| dot(q, &fusion.b_k)).collect();
+        // Mix the scales of each step by alpha, then W_V once (alpha sums to 1).
+        let mut mixed = vec![0.0; n * l * d];
+        let mut alpha = vec![0.0; h];
+        for i in 0..n {
+            for a in 0..l {
+                let r = &y[(i * l + a) * h * d..][..h * d];
+                for (head, s) in alpha.iter_mut().enumerate() {
+                    let k = (i * h + head) * d;
+                    *s = (dot(&q_k[k..k + d], &r[head * d..][..d]) + q_b[i * h + head]) / scale;
+                }
+                softmax(&mut alpha);
+                let m = &mut mixed[(i * l + a) * d..][..d];
+                for (head, w) in alpha.iter().enumerate() {
+                    m.iter_mut()
+                        .zip(&r[head * d..][..d])
+                        .for_each(|(c, v)| *c += w * v);
+                }
+            }
+        }
+        let mut fused = vec![0.0; n * l * d];
+        fusion.w_v.apply(&mixed, n * l, &mut fused);
+        let width = (l + h) * d;
+        for i in 0..n {
+            let row = &mut out[i * width..(i + 1) * width];
+            row[..l * d].copy_from_slice(&fused[i * l * d..(i + 1) * l * d]);
+            row[l * d..].copy_from_slice(&r_c[i * h * d..(i + 1) * h * d]);
+        }
+    }
+
+    /// `e_temp = enc_l4(leaky(enc_l3(flat)))`, `[n, D]`, with `enc_l3`'s output columns
+    /// (and the matching rows of `enc_l4`) split between the threads.
+    fn temporal_head(&self, flat: &[f32], n: usize, threads: usize) -> Vec<f32> {
+        let (l3, l4) = (&self.enc_l3, &self.enc_l4);
+        let width = l3.outputs.div_ceil(threads);
+        let parts: Vec<Vec<f32>> = (0..l3.outputs.div_ceil(width))
+            .into_par_iter()
+            .map(|p| {
+                let cols = p * width..((p + 1) * width).min(l3.outputs);
+                let w = cols.len();
+                let mut hidden = vec![0.0; n * w];
+                fill_rows(&mut hidden, &l3.bias[cols.clone()], n);
+                matmul(
+                    MatMut::new(&mut hidden, n, w, w),
+                    Mat::new(flat, n, l3.inputs, l3.inputs),
+                    Mat::new(&l3.w_t[cols.start..], l3.inputs, w, l3.outputs),
+                    true,
+                );
+                hidden.iter_mut().for_each(|v| *v = leaky(*v));
+                let mut e = vec![0.0; n * l4.outputs];
+                matmul(
+                    MatMut::new(&mut e, n, l4.outputs, l4.outputs),
+                    Mat::new(&hidden, n, w, w),
+                    Mat::new(
+                        &l4.w_t[cols.start * l4.outputs..],
+                        w,
+                        l4.outputs,
+                        l4.outputs,
+                    ),
+                    false,
+                );
+                e
+            })
+            .collect();
+        let mut e_temp = vec![0.0; n * l4.outputs];
+        fill_rows(&mut e_temp, &l4.bias, n);
+        for part in parts {
+            e_temp.iter_mut().zip(part).for_each(|(e, p)| *e += p);
+        }
+        e_temp
+    }
+
+    /// `GlobalSocial`, head 0 at each target over its scene's vehicles: `v_tar [B, D]`.
+    fn interaction(&self, e_temp: &[f32], scene_sizes: &[usize]) -> Vec<f32> {
+        let d = self.d;
+        let n = e_temp.len() / d;
+        let mut qkv = vec![0.0; n * 3 * d];
+        self.social_qkv.apply(e_temp, n, &mut qkv);
+        let scale = (d as f32).sqrt();
+        let mut v_tar = vec![0.0; scene_sizes.len() * d];
+        let mut start = 0;
+        for (s, &size) in scene_sizes.iter().enumerate() {
+            let rows = &qkv[start * 3 * d..(start + size) * 3 * d];
+            let q = &rows[..d];
+            let mut weights: Vec<f32> = rows
+                .chunks_exact(3 * d)
+                .map(|r| dot(q, &r[d..2 * d]) / scale)
+                .collect();
+            softmax(&mut weights);
+            let out = &mut v_tar[s * d..(s + 1) * d];
+            out.copy_from_slice(q);
+            for (w, r) in weights.iter().zip(rows.chunks_exact(3 * d)) {
+                out.iter_mut()
+                    .zip(&r[2 * d..])
+                    .for_each(|(o, v)| *o += w * v);
+            }
+            start += size;
+        }
+        self.social_norm.apply(&mut v_tar);
+        v_tar
+    }
+
+    /// The LSTM unrolled T steps from `h = c = v_tar`, then the MLP: `[B, T, 2]`.
+    fn decoder(&self, v_tar: &[f32], b: usize) -> Vec<f32> {
+        let (d, t) = (self.d, self.t);
+        let (mut h, mut c) = (v_tar.to_vec(), v_tar.to_vec());
+        let mut gates = vec![0.0; b * 4 * d];
+        let mut states = vec![0.0; b * t * d]; // [B, T, D]
+        for step in 0..t {
+            self.lstm.apply(&h, b, &mut gates);
+            for r in 0..b {
+                let g = &gates[r * 4 * d..(r + 1) * 4 * d];
+                for j in 0..d {
+                    let (i, f) = (sigmoid(g[j]), sigmoid(g[d + j]));
+                    let (cand, o) = (g[2 * d + j].tanh(), sigmoid(g[3 * d + j]));
+                    let c = &mut c[r * d + j];
+                    *c = f * *c + i * cand;
+                    h[r * d + j] = o * c.tanh();
+                }
+                states[(r * t + step) * d..][..d].copy_from_slice(&h[r * d..(r + 1) * d]);
+            }
+        }
+        let rows = b * t;
+        let mut x1 = vec![0.0; rows * self.dec_l1.outputs];
+        self.dec_l1.apply(&states, rows, &mut x1);
+        x1.iter_mut().for_each(|v| *v = leaky(*v));
+        let mut x2 = vec![0.0; rows * self.dec_l2.outputs];
+        self.dec_l2.apply(&x1, rows, &mut x2);
+        x2.iter_mut().for_each(|v| *v = leaky(*v));
+        let mut out = vec![0.0; rows * 2];
+        self.dec_l3.apply(&x2, rows, &mut out);
+        out
+    }
+}
+
+/// A stored tensor as f32 values, row-major.
+fn values<S: Into<candle_core::Shape>>(
+    vb: &VarBuilder,
+    shape: S,
+    name: &str,
+) -> candle_core::Result<Vec<f32>> {
+    vb.get(shape, name)?
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()
+}
+
+/// `[rows, cols]` -> `[cols, rows]`.
+fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; w.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = w[r * cols + c];
+        }
+    }
+    t
+}
+
+/// Every row of `y [rows, bias.len()]` set to `bias`.
+fn fill_rows(y: &mut [f32], bias: &[f32], rows: usize) {
+    for row in y[..rows * bias.len()].chunks_exact_mut(bias.len()) {
+        row.copy_from_slice(bias);
+    }
+}
+
+fn add_rows(y: &mut [f32], bias: &[f32]) {
+    for row in y.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    }
+}
+
+/// Softmax of `scores / scale` over the keys not blocked; blocked keys get weight 0,
+/// and a row with every key blocked is uniform (the released -1e9 fill does exactly this).
+fn masked_softmax(row: &mut [f32], blocked: &[u8], scale: f32) {
+    let max = row
+        .iter()
+        .zip(blocked)
+        .filter(|(_, &b)| b == 0)
+        .map(|(&s, _)| s / scale)
+        .fold(f32::NEG_INFINITY, f32::max);
+    if max == f32::NEG_INFINITY {
+        row.fill(1.0 / row.len() as f32);
+        return;
+    }
+    let mut sum = 0.0;
+    for (s, &b) in row.iter_mut().zip(blocked) {
+        *s = if b == 0 {
+            (*s / scale - max).exp()
+        } else {
+            0.0
+        };
+        sum += *s;
+    }
+    row.iter_mut().for_each(|s| *s /= sum);
+}
+
+fn softmax(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    x.iter_mut().for_each(|v| *v /= sum);
+}
+
+/// A dot product in eight independent partial sums (so the compiler can vectorise it).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn leaky(x: f32) -> f32 {
+    if x >= 0.0 {
+        x
+    } else {
+        0.1 * x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn masked_softmax_ignores_blocked_keys_and_a_fully_blocked_row_is_uniform() {
+        let mut row = [1.0, 2.0, 3.0, 4.0];
+        masked_softmax(&mut row, &[0, 1, 0, 1], 1.0);
+        let e = 1.0f32 / (1.0 + 2f32.exp());
+        assert!((row[0] - e).abs() < 1e-6 && row[1] == 0.0 && row[3] == 0.0);
+        assert!((row[2] - (1.0 - e)).abs() < 1e-6);
+        let mut row = [5.0, -3.0];
+        masked_softmax(&mut row, &[1, 1], 2.0);
+        assert_eq!(row, [0.5, 0.5]);
+    }
+
+    #[test]
+    fn dot_and_transpose_by_hand() {
+        let a: Vec<f32> = (0..19).map(|v| v as f32).collect();
+        let want: f32 = a.iter().map(|v| v * v).sum();
+        assert_eq!(dot(&a, &a), want);
+        assert_eq!(
+            transpose(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3),
+            [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]
+        );
+    }
+}
