@@ -132,8 +132,8 @@ impl Norm {
     fn apply(&self, x: &mut [f32]) {
         let d = self.weight.len();
         for row in x.chunks_exact_mut(d) {
-            let mean = row.iter().sum::<f32>() / d as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+            let mean = sum_of(row, |v| v) / d as f32;
+            let var = sum_of(row, |v| (v - mean) * (v - mean)) / d as f32;
             let inv = 1.0 / (var + LayerNorm::EPS).sqrt();
             for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
                 *v = (*v - mean) * inv * w + b;
@@ -278,18 +278,60 @@ impl Plan {
     /// One batch: zero-filled `history [N, L, 2]`, `observed [N, L]` (0/1), and the scene
     /// sizes (already checked by the caller). Uses the current rayon pool's threads.
     pub fn forward(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
-        let (l, d) = (self.l, self.d);
-        let n = observed.len() / l;
-        let width = self.temporal_rows * d;
-        let threads = rayon::current_num_threads().clamp(1, n);
+        // On a pool thread, so the parallel parts below fork from a worker (cheap), not
+        // from the caller's thread (a wake-up and a sleep each).
+        rayon::scope(|_| self.forward_on_pool(history, observed, scene_sizes))
+    }
 
-        // Per vehicle up to the flattened rows, in one group of vehicles per thread.
-        let group = n.div_ceil(threads);
-        let mut flat = vec![0.0; n * width];
-        flat.par_chunks_mut(group * width)
-            .zip(history.par_chunks(group * l * 2))
-            .zip(observed.par_chunks(group * l))
-            .for_each(|((out, hist), obs)| self.temporal_rows(hist, obs, out));
+    fn forward_on_pool(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let n = observed.len() / l;
+        let steps = n * l;
+        let threads = rayon::current_num_threads().clamp(1, n);
+        // Attention and CRMF need every step of a vehicle: they split the vehicles. The
+        // rest is per step (per head): it splits the steps, evenly even on one scene.
+        let vehicles = n.div_ceil(threads);
+        let part = steps.div_ceil(threads);
+        let width = self.qkv.outputs;
+        let blocked = observation_mask(&self.scale_mask, observed, h, l);
+        let mut qkv = vec![0.0; steps * width];
+        let mut y = vec![0.0; steps * h * d]; // [n, L, H, D]
+        let mut hidden = vec![0.0; steps * h * 2 * d];
+
+        qkv.par_chunks_mut(part * width)
+            .zip(history.par_chunks(part * 2))
+            .enumerate()
+            .for_each(|(p, (qkv, history))| self.embed(p * part, history, qkv));
+        for pass in 0..PASSES {
+            y.par_chunks_mut(vehicles * l * h * d)
+                .zip(qkv.par_chunks(vehicles * l * width))
+                .zip(blocked.par_chunks(vehicles * h * l * l))
+                .for_each(|((y, qkv), blocked)| self.attention(qkv, blocked, y));
+            let merge = pass + 1 < PASSES;
+            y.par_chunks_mut(part * h * d)
+                .zip(hidden.par_chunks_mut(part * h * 2 * d))
+                .zip(qkv.par_chunks_mut(part * width))
+                .for_each(|((y, hidden), qkv)| {
+                    self.feed_forward(y, hidden);
+                    if merge {
+                        // enc_l2, then the next pass's Q/K/V.
+                        let rows = y.len() / (h * d);
+                        let mut x = vec![0.0; rows * d];
+                        self.enc_l2.apply(y, rows, &mut x);
+                        self.qkv.apply(&x, rows, qkv);
+                    }
+                });
+        }
+
+        let flat_width = self.temporal_rows * d;
+        let mut flat = vec![0.0; n * flat_width];
+        flat.par_chunks_mut(vehicles * flat_width)
+            .zip(y.par_chunks(vehicles * l * h * d))
+            .zip(blocked.par_chunks(vehicles * h * l * l))
+            .for_each(|((out, r_m), blocked)| match &self.fusion {
+                Some(fusion) => self.crmf(fusion, r_m, blocked, out),
+                None => self.enc_l2.apply(r_m, r_m.len() / (h * d), out),
+            });
 
         let e_temp = self.temporal_head(&flat, n, threads);
         let v_tar = self.interaction(&e_temp, scene_sizes);
@@ -301,42 +343,8 @@ impl Plan {
         }
     }
 
-    /// Embedding, the four encoder passes and CRMF (or the ablations' merge) for `n`
-    /// vehicles: `out [n, temporal_rows * D]`.
-    fn temporal_rows(&self, history: &[f32], observed: &[u8], out: &mut [f32]) {
-        let (l, d, h) = (self.l, self.d, self.h);
-        let n = observed.len() / l;
-        let steps = n * l;
-        let blocked = observation_mask(&self.scale_mask, observed, h, l);
-        let mut qkv = vec![0.0; steps * self.qkv.outputs];
-        let mut y = vec![0.0; steps * h * d]; // [n, L, H, D]
-        let mut hidden = vec![0.0; steps * h * 2 * d];
-        let mut x = vec![0.0; steps * d];
-        for pass in 0..PASSES {
-            if pass == 0 {
-                self.embed(history, &mut qkv);
-            } else {
-                self.qkv.apply(&x, steps, &mut qkv);
-            }
-            self.attention(&qkv, &blocked, n, &mut y);
-            // FFN(Y) = LN(Linear2(relu(Linear1(Y))) + Y), on each head's rows, in place.
-            self.ffn1.apply(&y, steps * h, &mut hidden);
-            hidden.iter_mut().for_each(|v| *v = v.max(0.0));
-            add_rows(&mut y, &self.ffn2.bias);
-            self.ffn2.accumulate(&hidden, steps * h, &mut y);
-            self.ffn_norm.apply(&mut y);
-            if pass + 1 < PASSES {
-                self.enc_l2.apply(&y, steps, &mut x);
-            }
-        }
-        match &self.fusion {
-            Some(fusion) => self.crmf(fusion, &y, &blocked, n, out),
-            None => self.enc_l2.apply(&y, steps, out),
-        }
-    }
-
-    /// Pass 1's Q/K/V straight from the positions.
-    fn embed(&self, history: &[f32], qkv: &mut [f32]) {
+    /// Pass 1's Q/K/V straight from the positions, for the steps from `first_step` on.
+    fn embed(&self, first_step: usize, history: &[f32], qkv: &mut [f32]) {
         let width = self.qkv.outputs;
         let (wx, wy) = self.embed_qkv.split_at(width);
         for (s, (row, xy)) in qkv
@@ -344,29 +352,30 @@ impl Plan {
             .zip(history.chunks_exact(2))
             .enumerate()
         {
-            let base = &self.embed_qkv_bias[(s % self.l) * width..][..width];
+            let base = &self.embed_qkv_bias[((first_step + s) % self.l) * width..][..width];
             for (((v, b), a), c) in row.iter_mut().zip(base).zip(wx).zip(wy) {
                 *v = b + xy[0] * a + xy[1] * c;
             }
         }
     }
 
-    /// Multi-scale attention of every vehicle and head: `LN(softmax(masked(Q K^T / sqrt(D)))
-    /// V + Q)` into `y [n, L, H, D]`.
-    fn attention(&self, qkv: &[f32], blocked: &[u8], n: usize, y: &mut [f32]) {
+    /// Multi-scale attention of every head of a group of vehicles: `LN(softmax(masked(Q
+    /// K^T / sqrt(D))) V + Q)` into `y [n, L, H, D]`.
+    fn attention(&self, qkv: &[f32], blocked: &[u8], y: &mut [f32]) {
         let (l, d, h) = (self.l, self.d, self.h);
         let width = self.qkv.outputs;
         let scale = (d as f32).sqrt();
         let mut scores = vec![0.0; l * l];
-        for i in 0..n {
-            let rows = &qkv[i * l * width..(i + 1) * l * width];
-            let out = &mut y[i * l * h * d..(i + 1) * l * h * d];
-            for head in 0..h {
+        for ((rows, out), blocked) in qkv
+            .chunks_exact(l * width)
+            .zip(y.chunks_exact_mut(l * h * d))
+            .zip(blocked.chunks_exact(h * l * l))
+        {
+            for (head, mask) in blocked.chunks_exact(l * l).enumerate() {
                 let q = Mat::new(&rows[head * d..], l, d, width);
                 let k = Mat::new(&rows[(h + head) * d..], l, d, width);
                 let v = Mat::new(&rows[(2 * h + head) * d..], l, d, width);
                 matmul(MatMut::new(&mut scores, l, l, l), q, k.t(), false);
-                let mask = &blocked[(i * h + head) * l * l..][..l * l];
                 for (row, keys) in scores.chunks_exact_mut(l).zip(mask.chunks_exact(l)) {
                     masked_softmax(row, keys, scale);
                 }
@@ -386,9 +395,20 @@ impl Plan {
         self.attn_norm.apply(y);
     }
 
-    /// CRMF: `[F; R_c]` of every vehicle into `out [n, (L + H) D]`, from `R_m` in `y`.
-    fn crmf(&self, fusion: &Fusion, y: &[f32], blocked: &[u8], n: usize, out: &mut [f32]) {
+    /// `FFN(Y) = LN(Linear2(relu(Linear1(Y))) + Y)` on rows of `y`, in place.
+    fn feed_forward(&self, y: &mut [f32], hidden: &mut [f32]) {
+        let rows = y.len() / self.d;
+        self.ffn1.apply(y, rows, hidden);
+        hidden.iter_mut().for_each(|v| *v = v.max(0.0));
+        add_rows(y, &self.ffn2.bias);
+        self.ffn2.accumulate(hidden, rows, y);
+        self.ffn_norm.apply(y);
+    }
+
+    /// CRMF: `[F; R_c]` of a group of vehicles into `out [n, (L + H) D]`, from `R_m` in `y`.
+    fn crmf(&self, fusion: &Fusion, y: &[f32], blocked: &[u8], out: &mut [f32]) {
         let (l, d, h) = (self.l, self.d, self.h);
+        let n = blocked.len() / (h * l * l);
         let weights = continuity_weights(&information_increment(blocked, l), l); // [n, H, L]
         let scale = (d as f32).sqrt();
         // R_c[i, h] = sum_a w[i, h, a] R_m[i, a, h].
@@ -619,7 +639,20 @@ fn softmax(x: &mut [f32]) {
     x.iter_mut().for_each(|v| *v /= sum);
 }
 
-/// A dot product in eight independent partial sums (so the compiler can vectorise it).
+/// `sum f(x_i)` in eight independent partial sums (so the compiler can vectorise it).
+fn sum_of(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += f(c[k]);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// A dot product in eight independent partial sums.
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
