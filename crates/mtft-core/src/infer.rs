@@ -17,8 +17,11 @@
 //!   <q, b>`), and `W_V` after the mix over scales (the weights `alpha` sum to 1); the
 //!   decoder's cell input is its state, so `W_ih + W_hh` is one matrix.
 
+use std::sync::Mutex;
+
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
+use pulp::{Arch, Scalar, Simd, WithSimd};
 use rayon::prelude::*;
 
 use crate::config::Config;
@@ -129,11 +132,12 @@ impl Norm {
     }
 
     /// Layer norm of every row of `x` in place (biased variance, eps 1e-5).
-    fn apply(&self, x: &mut [f32]) {
+    #[inline(always)]
+    fn apply<S: Simd>(&self, simd: S, x: &mut [f32]) {
         let d = self.weight.len();
         for row in x.chunks_exact_mut(d) {
-            let mean = sum_of(row, |v| v) / d as f32;
-            let var = sum_of(row, |v| (v - mean) * (v - mean)) / d as f32;
+            let mean = sum(simd, row) / d as f32;
+            let var = squared_deviation(simd, row, mean) / d as f32;
             let inv = 1.0 / (var + LayerNorm::EPS).sqrt();
             for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
                 *v = (*v - mean) * inv * w + b;
@@ -183,6 +187,37 @@ pub struct Plan {
     dec_l1: Dense,
     dec_l2: Dense,
     dec_l3: Dense,
+    scratch: Scratch,
+}
+
+/// The large buffers of a forward pass (Q/K/V, the encoder's output, the FFN's hidden
+/// layer, the flattened rows), kept between calls: allocating them afresh each time
+/// costs page faults and zeroing (up to ~40 MB at [`crate::model::PREDICT_CHUNK_ROWS`]).
+#[derive(Debug, Default)]
+struct Scratch(Mutex<Vec<[Vec<f32>; 4]>>);
+
+impl Scratch {
+    /// A set of buffers (new and empty if every kept set is in use).
+    fn take(&self) -> [Vec<f32>; 4] {
+        self.0
+            .lock()
+            .map(|mut kept| kept.pop())
+            .ok()
+            .flatten()
+            .unwrap_or_default()
+    }
+
+    fn give_back(&self, buffers: [Vec<f32>; 4]) {
+        if let Ok(mut kept) = self.0.lock() {
+            kept.push(buffers);
+        }
+    }
+}
+
+impl Clone for Scratch {
+    fn clone(&self) -> Self {
+        Scratch::default()
+    }
 }
 
 impl Plan {
@@ -272,6 +307,7 @@ impl Plan {
             dec_l1: Dense::load(vb, "dec_l1", d, d / 2)?,
             dec_l2: Dense::load(vb, "dec_l2", d / 2, d / 4)?,
             dec_l3: Dense::load(vb, "dec_l3", d / 4, 2)?,
+            scratch: Scratch::default(),
         })
     }
 
@@ -294,9 +330,14 @@ impl Plan {
         let part = steps.div_ceil(threads);
         let width = self.qkv.outputs;
         let blocked = observation_mask(&self.scale_mask, observed, h, l);
-        let mut qkv = vec![0.0; steps * width];
-        let mut y = vec![0.0; steps * h * d]; // [n, L, H, D]
-        let mut hidden = vec![0.0; steps * h * 2 * d];
+        let mut buffers = self.scratch.take();
+        let [qkv, y, hidden, flat] = &mut buffers;
+        // Every value of these is written before it is read.
+        let flat_width = self.temporal_rows * d;
+        qkv.resize(steps * width, 0.0);
+        y.resize(steps * h * d, 0.0); // [n, L, H, D]
+        hidden.resize(steps * h * 2 * d, 0.0);
+        flat.resize(n * flat_width, 0.0);
 
         qkv.par_chunks_mut(part * width)
             .zip(history.par_chunks(part * 2))
@@ -306,7 +347,14 @@ impl Plan {
             y.par_chunks_mut(vehicles * l * h * d)
                 .zip(qkv.par_chunks(vehicles * l * width))
                 .zip(blocked.par_chunks(vehicles * h * l * l))
-                .for_each(|((y, qkv), blocked)| self.attention(qkv, blocked, y));
+                .for_each(|((y, qkv), blocked)| {
+                    Arch::new().dispatch(AttentionJob {
+                        plan: self,
+                        qkv,
+                        blocked,
+                        y,
+                    })
+                });
             let merge = pass + 1 < PASSES;
             y.par_chunks_mut(part * h * d)
                 .zip(hidden.par_chunks_mut(part * h * 2 * d))
@@ -323,8 +371,6 @@ impl Plan {
                 });
         }
 
-        let flat_width = self.temporal_rows * d;
-        let mut flat = vec![0.0; n * flat_width];
         flat.par_chunks_mut(vehicles * flat_width)
             .zip(y.par_chunks(vehicles * l * h * d))
             .zip(blocked.par_chunks(vehicles * h * l * l))
@@ -333,7 +379,8 @@ impl Plan {
                 None => self.enc_l2.apply(r_m, r_m.len() / (h * d), out),
             });
 
-        let e_temp = self.temporal_head(&flat, n, threads);
+        let e_temp = self.temporal_head(flat, n, threads);
+        self.scratch.give_back(buffers);
         let v_tar = self.interaction(&e_temp, scene_sizes);
         let prediction = self.decoder(&v_tar, scene_sizes.len());
         Output {
@@ -360,39 +407,45 @@ impl Plan {
     }
 
     /// Multi-scale attention of every head of a group of vehicles: `LN(softmax(masked(Q
-    /// K^T / sqrt(D))) V + Q)` into `y [n, L, H, D]`.
-    fn attention(&self, qkv: &[f32], blocked: &[u8], y: &mut [f32]) {
+    /// K^T / sqrt(D))) V + Q)` into `y [n, L, H, D]`. Written out rather than as products
+    /// of 20 x 20 matrices (too small for gemm's kernels), and only over the keys a query
+    /// sees: a head at scale h sees every (h+1)-th step, so most scores are never needed.
+    #[inline(always)]
+    fn attention<S: Simd>(&self, simd: S, qkv: &[f32], blocked: &[u8], y: &mut [f32]) {
         let (l, d, h) = (self.l, self.d, self.h);
         let width = self.qkv.outputs;
         let scale = (d as f32).sqrt();
-        let mut scores = vec![0.0; l * l];
+        let mut weights = vec![0.0; l];
         for ((rows, out), blocked) in qkv
             .chunks_exact(l * width)
             .zip(y.chunks_exact_mut(l * h * d))
             .zip(blocked.chunks_exact(h * l * l))
         {
             for (head, mask) in blocked.chunks_exact(l * l).enumerate() {
-                let q = Mat::new(&rows[head * d..], l, d, width);
-                let k = Mat::new(&rows[(h + head) * d..], l, d, width);
-                let v = Mat::new(&rows[(2 * h + head) * d..], l, d, width);
-                matmul(MatMut::new(&mut scores, l, l, l), q, k.t(), false);
-                for (row, keys) in scores.chunks_exact_mut(l).zip(mask.chunks_exact(l)) {
-                    masked_softmax(row, keys, scale);
+                let at =
+                    |step: usize, part: usize| &rows[step * width + (part * h + head) * d..][..d];
+                for (a, keys) in mask.chunks_exact(l).enumerate() {
+                    let q = at(a, 0);
+                    for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
+                        *w = if k == 0 {
+                            dot(simd, q, at(b, 1)) / scale
+                        } else {
+                            f32::NEG_INFINITY
+                        };
+                    }
+                    masked_softmax(&mut weights);
+                    // The residual is the projected query of the head.
+                    let o = &mut out[(a * h + head) * d..][..d];
+                    o.copy_from_slice(q);
+                    for (b, &w) in weights.iter().enumerate() {
+                        if w != 0.0 {
+                            axpy(simd, w, at(b, 2), o);
+                        }
+                    }
                 }
-                // The residual is the projected query of the head.
-                for a in 0..l {
-                    out[(a * h + head) * d..][..d]
-                        .copy_from_slice(&rows[a * width + head * d..][..d]);
-                }
-                matmul(
-                    MatMut::new(&mut out[head * d..], l, d, h * d),
-                    Mat::new(&scores, l, l, l),
-                    v,
-                    true,
-                );
             }
         }
-        self.attn_norm.apply(y);
+        self.attn_norm.apply(simd, y);
     }
 
     /// `FFN(Y) = LN(Linear2(relu(Linear1(Y))) + Y)` on rows of `y`, in place.
@@ -402,7 +455,10 @@ impl Plan {
         hidden.iter_mut().for_each(|v| *v = v.max(0.0));
         add_rows(y, &self.ffn2.bias);
         self.ffn2.accumulate(hidden, rows, y);
-        self.ffn_norm.apply(y);
+        Arch::new().dispatch(NormJob {
+            norm: &self.ffn_norm,
+            x: y,
+        });
     }
 
     /// CRMF: `[F; R_c]` of a group of vehicles into `out [n, (L + H) D]`, from `R_m` in `y`.
@@ -433,7 +489,10 @@ impl Plan {
             Mat::new(&fusion.w_k, d, d, d),
             false,
         );
-        let q_b: Vec<f32> = q.chunks_exact(d).map(|q| dot(q, &fusion.b_k)).collect();
+        let q_b: Vec<f32> = q
+            .chunks_exact(d)
+            .map(|q| dot(Scalar, q, &fusion.b_k))
+            .collect();
         // Mix the scales of each step by alpha, then W_V once (alpha sums to 1).
         let mut mixed = vec![0.0; n * l * d];
         let mut alpha = vec![0.0; h];
@@ -442,7 +501,8 @@ impl Plan {
                 let r = &y[(i * l + a) * h * d..][..h * d];
                 for (head, s) in alpha.iter_mut().enumerate() {
                     let k = (i * h + head) * d;
-                    *s = (dot(&q_k[k..k + d], &r[head * d..][..d]) + q_b[i * h + head]) / scale;
+                    *s = (dot(Scalar, &q_k[k..k + d], &r[head * d..][..d]) + q_b[i * h + head])
+                        / scale;
                 }
                 softmax(&mut alpha);
                 let m = &mut mixed[(i * l + a) * d..][..d];
@@ -519,7 +579,7 @@ impl Plan {
             let q = &rows[..d];
             let mut weights: Vec<f32> = rows
                 .chunks_exact(3 * d)
-                .map(|r| dot(q, &r[d..2 * d]) / scale)
+                .map(|r| dot(Scalar, q, &r[d..2 * d]) / scale)
                 .collect();
             softmax(&mut weights);
             let out = &mut v_tar[s * d..(s + 1) * d];
@@ -531,7 +591,10 @@ impl Plan {
             }
             start += size;
         }
-        self.social_norm.apply(&mut v_tar);
+        Arch::new().dispatch(NormJob {
+            norm: &self.social_norm,
+            x: &mut v_tar,
+        });
         v_tar
     }
 
@@ -565,6 +628,36 @@ impl Plan {
         let mut out = vec![0.0; rows * 2];
         self.dec_l3.apply(&x2, rows, &mut out);
         out
+    }
+}
+
+/// The loops that are not matrix products run compiled for the best SIMD extension this
+/// CPU has (AVX-512, AVX2 or none), picked at run time by pulp: one binary suits all.
+struct AttentionJob<'a> {
+    plan: &'a Plan,
+    qkv: &'a [f32],
+    blocked: &'a [u8],
+    y: &'a mut [f32],
+}
+
+impl WithSimd for AttentionJob<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        self.plan.attention(simd, self.qkv, self.blocked, self.y);
+    }
+}
+
+struct NormJob<'a> {
+    norm: &'a Norm,
+    x: &'a mut [f32],
+}
+
+impl WithSimd for NormJob<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        self.norm.apply(simd, self.x);
     }
 }
 
@@ -604,31 +697,29 @@ fn add_rows(y: &mut [f32], bias: &[f32]) {
     }
 }
 
-/// Softmax of `scores / scale` over the keys not blocked; blocked keys get weight 0,
-/// and a row with every key blocked is uniform (the released -1e9 fill does exactly this).
-fn masked_softmax(row: &mut [f32], blocked: &[u8], scale: f32) {
-    let max = row
-        .iter()
-        .zip(blocked)
-        .filter(|(_, &b)| b == 0)
-        .map(|(&s, _)| s / scale)
-        .fold(f32::NEG_INFINITY, f32::max);
+/// Softmax over a row whose blocked keys hold -inf: they get weight 0, and a row with
+/// every key blocked is uniform (the released -1e9 fill gives exactly this).
+#[inline(always)]
+fn masked_softmax(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if max == f32::NEG_INFINITY {
         row.fill(1.0 / row.len() as f32);
         return;
     }
     let mut sum = 0.0;
-    for (s, &b) in row.iter_mut().zip(blocked) {
-        *s = if b == 0 {
-            (*s / scale - max).exp()
-        } else {
+    for v in row.iter_mut() {
+        // exp(-inf) is 0: skip the call for blocked keys, most of them at coarse scales.
+        *v = if *v == f32::NEG_INFINITY {
             0.0
+        } else {
+            (*v - max).exp()
         };
-        sum += *s;
+        sum += *v;
     }
-    row.iter_mut().for_each(|s| *s /= sum);
+    row.iter_mut().for_each(|v| *v /= sum);
 }
 
+#[inline(always)]
 fn softmax(x: &mut [f32]) {
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0;
@@ -639,35 +730,54 @@ fn softmax(x: &mut [f32]) {
     x.iter_mut().for_each(|v| *v /= sum);
 }
 
-/// `sum f(x_i)` in eight independent partial sums (so the compiler can vectorise it).
-fn sum_of(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let chunks = x.chunks_exact(8);
-    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
-    for c in chunks {
-        for k in 0..8 {
-            acc[k] += f(c[k]);
-        }
-    }
-    acc.iter().sum::<f32>() + tail
+/// `sum x_i`, in the CPU's SIMD width.
+#[inline(always)]
+fn sum<S: Simd>(simd: S, x: &[f32]) -> f32 {
+    let (head, tail) = S::as_simd_f32s(x);
+    let acc = head
+        .iter()
+        .fold(simd.splat_f32s(0.0), |acc, &v| simd.add_f32s(acc, v));
+    simd.reduce_sum_f32s(acc) + tail.iter().sum::<f32>()
 }
 
-/// A dot product in eight independent partial sums.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
+/// `sum (x_i - mean)^2`.
+#[inline(always)]
+fn squared_deviation<S: Simd>(simd: S, x: &[f32], mean: f32) -> f32 {
+    let (head, tail) = S::as_simd_f32s(x);
+    let m = simd.splat_f32s(mean);
+    let acc = head.iter().fold(simd.splat_f32s(0.0), |acc, &v| {
+        let dev = simd.sub_f32s(v, m);
+        simd.mul_add_e_f32s(dev, dev, acc)
+    });
+    simd.reduce_sum_f32s(acc) + tail.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
+}
+
+/// A dot product, in the CPU's SIMD width.
+#[inline(always)]
+fn dot<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
+    let (ha, ta) = S::as_simd_f32s(a);
+    let (hb, tb) = S::as_simd_f32s(b);
+    let acc = ha
         .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..8 {
-            acc[k] += x[k] * y[k];
-        }
+        .zip(hb)
+        .fold(simd.splat_f32s(0.0), |acc, (&x, &y)| {
+            simd.mul_add_e_f32s(x, y, acc)
+        });
+    simd.reduce_sum_f32s(acc) + ta.iter().zip(tb).map(|(x, y)| x * y).sum::<f32>()
+}
+
+/// `y += w x`.
+#[inline(always)]
+fn axpy<S: Simd>(simd: S, w: f32, x: &[f32], y: &mut [f32]) {
+    let (hx, tx) = S::as_simd_f32s(x);
+    let (hy, ty) = S::as_mut_simd_f32s(y);
+    let w_s = simd.splat_f32s(w);
+    for (y, &x) in hy.iter_mut().zip(hx) {
+        *y = simd.mul_add_e_f32s(w_s, x, *y);
     }
-    acc.iter().sum::<f32>() + tail
+    for (y, x) in ty.iter_mut().zip(tx) {
+        *y += w * x;
+    }
 }
 
 fn sigmoid(x: f32) -> f32 {
@@ -688,13 +798,14 @@ mod tests {
 
     #[test]
     fn masked_softmax_ignores_blocked_keys_and_a_fully_blocked_row_is_uniform() {
-        let mut row = [1.0, 2.0, 3.0, 4.0];
-        masked_softmax(&mut row, &[0, 1, 0, 1], 1.0);
+        let inf = f32::NEG_INFINITY;
+        let mut row = [1.0, inf, 3.0, inf];
+        masked_softmax(&mut row);
         let e = 1.0f32 / (1.0 + 2f32.exp());
         assert!((row[0] - e).abs() < 1e-6 && row[1] == 0.0 && row[3] == 0.0);
         assert!((row[2] - (1.0 - e)).abs() < 1e-6);
-        let mut row = [5.0, -3.0];
-        masked_softmax(&mut row, &[1, 1], 2.0);
+        let mut row = [inf, inf];
+        masked_softmax(&mut row);
         assert_eq!(row, [0.5, 0.5]);
     }
 
@@ -702,7 +813,7 @@ mod tests {
     fn dot_and_transpose_by_hand() {
         let a: Vec<f32> = (0..19).map(|v| v as f32).collect();
         let want: f32 = a.iter().map(|v| v * v).sum();
-        assert_eq!(dot(&a, &a), want);
+        assert_eq!(dot(Scalar, &a, &a), want);
         assert_eq!(
             transpose(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3),
             [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]
