@@ -6,11 +6,13 @@
 //! Why a second path: at one scene (9 vehicles) candle's per-op tensors (allocation,
 //! dispatch, a contiguous copy per head split) and its single-threaded small matrix
 //! products cost more than the arithmetic (issue 7). Here:
-//! - the vehicles are split between threads for everything up to the flattened
-//!   `[F; R_c]` rows (all of it is per vehicle), and `enc_l3`/`enc_l4` are split by
-//!   `enc_l3`'s output columns, so both threads work even on one scene;
-//! - Q, K and V are one product (`D -> 3HD`), read per head through strided views, and the
-//!   encoder's buffers are laid out `[n, L, H, D]` so `enc_l2` needs no transpose;
+//! - both threads work even on one scene: the per-step layers (Q/K/V, FFN, `enc_l2`) split
+//!   the steps evenly, attention splits the (vehicle, head) pairs, CRMF the vehicles, and `enc_l3`/`enc_l4` split
+//!   `enc_l3`'s output columns; the pass runs on a pool worker, so each split is cheap;
+//! - Q, K and V are one product (`D -> 3HD`), read per head in place, and the encoder's
+//!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
+//! - attention is written out (20 x 20 products are too small for gemm) over only the keys
+//!   a query sees, in the CPU's SIMD width (pulp's run-time dispatch);
 //! - exact rewrites of linear algebra (they change rounding only, ~1e-7 relative):
 //!   pass 1's Q/K/V fold `enc_l1` and PE into a `2 -> 3HD` map plus a per-step bias; CRMF
 //!   applies `W_K` to the query instead of to the H x L keys (`<q, W k + b> = <W^T q, k> +
@@ -100,6 +102,7 @@ impl Dense {
     }
 
     /// `y [rows, out] = x [rows, in] W^T + b`.
+    #[inline(always)]
     fn apply(&self, x: &[f32], rows: usize, y: &mut [f32]) {
         fill_rows(y, &self.bias, rows);
         self.accumulate(x, rows, y);
@@ -190,15 +193,15 @@ pub struct Plan {
     scratch: Scratch,
 }
 
-/// The large buffers of a forward pass (Q/K/V, the encoder's output, the FFN's hidden
-/// layer, the flattened rows), kept between calls: allocating them afresh each time
-/// costs page faults and zeroing (up to ~40 MB at [`crate::model::PREDICT_CHUNK_ROWS`]).
+/// The large buffers of a forward pass (Q/K/V, attention's and the encoder's outputs,
+/// the FFN's hidden layer, the flattened rows), kept between calls: allocating them afresh each time
+/// costs page faults and zeroing (~20 MB at [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
-struct Scratch(Mutex<Vec<[Vec<f32>; 4]>>);
+struct Scratch(Mutex<Vec<[Vec<f32>; 5]>>);
 
 impl Scratch {
     /// A set of buffers (new and empty if every kept set is in use).
-    fn take(&self) -> [Vec<f32>; 4] {
+    fn take(&self) -> [Vec<f32>; 5] {
         self.0
             .lock()
             .map(|mut kept| kept.pop())
@@ -207,7 +210,7 @@ impl Scratch {
             .unwrap_or_default()
     }
 
-    fn give_back(&self, buffers: [Vec<f32>; 4]) {
+    fn give_back(&self, buffers: [Vec<f32>; 5]) {
         if let Ok(mut kept) = self.0.lock() {
             kept.push(buffers);
         }
@@ -324,17 +327,19 @@ impl Plan {
         let n = observed.len() / l;
         let steps = n * l;
         let threads = rayon::current_num_threads().clamp(1, n);
-        // Attention and CRMF need every step of a vehicle: they split the vehicles. The
-        // rest is per step (per head): it splits the steps, evenly even on one scene.
+        // Attention splits the (vehicle, head) pairs, CRMF the vehicles; the rest is per
+        // step (per head) and splits the steps: evenly, even on one scene.
         let vehicles = n.div_ceil(threads);
+        let pairs = (n * h).div_ceil(threads);
         let part = steps.div_ceil(threads);
         let width = self.qkv.outputs;
         let blocked = observation_mask(&self.scale_mask, observed, h, l);
         let mut buffers = self.scratch.take();
-        let [qkv, y, hidden, flat] = &mut buffers;
+        let [qkv, z, y, hidden, flat] = &mut buffers;
         // Every value of these is written before it is read.
         let flat_width = self.temporal_rows * d;
         qkv.resize(steps * width, 0.0);
+        z.resize(steps * h * d, 0.0); // [n, H, L, D]
         y.resize(steps * h * d, 0.0); // [n, L, H, D]
         hidden.resize(steps * h * 2 * d, 0.0);
         flat.resize(n * flat_width, 0.0);
@@ -344,30 +349,33 @@ impl Plan {
             .enumerate()
             .for_each(|(p, (qkv, history))| self.embed(p * part, history, qkv));
         for pass in 0..PASSES {
-            y.par_chunks_mut(vehicles * l * h * d)
-                .zip(qkv.par_chunks(vehicles * l * width))
-                .zip(blocked.par_chunks(vehicles * h * l * l))
-                .for_each(|((y, qkv), blocked)| {
+            z.par_chunks_mut(pairs * l * d)
+                .zip(blocked.par_chunks(pairs * l * l))
+                .enumerate()
+                .for_each(|(p, (z, blocked))| {
                     Arch::new().dispatch(AttentionJob {
                         plan: self,
+                        first_pair: p * pairs,
                         qkv,
                         blocked,
-                        y,
+                        z,
                     })
                 });
             let merge = pass + 1 < PASSES;
+            let z = &*z;
             y.par_chunks_mut(part * h * d)
                 .zip(hidden.par_chunks_mut(part * h * 2 * d))
                 .zip(qkv.par_chunks_mut(part * width))
-                .for_each(|((y, hidden), qkv)| {
-                    self.feed_forward(y, hidden);
-                    if merge {
-                        // enc_l2, then the next pass's Q/K/V.
-                        let rows = y.len() / (h * d);
-                        let mut x = vec![0.0; rows * d];
-                        self.enc_l2.apply(y, rows, &mut x);
-                        self.qkv.apply(&x, rows, qkv);
-                    }
+                .enumerate()
+                .for_each(|(p, ((y, hidden), qkv))| {
+                    Arch::new().dispatch(StepJob {
+                        plan: self,
+                        first_step: p * part,
+                        z,
+                        y,
+                        hidden,
+                        next_qkv: merge.then_some(qkv),
+                    })
                 });
         }
 
@@ -406,59 +414,89 @@ impl Plan {
         }
     }
 
-    /// Multi-scale attention of every head of a group of vehicles: `LN(softmax(masked(Q
-    /// K^T / sqrt(D))) V + Q)` into `y [n, L, H, D]`. Written out rather than as products
-    /// of 20 x 20 matrices (too small for gemm's kernels), and only over the keys a query
-    /// sees: a head at scale h sees every (h+1)-th step, so most scores are never needed.
+    /// Multi-scale attention `softmax(masked(Q K^T / sqrt(D))) V + Q` (before its layer
+    /// norm) of (vehicle, head) pairs from `first_pair` on, into `z [pairs, L, D]`. Written
+    /// out rather than as products of 20 x 20 matrices (too small for gemm's kernels), and
+    /// only over the keys a query sees: a head at scale h sees every (h+1)-th step, so
+    /// most scores are never needed.
     #[inline(always)]
-    fn attention<S: Simd>(&self, simd: S, qkv: &[f32], blocked: &[u8], y: &mut [f32]) {
+    fn attention<S: Simd>(
+        &self,
+        simd: S,
+        first_pair: usize,
+        qkv: &[f32],
+        blocked: &[u8],
+        z: &mut [f32],
+    ) {
         let (l, d, h) = (self.l, self.d, self.h);
         let width = self.qkv.outputs;
         let scale = (d as f32).sqrt();
         let mut weights = vec![0.0; l];
-        for ((rows, out), blocked) in qkv
-            .chunks_exact(l * width)
-            .zip(y.chunks_exact_mut(l * h * d))
-            .zip(blocked.chunks_exact(h * l * l))
+        for (pair, (out, mask)) in
+            (first_pair..).zip(z.chunks_exact_mut(l * d).zip(blocked.chunks_exact(l * l)))
         {
-            for (head, mask) in blocked.chunks_exact(l * l).enumerate() {
-                let at =
-                    |step: usize, part: usize| &rows[step * width + (part * h + head) * d..][..d];
-                for (a, keys) in mask.chunks_exact(l).enumerate() {
-                    let q = at(a, 0);
-                    for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
-                        *w = if k == 0 {
-                            dot(simd, q, at(b, 1)) / scale
-                        } else {
-                            f32::NEG_INFINITY
-                        };
-                    }
-                    masked_softmax(&mut weights);
-                    // The residual is the projected query of the head.
-                    let o = &mut out[(a * h + head) * d..][..d];
-                    o.copy_from_slice(q);
-                    for (b, &w) in weights.iter().enumerate() {
-                        if w != 0.0 {
-                            axpy(simd, w, at(b, 2), o);
-                        }
+            let (vehicle, head) = (pair / h, pair % h);
+            let rows = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
+            let at = |step: usize, part: usize| &rows[step * width + (part * h + head) * d..][..d];
+            for ((a, keys), o) in mask
+                .chunks_exact(l)
+                .enumerate()
+                .zip(out.chunks_exact_mut(d))
+            {
+                let q = at(a, 0);
+                for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
+                    *w = if k == 0 {
+                        dot(simd, q, at(b, 1)) / scale
+                    } else {
+                        f32::NEG_INFINITY
+                    };
+                }
+                masked_softmax(&mut weights);
+                // The residual is the projected query of the head.
+                o.copy_from_slice(q);
+                for (b, &w) in weights.iter().enumerate() {
+                    if w != 0.0 {
+                        axpy(simd, w, at(b, 2), o);
                     }
                 }
             }
         }
-        self.attn_norm.apply(simd, y);
     }
 
-    /// `FFN(Y) = LN(Linear2(relu(Linear1(Y))) + Y)` on rows of `y`, in place.
-    fn feed_forward(&self, y: &mut [f32], hidden: &mut [f32]) {
-        let rows = y.len() / self.d;
+    /// The per-step rest of a pass, for the steps from `first_step` on: attention's layer
+    /// norm (its output `z` regathered step-major into `y [steps, H, D]`), `FFN(Y) =
+    /// LN(Linear2(relu(Linear1(Y))) + Y)` in place, then (passes 1-3) `enc_l2` and the
+    /// next pass's Q/K/V into `next_qkv`.
+    #[inline(always)]
+    fn per_step<S: Simd>(
+        &self,
+        simd: S,
+        first_step: usize,
+        z: &[f32],
+        y: &mut [f32],
+        hidden: &mut [f32],
+        next_qkv: Option<&mut [f32]>,
+    ) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let rows = y.len() / d;
+        for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
+            let (vehicle, a) = (s / l, s % l);
+            for (head, row) in heads.chunks_exact_mut(d).enumerate() {
+                row.copy_from_slice(&z[((vehicle * h + head) * l + a) * d..][..d]);
+            }
+        }
+        self.attn_norm.apply(simd, y);
         self.ffn1.apply(y, rows, hidden);
         hidden.iter_mut().for_each(|v| *v = v.max(0.0));
         add_rows(y, &self.ffn2.bias);
         self.ffn2.accumulate(hidden, rows, y);
-        Arch::new().dispatch(NormJob {
-            norm: &self.ffn_norm,
-            x: y,
-        });
+        self.ffn_norm.apply(simd, y);
+        if let Some(qkv) = next_qkv {
+            let steps = rows / h;
+            let mut x = vec![0.0; steps * d];
+            self.enc_l2.apply(y, steps, &mut x);
+            self.qkv.apply(&x, steps, qkv);
+        }
     }
 
     /// CRMF: `[F; R_c]` of a group of vehicles into `out [n, (L + H) D]`, from `R_m` in `y`.
@@ -635,16 +673,42 @@ impl Plan {
 /// CPU has (AVX-512, AVX2 or none), picked at run time by pulp: one binary suits all.
 struct AttentionJob<'a> {
     plan: &'a Plan,
+    first_pair: usize,
     qkv: &'a [f32],
     blocked: &'a [u8],
-    y: &'a mut [f32],
+    z: &'a mut [f32],
 }
 
 impl WithSimd for AttentionJob<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        self.plan.attention(simd, self.qkv, self.blocked, self.y);
+        self.plan
+            .attention(simd, self.first_pair, self.qkv, self.blocked, self.z);
+    }
+}
+
+struct StepJob<'a> {
+    plan: &'a Plan,
+    first_step: usize,
+    z: &'a [f32],
+    y: &'a mut [f32],
+    hidden: &'a mut [f32],
+    next_qkv: Option<&'a mut [f32]>,
+}
+
+impl WithSimd for StepJob<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        self.plan.per_step(
+            simd,
+            self.first_step,
+            self.z,
+            self.y,
+            self.hidden,
+            self.next_qkv,
+        );
     }
 }
 
@@ -685,12 +749,14 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 }
 
 /// Every row of `y [rows, bias.len()]` set to `bias`.
+#[inline(always)]
 fn fill_rows(y: &mut [f32], bias: &[f32], rows: usize) {
     for row in y[..rows * bias.len()].chunks_exact_mut(bias.len()) {
         row.copy_from_slice(bias);
     }
 }
 
+#[inline(always)]
 fn add_rows(y: &mut [f32], bias: &[f32]) {
     for row in y.chunks_exact_mut(bias.len()) {
         row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);

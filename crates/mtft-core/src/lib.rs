@@ -9,7 +9,8 @@
 //! The forward pass follows `MODEL.md` (the released `FMSTF` class) exactly:
 //! [`masks`] (scale and observation masks), [`attention`] (scale-masked multi-head
 //! attention, MAH), [`encoder`], [`crmf`] (continuity-representation-guided multi-scale
-//! fusion), [`interaction`], [`decoder`], assembled in [`model`].
+//! fusion), [`interaction`], [`decoder`], assembled in [`model`]; [`infer`] is the same
+//! forward pass on plain buffers for prediction (via [`matmul`]).
 
 pub mod attention;
 pub mod baselines;

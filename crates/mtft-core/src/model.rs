@@ -6,7 +6,10 @@
 //!   -> Interaction (GlobalSocial, head 0, per scene) -> v_tar -> Decoder -> [B, T, 2]
 //! ```
 //! The ablations M-TF and V-TF replace CRMF by `enc_l2` on the last pass (see
-//! [`Variant`]). Training and inference share this forward pass; only [`Mode`] differs.
+//! [`Variant`]). Training runs [`Mtft::forward`] (a candle graph, differentiable; [`Mode`]
+//! picks training or evaluation). [`Mtft::predict`] runs the same function on plain
+//! buffers ([`crate::infer`], several times faster) when the weights are frozen f32;
+//! both are checked against the NumPy reference.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -28,8 +31,9 @@ use crate::nn::{Linear, Mode};
 use crate::weights::{self, LoadOptions};
 
 /// Vehicles per forward pass in [`Mtft::predict`]: large enough for efficient matrix
-/// products, small enough that a pass stays well under 100 MB.
-pub const PREDICT_CHUNK_ROWS: usize = 128;
+/// products (128 was no faster), small enough that a pass's buffers stay near 20 MB
+/// (`mtft predict` on 1,000 scenes peaks ~30 MB lower than with 128).
+pub const PREDICT_CHUNK_ROWS: usize = 64;
 
 /// Below twice this many vehicles a forward pass runs on one thread.
 const MIN_SPLIT_ROWS: usize = 16;
