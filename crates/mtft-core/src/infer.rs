@@ -638,24 +638,12 @@ impl Plan {
 
     /// The LSTM unrolled T steps from `h = c = v_tar`, then the MLP: `[B, T, 2]`.
     fn decoder(&self, v_tar: &[f32], b: usize) -> Vec<f32> {
-        let (d, t) = (self.d, self.t);
-        let (mut h, mut c) = (v_tar.to_vec(), v_tar.to_vec());
-        let mut gates = vec![0.0; b * 4 * d];
-        let mut states = vec![0.0; b * t * d]; // [B, T, D]
-        for step in 0..t {
-            self.lstm.apply(&h, b, &mut gates);
-            for r in 0..b {
-                let g = &gates[r * 4 * d..(r + 1) * 4 * d];
-                for j in 0..d {
-                    let (i, f) = (sigmoid(g[j]), sigmoid(g[d + j]));
-                    let (cand, o) = (g[2 * d + j].tanh(), sigmoid(g[3 * d + j]));
-                    let c = &mut c[r * d + j];
-                    *c = f * *c + i * cand;
-                    h[r * d + j] = o * c.tanh();
-                }
-                states[(r * t + step) * d..][..d].copy_from_slice(&h[r * d..(r + 1) * d]);
-            }
-        }
+        let t = self.t;
+        let states = Arch::new().dispatch(LstmJob {
+            plan: self,
+            v_tar,
+            b,
+        }); // [B, T, D]
         let rows = b * t;
         let mut x1 = vec![0.0; rows * self.dec_l1.outputs];
         self.dec_l1.apply(&states, rows, &mut x1);
@@ -667,7 +655,45 @@ impl Plan {
         self.dec_l3.apply(&x2, rows, &mut out);
         out
     }
+
+    /// The LSTM's hidden states `[B, T, D]`. At a few scenes the gate products are
+    /// written as SIMD row updates (gemm's kernels want more rows), and the gates'
+    /// sigmoid and tanh use [`exp`] so that they vectorise too.
+    #[inline(always)]
+    fn lstm_states<S: Simd>(&self, simd: S, v_tar: &[f32], b: usize) -> Vec<f32> {
+        let (d, t) = (self.d, self.t);
+        let (mut h, mut c) = (v_tar.to_vec(), v_tar.to_vec());
+        let mut gates = vec![0.0; b * 4 * d];
+        let mut states = vec![0.0; b * t * d];
+        for step in 0..t {
+            if b <= FEW_SCENES {
+                fill_rows(&mut gates, &self.lstm.bias, b);
+                for (g, h) in gates.chunks_exact_mut(4 * d).zip(h.chunks_exact(d)) {
+                    for (&x, w) in h.iter().zip(self.lstm.w_t.chunks_exact(4 * d)) {
+                        axpy(simd, x, w, g);
+                    }
+                }
+            } else {
+                self.lstm.apply(&h, b, &mut gates);
+            }
+            for (r, g) in gates.chunks_exact(4 * d).enumerate() {
+                let (h, c) = (&mut h[r * d..(r + 1) * d], &mut c[r * d..(r + 1) * d]);
+                let (i, rest) = g.split_at(d);
+                let (f, rest) = rest.split_at(d);
+                let (cand, o) = rest.split_at(d);
+                for j in 0..d {
+                    c[j] = sigmoid(f[j]) * c[j] + sigmoid(i[j]) * tanh(cand[j]);
+                    h[j] = sigmoid(o[j]) * tanh(c[j]);
+                }
+                states[(r * t + step) * d..][..d].copy_from_slice(h);
+            }
+        }
+        states
+    }
 }
+
+/// Up to this many scenes the decoder's gate products are SIMD row updates, not gemm.
+const FEW_SCENES: usize = 4;
 
 /// The loops that are not matrix products run compiled for the best SIMD extension this
 /// CPU has (AVX-512, AVX2 or none), picked at run time by pulp: one binary suits all.
@@ -709,6 +735,20 @@ impl WithSimd for StepJob<'_> {
             self.hidden,
             self.next_qkv,
         );
+    }
+}
+
+struct LstmJob<'a> {
+    plan: &'a Plan,
+    v_tar: &'a [f32],
+    b: usize,
+}
+
+impl WithSimd for LstmJob<'_> {
+    type Output = Vec<f32>;
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Vec<f32> {
+        self.plan.lstm_states(simd, self.v_tar, self.b)
     }
 }
 
@@ -847,7 +887,30 @@ fn axpy<S: Simd>(simd: S, w: f32, x: &[f32], y: &mut [f32]) {
 }
 
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+}
+
+/// `e^x` in plain f32 operations (Cephes' expf: x = k ln 2 + r, a degree-5 polynomial
+/// for e^r, 2^k from the exponent bits), so loops over it vectorise; within 2 ulp of the
+/// exact value, and saturating to 0 or f32::MAX outside (-87, 88).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round x / ln 2 to the nearest integer with the 1.5 * 2^23 trick (no libm call).
+    const ROUND: f32 = 12_582_912.0;
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    let e_r = 1.0 + r + r * r * p;
+    e_r * f32::from_bits(((k as i32 + 127) << 23) as u32)
 }
 
 fn leaky(x: f32) -> f32 {
@@ -873,6 +936,25 @@ mod tests {
         let mut row = [inf, inf];
         masked_softmax(&mut row);
         assert_eq!(row, [0.5, 0.5]);
+    }
+
+    #[test]
+    fn exp_sigmoid_and_tanh_match_the_standard_library() {
+        for i in -2000..=2000 {
+            let x = i as f32 * 0.045; // -90 .. 90
+            let want = (x as f64).exp();
+            if (-87.0..=88.0).contains(&x) {
+                let rel = ((exp(x) as f64 - want) / want).abs();
+                assert!(rel < 3e-7, "exp({x}) = {} vs {want}", exp(x));
+            }
+            assert!((sigmoid(x) as f64 - 1.0 / (1.0 + (-x as f64).exp())).abs() < 2e-7);
+            assert!(
+                (tanh(x) as f64 - (x as f64).tanh()).abs() < 2e-7,
+                "tanh({x})"
+            );
+        }
+        assert_eq!(exp(-1000.0), exp(-87.0));
+        assert!(exp(1000.0).is_finite());
     }
 
     #[test]
