@@ -132,7 +132,13 @@ def make_scenes(rng, count, L, vehicles=9, missing=0.3):
 
 
 def timed(fn, repeats):
-    fn()
+    # Let the other engine's idle threads stop spinning (OpenMP's and rayon's workers
+    # busy-wait a while after their last task), so neither is timed against the other.
+    # Then warm up for a while (caches, clocks, thread pools), not just one call.
+    time.sleep(0.5)
+    start = time.perf_counter()
+    while time.perf_counter() - start < 0.5:
+        fn()
     best = []
     for _ in range(repeats):
         start = time.perf_counter()

@@ -195,7 +195,7 @@ pub struct Plan {
 
 /// The large buffers of a forward pass (Q/K/V, attention's and the encoder's outputs,
 /// the FFN's hidden layer, the flattened rows), kept between calls: allocating them afresh each time
-/// costs page faults and zeroing (~20 MB at [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
+/// costs page faults and zeroing (~30 MB at [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
 struct Scratch(Mutex<Vec<[Vec<f32>; 5]>>);
 

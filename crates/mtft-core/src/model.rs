@@ -30,10 +30,11 @@ use crate::masks::{scale_mask, BatchMasks};
 use crate::nn::{Linear, Mode};
 use crate::weights::{self, LoadOptions};
 
-/// Vehicles per forward pass in [`Mtft::predict`]: large enough for efficient matrix
-/// products (128 was no faster), small enough that a pass's buffers stay near 20 MB
-/// (`mtft predict` on 1,000 scenes peaks ~30 MB lower than with 128).
-pub const PREDICT_CHUNK_ROWS: usize = 64;
+/// Vehicles per forward pass in [`Mtft::predict`] (batches are cut into chunks of about
+/// equal size, at most this plus one scene): large enough that the fixed cost of a pass
+/// (reading `enc_l3`'s 20 MB) is spread over many vehicles, small enough that a pass's
+/// buffers stay near 30 MB (`mtft predict` on 1,000 scenes: ~180 MB peak, ~200 at 128).
+pub const PREDICT_CHUNK_ROWS: usize = 96;
 
 /// Below twice this many vehicles a forward pass runs on one thread.
 const MIN_SPLIT_ROWS: usize = 16;
@@ -259,7 +260,7 @@ impl Mtft {
 
     /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.
     ///
-    /// Scenes are run in chunks of about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
+    /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
     pub fn predict(
         &self,
@@ -289,12 +290,13 @@ impl Mtft {
             None => Vec::new(),
         };
         let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
+        // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
+        let total: usize = scene_sizes.iter().sum();
+        let chunk_rows = total.div_ceil(total.div_ceil(PREDICT_CHUNK_ROWS));
         let (mut first_scene, mut first_row) = (0, 0);
         while first_scene < scene_sizes.len() {
             let (mut end, mut rows) = (first_scene, 0);
-            while end < scene_sizes.len()
-                && (end == first_scene || rows + scene_sizes[end] <= PREDICT_CHUNK_ROWS)
-            {
+            while end < scene_sizes.len() && rows < chunk_rows {
                 rows += scene_sizes[end];
                 end += 1;
             }
