@@ -7,8 +7,9 @@
 //! dispatch, a contiguous copy per head split) and its single-threaded small matrix
 //! products cost more than the arithmetic (issue 7). Here:
 //! - both threads work even on one scene: the per-step layers (Q/K/V, FFN, `enc_l2`) split
-//!   the steps evenly, attention splits the (vehicle, head) pairs, CRMF the vehicles, and `enc_l3`/`enc_l4` split
-//!   `enc_l3`'s output columns; the pass runs on a pool worker, so each split is cheap;
+//!   the steps evenly, attention splits the (vehicle, head) pairs, CRMF the vehicles, and
+//!   `enc_l3`/`enc_l4` split `enc_l3`'s output columns; the pass runs on a pool worker, so
+//!   each split is cheap;
 //! - Q, K and V are one product (`D -> 3HD`), read per head in place, and the encoder's
 //!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
 //! - attention is written out (20 x 20 products are too small for gemm) over only the keys
@@ -194,8 +195,9 @@ pub struct Plan {
 }
 
 /// The large buffers of a forward pass (Q/K/V, attention's and the encoder's outputs,
-/// the FFN's hidden layer, the flattened rows), kept between calls: allocating them afresh each time
-/// costs page faults and zeroing (~30 MB at [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
+/// the FFN's hidden layer, the flattened rows), kept between calls: allocating them
+/// afresh each time costs page faults and zeroing (~30 MB at
+/// [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
 struct Scratch(Mutex<Vec<[Vec<f32>; 5]>>);
 
