@@ -7,9 +7,9 @@
 //! dispatch, a contiguous copy per head split) and its single-threaded small matrix
 //! products cost more than the arithmetic (issue 7). Here:
 //! - both threads work even on one scene: the per-step layers (Q/K/V, FFN, `enc_l2`) split
-//!   the steps evenly, attention splits the (vehicle, head) pairs, CRMF the vehicles, and
-//!   `enc_l3`/`enc_l4` split `enc_l3`'s output columns; the pass runs on a pool worker, so
-//!   each split is cheap;
+//!   the steps evenly (attention included: Q/K/V are double-buffered, so a pass is one
+//!   parallel region), CRMF the vehicles, and `enc_l3`/`enc_l4` split `enc_l3`'s output
+//!   columns; the pass runs on a pool worker, so each split is cheap;
 //! - Q, K and V are one product (`D -> 3HD`), read per head in place, and the encoder's
 //!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
 //! - attention is written out (20 x 20 products are too small for gemm) over only the keys
@@ -194,8 +194,8 @@ pub struct Plan {
     scratch: Scratch,
 }
 
-/// The large buffers of a forward pass (Q/K/V, attention's and the encoder's outputs,
-/// the FFN's hidden layer, the flattened rows), kept between calls: allocating them
+/// The large buffers of a forward pass (this and the next pass's Q/K/V, the encoder's
+/// output, the FFN's hidden layer, the flattened rows), kept between calls: allocating them
 /// afresh each time costs page faults and zeroing (~30 MB at
 /// [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
@@ -329,19 +329,18 @@ impl Plan {
         let n = observed.len() / l;
         let steps = n * l;
         let threads = rayon::current_num_threads().clamp(1, n);
-        // Attention splits the (vehicle, head) pairs, CRMF the vehicles; the rest is per
-        // step (per head) and splits the steps: evenly, even on one scene.
+        // A pass is per step once its Q/K/V are known: each thread takes a share of the
+        // steps (evenly, even on one scene), reads the K/V of every step of their vehicles
+        // and writes the next pass's Q/K/V into the other buffer. CRMF splits the vehicles.
         let vehicles = n.div_ceil(threads);
-        let pairs = (n * h).div_ceil(threads);
         let part = steps.div_ceil(threads);
         let width = self.qkv.outputs;
         let blocked = observation_mask(&self.scale_mask, observed, h, l);
-        let mut buffers = self.scratch.take();
-        let [qkv, z, y, hidden, flat] = &mut buffers;
+        let [mut qkv, mut next_qkv, mut y, mut hidden, mut flat] = self.scratch.take();
         // Every value of these is written before it is read.
         let flat_width = self.temporal_rows * d;
         qkv.resize(steps * width, 0.0);
-        z.resize(steps * h * d, 0.0); // [n, H, L, D]
+        next_qkv.resize(steps * width, 0.0);
         y.resize(steps * h * d, 0.0); // [n, L, H, D]
         hidden.resize(steps * h * 2 * d, 0.0);
         flat.resize(n * flat_width, 0.0);
@@ -351,34 +350,24 @@ impl Plan {
             .enumerate()
             .for_each(|(p, (qkv, history))| self.embed(p * part, history, qkv));
         for pass in 0..PASSES {
-            z.par_chunks_mut(pairs * l * d)
-                .zip(blocked.par_chunks(pairs * l * l))
-                .enumerate()
-                .for_each(|(p, (z, blocked))| {
-                    Arch::new().dispatch(AttentionJob {
-                        plan: self,
-                        first_pair: p * pairs,
-                        qkv,
-                        blocked,
-                        z,
-                    })
-                });
             let merge = pass + 1 < PASSES;
-            let z = &*z;
+            let (current, blocked) = (&qkv, &blocked);
             y.par_chunks_mut(part * h * d)
                 .zip(hidden.par_chunks_mut(part * h * 2 * d))
-                .zip(qkv.par_chunks_mut(part * width))
+                .zip(next_qkv.par_chunks_mut(part * width))
                 .enumerate()
-                .for_each(|(p, ((y, hidden), qkv))| {
-                    Arch::new().dispatch(StepJob {
+                .for_each(|(p, ((y, hidden), next))| {
+                    Arch::new().dispatch(PassJob {
                         plan: self,
                         first_step: p * part,
-                        z,
+                        qkv: current,
+                        blocked,
                         y,
                         hidden,
-                        next_qkv: merge.then_some(qkv),
+                        next_qkv: merge.then_some(next),
                     })
                 });
+            std::mem::swap(&mut qkv, &mut next_qkv);
         }
 
         flat.par_chunks_mut(vehicles * flat_width)
@@ -389,8 +378,8 @@ impl Plan {
                 None => self.enc_l2.apply(r_m, r_m.len() / (h * d), out),
             });
 
-        let e_temp = self.temporal_head(flat, n, threads);
-        self.scratch.give_back(buffers);
+        let e_temp = self.temporal_head(&flat, n, threads);
+        self.scratch.give_back([qkv, next_qkv, y, hidden, flat]);
         let v_tar = self.interaction(&e_temp, scene_sizes);
         let prediction = self.decoder(&v_tar, scene_sizes.len());
         Output {
@@ -416,35 +405,38 @@ impl Plan {
         }
     }
 
-    /// Multi-scale attention `softmax(masked(Q K^T / sqrt(D))) V + Q` (before its layer
-    /// norm) of (vehicle, head) pairs from `first_pair` on, into `z [pairs, L, D]`. Written
-    /// out rather than as products of 20 x 20 matrices (too small for gemm's kernels), and
-    /// only over the keys a query sees: a head at scale h sees every (h+1)-th step, so
-    /// most scores are never needed.
+    /// One encoder pass for the steps from `first_step` on (rows of `y [steps, H, D]`):
+    /// multi-scale attention `LN(softmax(masked(Q K^T / sqrt(D))) V + Q)` over the K/V of
+    /// every step of each step's vehicle in `qkv`, then `FFN(Y) = LN(Linear2(relu(Linear1(Y)))
+    /// + Y)` in place, then (passes 1-3) `enc_l2` and the next pass's Q/K/V into `next_qkv`.
+    ///
+    /// The attention is written out rather than as products of 20 x 20 matrices (too small
+    /// for gemm's kernels), over only the keys a query sees: a head at scale h sees every
+    /// (h+1)-th step, so most scores are never needed.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn attention<S: Simd>(
+    fn pass<S: Simd>(
         &self,
         simd: S,
-        first_pair: usize,
+        first_step: usize,
         qkv: &[f32],
         blocked: &[u8],
-        z: &mut [f32],
+        y: &mut [f32],
+        hidden: &mut [f32],
+        next_qkv: Option<&mut [f32]>,
     ) {
         let (l, d, h) = (self.l, self.d, self.h);
         let width = self.qkv.outputs;
         let scale = (d as f32).sqrt();
+        let rows = y.len() / d;
         let mut weights = vec![0.0; l];
-        for (pair, (out, mask)) in
-            (first_pair..).zip(z.chunks_exact_mut(l * d).zip(blocked.chunks_exact(l * l)))
-        {
-            let (vehicle, head) = (pair / h, pair % h);
-            let rows = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
-            let at = |step: usize, part: usize| &rows[step * width + (part * h + head) * d..][..d];
-            for ((a, keys), o) in mask
-                .chunks_exact(l)
-                .enumerate()
-                .zip(out.chunks_exact_mut(d))
-            {
+        for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
+            let (vehicle, a) = (s / l, s % l);
+            let steps = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
+            for (head, o) in heads.chunks_exact_mut(d).enumerate() {
+                let at =
+                    |step: usize, part: usize| &steps[step * width + (part * h + head) * d..][..d];
+                let keys = &blocked[((vehicle * h + head) * l + a) * l..][..l];
                 let q = at(a, 0);
                 for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
                     *w = if k == 0 {
@@ -461,30 +453,6 @@ impl Plan {
                         axpy(simd, w, at(b, 2), o);
                     }
                 }
-            }
-        }
-    }
-
-    /// The per-step rest of a pass, for the steps from `first_step` on: attention's layer
-    /// norm (its output `z` regathered step-major into `y [steps, H, D]`), `FFN(Y) =
-    /// LN(Linear2(relu(Linear1(Y))) + Y)` in place, then (passes 1-3) `enc_l2` and the
-    /// next pass's Q/K/V into `next_qkv`.
-    #[inline(always)]
-    fn per_step<S: Simd>(
-        &self,
-        simd: S,
-        first_step: usize,
-        z: &[f32],
-        y: &mut [f32],
-        hidden: &mut [f32],
-        next_qkv: Option<&mut [f32]>,
-    ) {
-        let (l, d, h) = (self.l, self.d, self.h);
-        let rows = y.len() / d;
-        for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
-            let (vehicle, a) = (s / l, s % l);
-            for (head, row) in heads.chunks_exact_mut(d).enumerate() {
-                row.copy_from_slice(&z[((vehicle * h + head) * l + a) * d..][..d]);
             }
         }
         self.attn_norm.apply(simd, y);
@@ -699,44 +667,30 @@ const FEW_SCENES: usize = 4;
 
 /// The loops that are not matrix products run compiled for the best SIMD extension this
 /// CPU has (AVX-512, AVX2 or none), picked at run time by pulp: one binary suits all.
-struct AttentionJob<'a> {
-    plan: &'a Plan,
-    first_pair: usize,
-    qkv: &'a [f32],
-    blocked: &'a [u8],
-    z: &'a mut [f32],
-}
-
-impl WithSimd for AttentionJob<'_> {
-    type Output = ();
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) {
-        self.plan
-            .attention(simd, self.first_pair, self.qkv, self.blocked, self.z);
-    }
-}
-
-struct StepJob<'a> {
+struct PassJob<'a> {
     plan: &'a Plan,
     first_step: usize,
-    z: &'a [f32],
+    qkv: &'a [f32],
+    blocked: &'a [u8],
     y: &'a mut [f32],
     hidden: &'a mut [f32],
     next_qkv: Option<&'a mut [f32]>,
 }
 
-impl WithSimd for StepJob<'_> {
+impl WithSimd for PassJob<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
-        self.plan.per_step(
-            simd,
-            self.first_step,
-            self.z,
-            self.y,
-            self.hidden,
-            self.next_qkv,
-        );
+        let PassJob {
+            plan,
+            first_step,
+            qkv,
+            blocked,
+            y,
+            hidden,
+            next_qkv,
+        } = self;
+        plan.pass(simd, first_step, qkv, blocked, y, hidden, next_qkv);
     }
 }
 
