@@ -1,9 +1,9 @@
 //! Forward latency of the model (issue 7), through `Mtft::predict` (the inference path
-//! users run; `examples/latency.rs` also times the candle graph training uses): the highd preset (L = 15, T = 25) and the
-//! argoverse preset (L = 20, T = 30), batches of 1, 8, 32 and 256 scenes of 9 vehicles
-//! each with 30 % of the history missing. Weights are a seeded initialisation (latency
-//! does not depend on their values). The thread count (RAYON_NUM_THREADS, default all
-//! cores) is part of each benchmark's name.
+//! users run; `examples/latency.rs` also times the candle graph training uses): the highd
+//! preset (L = 15, T = 25) and the argoverse preset (L = 20, T = 30), batches of 1, 8, 32
+//! and 256 scenes of 9 vehicles each with 30 % of the history missing. Weights are a
+//! seeded initialisation (latency does not depend on their values). The thread count
+//! (RAYON_NUM_THREADS, default all cores) is part of each benchmark's name.
 //!
 //!   cargo bench -p mtft-benches --bench forward          # or: cargo bench --workspace
 //!   RAYON_NUM_THREADS=1 cargo bench --workspace --bench forward

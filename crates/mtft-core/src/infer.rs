@@ -196,7 +196,7 @@ pub struct Plan {
 
 /// The large buffers of a forward pass (this and the next pass's Q/K/V, the encoder's
 /// output, the FFN's hidden layer, the flattened rows), kept between calls: allocating them
-/// afresh each time costs page faults and zeroing (~30 MB at
+/// afresh each time costs page faults and zeroing (~45 MB at
 /// [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
 struct Scratch(Mutex<Vec<[Vec<f32>; 5]>>);

@@ -33,7 +33,7 @@ use crate::weights::{self, LoadOptions};
 /// Vehicles per forward pass in [`Mtft::predict`] (batches are cut into chunks of about
 /// equal size, at most this plus one scene): large enough that the fixed cost of a pass
 /// (reading `enc_l3`'s 20 MB) is spread over many vehicles, small enough that a pass's
-/// buffers stay near 30 MB (`mtft predict` on 1,000 scenes: ~180 MB peak, ~200 at 128).
+/// buffers stay near 45 MB.
 pub const PREDICT_CHUNK_ROWS: usize = 96;
 
 /// Below twice this many vehicles a forward pass runs on one thread.
