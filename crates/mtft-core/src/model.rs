@@ -268,27 +268,16 @@ impl Mtft {
         observed: &[u8],
         scene_sizes: &[usize],
     ) -> Result<Vec<f32>> {
-        // Check the whole batch first, so that errors name rows of the caller's batch.
-        self.inputs_check(history, observed, scene_sizes)?;
+        // Check the whole batch first, so that errors name rows of the caller's batch;
+        // both paths then read this copy, with 0 at missing steps.
+        let mut filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
-        // A heading-aligned model sees each scene turned to its target's heading.
-        let aligned = self.config.align_heading.then(|| {
-            let mut turned = history.to_vec();
-            let headings = heading::align(&mut turned, observed, scene_sizes, l, None);
-            (turned, headings)
-        });
-        let history = aligned
-            .as_ref()
-            .map_or(history, |(turned, _)| turned.as_slice());
-        // The inference path's input: 0 at missing steps (already checked).
-        let filled: Vec<f32> = match &self.plan {
-            Some(_) => history
-                .chunks_exact(2)
-                .zip(observed)
-                .flat_map(|(xy, &obs)| if obs == 1 { [xy[0], xy[1]] } else { [0.0; 2] })
-                .collect(),
-            None => Vec::new(),
-        };
+        // A heading-aligned model sees each scene turned to its target's heading (which
+        // reads observed steps only).
+        let headings = self
+            .config
+            .align_heading
+            .then(|| heading::align(&mut filled, observed, scene_sizes, l, None));
         let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
         // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
         let total: usize = scene_sizes.iter().sum();
@@ -303,11 +292,10 @@ impl Mtft {
             let range = first_row..first_row + rows;
             let sizes = &scene_sizes[first_scene..end];
             let observed = &observed[range.start * l..range.end * l];
+            let history = &filled[range.start * l * 2..range.end * l * 2];
             if let Some(plan) = &self.plan {
-                let history = &filled[range.start * l * 2..range.end * l * 2];
                 prediction.extend(plan.forward(history, observed, sizes).prediction);
             } else {
-                let history = &history[range.start * l * 2..range.end * l * 2];
                 let inputs = self.inputs(history, observed, sizes)?;
                 let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
                 prediction.extend(
@@ -319,7 +307,7 @@ impl Mtft {
             }
             (first_scene, first_row) = (end, range.end);
         }
-        if let Some((_, headings)) = &aligned {
+        if let Some(headings) = &headings {
             heading::restore(&mut prediction, headings);
         }
         Ok(prediction)
