@@ -10,6 +10,8 @@
 //!   the steps evenly (attention included: Q/K/V are double-buffered, so a pass is one
 //!   parallel region), CRMF the vehicles, and `enc_l3`/`enc_l4` split `enc_l3`'s output
 //!   columns; the pass runs on a pool worker, so each split is cheap;
+//! - `enc_l3` (20 MB of weights, a few rows at a few scenes) is packed for streaming
+//!   ([`crate::panels`]);
 //! - Q, K and V are one product (`D -> 3HD`), read per head in place, and the encoder's
 //!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
 //! - attention is written out (20 x 20 products are too small for gemm) over only the keys
@@ -33,6 +35,7 @@ use crate::masks::{continuity_weights, information_increment, observation_mask, 
 use crate::matmul::{matmul, Mat, MatMut};
 use crate::model::positional_encoding;
 use crate::nn::LayerNorm;
+use crate::panels::Panels;
 
 /// The forward pass's outputs, row-major.
 #[derive(Clone, Debug)]
@@ -181,7 +184,9 @@ pub struct Plan {
     ffn_norm: Norm,
     enc_l2: Dense,
     fusion: Option<Fusion>,
-    enc_l3: Dense,
+    /// `enc_l3` in panels for few rows ([`Panels`]), and its bias.
+    enc_l3: Panels,
+    enc_l3_bias: Vec<f32>,
     enc_l4: Dense,
     /// `GlobalSocial` head 0 of W_Q, W_K, W_V side by side: `D -> 3D`.
     social_qkv: Dense,
@@ -269,6 +274,7 @@ impl Plan {
             None
         };
         let flat = config.temporal_rows() * d;
+        let enc_l3 = Dense::load(vb, "enc_l3", flat, flat / 2)?;
 
         let cell = |name: &str| values(vb, (4 * d, d), &format!("dec_LT.{name}"));
         let w = cell("weight_ih")?
@@ -304,7 +310,8 @@ impl Plan {
             ffn_norm: Norm::load(vb, "TempEL.ffn.layer_norm", d)?,
             enc_l2: Dense::load(vb, "enc_l2", h * d, d)?,
             fusion,
-            enc_l3: Dense::load(vb, "enc_l3", flat, flat / 2)?,
+            enc_l3: Panels::new(&enc_l3.w_t, flat, flat / 2),
+            enc_l3_bias: enc_l3.bias,
             enc_l4: Dense::load(vb, "enc_l4", flat / 2, d)?,
             social_qkv: Dense::concat(&social),
             social_norm: Norm::load(vb, "GlobalSocial.layer_norm", d)?,
@@ -531,24 +538,20 @@ impl Plan {
         }
     }
 
-    /// `e_temp = enc_l4(leaky(enc_l3(flat)))`, `[n, D]`, with `enc_l3`'s output columns
+    /// `e_temp = enc_l4(leaky(enc_l3(flat)))`, `[n, D]`, with `enc_l3`'s output panels
     /// (and the matching rows of `enc_l4`) split between the threads.
     fn temporal_head(&self, flat: &[f32], n: usize, threads: usize) -> Vec<f32> {
         let (l3, l4) = (&self.enc_l3, &self.enc_l4);
-        let width = l3.outputs.div_ceil(threads);
-        let parts: Vec<Vec<f32>> = (0..l3.outputs.div_ceil(width))
+        let share = l3.panels().div_ceil(threads);
+        let parts: Vec<Vec<f32>> = (0..l3.panels().div_ceil(share))
             .into_par_iter()
             .map(|p| {
-                let cols = p * width..((p + 1) * width).min(l3.outputs);
+                let panels = p * share..((p + 1) * share).min(l3.panels());
+                let cols = l3.columns(panels.clone());
                 let w = cols.len();
                 let mut hidden = vec![0.0; n * w];
-                fill_rows(&mut hidden, &l3.bias[cols.clone()], n);
-                matmul(
-                    MatMut::new(&mut hidden, n, w, w),
-                    Mat::new(flat, n, l3.inputs, l3.inputs),
-                    Mat::new(&l3.w_t[cols.start..], l3.inputs, w, l3.outputs),
-                    true,
-                );
+                fill_rows(&mut hidden, &self.enc_l3_bias[cols.clone()], n);
+                l3.accumulate(flat, n, panels, &mut hidden);
                 hidden.iter_mut().for_each(|v| *v = leaky(*v));
                 let mut e = vec![0.0; n * l4.outputs];
                 matmul(

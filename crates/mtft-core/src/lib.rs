@@ -32,6 +32,7 @@ pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod output;
+pub mod panels;
 pub mod plot;
 pub mod rng;
 pub mod train;
