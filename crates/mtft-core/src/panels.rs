@@ -5,28 +5,29 @@
 //! side on every call and, at 9 rows, ran at ~4 GB/s (4.7 ms of a 13 ms pass on one thread,
 //! issue 7). Here the weights are packed once, at load, into column panels one SIMD vector
 //! wide, stored panel after panel, so a product reads them front to back, prefetched
-//! [`AHEAD`] vectors ahead, while up to [`GROUP`] rows accumulate in registers. Above
-//! [`FEW_ROWS`] rows the product is compute-bound and each panel goes to gemm instead.
+//! [`AHEAD`] vectors ahead, while up to [`GROUP`] rows accumulate in registers.
+//!
+//! With more rows the product becomes compute-bound, and this kernel (~80 GFLOP/s on one
+//! AVX-512 core) falls behind gemm on the plain layout (~110): at 96 rows, the largest chunk
+//! `predict` sends, 10.8-12 ms against 9.0-9.3 ms on one thread, at 48 rows it is still
+//! ahead (5.8-6.0 against 8.1-8.2 ms), and gemm on these panels is slower than either
+//! (11.8-12.3 ms at 96 rows). Keeping both layouts would cost another 20 MB.
 
 use std::ops::Range;
 
 use pulp::{Arch, Simd, WithSimd};
-
-use crate::matmul::{matmul, Mat, MatMut};
 
 /// Rows accumulated together: 12 accumulators, a weight vector and a broadcast fit the
 /// 16 vector registers of AVX2 (AVX-512 has 32).
 const GROUP: usize = 12;
 
 /// How far ahead of the product (in panel rows, one cache line each on AVX-512) the weights
-/// are prefetched. Without it a product of 9 rows ran at a third of the stream bandwidth:
-/// each weight line feeds 12 FMAs that wait for it, and they fill the scheduler before
-/// enough loads are in flight. Best of 16, 32, 64 and 128 (`benches/examples/enc_l3.rs`).
+/// are prefetched. Without it a product of 9 rows took 3.1 ms, with it 1.8-2.2 ms (one
+/// thread, cold caches): each weight line feeds 12 FMAs that wait for it, and they fill the
+/// scheduler before enough loads are in flight. Best of 16, 32, 64 and 128
+/// (`benches/examples/enc_l3.rs`); a second prefetch into L2 further ahead gained nothing
+/// measurable, and a 4-vector x 6-row tile made LLVM spill the accumulators (3.7 ms).
 const AHEAD: usize = 64;
-
-/// Up to this many rows the panel kernel beats gemm (at 36 rows 6.7 vs 7.5 ms, at 72 rows
-/// 12.6 vs 7.8 ms on one thread).
-pub const FEW_ROWS: usize = 36;
 
 /// `W^T [inputs, outputs]` rearranged as `[panels][inputs][width]`, `width` the SIMD width
 /// of this CPU (the last panel padded with zeros).
@@ -93,30 +94,13 @@ impl Panels {
             x.len(),
             y.len()
         );
-        if rows <= FEW_ROWS {
-            Arch::new().dispatch(Product {
-                panels: self,
-                x,
-                rows,
-                range: panels,
-                y,
-            });
-            return;
-        }
-        for p in panels {
-            let c = self.columns(p..p + 1);
-            matmul(
-                MatMut::new(&mut y[c.start - cols.start..], rows, c.len(), cols.len()),
-                Mat::new(x, rows, self.inputs, self.inputs),
-                Mat::new(
-                    &self.data[p * self.inputs * self.width..],
-                    self.inputs,
-                    c.len(),
-                    self.width,
-                ),
-                true,
-            );
-        }
+        Arch::new().dispatch(Product {
+            panels: self,
+            x,
+            rows,
+            range: panels,
+            y,
+        });
     }
 }
 
@@ -218,7 +202,7 @@ mod tests {
             .map(|i| ((i * 7919) % 113) as f32 * 0.01 - 0.5)
             .collect();
         let panels = Panels::new(&w_t, inputs, outputs);
-        for rows in [1, 9, 12, 13, 30, FEW_ROWS + 1] {
+        for rows in [1, 9, 12, 13, 30] {
             let x: Vec<f32> = (0..rows * inputs)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
                 .collect();
