@@ -7,10 +7,15 @@ a Python loop over the decoder steps. Both load the same safetensors weights (a 
 initialisation, argoverse or highd preset) and get the same inputs (scenes of 9 vehicles,
 30 % of history missing); the script checks that they agree to 1e-4 and prints
 
-    batch size | PyTorch ms | mtft ms | ratio
+    batch size | PyTorch ms | mtft ms | ratio | ratio per round (lowest-highest)
+
+Each engine's calls are split into rounds (--rounds) in which the two take turns, each
+turn after a pause and a warm-up, so that a shared machine's slow spells fall on both;
+the times are medians over all calls, and the last column shows how far the ratio moved
+from round to round.
 
 Usage (installs torch if it is missing; not part of CI):
-    python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20]
+    python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20] [--rounds 5]
 Needs the mtft Python package (bash scripts/setup.sh builds and installs it).
 """
 import argparse
@@ -132,6 +137,7 @@ def make_scenes(rng, count, L, vehicles=9, missing=0.3):
 
 
 def timed(fn, repeats):
+    """The times (ms) of `repeats` calls of fn, after a pause and a warm-up."""
     # Let the other engine's idle threads stop spinning (OpenMP's and rayon's workers
     # busy-wait a while after their last task), so neither is timed against the other.
     # Then warm up for a while (caches, clocks, thread pools), not just one call.
@@ -139,12 +145,19 @@ def timed(fn, repeats):
     start = time.perf_counter()
     while time.perf_counter() - start < 0.5:
         fn()
-    best = []
+    times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
-        best.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(best))
+        times.append(1e3 * (time.perf_counter() - start))
+    return times
+
+
+def rounds_of(engines, repeats, rounds):
+    """Each engine's call times over `rounds` rounds in which the engines take turns, so
+    that both meet the same spells of a shared machine's noise."""
+    per_round = max(1, math.ceil(repeats / rounds))
+    return [[timed(fn, per_round) for fn in engines] for _ in range(rounds)]
 
 
 def main():
@@ -152,6 +165,7 @@ def main():
     ap.add_argument("--preset", default="argoverse", choices=sorted(PRESETS))
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--rounds", type=int, default=5, help="rounds the repeats are split into, the engines taking turns")
     ap.add_argument("--batches", default="1,8,32,256")
     args = ap.parse_args()
 
@@ -177,8 +191,8 @@ def main():
         model = mtft.Model.load(path)
     torch_forward = build_torch_model(torch, weights, L, T)
     rng = np.random.default_rng(0)
-    print(f"preset {args.preset}, {args.threads} threads (torch {torch.__version__}), median of {args.repeats}")
-    print(f"{'scenes':>7} | {'PyTorch ms':>10} | {'mtft ms':>8} | {'ratio':>6}")
+    print(f"preset {args.preset}, {args.threads} threads (torch {torch.__version__}), median of {args.repeats} calls each, in {args.rounds} rounds taking turns")
+    print(f"{'scenes':>7} | {'PyTorch ms':>10} | {'mtft ms':>8} | {'ratio':>6} | per round")
     rows = []
     for b in map(int, args.batches.split(",")):
         history, observed, sizes = make_scenes(rng, b, L)
@@ -190,10 +204,12 @@ def main():
         if diff > 1e-4:
             sys.exit(f"batch {b}: mtft and PyTorch differ by {diff:.2e} (> 1e-4)")
         with torch.inference_mode():
-            torch_ms = timed(lambda: torch_forward(th, to, ts), args.repeats)
-        mtft_ms = timed(lambda: model.predict(history, observed, sizes), args.repeats)
-        rows.append(dict(scenes=b, torch_ms=torch_ms, mtft_ms=mtft_ms, ratio=torch_ms / mtft_ms, max_diff=diff))
-        print(f"{b:>7} | {torch_ms:>10.2f} | {mtft_ms:>8.2f} | {torch_ms / mtft_ms:>5.2f}x   (max |diff| {diff:.1e})")
+            times = rounds_of([lambda: torch_forward(th, to, ts), lambda: model.predict(history, observed, sizes)], args.repeats, args.rounds)
+        torch_ms = float(np.median([t for torch_times, _ in times for t in torch_times]))
+        mtft_ms = float(np.median([t for _, mtft_times in times for t in mtft_times]))
+        ratios = [np.median(a) / np.median(b) for a, b in times]
+        rows.append(dict(scenes=b, torch_ms=torch_ms, mtft_ms=mtft_ms, ratio=torch_ms / mtft_ms, round_ratios=ratios, max_diff=diff))
+        print(f"{b:>7} | {torch_ms:>10.2f} | {mtft_ms:>8.2f} | {torch_ms / mtft_ms:>5.2f}x | {min(ratios):.2f}-{max(ratios):.2f}x   (max |diff| {diff:.1e})")
     print(json.dumps(rows))
 
 
