@@ -12,7 +12,11 @@ fn main() {
     let w_t: Vec<f32> = (0..inputs * outputs)
         .map(|i| (i % 7) as f32 * 0.1 - 0.3)
         .collect();
-    let panels = Panels::new(&w_t, inputs, outputs);
+    let weight: Vec<f32> = (0..outputs * inputs)
+        .map(|i| (i / inputs + (i % inputs) * outputs) % 7)
+        .map(|v| v as f32 * 0.1 - 0.3)
+        .collect(); // the same matrix as w_t, as [outputs, inputs]
+    let panels = Panels::new(&weight, inputs, outputs);
     let mut sweep = vec![1.0f32; 16 << 20];
     println!("rows | panels ms | gemm ms (best of 10, cold caches)");
     for rows in [1, 9, 18, 36, 48, 72, 96] {

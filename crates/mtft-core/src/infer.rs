@@ -274,7 +274,6 @@ impl Plan {
             None
         };
         let flat = config.temporal_rows() * d;
-        let enc_l3 = Dense::load(vb, "enc_l3", flat, flat / 2)?;
 
         let cell = |name: &str| values(vb, (4 * d, d), &format!("dec_LT.{name}"));
         let w = cell("weight_ih")?
@@ -310,8 +309,13 @@ impl Plan {
             ffn_norm: Norm::load(vb, "TempEL.ffn.layer_norm", d)?,
             enc_l2: Dense::load(vb, "enc_l2", h * d, d)?,
             fusion,
-            enc_l3: Panels::new(&enc_l3.w_t, flat, flat / 2),
-            enc_l3_bias: enc_l3.bias,
+            // Packed straight from the checkpoint's layout: at 20 MB, no transposed copy.
+            enc_l3: Panels::new(
+                &values(vb, (flat / 2, flat), "enc_l3.weight")?,
+                flat,
+                flat / 2,
+            ),
+            enc_l3_bias: values(vb, flat / 2, "enc_l3.bias")?,
             enc_l4: Dense::load(vb, "enc_l4", flat / 2, d)?,
             social_qkv: Dense::concat(&social),
             social_norm: Norm::load(vb, "GlobalSocial.layer_norm", d)?,

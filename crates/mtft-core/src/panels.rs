@@ -40,19 +40,22 @@ pub struct Panels {
 }
 
 impl Panels {
-    /// From `w_t [inputs, outputs]`, row-major.
-    pub fn new(w_t: &[f32], inputs: usize, outputs: usize) -> Self {
+    /// From a layer's `weight [outputs, inputs]`, row-major (the checkpoint's layout).
+    pub fn new(weight: &[f32], inputs: usize, outputs: usize) -> Self {
         assert_eq!(
-            w_t.len(),
+            weight.len(),
             inputs * outputs,
-            "weights of {inputs} x {outputs}"
+            "weights of {outputs} x {inputs}"
         );
         let width = Arch::new().dispatch(Lanes);
         let mut data = vec![0.0; outputs.div_ceil(width) * inputs * width];
         for (p, panel) in data.chunks_exact_mut(inputs * width).enumerate() {
             let cols = p * width..((p + 1) * width).min(outputs);
-            for (k, row) in panel.chunks_exact_mut(width).enumerate() {
-                row[..cols.len()].copy_from_slice(&w_t[k * outputs..][cols.clone()]);
+            for (j, c) in cols.enumerate() {
+                let column = &weight[c * inputs..(c + 1) * inputs];
+                for (row, &w) in panel.chunks_exact_mut(width).zip(column) {
+                    row[j] = w;
+                }
             }
         }
         Panels {
@@ -198,10 +201,10 @@ mod tests {
     fn panels_match_a_plain_product_on_any_split_and_row_count() {
         // 37 outputs: a padded last panel on every SIMD width; more inputs than AHEAD.
         let (inputs, outputs) = (70, 37);
-        let w_t: Vec<f32> = (0..inputs * outputs)
+        let weight: Vec<f32> = (0..outputs * inputs)
             .map(|i| ((i * 7919) % 113) as f32 * 0.01 - 0.5)
             .collect();
-        let panels = Panels::new(&w_t, inputs, outputs);
+        let panels = Panels::new(&weight, inputs, outputs);
         for rows in [1, 9, 12, 13, 30] {
             let x: Vec<f32> = (0..rows * inputs)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
@@ -215,7 +218,7 @@ mod tests {
                     for (j, c) in cols.clone().enumerate() {
                         let want: f32 = 1.0
                             + (0..inputs)
-                                .map(|k| x[r * inputs + k] * w_t[k * outputs + c])
+                                .map(|k| x[r * inputs + k] * weight[c * inputs + k])
                                 .sum::<f32>();
                         let got = y[r * cols.len() + j];
                         assert!(
