@@ -24,7 +24,7 @@
 
 use std::sync::Mutex;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Storage};
 use candle_nn::VarBuilder;
 use pulp::{Arch, Scalar, Simd, WithSimd};
 use rayon::prelude::*;
@@ -64,9 +64,11 @@ impl Dense {
         inputs: usize,
         outputs: usize,
     ) -> candle_core::Result<Self> {
-        let w = values(vb, (outputs, inputs), &format!("{name}.weight"))?;
+        let w_t = with_values(vb, (outputs, inputs), &format!("{name}.weight"), |w| {
+            transpose(w, outputs, inputs)
+        })?;
         Ok(Dense {
-            w_t: transpose(&w, outputs, inputs),
+            w_t,
             bias: values(vb, outputs, &format!("{name}.bias"))?,
             inputs,
             outputs,
@@ -309,12 +311,10 @@ impl Plan {
             ffn_norm: Norm::load(vb, "TempEL.ffn.layer_norm", d)?,
             enc_l2: Dense::load(vb, "enc_l2", h * d, d)?,
             fusion,
-            // Packed straight from the checkpoint's layout: at 20 MB, no transposed copy.
-            enc_l3: Panels::new(
-                &values(vb, (flat / 2, flat), "enc_l3.weight")?,
-                flat,
-                flat / 2,
-            ),
+            // Packed straight from the checkpoint's tensor: at 20 MB, no copy on the way.
+            enc_l3: with_values(vb, (flat / 2, flat), "enc_l3.weight", |w| {
+                Panels::new(w, flat, flat / 2)
+            })?,
             enc_l3_bias: values(vb, flat / 2, "enc_l3.bias")?,
             enc_l4: Dense::load(vb, "enc_l4", flat / 2, d)?,
             social_qkv: Dense::concat(&social),
@@ -734,10 +734,23 @@ fn values<S: Into<candle_core::Shape>>(
     shape: S,
     name: &str,
 ) -> candle_core::Result<Vec<f32>> {
-    vb.get(shape, name)?
-        .to_dtype(DType::F32)?
-        .flatten_all()?
-        .to_vec1::<f32>()
+    with_values(vb, shape, name, <[f32]>::to_vec)
+}
+
+/// `f` of a checkpoint tensor's values, read in place where the tensor is already f32 on
+/// the CPU (the big ones are tens of MB; a transient copy adds to the peak memory).
+fn with_values<S: Into<candle_core::Shape>, R>(
+    vb: &VarBuilder,
+    shape: S,
+    name: &str,
+    f: impl FnOnce(&[f32]) -> R,
+) -> candle_core::Result<R> {
+    let tensor = vb.get(shape, name)?.to_dtype(DType::F32)?.contiguous()?;
+    let (storage, layout) = tensor.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (Storage::Cpu(cpu), Some((start, end))) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
+        _ => Ok(f(&tensor.flatten_all()?.to_vec1::<f32>()?)),
+    }
 }
 
 /// `[rows, cols]` -> `[cols, rows]`.

@@ -56,6 +56,9 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<Strin
     } else {
         read_safetensors(path, &bytes)?
     };
+    // The tensors are copies: let the file's bytes go before converting them (the
+    // allocator keeps freed memory a while, so transient copies add to the peak).
+    drop(bytes);
     let config = resolve_config(path, &tensors, &metadata, options)?;
     check(path, &tensors, &config)?;
     let tensors = tensors
