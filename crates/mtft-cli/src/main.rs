@@ -7,13 +7,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod alloc;
 mod cmd;
-
-/// mimalloc keeps freed memory for reuse: with the system allocator every large tensor
-/// of a forward pass came from fresh pages, and their page faults cost about a sixth of
-/// the time of a one-scene prediction (issue 7).
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// MTFT trajectory prediction: predict where vehicles drive next from incomplete tracks.
 #[derive(Debug, Parser)]
@@ -36,6 +31,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    alloc::release_freed_memory_promptly();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Predict(a) => cmd::predict::run(a),
