@@ -186,7 +186,7 @@ pub struct Plan {
     ffn_norm: Norm,
     enc_l2: Dense,
     fusion: Option<Fusion>,
-    /// `enc_l3` in panels for few rows ([`Panels`]), and its bias.
+    /// `enc_l3` packed for streaming ([`Panels`]), and its bias.
     enc_l3: Panels,
     enc_l3_bias: Vec<f32>,
     enc_l4: Dense,
@@ -746,11 +746,13 @@ fn with_values<S: Into<candle_core::Shape>, R>(
     f: impl FnOnce(&[f32]) -> R,
 ) -> candle_core::Result<R> {
     let tensor = vb.get(shape, name)?.to_dtype(DType::F32)?.contiguous()?;
-    let (storage, layout) = tensor.storage_and_layout();
-    match (&*storage, layout.contiguous_offsets()) {
-        (Storage::Cpu(cpu), Some((start, end))) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
-        _ => Ok(f(&tensor.flatten_all()?.to_vec1::<f32>()?)),
-    }
+    {
+        let (storage, layout) = tensor.storage_and_layout();
+        if let (Storage::Cpu(cpu), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
+            return Ok(f(&cpu.as_slice::<f32>()?[start..end]));
+        }
+    } // (the storage's lock is released before the copy below takes it again)
+    Ok(f(&tensor.flatten_all()?.to_vec1::<f32>()?))
 }
 
 /// `[rows, cols]` -> `[cols, rows]`.
