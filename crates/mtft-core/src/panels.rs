@@ -66,14 +66,6 @@ impl Panels {
         }
     }
 
-    pub fn inputs(&self) -> usize {
-        self.inputs
-    }
-
-    pub fn outputs(&self) -> usize {
-        self.outputs
-    }
-
     pub fn panels(&self) -> usize {
         self.outputs.div_ceil(self.width)
     }
@@ -97,6 +89,9 @@ impl Panels {
             x.len(),
             y.len()
         );
+        if rows == 0 {
+            return;
+        }
         Arch::new().dispatch(Product {
             panels: self,
             x,
@@ -205,7 +200,7 @@ mod tests {
             .map(|i| ((i * 7919) % 113) as f32 * 0.01 - 0.5)
             .collect();
         let panels = Panels::new(&weight, inputs, outputs);
-        for rows in [1, 9, 12, 13, 30] {
+        for rows in [0, 1, 9, 12, 13, 30] {
             let x: Vec<f32> = (0..rows * inputs)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
                 .collect();
