@@ -27,7 +27,7 @@ const GROUP: usize = 12;
 /// scheduler before enough loads are in flight. Best of 16, 32, 64 and 128
 /// (`benches/examples/enc_l3.rs`); a second prefetch into L2 further ahead gained nothing
 /// measurable; a 4-vector x 6-row tile made LLVM spill the accumulators (3.7 ms), and a
-/// 2-vector x 6-row one (two rows groups at 9 rows, the second reading the panel from L2)
+/// 2-vector x 6-row one (two row groups at 9 rows, the second reading the panel from L2)
 /// took 3.0 ms against this layout's 2.1-2.4 ms, alternated in one run.
 const AHEAD: usize = 64;
 
