@@ -1,8 +1,9 @@
 //! The allocator, and how soon it gives freed memory back.
 
-/// mimalloc keeps freed memory for reuse: with the system allocator every large buffer
-/// of a forward pass (gemm's packing buffers among them) came from fresh pages, and a
-/// 1,000-scene `mtft predict` took 7.0-7.7 s instead of 4.8-5.3 s (issue 7).
+/// mimalloc keeps freed memory for reuse: with the system allocator the buffers allocated
+/// on every call (gemm's packing buffers, most likely) came from fresh pages, and a
+/// 1,000-scene `mtft predict` took 6.9-7.7 s instead of 5.2-6.1 s in the same hour, though at
+/// 146 MB (issue 7).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
