@@ -17,7 +17,8 @@ const PURGE_DELAY: libmimalloc_sys::mi_option_t = libmimalloc_sys::mi_option_use
 /// `mtft predict` peaked at 198-229 MB. Returned at once, it peaks at 155-161 MB; the price
 /// is re-faulting the pages of buffers freed and allocated again (65k page faults instead of
 /// 4k, 0.58 s of system time instead of 0.12 s in a 5 s run; a 10 ms delay: 176-186 MB,
-/// 33k faults). `MIMALLOC_PURGE_DELAY` in the environment, if set, is left to rule (issue 7).
+/// 33k faults). For `predict` and `eval`; `MIMALLOC_PURGE_DELAY` in the environment, if
+/// set, is left to rule (issue 7).
 pub fn release_freed_memory_promptly() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         set_option(PURGE_DELAY, 0);

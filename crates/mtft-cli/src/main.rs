@@ -31,8 +31,12 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    alloc::release_freed_memory_promptly();
     let cli = Cli::parse();
+    // Bulk inference holds few, long-lived buffers; training's candle graph frees and
+    // allocates large tensors at every op, so it keeps mimalloc's delay.
+    if matches!(cli.command, Command::Predict(_) | Command::Eval(_)) {
+        alloc::release_freed_memory_promptly();
+    }
     let result = match cli.command {
         Command::Predict(a) => cmd::predict::run(a),
         Command::Eval(a) => cmd::eval::run(a),
