@@ -114,6 +114,41 @@ impl Dense {
         self.accumulate(x, rows, y);
     }
 
+    /// `y [rows, out] = x [rows, in] W^T`, the bias left out: for a caller that adds it
+    /// in a pass over `y` it makes anyway, instead of writing `y` once more first.
+    fn product(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        let (i, o) = (self.inputs, self.outputs);
+        matmul(
+            MatMut::new(y, rows, o, o),
+            Mat::new(x, rows, i, i),
+            Mat::new(&self.w_t, i, o, o),
+            false,
+        );
+    }
+
+    /// `y = x W^T + b` into rows `row_stride` apart (columns past `out` untouched).
+    fn apply_strided(&self, x: &[f32], rows: usize, y: &mut [f32], row_stride: usize) {
+        let (i, o) = (self.inputs, self.outputs);
+        for row in y.chunks_mut(row_stride).take(rows) {
+            row[..o].copy_from_slice(&self.bias);
+        }
+        matmul(
+            MatMut::new(y, rows, o, row_stride),
+            Mat::new(x, rows, i, i),
+            Mat::new(&self.w_t, i, o, o),
+            true,
+        );
+    }
+
+    /// The bias as one more input row of `W^T`: `[x, 1] W'^T = x W^T + b`, so a product
+    /// whose inputs end in a column of ones needs no pass to set the bias first.
+    fn bias_as_input(mut self) -> Dense {
+        self.w_t.extend_from_slice(&self.bias);
+        self.inputs += 1;
+        self.bias.iter_mut().for_each(|b| *b = 0.0);
+        self
+    }
+
     /// `y += x W^T` (no bias).
     fn accumulate(&self, x: &[f32], rows: usize, y: &mut [f32]) {
         let (i, o) = (self.inputs, self.outputs);
@@ -145,12 +180,29 @@ impl Norm {
     fn apply<S: Simd>(&self, simd: S, x: &mut [f32]) {
         let d = self.weight.len();
         for row in x.chunks_exact_mut(d) {
-            let mean = sum(simd, row) / d as f32;
-            let var = squared_deviation(simd, row, mean) / d as f32;
-            let inv = 1.0 / (var + LayerNorm::EPS).sqrt();
-            for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
-                *v = (*v - mean) * inv * w + b;
-            }
+            self.normalize(simd, row);
+        }
+    }
+
+    /// `LN(x + shift)` of every row, `shift` added to each row just before its norm (one
+    /// pass over `x`, not two).
+    #[inline(always)]
+    fn apply_shifted<S: Simd>(&self, simd: S, x: &mut [f32], shift: &[f32]) {
+        let d = self.weight.len();
+        for row in x.chunks_exact_mut(d) {
+            row.iter_mut().zip(shift).for_each(|(v, s)| *v += s);
+            self.normalize(simd, row);
+        }
+    }
+
+    #[inline(always)]
+    fn normalize<S: Simd>(&self, simd: S, row: &mut [f32]) {
+        let d = self.weight.len();
+        let mean = sum(simd, row) / d as f32;
+        let var = squared_deviation(simd, row, mean) / d as f32;
+        let inv = 1.0 / (var + LayerNorm::EPS).sqrt();
+        for ((v, w), b) in row.iter_mut().zip(&self.weight).zip(&self.bias) {
+            *v = (*v - mean) * inv * w + b;
         }
     }
 }
@@ -178,8 +230,9 @@ pub struct Plan {
     embed_qkv: Vec<f32>,
     /// ... plus this per-step term `[L, 3HD]` (PE and the biases).
     embed_qkv_bias: Vec<f32>,
-    /// `TempEL.enc_self_attn` W_Q, W_K, W_V side by side: `D -> 3HD`.
-    qkv: Dense,
+    /// `TempEL.enc_self_attn` W_Q, W_K, W_V side by side, with the bias as a last input
+    /// ([`Dense::bias_as_input`]): `D + 1 -> 3HD`.
+    qkv_biased: Dense,
     attn_norm: Norm,
     ffn1: Dense,
     ffn2: Dense,
@@ -304,7 +357,7 @@ impl Plan {
             scale_mask: scale_mask(h, l, config.variant.has_scale_masks()),
             embed_qkv,
             embed_qkv_bias,
-            qkv,
+            qkv_biased: qkv.bias_as_input(),
             attn_norm: Norm::load(vb, "TempEL.enc_self_attn.layer_norm", d)?,
             ffn1: Dense::load(vb, "TempEL.ffn.Linear1", d, 2 * d)?,
             ffn2: Dense::load(vb, "TempEL.ffn.Linear2", 2 * d, d)?,
@@ -345,7 +398,7 @@ impl Plan {
         // and writes the next pass's Q/K/V into the other buffer. CRMF splits the vehicles.
         let vehicles = n.div_ceil(threads);
         let part = steps.div_ceil(threads);
-        let width = self.qkv.outputs;
+        let width = self.qkv_biased.outputs;
         let blocked = observation_mask(&self.scale_mask, observed, h, l);
         let [mut qkv, mut next_qkv, mut y, mut hidden, mut flat] = self.scratch.take();
         // Every value of these is written before it is read.
@@ -402,7 +455,7 @@ impl Plan {
 
     /// Pass 1's Q/K/V straight from the positions, for the steps from `first_step` on.
     fn embed(&self, first_step: usize, history: &[f32], qkv: &mut [f32]) {
-        let width = self.qkv.outputs;
+        let width = self.qkv_biased.outputs;
         let (wx, wy) = self.embed_qkv.split_at(width);
         for (s, (row, xy)) in qkv
             .chunks_exact_mut(width)
@@ -437,7 +490,7 @@ impl Plan {
         next_qkv: Option<&mut [f32]>,
     ) {
         let (l, d, h) = (self.l, self.d, self.h);
-        let width = self.qkv.outputs;
+        let width = self.qkv_biased.outputs;
         let scale = (d as f32).sqrt();
         let rows = y.len() / d;
         let mut weights = vec![0.0; l];
@@ -467,16 +520,20 @@ impl Plan {
             }
         }
         self.attn_norm.apply(simd, y);
-        self.ffn1.apply(y, rows, hidden);
-        hidden.iter_mut().for_each(|v| *v = v.max(0.0));
-        add_rows(y, &self.ffn2.bias);
+        self.ffn1.product(y, rows, hidden);
+        for row in hidden.chunks_exact_mut(self.ffn1.outputs) {
+            row.iter_mut()
+                .zip(&self.ffn1.bias)
+                .for_each(|(v, b)| *v = (*v + b).max(0.0));
+        }
         self.ffn2.accumulate(hidden, rows, y);
-        self.ffn_norm.apply(simd, y);
+        self.ffn_norm.apply_shifted(simd, y, &self.ffn2.bias);
         if let Some(qkv) = next_qkv {
             let steps = rows / h;
-            let mut x = vec![0.0; steps * d];
-            self.enc_l2.apply(y, steps, &mut x);
-            self.qkv.apply(&x, steps, qkv);
+            // enc_l2's output with a column of ones for `qkv_biased`.
+            let mut x = vec![1.0; steps * (d + 1)];
+            self.enc_l2.apply_strided(y, steps, &mut x, d + 1);
+            self.qkv_biased.product(&x, steps, qkv);
         }
     }
 
@@ -771,13 +828,6 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
 fn fill_rows(y: &mut [f32], bias: &[f32], rows: usize) {
     for row in y[..rows * bias.len()].chunks_exact_mut(bias.len()) {
         row.copy_from_slice(bias);
-    }
-}
-
-#[inline(always)]
-fn add_rows(y: &mut [f32], bias: &[f32]) {
-    for row in y.chunks_exact_mut(bias.len()) {
-        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
     }
 }
 
