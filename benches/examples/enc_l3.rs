@@ -9,38 +9,56 @@ use mtft_core::panels::Panels;
 
 fn main() {
     let (inputs, outputs) = (3200, 1600);
-    let w_t: Vec<f32> = (0..inputs * outputs)
-        .map(|i| (i % 7) as f32 * 0.1 - 0.3)
-        .collect();
-    let weight: Vec<f32> = (0..outputs * inputs)
-        .map(|i| (i / inputs + (i % inputs) * outputs) % 7)
-        .map(|v| v as f32 * 0.1 - 0.3)
-        .collect(); // the same matrix as w_t, as [outputs, inputs]
-    let panels = Panels::new(&weight, inputs, outputs);
+    // [outputs, inputs] and the same matrix as [inputs, outputs] for gemm; steps of 0.1
+    // are not f16 values, steps of 0.125 are (so those panels are held as f16).
+    let matrices = |step: f32| {
+        let value = |o: usize, i: usize| ((o + i * outputs) % 7) as f32 * step - 3.0 * step;
+        let weight: Vec<f32> = (0..outputs * inputs)
+            .map(|j| value(j / inputs, j % inputs))
+            .collect();
+        let w_t: Vec<f32> = (0..inputs * outputs)
+            .map(|j| value(j % outputs, j / outputs))
+            .collect();
+        (Panels::new(&weight, inputs, outputs), w_t)
+    };
+    let (single, w_t) = matrices(0.1);
+    let (half, _) = matrices(0.125);
+    assert!(!single.is_half());
+    println!(
+        "f16 panels: {}",
+        if half.is_half() {
+            "yes"
+        } else {
+            "no (this CPU converts f16 too slowly)"
+        }
+    );
     let mut sweep = vec![1.0f32; 16 << 20];
-    println!("rows | panels ms | gemm ms (best of 10, cold caches)");
+    println!("rows | f32 panels ms | f16 panels ms | gemm ms (best of 10, cold caches)");
     for rows in [1, 9, 18, 36, 48, 72, 96] {
         let x: Vec<f32> = (0..rows * inputs).map(|i| (i % 13) as f32 * 0.1).collect();
         let mut y = vec![0.0f32; rows * outputs];
-        let mut best = [f64::INFINITY; 2];
+        let mut best = [f64::INFINITY; 3];
         for _ in 0..10 {
             for (which, best) in best.iter_mut().enumerate() {
                 sweep.iter_mut().for_each(|v| *v += 1.0);
                 let start = std::time::Instant::now();
-                if which == 0 {
-                    panels.accumulate(&x, rows, 0..panels.panels(), &mut y);
-                } else {
-                    matmul(
+                match which {
+                    0 => single.accumulate(&x, rows, 0..single.panels(), &mut y),
+                    1 => half.accumulate(&x, rows, 0..half.panels(), &mut y),
+                    _ => matmul(
                         MatMut::new(&mut y, rows, outputs, outputs),
                         Mat::new(&x, rows, inputs, inputs),
                         Mat::new(&w_t, inputs, outputs, outputs),
                         true,
-                    );
+                    ),
                 }
                 *best = best.min(start.elapsed().as_secs_f64() * 1e3);
             }
         }
-        println!("{rows:4} | {:9.3} | {:7.3}", best[0], best[1]);
+        println!(
+            "{rows:4} | {:13.3} | {:13.3} | {:7.3}",
+            best[0], best[1], best[2]
+        );
     }
     std::hint::black_box(&sweep);
 }

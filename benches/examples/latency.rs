@@ -1,12 +1,14 @@
 //! Mean latency of one preset at one batch size, for profiling:
-//! `cargo run --release -p mtft-benches --example latency -- PRESET SCENES ITERATIONS [PATH]`
+//! `cargo run --release -p mtft-benches --example latency -- PRESET SCENES ITERATIONS [PATH [MODEL]]`
 //! with PATH `predict` (the inference path users run, the default) or `graph` (the candle
-//! forward pass training uses). Threads: `RAYON_NUM_THREADS`.
+//! forward pass training uses), and MODEL a checkpoint of that preset (say
+//! `models/argoverse.safetensors`, stored in f16) instead of seeded f32 weights.
+//! Threads: `RAYON_NUM_THREADS`.
 
 use candle_core::Device;
 use mtft_benches::{scenes, seeded_model};
 use mtft_core::nn::Mode;
-use mtft_core::{Config, Preset};
+use mtft_core::{Config, LoadOptions, Mtft, Preset};
 
 /// As the `mtft` binary and the Python module.
 #[global_allocator]
@@ -23,7 +25,16 @@ fn main() {
     let iterations: usize = args.get(2).map_or(100, |s| s.parse().expect("iterations"));
     let path = args.get(3).map_or("predict", String::as_str);
     let config = Config::preset(preset);
-    let model = seeded_model(&config);
+    let model = match args.get(4) {
+        Some(file) => {
+            let options = LoadOptions {
+                preset: Some(preset),
+                ..LoadOptions::default()
+            };
+            Mtft::load(file, &options).expect("checkpoint")
+        }
+        None => seeded_model(&config),
+    };
     let batch = scenes(&config, count, 9, 0.3, 7);
     let inputs = model
         .inputs(&batch.history, &batch.observed, &batch.scene_sizes)

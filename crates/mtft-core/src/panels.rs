@@ -5,7 +5,10 @@
 //! side on every call and, at 9 rows, ran at ~4 GB/s (4.7 ms of a 13 ms pass on one thread,
 //! issue 7). Here the weights are packed once, at load, into column panels one SIMD vector
 //! wide, stored panel after panel, so a product reads them front to back, prefetched
-//! [`AHEAD`] vectors ahead, while up to [`GROUP`] rows accumulate in registers.
+//! [`AHEAD`] vectors ahead, while up to [`GROUP`] rows accumulate in registers (a last
+//! group of fewer rows runs a kernel of its size). Weights that are all f16 values (the
+//! shipped checkpoints are stored in f16) are held as f16 where AVX-512 converts them,
+//! which halves the bytes to stream: 9 rows 1.2 ms instead of 2.1 (one thread, cold).
 //!
 //! With more rows the product becomes compute-bound, and this kernel (~80 GFLOP/s on one
 //! AVX-512 core) falls behind gemm on the plain layout (~110): at 96 rows, the largest chunk
@@ -15,6 +18,7 @@
 
 use std::ops::Range;
 
+use half::f16;
 use pulp::{Arch, Simd, WithSimd};
 
 /// Rows accumulated together: 12 accumulators, a weight vector and a broadcast fit the
@@ -35,11 +39,30 @@ const AHEAD: usize = 64;
 /// of this CPU (the last panel padded with zeros).
 #[derive(Clone, Debug)]
 pub struct Panels {
-    data: Vec<f32>,
+    weights: Weights,
     inputs: usize,
     outputs: usize,
     width: usize,
 }
+
+/// The panels' values, as f32 or, when every weight is an f16 value (a checkpoint stored
+/// in f16, as the shipped ones) and the CPU converts f16 in one instruction (AVX-512), as
+/// f16: the same numbers in half the bytes, so half the time to stream them in. The
+/// arithmetic stays f32.
+#[derive(Clone, Debug)]
+enum Weights {
+    Single(Vec<f32>),
+    Half(Vec<HalfVector>),
+}
+
+/// One vector's f16 values, on a 32-byte boundary so that no load straddles two cache
+/// lines.
+#[derive(Clone, Copy, Debug)]
+#[repr(C, align(32))]
+struct HalfVector([u16; HALF_LANES]);
+
+/// f16 values per AVX-512 vector.
+const HALF_LANES: usize = 16;
 
 impl Panels {
     /// From a layer's `weight [outputs, inputs]`, row-major (the checkpoint's layout).
@@ -50,22 +73,38 @@ impl Panels {
             "weights of {outputs} x {inputs}"
         );
         let width = Arch::new().dispatch(Lanes);
-        let mut data = vec![0.0; outputs.div_ceil(width) * inputs * width];
-        for (p, panel) in data.chunks_exact_mut(inputs * width).enumerate() {
-            let cols = p * width..((p + 1) * width).min(outputs);
-            for (j, c) in cols.enumerate() {
-                let column = &weight[c * inputs..(c + 1) * inputs];
-                for (row, &w) in panel.chunks_exact_mut(width).zip(column) {
-                    row[j] = w;
+        let len = outputs.div_ceil(width) * inputs * width;
+        // Each value of the checkpoint's layout to its place in the panels (the padding
+        // stays 0), column by column.
+        let pack = |put: &mut dyn FnMut(usize, f32)| {
+            for (c, column) in weight.chunks_exact(inputs).enumerate() {
+                let (p, j) = (c / width, c % width);
+                for (k, &w) in column.iter().enumerate() {
+                    put((p * inputs + k) * width + j, w);
                 }
             }
-        }
+        };
+        let exact_in_half = weight.iter().all(|&w| f16::from_f32(w).to_f32() == w);
+        let weights = if width == HALF_LANES && half_converts() && exact_in_half {
+            let mut data = vec![HalfVector([0; HALF_LANES]); len / HALF_LANES];
+            pack(&mut |i, w| data[i / HALF_LANES].0[i % HALF_LANES] = f16::from_f32(w).to_bits());
+            Weights::Half(data)
+        } else {
+            let mut data = vec![0.0; len];
+            pack(&mut |i, w| data[i] = w);
+            Weights::Single(data)
+        };
         Panels {
-            data,
+            weights,
             inputs,
             outputs,
             width,
         }
+    }
+
+    /// Whether the weights are held as f16 (see [`Weights`]).
+    pub fn is_half(&self) -> bool {
+        matches!(self.weights, Weights::Half(_))
     }
 
     pub fn panels(&self) -> usize {
@@ -107,19 +146,73 @@ impl Panels {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 #[inline(always)]
-fn prefetch(v: &f32) {
+fn prefetch<T>(v: &T) {
     // SAFETY: a prefetch is a hint: it changes no value the program sees and never
     // faults, and the address comes from a live reference.
     unsafe {
         std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            (v as *const f32).cast::<i8>(),
+            (v as *const T).cast::<i8>(),
         )
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
-fn prefetch(_: &f32) {}
+fn prefetch<T>(_: &T) {}
+
+#[cfg(target_arch = "x86_64")]
+fn half_converts() -> bool {
+    pulp::x86::V4::try_new().is_some()
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn half_converts() -> bool {
+    false
+}
+
+/// One panel's weights: a SIMD vector per input.
+trait Panel<S: Simd>: Copy {
+    fn vector(self, simd: S, k: usize) -> S::f32s;
+    /// Fetch the cache line of input `k` into L1 (nothing if `k` is past the end).
+    fn prefetch(self, k: usize);
+}
+
+#[derive(Clone, Copy)]
+struct Single<'a, S: Simd>(&'a [S::f32s]);
+
+impl<S: Simd> Panel<S> for Single<'_, S> {
+    #[inline(always)]
+    fn vector(self, _: S, k: usize) -> S::f32s {
+        self.0[k]
+    }
+
+    #[inline(always)]
+    fn prefetch(self, k: usize) {
+        if let Some(v) = self.0.get(k) {
+            prefetch(v);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Half<'a>(&'a [HalfVector]);
+
+#[cfg(target_arch = "x86_64")]
+impl Panel<pulp::x86::V4> for Half<'_> {
+    #[inline(always)]
+    fn vector(self, simd: pulp::x86::V4, k: usize) -> pulp::f32x16 {
+        let bits: std::arch::x86_64::__m256i = pulp::cast(self.0[k].0);
+        pulp::cast(simd.avx512f._mm512_cvtph_ps(bits))
+    }
+
+    #[inline(always)]
+    fn prefetch(self, k: usize) {
+        if let Some(v) = self.0.get(k) {
+            prefetch(v);
+        }
+    }
+}
 
 struct Lanes;
 
@@ -143,6 +236,36 @@ impl WithSimd for Product<'_> {
     type Output = ();
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) {
+        // Packed on this CPU with the same dispatch, so the widths agree.
+        assert_eq!(
+            self.panels.width,
+            S::F32_LANES,
+            "panels packed for another SIMD width"
+        );
+        let span = self.panels.inputs * self.panels.width;
+        match &self.panels.weights {
+            Weights::Single(data) => self.run(simd, |p| {
+                Single::<S>(S::as_simd_f32s(&data[p * span..][..span]).0)
+            }),
+            #[cfg(target_arch = "x86_64")]
+            Weights::Half(data) => {
+                // Half panels are made only where V4 runs (`half_converts`), and V4 is
+                // what pulp dispatches to there.
+                let v4 = *(&simd as &dyn std::any::Any)
+                    .downcast_ref::<pulp::x86::V4>()
+                    .expect("f16 panels run on AVX-512");
+                let inputs = self.panels.inputs;
+                self.run(v4, |p| Half(&data[p * inputs..][..inputs]))
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Weights::Half(_) => unreachable!("f16 panels are made only on x86_64"),
+        }
+    }
+}
+
+impl Product<'_> {
+    #[inline(always)]
+    fn run<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
         let Product {
             panels,
             x,
@@ -150,43 +273,62 @@ impl WithSimd for Product<'_> {
             range,
             y,
         } = self;
-        let (inputs, width) = (panels.inputs, panels.width);
-        // Packed on this CPU with the same dispatch, so the widths agree.
-        assert_eq!(width, S::F32_LANES, "panels packed for another SIMD width");
+        let inputs = panels.inputs;
         let cols = y.len() / rows;
-        let first_col = range.start * width;
-        let zero = vec![0.0; inputs];
+        let first_col = range.start * panels.width;
         for p in range {
-            let block = &panels.data[p * inputs * width..][..inputs * width];
-            let (vectors, _) = S::as_simd_f32s(block);
+            let weights = panel(p);
             let panel_cols = panels.columns(p..p + 1);
-            for group in (0..rows).step_by(GROUP) {
-                // Rows past the end read zeros and are not written back.
-                let xs: [&[f32]; GROUP] = std::array::from_fn(|g| {
-                    let r = group + g;
-                    if r < rows {
-                        &x[r * inputs..(r + 1) * inputs]
-                    } else {
-                        &zero[..]
-                    }
-                });
-                let mut acc = [simd.splat_f32s(0.0); GROUP];
-                for (k, &w) in vectors.iter().enumerate() {
-                    if let Some(ahead) = block.get((k + AHEAD) * width) {
-                        prefetch(ahead);
-                    }
-                    for (a, x) in acc.iter_mut().zip(&xs) {
-                        *a = simd.mul_add_e_f32s(simd.splat_f32s(x[k]), w, *a);
-                    }
-                }
-                for (g, a) in acc.iter().enumerate().take(rows - group) {
-                    let at = (group + g) * cols + panel_cols.start - first_col;
-                    let out = &mut y[at..at + panel_cols.len()];
-                    let sum = simd.add_f32s(simd.partial_load_f32s(out), *a);
-                    simd.partial_store_f32s(out, sum);
+            let at = panel_cols.start - first_col;
+            for first in (0..rows).step_by(GROUP) {
+                let x = &x[first * inputs..];
+                let y = &mut y[first * cols + at..];
+                // The last group as many rows as are left: a zero row would cost as much
+                // as a real one (at 9 rows, 12 would waste a quarter).
+                match rows - first {
+                    1 => group::<S, P, 1>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    2 => group::<S, P, 2>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    3 => group::<S, P, 3>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    4 => group::<S, P, 4>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    5 => group::<S, P, 5>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    6 => group::<S, P, 6>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    7 => group::<S, P, 7>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    8 => group::<S, P, 8>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    9 => group::<S, P, 9>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    10 => group::<S, P, 10>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    11 => group::<S, P, 11>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                    _ => group::<S, P, GROUP>(simd, weights, x, inputs, y, cols, panel_cols.len()),
                 }
             }
         }
+    }
+}
+
+/// `G` rows of `x` (each `inputs` long) by one panel, added into the first `n` values of
+/// `G` rows of `y`, `cols` apart.
+#[inline(always)]
+fn group<S: Simd, P: Panel<S>, const G: usize>(
+    simd: S,
+    weights: P,
+    x: &[f32],
+    inputs: usize,
+    y: &mut [f32],
+    cols: usize,
+    n: usize,
+) {
+    let xs: [&[f32]; G] = std::array::from_fn(|g| &x[g * inputs..][..inputs]);
+    let mut acc = [simd.splat_f32s(0.0); G];
+    for k in 0..inputs {
+        weights.prefetch(k + AHEAD);
+        let w = weights.vector(simd, k);
+        for (a, x) in acc.iter_mut().zip(&xs) {
+            *a = simd.mul_add_e_f32s(simd.splat_f32s(x[k]), w, *a);
+        }
+    }
+    for (g, a) in acc.iter().enumerate() {
+        let out = &mut y[g * cols..][..n];
+        let sum = simd.add_f32s(simd.partial_load_f32s(out), *a);
+        simd.partial_store_f32s(out, sum);
     }
 }
 
@@ -194,15 +336,10 @@ impl WithSimd for Product<'_> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn panels_match_a_plain_product_on_any_split_and_row_count() {
-        // 37 outputs: a padded last panel on every SIMD width; more inputs than AHEAD.
-        let (inputs, outputs) = (70, 37);
-        let weight: Vec<f32> = (0..outputs * inputs)
-            .map(|i| ((i * 7919) % 113) as f32 * 0.01 - 0.5)
-            .collect();
-        let panels = Panels::new(&weight, inputs, outputs);
-        for rows in [0, 1, 9, 12, 13, 30] {
+    /// Every split of the panels, for row counts that leave every size of last group.
+    fn check_against_a_plain_product(weight: &[f32], inputs: usize, outputs: usize) {
+        let panels = Panels::new(weight, inputs, outputs);
+        for rows in [0, 1, 2, 5, 9, 11, 12, 13, 30] {
             let x: Vec<f32> = (0..rows * inputs)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
                 .collect();
@@ -226,5 +363,32 @@ mod tests {
                 }
             }
         }
+    }
+
+    // 37 outputs: a padded last panel on every SIMD width; more inputs than AHEAD.
+    const INPUTS: usize = 70;
+    const OUTPUTS: usize = 37;
+
+    #[test]
+    fn panels_match_a_plain_product_on_any_split_and_row_count() {
+        // Steps of 0.01 are not f16 values: the panels stay f32.
+        let weight: Vec<f32> = (0..OUTPUTS * INPUTS)
+            .map(|i| ((i * 7919) % 113) as f32 * 0.01 - 0.5)
+            .collect();
+        assert!(!Panels::new(&weight, INPUTS, OUTPUTS).is_half());
+        check_against_a_plain_product(&weight, INPUTS, OUTPUTS);
+    }
+
+    #[test]
+    fn weights_that_are_f16_values_are_held_as_f16_where_avx512_runs_and_multiply_the_same() {
+        // Steps of 1/64 (and one tiny f16 subnormal) are f16 values.
+        let mut weight: Vec<f32> = (0..OUTPUTS * INPUTS)
+            .map(|i| ((i * 7919) % 113) as f32 / 64.0 - 0.875)
+            .collect();
+        weight[5] = f16::from_bits(3).to_f32();
+        let panels = Panels::new(&weight, INPUTS, OUTPUTS);
+        let lanes = Arch::new().dispatch(Lanes);
+        assert_eq!(panels.is_half(), lanes == HALF_LANES && half_converts());
+        check_against_a_plain_product(&weight, INPUTS, OUTPUTS);
     }
 }
