@@ -4,8 +4,10 @@
 The PyTorch model below is written from MODEL.md the way the released code computes
 it: all H heads of the interaction with one N x N block mask over the whole batch, and
 a Python loop over the decoder steps. Both load the same safetensors weights (a seeded
-initialisation, argoverse or highd preset) and get the same inputs (scenes of 9 vehicles,
-30 % of history missing); the script checks that they agree to 1e-4 and prints
+f32 initialisation of the preset, or with --checkpoint a model file such as the shipped
+models/argoverse.safetensors, stored in f16, which PyTorch gets as f32) and the same
+inputs (scenes of 9 vehicles, 30 % of history missing); the script checks that they
+agree to 1e-4 and prints
 
     batch size | PyTorch ms | mtft ms | ratio | ratio per round (lowest-highest)
 
@@ -16,6 +18,7 @@ from round to round.
 
 Usage (installs torch if it is missing; not part of CI):
     python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20] [--rounds 5]
+        [--batches 1,8,32,256] [--checkpoint models/argoverse.safetensors]
 Needs the mtft Python package (bash scripts/setup.sh builds and installs it).
 """
 import argparse
@@ -167,6 +170,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--rounds", type=int, default=5, help="rounds the repeats are split into, the engines taking turns")
     ap.add_argument("--batches", default="1,8,32,256")
+    ap.add_argument("--checkpoint", help="a model file of the preset instead of seeded weights")
     args = ap.parse_args()
 
     os.environ.setdefault("RAYON_NUM_THREADS", str(args.threads))
@@ -183,15 +187,22 @@ def main():
 
     dropout = {"highd": 0.15, "ngsim": 0.25, "argoverse": 0.1, "iargoverse": 0.25}[args.preset]
     cfg = reference.Config(preset=args.preset, variant="mtft", history_len=L, future_len=T, hidden=128, heads=5, dropout=dropout)
-    weights = reference.make_weights(cfg, 0)
-    config_json = json.dumps(dict(preset=args.preset, variant="mtft", history_len=L, future_len=T, hidden=128, heads=5, dropout=dropout))
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "weights.safetensors")
-        save_file(weights, path, metadata={"mtft.config": config_json})
-        model = mtft.Model.load(path)
+    if args.checkpoint:
+        from safetensors.numpy import load_file
+
+        weights = {k: v.astype(np.float32) for k, v in load_file(args.checkpoint).items()}
+        model = mtft.Model.load(args.checkpoint, preset=args.preset)
+    else:
+        weights = reference.make_weights(cfg, 0)
+        config_json = json.dumps(dict(preset=args.preset, variant="mtft", history_len=L, future_len=T, hidden=128, heads=5, dropout=dropout))
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "weights.safetensors")
+            save_file(weights, path, metadata={"mtft.config": config_json})
+            model = mtft.Model.load(path)
     torch_forward = build_torch_model(torch, weights, L, T)
     rng = np.random.default_rng(0)
-    print(f"preset {args.preset}, {args.threads} threads (torch {torch.__version__}), median of {args.repeats} calls each, in {args.rounds} rounds taking turns")
+    source = args.checkpoint or "seeded f32 weights"
+    print(f"preset {args.preset}, {source}, {args.threads} threads (torch {torch.__version__}), median of {args.repeats} calls each, in {args.rounds} rounds taking turns")
     print(f"{'scenes':>7} | {'PyTorch ms':>10} | {'mtft ms':>8} | {'ratio':>6} | per round")
     rows = []
     for b in map(int, args.batches.split(",")):
