@@ -1,7 +1,8 @@
 //! `enc_l3`'s product (argoverse: 3200 -> 1600) at several row counts, one thread:
-//! the panel kernel (`mtft_core::panels`, what `predict` uses) against one gemm call on
-//! the plain `[in, out]` weights, with the caches flushed by a 64 MB sweep before each
-//! call (in a forward pass the encoder runs in between):
+//! the panel kernel (`mtft_core::panels`, what `predict` uses) with f32 panels and with
+//! f16 panels (weights that are all f16 values, as in the shipped checkpoints), against
+//! one gemm call on the plain `[in, out]` weights, with the caches flushed by a 64 MB sweep
+//! before each call (in a forward pass the encoder runs in between):
 //! `cargo run --release -p mtft-benches --example enc_l3`
 
 use mtft_core::matmul::{matmul, Mat, MatMut};
@@ -29,7 +30,7 @@ fn main() {
         if half.is_half() {
             "yes"
         } else {
-            "no (this CPU converts f16 too slowly)"
+            "no (they need AVX-512)"
         }
     );
     let mut sweep = vec![1.0f32; 16 << 20];
