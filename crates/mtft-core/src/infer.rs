@@ -11,7 +11,10 @@
 //!   parallel region), CRMF the vehicles, and `enc_l3`/`enc_l4` split `enc_l3`'s output
 //!   columns; the pass runs on a pool worker, so each split is cheap;
 //! - `enc_l3` (20 MB of weights, a few rows at a few scenes) is packed for streaming
-//!   ([`crate::panels`]);
+//!   ([`crate::panels`]; as f16 when every weight is an f16 value, on AVX-512);
+//! - no bias is written into an output before its product: QKV's is a last input row
+//!   (`enc_l2`'s output ends in a column of ones), FFN1's is added with the ReLU, FFN2's
+//!   with its layer norm;
 //! - Q, K and V are one product (`D -> 3HD`), read per head in place, and the encoder's
 //!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
 //! - attention is written out (20 x 20 products are too small for gemm) over only the keys
