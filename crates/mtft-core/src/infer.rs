@@ -120,27 +120,15 @@ impl Dense {
     /// `y [rows, out] = x [rows, in] W^T`, the bias left out: for a caller that adds it
     /// in a pass over `y` it makes anyway, instead of writing `y` once more first.
     fn product(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        let (i, o) = (self.inputs, self.outputs);
-        matmul(
-            MatMut::new(y, rows, o, o),
-            Mat::new(x, rows, i, i),
-            Mat::new(&self.w_t, i, o, o),
-            false,
-        );
+        self.gemm(x, rows, y, self.outputs, false);
     }
 
     /// `y = x W^T + b` into rows `row_stride` apart (columns past `out` untouched).
     fn apply_strided(&self, x: &[f32], rows: usize, y: &mut [f32], row_stride: usize) {
-        let (i, o) = (self.inputs, self.outputs);
         for row in y.chunks_mut(row_stride).take(rows) {
-            row[..o].copy_from_slice(&self.bias);
+            row[..self.outputs].copy_from_slice(&self.bias);
         }
-        matmul(
-            MatMut::new(y, rows, o, row_stride),
-            Mat::new(x, rows, i, i),
-            Mat::new(&self.w_t, i, o, o),
-            true,
-        );
+        self.gemm(x, rows, y, row_stride, true);
     }
 
     /// The bias as one more input row of `W^T`: `[x, 1] W'^T = x W^T + b`, so a product
@@ -154,12 +142,17 @@ impl Dense {
 
     /// `y += x W^T` (no bias).
     fn accumulate(&self, x: &[f32], rows: usize, y: &mut [f32]) {
+        self.gemm(x, rows, y, self.outputs, true);
+    }
+
+    /// `x W^T` into (or, `accumulate`, added to) rows of `y` `row_stride` apart.
+    fn gemm(&self, x: &[f32], rows: usize, y: &mut [f32], row_stride: usize, accumulate: bool) {
         let (i, o) = (self.inputs, self.outputs);
         matmul(
-            MatMut::new(y, rows, o, o),
+            MatMut::new(y, rows, o, row_stride),
             Mat::new(x, rows, i, i),
             Mat::new(&self.w_t, i, o, o),
-            true,
+            accumulate,
         );
     }
 }
