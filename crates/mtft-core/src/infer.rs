@@ -113,8 +113,7 @@ impl Dense {
     /// `y [rows, out] = x [rows, in] W^T + b`.
     #[inline(always)]
     fn apply(&self, x: &[f32], rows: usize, y: &mut [f32]) {
-        fill_rows(y, &self.bias, rows);
-        self.accumulate(x, rows, y);
+        self.apply_strided(x, rows, y, self.outputs);
     }
 
     /// `y [rows, out] = x [rows, in] W^T`, the bias left out: for a caller that adds it

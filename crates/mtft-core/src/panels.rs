@@ -85,7 +85,8 @@ impl Panels {
             }
         };
         let exact_in_half = weight.iter().all(|&w| f16::from_f32(w).to_f32() == w);
-        let weights = if width == HALF_LANES && half_converts() && exact_in_half {
+        // 16 lanes is pulp's V4 (AVX-512), which converts f16 in one instruction.
+        let weights = if cfg!(target_arch = "x86_64") && width == HALF_LANES && exact_in_half {
             let mut data = vec![HalfVector([0; HALF_LANES]); len / HALF_LANES];
             pack(&mut |i, w| data[i / HALF_LANES].0[i % HALF_LANES] = f16::from_f32(w).to_bits());
             Weights::Half(data)
@@ -146,29 +147,21 @@ impl Panels {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 #[inline(always)]
-fn prefetch<T>(v: &T) {
-    // SAFETY: a prefetch is a hint: it changes no value the program sees and never
-    // faults, and the address comes from a live reference.
-    unsafe {
-        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            (v as *const T).cast::<i8>(),
-        )
+fn prefetch<T>(v: Option<&T>) {
+    if let Some(v) = v {
+        // SAFETY: a prefetch is a hint: it changes no value the program sees and never
+        // faults, and the address comes from a live reference.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                (v as *const T).cast::<i8>(),
+            )
+        }
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 #[inline(always)]
-fn prefetch<T>(_: &T) {}
-
-#[cfg(target_arch = "x86_64")]
-fn half_converts() -> bool {
-    pulp::x86::V4::try_new().is_some()
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn half_converts() -> bool {
-    false
-}
+fn prefetch<T>(_: Option<&T>) {}
 
 /// One panel's weights: a SIMD vector per input.
 trait Panel<S: Simd>: Copy {
@@ -188,9 +181,7 @@ impl<S: Simd> Panel<S> for Single<'_, S> {
 
     #[inline(always)]
     fn prefetch(self, k: usize) {
-        if let Some(v) = self.0.get(k) {
-            prefetch(v);
-        }
+        prefetch(self.0.get(k));
     }
 }
 
@@ -208,9 +199,7 @@ impl Panel<pulp::x86::V4> for Half<'_> {
 
     #[inline(always)]
     fn prefetch(self, k: usize) {
-        if let Some(v) = self.0.get(k) {
-            prefetch(v);
-        }
+        prefetch(self.0.get(k));
     }
 }
 
@@ -249,8 +238,7 @@ impl WithSimd for Product<'_> {
             }),
             #[cfg(target_arch = "x86_64")]
             Weights::Half(data) => {
-                // Half panels are made only where V4 runs (`half_converts`), and V4 is
-                // what pulp dispatches to there.
+                // Half panels are made only at 16 lanes, which only V4 has.
                 let v4 = *(&simd as &dyn std::any::Any)
                     .downcast_ref::<pulp::x86::V4>()
                     .expect("f16 panels run on AVX-512");
@@ -283,22 +271,18 @@ impl Product<'_> {
             for first in (0..rows).step_by(GROUP) {
                 let x = &x[first * inputs..];
                 let y = &mut y[first * cols + at..];
-                // The last group as many rows as are left: a zero row would cost as much
+                // The last group has as many rows as are left: a zero row would cost as much
                 // as a real one (at 9 rows, 12 would waste a quarter).
-                match rows - first {
-                    1 => group::<S, P, 1>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    2 => group::<S, P, 2>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    3 => group::<S, P, 3>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    4 => group::<S, P, 4>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    5 => group::<S, P, 5>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    6 => group::<S, P, 6>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    7 => group::<S, P, 7>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    8 => group::<S, P, 8>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    9 => group::<S, P, 9>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    10 => group::<S, P, 10>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    11 => group::<S, P, 11>(simd, weights, x, inputs, y, cols, panel_cols.len()),
-                    _ => group::<S, P, GROUP>(simd, weights, x, inputs, y, cols, panel_cols.len()),
+                let n = panel_cols.len();
+                macro_rules! sized {
+                    ($($g:literal)*) => {
+                        match rows - first {
+                            $($g => group::<S, P, $g>(simd, weights, x, inputs, y, cols, n),)*
+                            _ => group::<S, P, GROUP>(simd, weights, x, inputs, y, cols, n),
+                        }
+                    };
                 }
+                sized!(1 2 3 4 5 6 7 8 9 10 11);
             }
         }
     }
@@ -388,7 +372,10 @@ mod tests {
         weight[5] = f16::from_bits(3).to_f32();
         let panels = Panels::new(&weight, INPUTS, OUTPUTS);
         let lanes = Arch::new().dispatch(Lanes);
-        assert_eq!(panels.is_half(), lanes == HALF_LANES && half_converts());
+        assert_eq!(
+            panels.is_half(),
+            cfg!(target_arch = "x86_64") && lanes == HALF_LANES
+        );
         check_against_a_plain_product(&weight, INPUTS, OUTPUTS);
     }
 }
