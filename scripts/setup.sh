@@ -25,11 +25,11 @@ python3 -m pip install --quiet --disable-pip-version-check --force-reinstall --n
   target/wheels/setup/mtft-*.whl
 python3 -c "import mtft; print('mtft', mtft.__version__, 'from', mtft.__file__)"
 
-echo "== mtft predict: real Argoverse logs with the shipped default model and a Kalman baseline"
+echo "== mtft predict: a forecast at the end of a real Argoverse log, shipped default model and a Kalman baseline"
 mkdir -p target/example
 # models/argoverse.safetensors is the default for urban logs (README, "The default model").
-./target/release/mtft predict -i fixtures/logs/argoverse1 -m mtft,kf-cv -o target/example/predictions.csv \
-  --plot target/example/predictions.svg
-head -3 target/example/predictions.csv
+./target/release/mtft predict -i fixtures/logs/argoverse1/1.csv --at end -m mtft,kf-cv \
+  -o target/example/forecast.csv --plot target/example/forecast.svg
+head -3 target/example/forecast.csv
 ./target/release/mtft eval -i fixtures/logs/argoverse1 -m mtft,kf-cv --buckets none
 ./target/release/mtft info --weights models/argoverse.safetensors

@@ -61,8 +61,8 @@ fn main() -> ExitCode {
             for cause in e.chain().skip(1) {
                 eprintln!("  caused by: {cause}");
             }
-            if e.downcast_ref::<cmd::inputs::NoScenes>().is_some() {
-                return ExitCode::from(cmd::inputs::EXIT_NO_SCENES);
+            if let Some(exit) = e.downcast_ref::<cmd::inputs::Exit>() {
+                return ExitCode::from(exit.code);
             }
             ExitCode::FAILURE
         }

@@ -105,7 +105,9 @@ fn cv_on_highd_predicts_the_straight_path_in_the_log_frame() {
         "-o",
         out,
         "--model",
-        "cv"
+        "cv",
+        "--future",
+        "required"
     ]);
     ok(&o);
     let err = stderr(&o);
@@ -192,7 +194,9 @@ fn json_output_holds_history_truth_and_every_model() {
         "-o",
         out,
         "--model",
-        "cv,kf-cv,kf-ca"
+        "cv,kf-cv,kf-ca",
+        "--targets",
+        "dataset"
     ]));
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
@@ -270,7 +274,9 @@ fn mcap_output_opens_in_python_with_one_scene_update_per_prediction_time() {
             "-w",
             tiny(),
             "-m",
-            "mtft,cv"
+            "mtft,cv",
+            "--future",
+            "required"
         ]));
     }
     let times: BTreeSet<String> = read_csv(&csv)
@@ -440,14 +446,16 @@ fn errors_name_the_file_and_write_nothing() {
     let o = mtft(&args!["predict", "-i", bad, "-o", out, "-m", "cv"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("bad.csv:3"), "{}", stderr(&o));
-    // A log too short for any scene: exit code 3.
+    // A log too short for any scene (3 steps, 5 asked for): exit code 3.
     let short = dir.path().join("short.csv");
     std::fs::write(
         &short,
         "time,id,x,y\n0.0,a,1.0,2.0\n0.1,a,2.0,2.0\n0.2,a,3.0,2.0\n",
     )
     .unwrap();
-    let o = mtft(&args!["predict", "-i", short, "-o", out, "-m", "cv"]);
+    let o = mtft(&args![
+        "predict", "-i", short, "-o", out, "-m", "cv", "--min-history", "5"
+    ]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("no scene could be built"),
@@ -568,7 +576,9 @@ fn urban_logs_use_the_shipped_default_model_without_weights() {
         "-i",
         logs("argoverse1"),
         "-o",
-        out
+        out,
+        "--targets",
+        "dataset"
     ]));
     let rows = read_csv(&out);
     assert_eq!(rows.len(), 4 * 30, "4 AGENT scenes, 30 steps each");

@@ -5,6 +5,9 @@
 //! * `observed` u8 `[N, L]`: 1 where the position was observed,
 //! * `scene_sizes` i64 `[B]`: rows per scene; row 0 of each scene is its target,
 //! * optionally `future` f32 `[B, T, 2]`: the targets' ground truth,
+//! * optionally `future_observed` u8 `[B, T]` (only with `future`): 1 where the truth of
+//!   that step is known; absent means every step is known. A forecast at a log's end
+//!   knows little or none of its future; unknown steps hold 0 in `future`,
 //!
 //! and string metadata; `mtft.preset` names the preset the scenes were built for.
 //! Predictions are written the same way with a single tensor `prediction` f32 `[B, T, 2]`.
@@ -32,8 +35,10 @@ pub struct Batch {
     pub scene_sizes: Vec<usize>,
     /// History steps L.
     pub history_len: usize,
-    /// `[B, T, 2]` when the ground truth is known.
+    /// `[B, T, 2]` when the ground truth is known (of some steps at least).
     pub future: Option<Vec<f32>>,
+    /// `[B, T]`, 0 or 1: which steps of `future` are known (`None`: all of them).
+    pub future_observed: Option<Vec<u8>>,
     /// Future steps T (0 when there is no future).
     pub future_len: usize,
     /// Free-form string metadata (preset, sources, target ids, ...).
@@ -68,6 +73,32 @@ impl Batch {
         self.metadata.get(PRESET_KEY).map(|p| p.parse())
     }
 
+    /// Whether step `k` of scene `i`'s future is known.
+    pub fn future_known(&self, scene: usize, k: usize) -> bool {
+        self.future.is_some()
+            && self
+                .future_observed
+                .as_ref()
+                .is_none_or(|m| m[scene * self.future_len + k] == 1)
+    }
+
+    /// Whether every step of scene `i`'s future is known.
+    pub fn future_complete(&self, scene: usize) -> bool {
+        (0..self.future_len).all(|k| self.future_known(scene, k))
+    }
+
+    /// Scoring and training need the whole truth: an error naming the first scene whose
+    /// future is not known at every step (`what`: what needs it).
+    pub fn require_complete_future(&self, what: &str) -> Result<()> {
+        match (0..self.num_scenes()).find(|&i| !self.future_complete(i)) {
+            None => Ok(()),
+            Some(i) => Err(Error::Input(format!(
+                "scene {i} has future steps with no ground truth (future_observed is 0 there): \
+                 {what} needs the whole future of every scene"
+            ))),
+        }
+    }
+
     /// Concatenates batches of the same L and T (metadata of the first is kept).
     pub fn concat(batches: Vec<Batch>) -> Result<Batch> {
         let mut iter = batches.into_iter();
@@ -84,6 +115,16 @@ impl Batch {
                      (or with and without future)",
                     out.history_len, out.future_len, b.history_len, b.future_len
                 )));
+            }
+            if out.future_observed.is_some() || b.future_observed.is_some() {
+                let t = out.future_len;
+                let mask = out
+                    .future_observed
+                    .get_or_insert_with(|| vec![1; out.scene_sizes.len() * t]);
+                match b.future_observed {
+                    Some(m) => mask.extend(m),
+                    None => mask.extend(std::iter::repeat_n(1, b.scene_sizes.len() * t)),
+                }
             }
             out.history.extend(b.history);
             out.observed.extend(b.observed);
@@ -133,6 +174,26 @@ impl Batch {
                 return Err(Error::Input(format!(
                     "future has {} values, expected B*T*2 with B = {b}, T = {t}",
                     f.len()
+                )));
+            }
+        }
+        if let Some(m) = &self.future_observed {
+            let (b, t) = (self.num_scenes(), self.future_len);
+            if self.future.is_none() {
+                return Err(Error::Input("future_observed is given without future".into()));
+            }
+            if m.len() != b * t {
+                return Err(Error::Input(format!(
+                    "future_observed has {} values, expected B*T with B = {b}, T = {t}",
+                    m.len()
+                )));
+            }
+            if let Some(i) = m.iter().position(|&o| o > 1) {
+                return Err(Error::Input(format!(
+                    "future_observed[{}, {}] = {}, expected 0 or 1",
+                    i / t,
+                    i % t,
+                    m[i]
                 )));
             }
         }
@@ -201,12 +262,27 @@ impl Batch {
         } else {
             (None, 0)
         };
+        let future_observed = if st.names().contains(&"future_observed") {
+            let m = tensor(path, &st, "future_observed", Dtype::U8, 2)?;
+            if future.is_none() || m.0 != [scene_sizes.len(), future_len] {
+                return Err(shape_error(
+                    path,
+                    "future_observed",
+                    &format!("[{}, {future_len}] (with future)", scene_sizes.len()),
+                    &m.0,
+                ));
+            }
+            Some(m.1.to_vec())
+        } else {
+            None
+        };
         let batch = Batch {
             history: f32s(&history.1),
             observed: observed.1.to_vec(),
             scene_sizes,
             history_len: l,
             future,
+            future_observed,
             future_len,
             metadata,
         };
@@ -258,6 +334,14 @@ impl Batch {
                 Dtype::F32,
                 vec![self.num_scenes(), self.future_len, 2],
                 f32_bytes(f),
+            ));
+        }
+        if let Some(m) = &self.future_observed {
+            tensors.push((
+                "future_observed".to_string(),
+                Dtype::U8,
+                vec![self.num_scenes(), self.future_len],
+                m.clone(),
             ));
         }
         write_tensors(path.as_ref(), tensors, &self.metadata)
@@ -436,9 +520,33 @@ mod tests {
             scene_sizes: vec![1, 2],
             history_len: 4,
             future: Some(vec![0.25; 2 * 3 * 2]),
+            future_observed: None,
             future_len: 3,
             metadata: [(PRESET_KEY.to_string(), "argoverse".to_string())].into(),
         }
+    }
+
+    #[test]
+    fn unknown_future_steps_round_trip_and_are_refused_for_scoring() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.safetensors");
+        let mut b = sample();
+        b.require_complete_future("evaluation").unwrap();
+        b.future_observed = Some(vec![1, 1, 1, 1, 0, 0]);
+        b.write(&p).unwrap();
+        let back = Batch::read(&p).unwrap();
+        assert_eq!(back, b);
+        assert!(back.future_complete(0) && !back.future_complete(1));
+        assert!(back.future_known(1, 0) && !back.future_known(1, 1));
+        let e = back.require_complete_future("evaluation").unwrap_err().to_string();
+        assert!(e.contains("scene 1") && e.contains("evaluation"), "{e}");
+        // Concatenated with a batch that knows all of its future: the mask covers both.
+        let all = Batch::concat(vec![sample(), back]).unwrap();
+        assert_eq!(all.future_observed, Some(vec![1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0]));
+        b.future_observed = Some(vec![1, 1, 2, 1, 0, 0]);
+        assert!(b.validate().unwrap_err().to_string().contains("future_observed[0, 2] = 2"));
+        b.future_observed = Some(vec![1; 5]);
+        assert!(b.validate().is_err());
     }
 
     #[test]

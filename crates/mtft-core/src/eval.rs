@@ -174,6 +174,10 @@ pub fn slice_scenes(batch: &Batch, range: Range<usize>) -> Batch {
             .future
             .as_ref()
             .map(|f| f[range.start * t * 2..range.end * t * 2].to_vec()),
+        future_observed: batch
+            .future_observed
+            .as_ref()
+            .map(|m| m[range.start * t..range.end * t].to_vec()),
         future_len: t,
         ..Batch::default()
     };
@@ -190,6 +194,7 @@ pub fn select_scenes(batch: &Batch, keep: &[bool]) -> Batch {
         history_len: l,
         future_len: t,
         future: batch.future.as_ref().map(|_| Vec::new()),
+        future_observed: batch.future_observed.as_ref().map(|_| Vec::new()),
         ..Batch::default()
     };
     if let Some(p) = batch.metadata.get(PRESET_KEY) {
@@ -206,6 +211,9 @@ pub fn select_scenes(batch: &Batch, keep: &[bool]) -> Batch {
         out.scene_sizes.push(r.len());
         if let (Some(f), Some(g)) = (out.future.as_mut(), batch.future.as_ref()) {
             f.extend_from_slice(&g[i * t * 2..(i + 1) * t * 2]);
+        }
+        if let (Some(m), Some(g)) = (out.future_observed.as_mut(), &batch.future_observed) {
+            m.extend_from_slice(&g[i * t..(i + 1) * t]);
         }
     }
     out
@@ -413,6 +421,7 @@ impl Evaluator {
                 self.future_len
             )));
         }
+        batch.require_complete_future("evaluation")?;
         if batch.num_scenes() == 0 {
             return Ok(());
         }
@@ -569,6 +578,7 @@ pub fn evaluate_predictions(
             "the batch has no ground truth (`future`)".into(),
         ));
     };
+    batch.require_complete_future("evaluation")?;
     if prediction.len() != future.len() {
         return Err(Error::Input(format!(
             "{} predicted values for {} scenes of T = {} ({} values)",

@@ -21,7 +21,7 @@
 //! ## JSON
 //! `{"format": "mtft.predictions", "version": 1, "preset", "rate_hz", "history_len",
 //! "future_len", "unit", "models": [...], "scenes": [{"recording", "target_id",
-//! "prediction_time", "times": [T], "history": [[x, y] or null; L], "truth": [[x, y]; T]
+//! "prediction_time", "times": [T], "history": [[x, y] or null; L], "truth": [[x, y] or null; T]
 //! (absent when unknown), "predictions": [{"model", "points": [[x, y]; T]}]}]}`.
 //! [`Predictions::from_json`] reads it back (`mtft plot`).
 //!
@@ -100,8 +100,9 @@ pub struct ScenePrediction {
     pub prediction_time: f64,
     /// `[L]`, metres, log frame; `None` where not observed.
     pub history: Vec<Option<[f64; 2]>>,
-    /// `[T]`, metres, log frame.
-    pub truth: Option<Vec<[f64; 2]>>,
+    /// `[T]`, metres, log frame; `None` where the log does not hold the step (`None` as a
+    /// whole when it holds none).
+    pub truth: Option<Vec<Option<[f64; 2]>>>,
     /// Per model, `[T]`, metres, log frame.
     pub predicted: Vec<Vec<[f64; 2]>>,
     /// The scene's other rows (not written to CSV or JSON).
@@ -267,13 +268,15 @@ impl Predictions {
         let mut scenes = Vec::with_capacity(batch.num_scenes());
         for (i, range) in batch.scene_ranges().into_iter().enumerate() {
             let frame = &meta.frames[i];
-            let truth = if truth_known {
-                batch
-                    .future
-                    .as_ref()
-                    .map(|f| to_log(&f[i * t * 2..(i + 1) * t * 2], frame))
-            } else {
-                None
+            let truth = match &batch.future {
+                Some(f) if truth_known && (0..t).any(|k| batch.future_known(i, k)) => Some(
+                    to_log(&f[i * t * 2..(i + 1) * t * 2], frame)
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, p)| batch.future_known(i, k).then_some(p))
+                        .collect(),
+                ),
+                _ => None,
             };
             let neighbours = range
                 .clone()
@@ -319,6 +322,27 @@ impl Predictions {
         round_to(v / self.unit.metres(), 4)
     }
 
+    /// The scenes at each recording's last prediction time (what a forecast's plot shows).
+    pub fn at_last_times(&self) -> Predictions {
+        let mut last: HashMap<&str, f64> = HashMap::new();
+        for sc in &self.scenes {
+            let t = last.entry(sc.recording.as_str()).or_insert(f64::NEG_INFINITY);
+            *t = t.max(sc.prediction_time);
+        }
+        let scenes = self
+            .scenes
+            .iter()
+            .filter(|sc| last.get(sc.recording.as_str()) == Some(&sc.prediction_time))
+            .cloned()
+            .collect();
+        Predictions {
+            scenes,
+            models: self.models.clone(),
+            preset: self.preset.clone(),
+            ..*self
+        }
+    }
+
     /// Distinct targets: (recording, target id) pairs.
     pub fn num_targets(&self) -> usize {
         self.scenes
@@ -347,7 +371,7 @@ impl Predictions {
                         self.out(p[0]),
                         self.out(p[1])
                     );
-                    match sc.truth.as_ref().and_then(|t| t.get(k)) {
+                    match sc.truth.as_ref().and_then(|t| t.get(k)).copied().flatten() {
                         Some(q) => {
                             let _ = writeln!(s, ",{},{}", self.out(q[0]), self.out(q[1]));
                         }
@@ -379,7 +403,10 @@ impl Predictions {
                     Value::Array(sc.history.iter().map(|h| h.as_ref().map_or(Value::Null, pt)).collect()),
                 );
                 if let Some(t) = &sc.truth {
-                    o.insert("truth".into(), Value::Array(t.iter().map(pt).collect()));
+                    o.insert(
+                        "truth".into(),
+                        Value::Array(t.iter().map(|p| p.as_ref().map_or(Value::Null, pt)).collect()),
+                    );
                 }
                 o.insert(
                     "predictions".into(),
@@ -440,7 +467,7 @@ impl Predictions {
             prediction_time: f64,
             history: Vec<Option<[f64; 2]>>,
             #[serde(default)]
-            truth: Option<Vec<[f64; 2]>>,
+            truth: Option<Vec<Option<[f64; 2]>>>,
             predictions: Vec<DocPred>,
         }
         #[derive(Deserialize)]
@@ -476,7 +503,7 @@ impl Predictions {
                 target_id: s.target_id,
                 prediction_time: s.prediction_time,
                 history: s.history.into_iter().map(|h| h.map(m)).collect(),
-                truth: s.truth.map(|t| t.into_iter().map(m).collect()),
+                truth: s.truth.map(|t| t.into_iter().map(|p| p.map(m)).collect()),
                 predicted,
                 neighbours: Vec::new(),
             });
@@ -688,7 +715,18 @@ impl Predictions {
             targets.push(Target {
                 target_id: &sc.target_id,
                 history,
-                truth: sc.truth.as_deref().map(timed),
+                truth: sc.truth.as_deref().map(|t| {
+                    t.iter()
+                        .enumerate()
+                        .filter_map(|(k, p)| {
+                            p.map(|p| Point {
+                                time: self.step_time(sc, k + 1),
+                                x: p[0],
+                                y: p[1],
+                            })
+                        })
+                        .collect()
+                }),
                 predictions: self
                     .models
                     .iter()
@@ -707,7 +745,7 @@ impl Predictions {
             }
             let start = observed.last().copied();
             if let Some(tr) = &sc.truth {
-                let pts: Vec<[f64; 2]> = start.into_iter().chain(tr.iter().copied()).collect();
+                let pts: Vec<[f64; 2]> = start.into_iter().chain(tr.iter().flatten().copied()).collect();
                 lines.push(foxglove::line_strip(&pts, 0.2, TRUTH, 3.0));
             }
             for (m, p) in sc.predicted.iter().enumerate() {

@@ -143,7 +143,11 @@ pub fn svg(p: &Predictions, opts: &PlotOptions) -> Result<String> {
         let (ox, oy) = ((n % cols) as f64 * pw, legend_h + (n / cols) as f64 * ph);
         let pts = |v: &[[f64; 2]]| v.iter().map(|p| [p[0] * k, p[1] * k]).collect::<Vec<_>>();
         let history: Vec<[f64; 2]> = pts(&sc.history.iter().flatten().copied().collect::<Vec<_>>());
-        let truth: Vec<[f64; 2]> = sc.truth.as_deref().map(pts).unwrap_or_default();
+        let truth: Vec<[f64; 2]> = sc
+            .truth
+            .as_deref()
+            .map(|t| pts(&t.iter().flatten().copied().collect::<Vec<_>>()))
+            .unwrap_or_default();
         let preds: Vec<Vec<[f64; 2]>> = sc.predicted.iter().map(|v| pts(v)).collect();
         let all: Vec<[f64; 2]> = history
             .iter()
@@ -382,7 +386,7 @@ mod tests {
                 target_id: "7".into(),
                 prediction_time: 1.0,
                 history: vec![Some([0.0, 0.0]), None, Some([2.0, 0.0])],
-                truth: Some(vec![[3.0, 0.0], [4.0, 0.0]]),
+                truth: Some(vec![Some([3.0, 0.0]), Some([4.0, 0.0])]),
                 predicted: vec![vec![[3.0, 0.1], [4.0, 0.2]], vec![[3.0, 0.0], [4.0, 0.0]]],
                 neighbours: Vec::new(),
             }],

@@ -541,7 +541,7 @@ impl Trainer {
         if data.num_scenes() == 0 {
             return Err(Error::Input(format!("the {what} data has no scenes")));
         }
-        Ok(())
+        data.require_complete_future(&format!("training ({what} data)"))
     }
 }
 

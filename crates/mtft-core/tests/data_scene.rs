@@ -478,3 +478,62 @@ fn a_stray_far_timestamp_costs_nothing_and_changes_nothing() {
     let e = build_scenes(&recs[0], &opts).unwrap_err().to_string();
     assert!(e.contains("track `Z`") && e.contains("too far"), "{e}");
 }
+
+#[test]
+fn forecasts_run_to_the_log_end_and_keep_occluded_tracks() {
+    use mtft_core::data::scene::{check_times, FutureRule, PredictionTime};
+    let recs = read_from_bytes(
+        Format::Csv,
+        Path::new("hand.csv"),
+        hand_made().as_bytes(),
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    let mut opts = BuildOptions::new(Preset::Argoverse);
+    opts.future = FutureRule::Optional;
+    opts.targets = TargetRule::All;
+    let (scenes, stats) = build_scenes(&recs[0], &opts).unwrap();
+    // Times every second back from the last timestamp, 4.9 s: 0.9, 1.9, 2.9, 3.9, 4.9.
+    let times: BTreeSet<u64> = scenes.iter().map(|s| (s.time * 10.0).round() as u64).collect();
+    assert_eq!(times.into_iter().collect::<Vec<_>>(), [9, 19, 29, 39, 49]);
+    // At 4.9 s every one of the six tracks is a target, none has a future; N5 (from
+    // 2.5 s) has 25 steps of history, N2 is observed in each window since its gap.
+    let last: Vec<_> = scenes.iter().filter(|s| (s.time - 4.9).abs() < 1e-9).collect();
+    assert_eq!(last.len(), 6);
+    assert!(last.iter().all(|s| s.future_known.iter().all(|&k| k == 0)));
+    assert_eq!(stats.target_tracks, 6);
+    assert_eq!(stats.outside_windows + stats.few_observed, 0);
+    // At 1.9 s, T's future is known for the 30 steps up to 4.9 s: all of it.
+    let t19 = scenes.iter().find(|s| s.rows[0] == "T" && (s.time - 1.9).abs() < 1e-9).unwrap();
+    assert!(t19.future_known.iter().all(|&k| k == 1));
+    assert!(close(t19.future[0], 1.0) && close(t19.future[58], 30.0));
+    // At 2.9 s only the first 20 of its 30 future steps are in the log.
+    let t29 = scenes.iter().find(|s| s.rows[0] == "T" && (s.time - 2.9).abs() < 1e-9).unwrap();
+    assert_eq!(t29.future_known.iter().filter(|&&k| k == 1).count(), 20);
+    let batch = scene::to_batch(&scenes, &opts, "predict");
+    let mask = batch.future_observed.as_ref().unwrap();
+    assert_eq!(mask.len(), scenes.len() * 30);
+    assert_eq!(batch.future.as_ref().unwrap().len(), scenes.len() * 60);
+
+    // N2 occluded at the time (its gap is steps 10-12: at 1.2 s it was last seen at
+    // 0.9 s): a target whose frame is its last observed position.
+    opts.at = vec![PredictionTime::Seconds(1.2)];
+    let (scenes, _) = build_scenes(&recs[0], &opts).unwrap();
+    let n2 = scenes.iter().find(|s| s.rows[0] == "N2").unwrap();
+    assert!((n2.time - 1.2).abs() < 1e-9);
+    assert_eq!(n2.origin, [9.0 - 20.0, 0.0]);
+    assert_eq!(&n2.observed[17..20], &[0, 0, 0]);
+    assert_eq!(n2.observed[16], 1);
+    // A time outside the log is named with its span.
+    opts.at = vec![PredictionTime::Seconds(7.0), PredictionTime::End];
+    let e = check_times(&recs[0], &opts).unwrap_err();
+    assert!(e.contains("7 s") && e.contains("0 to 4.9 s"), "{e}");
+    opts.at = vec![PredictionTime::End];
+    check_times(&recs[0], &opts).unwrap();
+    // --min-history: a track needs that many observed steps in its window.
+    opts.at = vec![PredictionTime::Seconds(2.6)];
+    opts.min_history = Some(3);
+    let (scenes, stats) = build_scenes(&recs[0], &opts).unwrap();
+    assert!(!scenes.iter().any(|s| s.rows[0] == "N5"), "N5 has 2 steps at 2.6 s");
+    assert_eq!(stats.few_observed, 1);
+}

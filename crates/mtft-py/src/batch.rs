@@ -104,6 +104,10 @@ pub fn batch_dict<'py>(py: Python<'py>, b: &Batch, source: &str) -> PyResult<Bou
         Some(f) => d.set_item("future", array_out(py, f.clone(), &[s, b.future_len, 2])?)?,
         None => d.set_item("future", py.None())?,
     }
+    match &b.future_observed {
+        Some(m) => d.set_item("future_observed", array_out(py, m.clone(), &[s, b.future_len])?)?,
+        None => d.set_item("future_observed", py.None())?,
+    }
     let m = &b.metadata;
     d.set_item("preset", m.get(PRESET_KEY))?;
     d.set_item(
@@ -134,7 +138,9 @@ pub fn batch_dict<'py>(py: Python<'py>, b: &Batch, source: &str) -> PyResult<Bou
 /// ``observed`` and ``scene_sizes``).
 ///
 /// Returns a dict: ``history`` float32 ``[N, L, 2]``, ``observed`` uint8 ``[N, L]``,
-/// ``scene_sizes`` int64 ``[B]``, ``future`` float32 ``[B, T, 2]`` or None, ``preset``
+/// ``scene_sizes`` int64 ``[B]``, ``future`` float32 ``[B, T, 2]`` or None,
+/// ``future_observed`` uint8 ``[B, T]`` (1 where the truth of a future step is known) or
+/// None (every step known, or no future), ``preset``
 /// (str or None), the scene metadata of ``mtft prepare`` when the file has it
 /// (``target_ids``, ``prediction_times`` float64 ``[B]`` seconds, ``recordings``,
 /// ``row_ids``, ``scene_frames`` float64 ``[B, 6]``; else None), and ``metadata``, every
@@ -158,12 +164,13 @@ fn metadata_map(obj: &Bound<'_, PyAny>) -> PyResult<BTreeMap<String, String>> {
 /// Writes a batch file that ``mtft predict`` (and :func:`read_batch`) read.
 ///
 /// Give the arrays (``history`` ``[N, L, 2]``, ``observed`` ``[N, L]``, ``scene_sizes``
-/// ``[B]``, optionally ``future`` ``[B, T, 2]``), or one dict as returned by
+/// ``[B]``, optionally ``future`` ``[B, T, 2]`` and ``future_observed`` ``[B, T]``, 1
+/// where a future step is known), or one dict as returned by
 /// :func:`read_batch` or :func:`prepare` in place of ``history``. ``metadata`` (str to
 /// str) is stored in the file; ``preset`` sets ``mtft.preset``. The file is written whole
 /// or not at all.
 #[pyfunction]
-#[pyo3(signature = (path, history, observed=None, scene_sizes=None, future=None, *, metadata=None, preset=None))]
+#[pyo3(signature = (path, history, observed=None, scene_sizes=None, future=None, *, future_observed=None, metadata=None, preset=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn write_batch(
     py: Python<'_>,
@@ -172,13 +179,18 @@ pub fn write_batch(
     observed: Option<&Bound<'_, PyAny>>,
     scene_sizes: Option<&Bound<'_, PyAny>>,
     future: Option<&Bound<'_, PyAny>>,
+    future_observed: Option<&Bound<'_, PyAny>>,
     metadata: Option<&Bound<'_, PyAny>>,
     preset: Option<&str>,
 ) -> PyResult<()> {
     let mut meta = BTreeMap::new();
-    let (history, observed, scene_sizes, future) = match history.cast::<PyDict>() {
+    let (history, observed, scene_sizes, future, future_observed) = match history.cast::<PyDict>() {
         Ok(d) => {
-            if observed.is_some() || scene_sizes.is_some() || future.is_some() {
+            if observed.is_some()
+                || scene_sizes.is_some()
+                || future.is_some()
+                || future_observed.is_some()
+            {
                 return Err(value_error(
                     "give either a batch dict or the arrays history, observed, scene_sizes, not both",
                 ));
@@ -197,6 +209,7 @@ pub fn write_batch(
                 need("observed")?,
                 need("scene_sizes")?,
                 get(d, "future")?,
+                get(d, "future_observed")?,
             )
         }
         Err(_) => {
@@ -206,6 +219,7 @@ pub fn write_batch(
                 observed.ok_or_else(|| missing("observed"))?.clone(),
                 scene_sizes.ok_or_else(|| missing("scene_sizes"))?.clone(),
                 future.cloned(),
+                future_observed.cloned(),
             )
         }
     };
@@ -224,12 +238,27 @@ pub fn write_batch(
         }
         None => (None, 0),
     };
+    let future_observed = match future_observed {
+        Some(m) => {
+            let m = mask_array(&m, "future_observed")?;
+            if future.is_none() || m.shape != [sizes.len(), future_len] {
+                return Err(value_error(format!(
+                    "future_observed must have shape [B, T] = {} like future, got shape {}",
+                    shape_str(&[sizes.len(), future_len]),
+                    shape_str(&m.shape)
+                )));
+            }
+            Some(m.data)
+        }
+        None => None,
+    };
     let batch = Batch {
         history_len: h.shape[1],
         history: h.data,
         observed: o.data,
         scene_sizes: sizes,
         future,
+        future_observed,
         future_len,
         metadata: meta,
     };

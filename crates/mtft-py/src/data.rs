@@ -8,7 +8,9 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use mtft_core::data::scene::{self, BuildOptions, BuildStats, NeighbourRule, TargetRule};
+use mtft_core::data::scene::{
+    self, BuildOptions, BuildStats, FutureRule, NeighbourRule, PredictionTime, TargetRule,
+};
 use mtft_core::data::{
     discover, mcap, read_input, CsvLayout, DataError, DataResult, Format, Input, LengthUnit,
     ReadOptions, ReadStats, TimeUnit,
@@ -67,6 +69,31 @@ struct Unit {
     warnings: Vec<String>,
 }
 
+/// `at` as `"end"`, seconds, or a list of them.
+fn times(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PredictionTime>> {
+    let one = |o: &Bound<'_, PyAny>| -> PyResult<PredictionTime> {
+        if let Ok(s) = o.cast::<PyString>() {
+            return s.to_cow()?.parse::<PredictionTime>().map_err(value_error);
+        }
+        match o.extract::<f64>() {
+            Ok(t) if t.is_finite() => Ok(PredictionTime::Seconds(t)),
+            _ => Err(value_error(
+                "at must be \"end\", a number of seconds, or a list of them",
+            )),
+        }
+    };
+    if obj.cast::<PyString>().is_ok() || obj.extract::<f64>().is_ok() {
+        return Ok(vec![one(obj)?]);
+    }
+    let items: Vec<Bound<'_, PyAny>> = obj.extract().map_err(|_| {
+        value_error("at must be \"end\", a number of seconds, or a list of them")
+    })?;
+    if items.is_empty() {
+        return Err(value_error("at is an empty list of prediction times"));
+    }
+    items.iter().map(one).collect()
+}
+
 /// Reads one input and builds its scenes (as `mtft prepare` does for each input).
 fn process(input: &Input, read: &ReadOptions, build: &BuildOptions) -> DataResult<Unit> {
     let mut warnings = Vec::new();
@@ -89,6 +116,7 @@ fn process(input: &Input, read: &ReadOptions, build: &BuildOptions) -> DataResul
         warnings,
     };
     for rec in &recordings {
+        scene::check_times(rec, build).map_err(|e| DataError::file(&input.path, format!("at: {e}")))?;
         unit.read.add(&rec.stats);
         let (scenes, stats) = scene::build_scenes(rec, build)?;
         unit.build.add(&stats);
@@ -129,8 +157,14 @@ fn no_scene(inputs: &[Input], build: &BuildStats, opts: &BuildOptions) -> DataEr
 /// options are those of ``mtft prepare`` (same names, same defaults). ``targets`` may
 /// also be a list of track ids.
 ///
+/// ``future="optional"`` builds forecasts, as ``mtft predict`` does: prediction times run
+/// every ``stride`` steps up to each log's last timestamp (or are the times of ``at``:
+/// seconds on the log's clock, or ``"end"``), targets need ``min_history`` (default 1)
+/// observed steps in their window whatever their gaps (``targets`` defaults to ``all``),
+/// and ``future_observed`` marks the future steps the log holds.
+///
 /// Returns the dict of :func:`read_batch` (``history``, ``observed``, ``scene_sizes``,
-/// ``future``, ``target_ids``, ``prediction_times``, ``recordings``, ``row_ids``,
+/// ``future``, ``future_observed``, ``target_ids``, ``prediction_times``, ``recordings``, ``row_ids``,
 /// ``scene_frames``, ``preset``, ``metadata``) plus ``stats`` (counts of rows read,
 /// skipped and dropped, scenes built) and ``warnings``. The arrays equal those of
 /// ``mtft prepare PATH --preset PRESET --split none`` (``all.safetensors``).
@@ -140,7 +174,7 @@ fn no_scene(inputs: &[Input], build: &BuildStats, opts: &BuildOptions) -> DataEr
     radius=30.0, longitudinal_range=27.432, lane_width=3.7, stride=None, min_history=None,
     history_len=None, future_len=None, tolerance=None, max_gap=None, skip_bad_rows=false,
     time_column=None, id_column=None, x_column=None, y_column=None, type_column=None,
-    time_unit=None, frame_rate=None, length_unit="m"
+    time_unit=None, frame_rate=None, length_unit="m", future="required", at=None
 ))]
 #[allow(clippy::too_many_arguments)]
 pub fn prepare<'py>(
@@ -169,10 +203,19 @@ pub fn prepare<'py>(
     time_unit: Option<&str>,
     frame_rate: Option<f64>,
     length_unit: &str,
+    future: &str,
+    at: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let inputs_given = paths(path)?;
     let preset = preset.parse::<Preset>().map_err(to_py)?;
     let mut build = BuildOptions::new(preset);
+    build.future = future.parse::<FutureRule>().map_err(value_error)?;
+    if build.future == FutureRule::Optional {
+        build.targets = TargetRule::All;
+    }
+    if let Some(at) = at {
+        build.at = times(at)?;
+    }
     if let Some(l) = history_len {
         build.history_len = l;
     }
@@ -271,6 +314,10 @@ pub fn prepare<'py>(
         ("target_unobserved", b.target_unobserved),
         ("future_incomplete", b.future_incomplete),
         ("future_filled", b.future_filled),
+        ("target_tracks", b.target_tracks),
+        ("outside_windows", b.outside_windows),
+        ("few_observed", b.few_observed),
+        ("future_unknown", b.future_unknown),
     ] {
         stats.set_item(key, value)?;
     }

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mtft_core::data::masking::BUCKETS;
-use mtft_core::data::scene;
+use mtft_core::data::scene::{self, TargetRule};
 use mtft_core::eval::{self, EvalOptions, Evaluator, MaskRule};
 use mtft_core::metrics::DEFAULT_MISS_THRESHOLD_M;
 use mtft_core::output::SceneMeta;
@@ -209,7 +209,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut targets: BTreeSet<(String, String)> = BTreeSet::new();
     let (n_inputs, skipped) = match classified {
         Inputs::Logs(logs) => {
-            let build = args.scene.build_options(preset, l, t)?;
+            let build = args.scene.build_options(preset, l, t, TargetRule::Auto)?;
             let bar = inputs::progress(logs.len() as u64, "evaluating", args.quiet);
             let stats = inputs::for_each_log(&logs, &build, &read, &bar, |input, _, scenes| {
                 if scenes.is_empty() {

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mtft_core::baselines::BaselineKind;
-use mtft_core::data::scene::{self, BuildOptions, BuildStats, NeighbourRule, Scene, TargetRule};
+use mtft_core::data::scene::{
+    self, BuildOptions, BuildStats, FutureRule, NeighbourRule, Scene, TargetRule,
+};
 use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats, Recording};
 use mtft_core::eval::Predictor;
 use mtft_core::output::Unit;
@@ -15,20 +17,39 @@ use mtft_core::{Batch, Config, LoadOptions, Mtft, Preset, Variant};
 
 use super::prepare::CsvArgs;
 
-/// Nothing could be predicted or evaluated: no scene in the input. Exit code 3.
+/// An error that ends the run with an exit code of its own (printed like any other).
 #[derive(Debug)]
-pub struct NoScenes(pub String);
+pub struct Exit {
+    pub code: u8,
+    pub message: String,
+}
 
-impl std::fmt::Display for NoScenes {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+impl Exit {
+    /// A usage error found once the input is known (a time outside the log): 2, the code
+    /// of clap's own usage errors.
+    pub fn usage(message: impl Into<String>) -> Self {
+        Exit {
+            code: 2,
+            message: message.into(),
+        }
+    }
+
+    /// Nothing could be predicted or evaluated: no scene in the input. Exit code 3.
+    pub fn no_scenes(message: impl Into<String>) -> Self {
+        Exit {
+            code: 3,
+            message: message.into(),
+        }
     }
 }
 
-impl std::error::Error for NoScenes {}
+impl std::fmt::Display for Exit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
 
-/// Exit code of [`NoScenes`].
-pub const EXIT_NO_SCENES: u8 = 3;
+impl std::error::Error for Exit {}
 
 /// Which weights to use for MTFT.
 #[derive(Debug, clap::Args)]
@@ -55,8 +76,9 @@ pub struct SceneArgs {
     #[arg(long, value_name = "FORMAT")]
     pub format: Option<Format>,
     /// Targets: auto (the dataset's own, else all), dataset, all, or ids:ID,ID,...
-    #[arg(long, value_name = "RULE", default_value = "auto")]
-    pub targets: TargetRule,
+    /// (default: all for `mtft predict`, auto for `mtft eval`).
+    #[arg(long, value_name = "RULE")]
+    pub targets: Option<TargetRule>,
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
     #[arg(long, value_name = "RULE", default_value = "auto")]
     pub neighbours: NeighbourRule,
@@ -75,7 +97,8 @@ pub struct SceneArgs {
     /// Grid steps between prediction times (default: one second's worth).
     #[arg(long, value_name = "STEPS")]
     pub stride: Option<usize>,
-    /// Observed history steps an `all` target needs (default: all L).
+    /// Observed history steps a target needs in its window (default: all L when the
+    /// future is required, 1 for a forecast).
     #[arg(long, value_name = "N")]
     pub min_history: Option<usize>,
     /// Resampling: how far (s) a sample may be from a grid step it stands for alone.
@@ -99,16 +122,18 @@ impl SceneArgs {
         }
     }
 
+    /// The builder's options; `targets`: the command's default target rule.
     pub fn build_options(
         &self,
         preset: Preset,
         history_len: usize,
         future_len: usize,
+        targets: TargetRule,
     ) -> Result<BuildOptions> {
         let mut b = BuildOptions::new(preset);
         b.history_len = history_len;
         b.future_len = future_len;
-        b.targets = self.targets.clone();
+        b.targets = self.targets.clone().unwrap_or(targets);
         b.neighbours = self.neighbours;
         b.max_neighbours = self.max_neighbours;
         b.radius = self.radius;
@@ -547,7 +572,7 @@ pub fn for_each_log(
 ) -> Result<LogStats> {
     let mut stats = LogStats::default();
     for input in inputs {
-        let recordings = if input.format == Format::Mcap && read.skip_bad_rows {
+        let recordings: Vec<Recording> = if input.format == Format::Mcap && read.skip_bad_rows {
             let r = data::mcap::read_lenient(&input.path, read)?;
             if let Some(e) = r.error {
                 if r.recordings.is_empty() {
@@ -563,6 +588,8 @@ pub fn for_each_log(
         };
         let mut scenes = Vec::new();
         for rec in &recordings {
+            scene::check_times(rec, build)
+                .map_err(|e| Exit::usage(format!("--at: {}: {e}", input.path.display())))?;
             stats.read.add(&rec.stats);
             let (s, b) = scene::build_scenes(rec, build)?;
             stats.build.add(&b);
@@ -596,6 +623,18 @@ pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
             b.future_incomplete
         ));
     }
+    if b.outside_windows > 0 {
+        parts.push(format!(
+            "{} tracks observed in no prediction window",
+            b.outside_windows
+        ));
+    }
+    if b.few_observed > 0 {
+        parts.push(format!(
+            "{} tracks with fewer than --min-history observed steps in every window",
+            b.few_observed
+        ));
+    }
     if read.bad_rows > 0 {
         parts.push(format!("{} malformed rows", read.bad_rows));
     }
@@ -607,11 +646,20 @@ pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
 }
 
 /// Why no scene came out of the logs.
-pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> NoScenes {
+pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> Exit {
     let why = if b.without_dataset_target > 0 && b.without_dataset_target == b.recordings {
         format!(
             "{} recordings have no dataset target (use --targets all)",
             b.without_dataset_target
+        )
+    } else if build.future == FutureRule::Optional {
+        format!(
+            "{} recordings, {} tracks, {} prediction times: no track has {} observed steps in a {}-step window",
+            b.recordings,
+            b.tracks,
+            b.prediction_times,
+            build.min_history_steps(),
+            build.history_len
         )
     } else {
         format!(
@@ -625,7 +673,7 @@ pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> NoScenes {
             build.targets
         )
     };
-    NoScenes(format!("no scene could be built: {why}"))
+    Exit::no_scenes(format!("no scene could be built: {why}"))
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal or with --quiet.

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use mtft_core::data::scene;
+use mtft_core::data::scene::{self, FutureRule, PredictionTime, TargetRule};
 use mtft_core::data::Recording;
 use mtft_core::output::{Predictions, Unit};
 use mtft_core::plot::{self, PlotOptions};
@@ -13,23 +13,32 @@ use mtft_core::{batch, eval, Batch};
 
 use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 
-/// Predict where vehicles drive next, from track logs or batch files.
+/// Forecast where vehicles drive next, from track logs or batch files.
 ///
 /// INPUT is a track log (highD XX_tracks.csv, NGSIM, Argoverse 1, INTERACTION, a generic
 /// CSV, or our MCAP track schema), a folder of logs, or a batch file of prepared scenes.
-/// The scene builder of `mtft prepare` picks the targets and their neighbours (same
-/// options); every target it finds is predicted T steps ahead. The builder makes scenes
-/// whose future the log holds (so the true path is written beside each prediction): the
-/// last T steps of a log are not prediction times.
+///
+/// Prediction times: every --stride steps through each log up to and including its last
+/// timestamp (the future need not be in the log), or the times of --at (`end`: the log's
+/// last timestamp). Targets at a time t: every track with at least --min-history (1)
+/// observed steps in the L-step window ending at t, whatever its gaps, also one that is
+/// occluded at t. Its frame is its last observed position; the prediction is the T steps
+/// after t. Neighbours: the tracks observed in the window near it (as `mtft prepare`).
+/// Where the log holds the future, the truth is written beside the prediction.
+/// `--targets dataset` (or auto, incomplete) uses the replay rules of `mtft prepare` and
+/// `mtft eval` instead: the dataset's own target and time (Argoverse's AGENT at 2 s),
+/// complete futures only.
 ///
 /// Predictions are written in the log's own frame and units: metres, or feet for NGSIM
 /// logs (and generic CSVs read with --length-unit ft); highD positions are box centres.
 /// Times are seconds on the log's clock. The format follows the extension of --output:
 ///   .csv          recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y
-///                 (true_x, true_y: the real future where the log has it); `-` = stdout
+///                 (true_x, true_y: the real future where the log has it, else empty);
+///                 `-` = stdout
 ///   .json         per scene: history, truth, times and each model's points
 ///   .mcap         the input tracks, the predictions (schema mtft.PredictionFrame) and
-///                 foxglove.SceneUpdate lines and boxes: open it in Foxglove (metres)
+///                 foxglove.SceneUpdate lines and boxes, one of each per prediction time:
+///                 open it in Foxglove, whose timeline plays the forecasts (metres)
 ///   .safetensors  `prediction` [B, T, 2] in each scene's frame (metres, relative to the
 ///                 target's last observed position), with the batch's metadata
 ///
@@ -42,8 +51,9 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 /// 3 no scene could be built from the input (nothing is written).
 ///
 /// Examples:
-///   mtft predict -i fixtures/logs/argoverse1 -o predictions.csv
-///   mtft predict -i tracks.mcap -o predictions.mcap --weights model.safetensors
+///   mtft predict -i fixtures/logs/argoverse1/2645.csv --at end -o forecast.csv --plot f.svg
+///   mtft predict -i tracks.mcap --stride 5 -o forecasts.mcap --weights model.safetensors
+///   mtft predict -i fixtures/logs/argoverse1 --targets dataset -m mtft,kf-cv -o replay.csv
 ///   mtft predict -i 01_tracks.csv -o p.json --model cv,kf-ca --plot p.svg --plot-targets 1,7
 #[derive(Debug, clap::Args)]
 #[command(verbatim_doc_comment)]
@@ -77,6 +87,14 @@ pub struct Args {
     /// At most this many panels in the plot.
     #[arg(long, value_name = "N", default_value_t = 12)]
     pub plot_max: usize,
+    /// Prediction times instead of every --stride steps: seconds on the log's clock, or
+    /// `end` (each log's last timestamp), comma-separated.
+    #[arg(long, value_name = "TIMES", value_delimiter = ',')]
+    pub at: Vec<PredictionTime>,
+    /// Whether a target needs its whole future in the log: optional (a forecast; default
+    /// with --targets all or ids) or required (default with dataset, auto, incomplete).
+    #[arg(long, value_name = "RULE")]
+    pub future: Option<FutureRule>,
     #[command(flatten)]
     pub scene: SceneArgs,
     /// Print nothing but errors (no progress, no summary).
@@ -207,7 +225,20 @@ pub fn run(args: Args) -> Result<()> {
             }
         }
         Inputs::Logs(logs) => {
-            let build = args.scene.build_options(preset, l, t)?;
+            let mut build = args.scene.build_options(preset, l, t, TargetRule::All)?;
+            build.future = args.future.unwrap_or(match build.targets {
+                TargetRule::All | TargetRule::Ids(_) => FutureRule::Optional,
+                _ => FutureRule::Required,
+            });
+            if build.future == FutureRule::Optional
+                && build.target_rule(false) == TargetRule::Incomplete
+            {
+                return Err(inputs::Exit::usage(
+                    "--future optional: the incomplete (IArgoverse) rule needs complete futures",
+                )
+                .into());
+            }
+            build.at = args.at.clone();
             let (unit, unit_warning) = inputs::log_unit(&logs, &read);
             let bar = inputs::progress(logs.len() as u64, "reading", args.quiet);
             let keep = kind == OutputKind::Mcap;
@@ -230,10 +261,19 @@ pub fn run(args: Args) -> Result<()> {
             let batch = scene::to_batch(&scenes, &build, "predict");
             let mut warnings = stats.warnings;
             warnings.extend(unit_warning);
+            let tracks = if build.future == FutureRule::Optional {
+                format!(
+                    "; tracks: {} seen, {} predicted",
+                    stats.build.tracks, stats.build.target_tracks
+                )
+            } else {
+                String::new()
+            };
             Loaded {
                 summary: format!(
-                    "{} from {} ({}, {}, {preset} preset); skipped: {}",
+                    "{} at {} from {} ({}, {}, {preset} preset){tracks}; skipped: {}",
                     inputs::plural(scenes.len(), "scene"),
+                    inputs::plural(distinct_times(&scenes), "prediction time"),
                     inputs::plural(logs.len(), "input"),
                     formats.join(", "),
                     inputs::plural(stats.build.recordings as usize, "recording"),
@@ -329,7 +369,15 @@ pub fn run(args: Args) -> Result<()> {
             max_panels: args.plot_max,
             ..PlotOptions::default()
         };
-        let svg = plot::svg(&predictions, &opts)
+        // Without chosen targets, the forecast of each recording's last prediction time.
+        let latest;
+        let shown = if args.plot_targets.is_empty() {
+            latest = predictions.at_last_times();
+            &latest
+        } else {
+            &predictions
+        };
+        let svg = plot::svg(shown, &opts)
             .with_context(|| format!("plotting {}", svg_path.display()))?;
         inputs::write_output(svg_path, svg.as_bytes())?;
     }
@@ -361,6 +409,17 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Distinct (recording, prediction time) pairs.
+fn distinct_times(scenes: &[scene::Scene]) -> usize {
+    let mut seen: Vec<(&str, u64)> = scenes
+        .iter()
+        .map(|s| (s.recording.as_str(), s.time.to_bits()))
+        .collect();
+    seen.sort_unstable();
+    seen.dedup();
+    seen.len()
 }
 
 /// Concatenates batch files, keeping the per-scene metadata of each (which

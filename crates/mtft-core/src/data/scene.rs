@@ -227,6 +227,86 @@ pub struct BuildOptions {
     pub min_lateral_m: f64,
     /// `incomplete` rule: longitudinal speed change (km/h) a challenging target exceeds.
     pub min_speed_change_kmh: f64,
+    /// Whether a scene needs its whole future (evaluation, training) or is a forecast.
+    pub future: FutureRule,
+    /// Prediction times instead of every `stride` steps (empty: every `stride` steps).
+    pub at: Vec<PredictionTime>,
+}
+
+/// Whether scenes need the target's future in the log.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FutureRule {
+    /// Every future step observed (or filled, dataset targets); prediction times end T
+    /// steps before the log's end.
+    #[default]
+    Required,
+    /// A forecast: prediction times run to the log's last timestamp, targets need only
+    /// history, and the truth is kept for the future steps the log holds.
+    Optional,
+}
+
+impl FromStr for FutureRule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "required" => Ok(FutureRule::Required),
+            "optional" => Ok(FutureRule::Optional),
+            _ => Err(format!("future `{s}`: expected required or optional")),
+        }
+    }
+}
+
+/// One `--at` prediction time.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum PredictionTime {
+    /// Seconds on the log's clock.
+    Seconds(f64),
+    /// The recording's last timestamp.
+    #[serde(serialize_with = "end_name")]
+    End,
+}
+
+fn end_name<S: serde::Serializer>(s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str("end")
+}
+
+impl FromStr for PredictionTime {
+    type Err = String;
+    /// `end`, or seconds on the log's clock.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let s = s.trim();
+        if s.eq_ignore_ascii_case("end") {
+            return Ok(PredictionTime::End);
+        }
+        match s.parse::<f64>() {
+            Ok(v) if v.is_finite() => Ok(PredictionTime::Seconds(v)),
+            _ => Err(format!(
+                "prediction time `{s}`: expected `end` or a number of seconds"
+            )),
+        }
+    }
+}
+
+/// Checks that every `--at` time lies in the recording's time span (within the
+/// resampling tolerance), naming the span otherwise.
+pub fn check_times(rec: &Recording, opts: &BuildOptions) -> Result<(), String> {
+    let Some((t0, t1)) = rec.time_span() else {
+        return Ok(());
+    };
+    let tol = Rule::for_recording(rec, opts.dt(), opts.tolerance, opts.max_gap).tolerance;
+    for at in &opts.at {
+        if let PredictionTime::Seconds(t) = *at {
+            if t < t0 - tol || t > t1 + tol {
+                return Err(format!(
+                    "prediction time {t} s lies outside recording {}, which spans {t0} to {t1} s",
+                    rec.name
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Below this speed (m/s) at the prediction time a target's heading is undefined.
@@ -251,7 +331,18 @@ impl BuildOptions {
             max_gap: None,
             min_lateral_m: 5.0,
             min_speed_change_kmh: 20.0,
+            future: FutureRule::Required,
+            at: Vec::new(),
         }
+    }
+
+    /// Observed history steps an `all` target needs: `min_history`, else all L (1 for a
+    /// forecast, whose targets may be occluded now).
+    pub fn min_history_steps(&self) -> usize {
+        self.min_history.unwrap_or(match self.future {
+            FutureRule::Required => self.history_len,
+            FutureRule::Optional => 1,
+        })
     }
 
     /// The target rule in effect when the recording has (or not) a dataset target.
@@ -314,6 +405,9 @@ impl BuildOptions {
                 self.history_len
             ));
         }
+        if self.min_history == Some(0) {
+            return Err("min history must be at least 1 observed step".into());
+        }
         Ok(())
     }
 
@@ -339,6 +433,10 @@ impl BuildOptions {
             min_lateral_m: Option<f64>,
             #[serde(skip_serializing_if = "Option::is_none")]
             min_speed_change_kmh: Option<f64>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            future: Option<FutureRule>,
+            #[serde(skip_serializing_if = "<[_]>::is_empty")]
+            at: &'a [PredictionTime],
         }
         let incomplete = self.target_rule(false) == TargetRule::Incomplete;
         serde_json::to_string(&J {
@@ -357,11 +455,13 @@ impl BuildOptions {
             longitudinal_range_m: self.longitudinal_range,
             lane_width_m: self.lane_width,
             stride_steps: self.stride_steps(),
-            min_history: self.min_history.unwrap_or(self.history_len),
+            min_history: self.min_history_steps(),
             tolerance_s: self.tolerance,
             max_gap_s: self.max_gap,
             min_lateral_m: incomplete.then_some(self.min_lateral_m),
             min_speed_change_kmh: incomplete.then_some(self.min_speed_change_kmh),
+            future: (self.future != FutureRule::Required).then_some(self.future),
+            at: &self.at,
         })
         .unwrap_or_default()
     }
@@ -384,8 +484,10 @@ pub struct Scene {
     pub history: Vec<f32>,
     /// `[rows, L]`
     pub observed: Vec<u8>,
-    /// `[T, 2]`
+    /// `[T, 2]` (0 at unknown steps)
     pub future: Vec<f32>,
+    /// `[T]`: 1 where the log holds the future step (always 1 with [`FutureRule::Required`]).
+    pub future_known: Vec<u8>,
     pub future_filled: u32,
 }
 
@@ -404,6 +506,20 @@ pub struct BuildStats {
     pub future_incomplete: u64,
     /// Future steps filled by interpolation.
     pub future_filled: u64,
+    /// Forecasts ([`FutureRule::Optional`]): tracks that were a target at least once.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub target_tracks: u64,
+    /// Forecasts: tracks never a target because no prediction window held one of their
+    /// observations.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub outside_windows: u64,
+    /// Forecasts: tracks never a target because every window held fewer than
+    /// `min_history` of their observations.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub few_observed: u64,
+    /// Forecasts: targets' future steps the log does not hold (no truth).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub future_unknown: u64,
     /// The `incomplete` rule's selection (all zero under other rules).
     pub selection: SelectionStats,
 }
@@ -592,8 +708,16 @@ impl BuildStats {
         self.target_unobserved += o.target_unobserved;
         self.future_incomplete += o.future_incomplete;
         self.future_filled += o.future_filled;
+        self.target_tracks += o.target_tracks;
+        self.outside_windows += o.outside_windows;
+        self.few_observed += o.few_observed;
+        self.future_unknown += o.future_unknown;
         self.selection.add(&o.selection);
     }
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 /// Row-major 2x2 transpose times a vector: `A^T v` (A is orthonormal: that is `A^-1 v`).
@@ -637,12 +761,6 @@ struct Candidate {
 
 /// Builds the scenes of one recording.
 pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Scene>, BuildStats)> {
-    let source = rec
-        .sources
-        .first()
-        .map(|p| p.display().to_string())
-        .unwrap_or_default();
-    let path = rec.sources.first().cloned().unwrap_or_default();
     let mut stats = BuildStats {
         recordings: 1,
         tracks: rec.tracks.len() as u64,
@@ -651,318 +769,447 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
     let Some((t_min, t_max)) = rec.time_span() else {
         return Ok((Vec::new(), stats));
     };
-    let (l, t_len) = (opts.history_len as i64, opts.future_len as i64);
-    let dt = opts.dt();
-    let grid = Grid {
-        anchor: rec.prediction_time.unwrap_or(t_min),
-        dt,
-    };
-    let rule = Rule::for_recording(rec, dt, opts.tolerance, opts.max_gap);
-    // Tracks are cut at gaps longer than a whole window (L + T steps and a margin): no
-    // scene can see both sides of such a gap, and the resampled arrays then stay
-    // proportional to the samples, not to the time a reused id spans.
-    let cut = (l + t_len + 2) as f64 * dt;
-    let mut pieces: Vec<Piece> = Vec::with_capacity(rec.tracks.len());
-    for (ti, tr) in rec.tracks.iter().enumerate() {
-        let mut start = 0;
-        for i in 1..=tr.t.len() {
-            if i == tr.t.len() || tr.t[i] - tr.t[i - 1] > cut {
-                let raw = sub_track(tr, start, i);
-                let rs = resample::resample(&raw, grid, rule).map_err(|steps| {
-                    DataError::file(
-                        &path,
-                        format!(
-                            "recording {}: track `{}` from {} to {} s {}; are the time units right?",
-                            rec.name,
-                            tr.id,
-                            raw.t.first().unwrap_or(&0.0),
-                            raw.t.last().unwrap_or(&0.0),
-                            if steps == i64::MAX {
-                                "lies too far from the rest of the recording".to_string()
-                            } else {
-                                format!(
-                                    "spans {steps} steps of {dt} s without a long gap, more than the limit of {}",
-                                    resample::MAX_STEPS
-                                )
-                            }
-                        ),
-                    )
-                })?;
-                if !rs.observed.is_empty() {
-                    pieces.push(Piece { track: ti, raw, rs });
-                }
-                start = i;
-            }
-        }
-    }
-    pieces.sort_by_key(|p| (p.rs.first, p.track));
     let has_dataset_target = rec.tracks.iter().any(|t| t.target);
-    let rule_t = opts.target_rule(has_dataset_target);
-    if rule_t == TargetRule::Dataset && !has_dataset_target {
+    if opts.target_rule(has_dataset_target) == TargetRule::Dataset && !has_dataset_target {
         stats.without_dataset_target += 1;
         return Ok((Vec::new(), stats));
     }
-    let clamp = |v: f64| v.clamp(-resample::MAX_INDEX, resample::MAX_INDEX) as i64;
-    let k_last = clamp(((t_max + rule.tolerance - grid.anchor) / dt).floor());
-    let k_first = clamp(((t_min - rule.tolerance - grid.anchor) / dt).ceil());
-    // Prediction steps `start, start + stride, ..., <= end` (only step 0 with the
-    // dataset's own prediction time). Stretches where no track is present are skipped,
-    // so a stray timestamp far from the rest costs nothing.
-    let (start, end, stride) = if rec.prediction_time.is_some() {
-        (0i64, 0i64, 1i64)
-    } else {
-        (
-            k_first.saturating_add(l - 1),
-            k_last.saturating_sub(t_len),
-            opts.stride_steps() as i64,
-        )
+    let dt = opts.dt();
+    let rule = Rule::for_recording(rec, dt, opts.tolerance, opts.max_gap);
+    let mut builder = Builder {
+        rec,
+        opts,
+        rule,
+        scenes: Vec::new(),
+        stats,
+        tally: vec![Tally::default(); rec.tracks.len()],
     };
-    let min_hist = opts.min_history.unwrap_or(opts.history_len);
-    let neighbour_rule = opts.neighbour_rule();
-    let mut scenes = Vec::new();
-    let mut next = 0usize; // pieces[..next] have started
-    let mut active: Vec<usize> = Vec::new();
-    let mut k0 = start;
-    while k0 <= end {
-        let (w0, w1) = (k0 - l + 1, k0);
-        while next < pieces.len() && pieces[next].rs.first <= w1 {
-            active.push(next);
-            next += 1;
-        }
-        active.retain(|&p| pieces[p].rs.end() > w0);
-        if active.is_empty() {
-            // Jump to the first prediction step whose window reaches the next piece.
-            let Some(p) = pieces.get(next) else { break };
-            let ahead = p.rs.first - k0;
-            k0 += (ahead + stride - 1) / stride * stride;
-            continue;
-        }
-        stats.prediction_times += 1;
-        // Pieces with an observed step in the window, in track order.
-        let mut candidates: Vec<Candidate> = active
+    let (l, t_len) = (opts.history_len as i64, opts.future_len as i64);
+    if !opts.at.is_empty() {
+        // Each time is a step of its own grid, so it is a prediction time exactly.
+        let mut times: Vec<f64> = opts
+            .at
             .iter()
-            .filter_map(|&p| {
-                let r = &pieces[p].rs;
-                let k = r.last_observed_in(w0, w1)?;
-                Some(Candidate {
-                    track: pieces[p].track,
-                    piece: p,
-                    pos: r.at(k)?,
-                    lane: r.lane_at(k),
-                })
+            .map(|at| match *at {
+                PredictionTime::Seconds(t) => t,
+                PredictionTime::End => t_max,
             })
+            .filter(|&t| t >= t_min - rule.tolerance && t <= t_max + rule.tolerance)
             .collect();
-        candidates.sort_by_key(|c| c.track);
-        for c in &candidates {
-            let ti = c.track;
-            let tr = &rec.tracks[ti];
-            let piece = &pieces[c.piece];
-            let rs = &piece.rs;
-            let is_target = match &rule_t {
-                TargetRule::Dataset => tr.target,
-                TargetRule::Ids(ids) => ids.contains(&tr.id),
-                TargetRule::All => {
-                    rs.is_observed(k0)
-                        && (k0 + 1..=k0 + t_len).all(|k| rs.is_observed(k))
-                        && rs.count_observed_in(w0, w1) >= min_hist
-                }
-                TargetRule::Incomplete => {
-                    let sel = &mut stats.selection;
-                    if !is_others(tr) {
-                        sel.not_others += 1;
-                        false
-                    } else {
-                        match incomplete_verdict(rs, k0, opts) {
-                            Ok(m) => {
-                                sel.selected += 1;
-                                if m.heading.is_none() {
-                                    sel.heading_undefined += 1;
-                                }
-                                let missing = opts.history_len - m.observed;
-                                if sel.missing_steps.len() <= opts.history_len {
-                                    sel.missing_steps.resize(opts.history_len + 1, 0);
-                                }
-                                sel.missing_steps[missing] += 1;
-                                true
-                            }
-                            Err(Reject::HistoryComplete) => {
-                                sel.history_complete += 1;
-                                false
-                            }
-                            Err(Reject::FutureIncomplete) => {
-                                sel.future_incomplete += 1;
-                                false
-                            }
-                            Err(Reject::NotChallenging) => {
-                                sel.not_challenging += 1;
-                                false
-                            }
-                        }
-                    }
-                }
-                TargetRule::Auto => false, // resolved above
-            };
-            if !is_target {
-                continue;
-            }
-            // Future.
-            let mut future_log = Vec::with_capacity(opts.future_len);
-            let mut filled = 0u32;
-            for k in k0 + 1..=k0 + t_len {
-                match rs.at(k) {
-                    Some(p) => future_log.push(p),
-                    None => match resample::interpolate_at(&piece.raw, grid.time(k), dt) {
-                        Some(p) => {
-                            filled += 1;
-                            future_log.push(p);
-                        }
-                        None => break,
-                    },
-                }
-            }
-            if future_log.len() < opts.future_len {
-                stats.future_incomplete += 1;
-                continue;
-            }
-            let origin = c.pos;
-            let a = tr.axes;
-            let target_lane = c.lane;
-            // Neighbours.
-            let mut chosen: Vec<(f64, f64, usize, usize)> = Vec::new();
-            for n in &candidates {
-                if n.track == ti {
-                    continue;
-                }
-                let d = to_scene(&a, [n.pos[0] - origin[0], n.pos[1] - origin[1]]);
-                match neighbour_rule {
-                    NeighbourRule::Lanes => {
-                        let nd = rec.tracks[n.track].direction;
-                        if tr.direction != 0 && nd != 0 && nd != tr.direction {
-                            continue;
-                        }
-                        if d[1].abs() > opts.longitudinal_range {
-                            continue;
-                        }
-                        let near_lane = if target_lane != NO_LANE && n.lane != NO_LANE {
-                            (i64::from(n.lane) - i64::from(target_lane)).abs() <= 1
-                        } else {
-                            d[0].abs() <= 1.5 * opts.lane_width
-                        };
-                        if near_lane {
-                            chosen.push((d[1].abs(), d[0].abs(), n.track, n.piece));
-                        }
-                    }
-                    _ => {
-                        let dist = d[0].hypot(d[1]);
-                        if dist <= opts.radius {
-                            chosen.push((dist, 0.0, n.track, n.piece));
-                        }
-                    }
-                }
-            }
-            chosen.sort_by(|x, y| {
-                x.0.total_cmp(&y.0)
-                    .then(x.1.total_cmp(&y.1))
-                    .then(x.2.cmp(&y.2))
-            });
-            chosen.truncate(opts.max_neighbours);
-            // (track, piece) of each row, target first.
-            let rows: Vec<(usize, usize)> = std::iter::once((ti, c.piece))
-                .chain(chosen.iter().map(|c| (c.2, c.3)))
-                .collect();
-            let lu = opts.history_len;
-            let mut history = vec![0f32; rows.len() * lu * 2];
-            let mut observed = vec![0u8; rows.len() * lu];
-            for (r, &(_, piece)) in rows.iter().enumerate() {
-                let rs = &pieces[piece].rs;
-                for s in 0..lu {
-                    if let Some(p) = rs.at(w0 + s as i64) {
-                        let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
-                        history[(r * lu + s) * 2] = d[0] as f32;
-                        history[(r * lu + s) * 2 + 1] = d[1] as f32;
-                        observed[r * lu + s] = 1;
-                    }
-                }
-            }
-            let future: Vec<f32> = future_log
-                .iter()
-                .flat_map(|p| {
-                    let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
-                    [d[0] as f32, d[1] as f32]
-                })
-                .collect();
-            stats.future_filled += u64::from(filled);
-            stats.scenes += 1;
-            scenes.push(Scene {
-                recording: rec.name.clone(),
-                source: source.clone(),
-                rows: rows
-                    .iter()
-                    .map(|&(i, _)| rec.tracks[i].id.clone())
-                    .collect(),
-                target_index: ti,
-                time: grid.time(k0),
-                origin,
-                axes: a,
-                history,
-                observed,
-                future,
-                future_filled: filled,
-            });
+        times.sort_by(f64::total_cmp);
+        times.dedup_by(|a, b| (*a - *b).abs() < resample::SAME_TIME);
+        for t in times {
+            builder.grid(Grid { anchor: t, dt }, 0, 0, 1, false)?;
         }
-        if rule_t == TargetRule::Incomplete {
-            // Tracks (Argoverse) or pieces (sliding prediction times) with no observed
-            // history step.
-            let sel = &mut stats.selection;
-            let mut count = |tr: &super::Track| {
-                if is_others(tr) {
-                    sel.history_empty += 1;
-                } else {
-                    sel.not_others += 1;
-                }
-            };
-            if rec.prediction_time.is_some() {
-                for (i, tr) in rec.tracks.iter().enumerate() {
-                    if !candidates.iter().any(|c| c.track == i) {
-                        count(tr);
-                    }
-                }
+    } else if let (Some(pt), FutureRule::Required) = (rec.prediction_time, opts.future) {
+        builder.grid(Grid { anchor: pt, dt }, 0, 0, 1, true)?;
+    } else {
+        // Sliding prediction times `start, start + stride, ..., end`: with a required
+        // future from the first step with L steps behind it to the last with T steps
+        // after it; for a forecast on a grid anchored at the log's last timestamp, from
+        // the first step with `min_history` steps behind it to that last timestamp.
+        let forecast = opts.future == FutureRule::Optional;
+        let grid = Grid {
+            anchor: if forecast { t_max } else { t_min },
+            dt,
+        };
+        let clamp = |v: f64| v.clamp(-resample::MAX_INDEX, resample::MAX_INDEX) as i64;
+        let k_first = clamp(((t_min - rule.tolerance - grid.anchor) / dt).ceil());
+        let stride = opts.stride_steps() as i64;
+        if forecast {
+            // Step 0 is the last timestamp itself.
+            let first = k_first.saturating_add(opts.min_history_steps() as i64 - 1);
+            let start = -((-first).max(0) / stride * stride);
+            builder.grid(grid, start, 0, stride, false)?;
+        } else {
+            let k_last = clamp(((t_max + rule.tolerance - grid.anchor) / dt).floor());
+            builder.grid(
+                grid,
+                k_first.saturating_add(l - 1),
+                k_last.saturating_sub(t_len),
+                stride,
+                false,
+            )?;
+        }
+    }
+    let Builder {
+        mut scenes,
+        mut stats,
+        tally,
+        ..
+    } = builder;
+    if opts.future == FutureRule::Optional {
+        for t in &tally {
+            if t.target {
+                stats.target_tracks += 1;
+            } else if t.in_window {
+                stats.few_observed += 1;
             } else {
-                for &p in &active {
-                    if !candidates.iter().any(|c| c.piece == p) {
-                        count(&rec.tracks[pieces[p].track]);
-                    }
-                }
+                stats.outside_windows += 1;
             }
         }
-        if matches!(rule_t, TargetRule::Dataset | TargetRule::Ids(_)) {
-            let wanted = rec
-                .tracks
-                .iter()
-                .enumerate()
-                .filter(|(_, t)| match &rule_t {
-                    TargetRule::Dataset => t.target,
-                    TargetRule::Ids(ids) => ids.contains(&t.id),
-                    _ => false,
-                });
-            for (i, _) in wanted {
-                if !candidates.iter().any(|c| c.track == i) && rec.prediction_time.is_some() {
-                    stats.target_unobserved += 1;
-                }
-            }
-        }
-        k0 += stride;
+    }
+    // Times of several grids come out grouped by grid: put them in time order.
+    if opts.at.len() > 1 {
+        scenes.sort_by(|a, b| a.time.total_cmp(&b.time));
     }
     Ok((scenes, stats))
+}
+
+/// What happened to one track over all prediction times (forecast counts).
+#[derive(Clone, Copy, Debug, Default)]
+struct Tally {
+    /// Observed at least once in some prediction window.
+    in_window: bool,
+    /// A target at least once.
+    target: bool,
+}
+
+/// One recording's scenes, built grid by grid.
+struct Builder<'a> {
+    rec: &'a Recording,
+    opts: &'a BuildOptions,
+    rule: Rule,
+    scenes: Vec<Scene>,
+    stats: BuildStats,
+    tally: Vec<Tally>,
+}
+
+impl Builder<'_> {
+    /// The scenes at the prediction steps `start, start + stride, ..= end` of `grid`;
+    /// `dataset_time`: the grid's one step is the dataset's own prediction time.
+    fn grid(
+        &mut self,
+        grid: Grid,
+        start: i64,
+        end: i64,
+        stride: i64,
+        dataset_time: bool,
+    ) -> DataResult<()> {
+        let (rec, opts, rule) = (self.rec, self.opts, self.rule);
+        let stats = &mut self.stats;
+        let scenes = &mut self.scenes;
+        let source = rec
+            .sources
+            .first()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default();
+        let path = rec.sources.first().cloned().unwrap_or_default();
+        let (l, t_len) = (opts.history_len as i64, opts.future_len as i64);
+        let dt = opts.dt();
+        let forecast = opts.future == FutureRule::Optional;
+        // Tracks are cut at gaps longer than a whole window (L + T steps and a margin): no
+        // scene can see both sides of such a gap, and the resampled arrays then stay
+        // proportional to the samples, not to the time a reused id spans.
+        let cut = (l + t_len + 2) as f64 * dt;
+        let mut pieces: Vec<Piece> = Vec::with_capacity(rec.tracks.len());
+        for (ti, tr) in rec.tracks.iter().enumerate() {
+            let mut first = 0;
+            for i in 1..=tr.t.len() {
+                if i == tr.t.len() || tr.t[i] - tr.t[i - 1] > cut {
+                    let raw = sub_track(tr, first, i);
+                    let rs = resample::resample(&raw, grid, rule).map_err(|steps| {
+                        DataError::file(
+                            &path,
+                            format!(
+                                "recording {}: track `{}` from {} to {} s {}; are the time units right?",
+                                rec.name,
+                                tr.id,
+                                raw.t.first().unwrap_or(&0.0),
+                                raw.t.last().unwrap_or(&0.0),
+                                if steps == i64::MAX {
+                                    "lies too far from the rest of the recording".to_string()
+                                } else {
+                                    format!(
+                                        "spans {steps} steps of {dt} s without a long gap, more than the limit of {}",
+                                        resample::MAX_STEPS
+                                    )
+                                }
+                            ),
+                        )
+                    })?;
+                    if !rs.observed.is_empty() {
+                        pieces.push(Piece { track: ti, raw, rs });
+                    }
+                    first = i;
+                }
+            }
+        }
+        pieces.sort_by_key(|p| (p.rs.first, p.track));
+        let has_dataset_target = rec.tracks.iter().any(|t| t.target);
+        let rule_t = opts.target_rule(has_dataset_target);
+        let min_hist = opts.min_history_steps();
+        let neighbour_rule = opts.neighbour_rule();
+        let mut next = 0usize; // pieces[..next] have started
+        let mut active: Vec<usize> = Vec::new();
+        let mut k0 = start;
+        while k0 <= end {
+            let (w0, w1) = (k0 - l + 1, k0);
+            while next < pieces.len() && pieces[next].rs.first <= w1 {
+                active.push(next);
+                next += 1;
+            }
+            active.retain(|&p| pieces[p].rs.end() > w0);
+            if active.is_empty() {
+                // Jump to the first prediction step whose window reaches the next piece.
+                let Some(p) = pieces.get(next) else { break };
+                let ahead = p.rs.first - k0;
+                k0 += (ahead + stride - 1) / stride * stride;
+                continue;
+            }
+            stats.prediction_times += 1;
+            // Pieces with an observed step in the window, in track order.
+            let mut candidates: Vec<Candidate> = active
+                .iter()
+                .filter_map(|&p| {
+                    let r = &pieces[p].rs;
+                    let k = r.last_observed_in(w0, w1)?;
+                    Some(Candidate {
+                        track: pieces[p].track,
+                        piece: p,
+                        pos: r.at(k)?,
+                        lane: r.lane_at(k),
+                    })
+                })
+                .collect();
+            candidates.sort_by_key(|c| c.track);
+            for c in &candidates {
+                self.tally[c.track].in_window = true;
+            }
+            for c in &candidates {
+                let ti = c.track;
+                let tr = &rec.tracks[ti];
+                let piece = &pieces[c.piece];
+                let rs = &piece.rs;
+                let is_target = match &rule_t {
+                    _ if forecast && rs.count_observed_in(w0, w1) < min_hist => false,
+                    TargetRule::Dataset => tr.target,
+                    TargetRule::Ids(ids) => ids.contains(&tr.id),
+                    // A forecast's target may be occluded now and has no future yet.
+                    TargetRule::All if forecast => true,
+                    TargetRule::All => {
+                        rs.is_observed(k0)
+                            && (k0 + 1..=k0 + t_len).all(|k| rs.is_observed(k))
+                            && rs.count_observed_in(w0, w1) >= min_hist
+                    }
+                    TargetRule::Incomplete => {
+                        let sel = &mut stats.selection;
+                        if !is_others(tr) {
+                            sel.not_others += 1;
+                            false
+                        } else {
+                            match incomplete_verdict(rs, k0, opts) {
+                                Ok(m) => {
+                                    sel.selected += 1;
+                                    if m.heading.is_none() {
+                                        sel.heading_undefined += 1;
+                                    }
+                                    let missing = opts.history_len - m.observed;
+                                    if sel.missing_steps.len() <= opts.history_len {
+                                        sel.missing_steps.resize(opts.history_len + 1, 0);
+                                    }
+                                    sel.missing_steps[missing] += 1;
+                                    true
+                                }
+                                Err(Reject::HistoryComplete) => {
+                                    sel.history_complete += 1;
+                                    false
+                                }
+                                Err(Reject::FutureIncomplete) => {
+                                    sel.future_incomplete += 1;
+                                    false
+                                }
+                                Err(Reject::NotChallenging) => {
+                                    sel.not_challenging += 1;
+                                    false
+                                }
+                            }
+                        }
+                    }
+                    TargetRule::Auto => false, // resolved above
+                };
+                if !is_target {
+                    continue;
+                }
+                // Future: with a forecast, the steps the log holds (the rest unknown).
+                let mut future_log = Vec::with_capacity(opts.future_len);
+                let mut future_known = vec![1u8; opts.future_len];
+                let mut filled = 0u32;
+                for (j, k) in (k0 + 1..=k0 + t_len).enumerate() {
+                    match rs.at(k) {
+                        Some(p) => future_log.push(p),
+                        None if forecast => {
+                            future_known[j] = 0;
+                            future_log.push([0.0; 2]);
+                        }
+                        None => match resample::interpolate_at(&piece.raw, grid.time(k), dt) {
+                            Some(p) => {
+                                filled += 1;
+                                future_log.push(p);
+                            }
+                            None => break,
+                        },
+                    }
+                }
+                if future_log.len() < opts.future_len {
+                    stats.future_incomplete += 1;
+                    continue;
+                }
+                let origin = c.pos;
+                let a = tr.axes;
+                let target_lane = c.lane;
+                // Neighbours.
+                let mut chosen: Vec<(f64, f64, usize, usize)> = Vec::new();
+                for n in &candidates {
+                    if n.track == ti {
+                        continue;
+                    }
+                    let d = to_scene(&a, [n.pos[0] - origin[0], n.pos[1] - origin[1]]);
+                    match neighbour_rule {
+                        NeighbourRule::Lanes => {
+                            let nd = rec.tracks[n.track].direction;
+                            if tr.direction != 0 && nd != 0 && nd != tr.direction {
+                                continue;
+                            }
+                            if d[1].abs() > opts.longitudinal_range {
+                                continue;
+                            }
+                            let near_lane = if target_lane != NO_LANE && n.lane != NO_LANE {
+                                (i64::from(n.lane) - i64::from(target_lane)).abs() <= 1
+                            } else {
+                                d[0].abs() <= 1.5 * opts.lane_width
+                            };
+                            if near_lane {
+                                chosen.push((d[1].abs(), d[0].abs(), n.track, n.piece));
+                            }
+                        }
+                        _ => {
+                            let dist = d[0].hypot(d[1]);
+                            if dist <= opts.radius {
+                                chosen.push((dist, 0.0, n.track, n.piece));
+                            }
+                        }
+                    }
+                }
+                chosen.sort_by(|x, y| {
+                    x.0.total_cmp(&y.0)
+                        .then(x.1.total_cmp(&y.1))
+                        .then(x.2.cmp(&y.2))
+                });
+                chosen.truncate(opts.max_neighbours);
+                // (track, piece) of each row, target first.
+                let rows: Vec<(usize, usize)> = std::iter::once((ti, c.piece))
+                    .chain(chosen.iter().map(|c| (c.2, c.3)))
+                    .collect();
+                let lu = opts.history_len;
+                let mut history = vec![0f32; rows.len() * lu * 2];
+                let mut observed = vec![0u8; rows.len() * lu];
+                for (r, &(_, piece)) in rows.iter().enumerate() {
+                    let rs = &pieces[piece].rs;
+                    for s in 0..lu {
+                        if let Some(p) = rs.at(w0 + s as i64) {
+                            let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
+                            history[(r * lu + s) * 2] = d[0] as f32;
+                            history[(r * lu + s) * 2 + 1] = d[1] as f32;
+                            observed[r * lu + s] = 1;
+                        }
+                    }
+                }
+                let future: Vec<f32> = future_log
+                    .iter()
+                    .zip(&future_known)
+                    .flat_map(|(p, &known)| {
+                        let d = to_scene(&a, [p[0] - origin[0], p[1] - origin[1]]);
+                        if known == 1 {
+                            [d[0] as f32, d[1] as f32]
+                        } else {
+                            [0.0; 2]
+                        }
+                    })
+                    .collect();
+                stats.future_filled += u64::from(filled);
+                stats.future_unknown += future_known.iter().filter(|&&k| k == 0).count() as u64;
+                self.tally[ti].target = true;
+                stats.scenes += 1;
+                scenes.push(Scene {
+                    recording: rec.name.clone(),
+                    source: source.clone(),
+                    rows: rows
+                        .iter()
+                        .map(|&(i, _)| rec.tracks[i].id.clone())
+                        .collect(),
+                    target_index: ti,
+                    time: grid.time(k0),
+                    origin,
+                    axes: a,
+                    history,
+                    observed,
+                    future,
+                    future_known,
+                    future_filled: filled,
+                });
+            }
+            if rule_t == TargetRule::Incomplete {
+                // Tracks (Argoverse) or pieces (sliding prediction times) with no observed
+                // history step.
+                let sel = &mut stats.selection;
+                let mut count = |tr: &super::Track| {
+                    if is_others(tr) {
+                        sel.history_empty += 1;
+                    } else {
+                        sel.not_others += 1;
+                    }
+                };
+                if dataset_time {
+                    for (i, tr) in rec.tracks.iter().enumerate() {
+                        if !candidates.iter().any(|c| c.track == i) {
+                            count(tr);
+                        }
+                    }
+                } else {
+                    for &p in &active {
+                        if !candidates.iter().any(|c| c.piece == p) {
+                            count(&rec.tracks[pieces[p].track]);
+                        }
+                    }
+                }
+            }
+            if matches!(rule_t, TargetRule::Dataset | TargetRule::Ids(_)) {
+                let wanted = rec
+                    .tracks
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, t)| match &rule_t {
+                        TargetRule::Dataset => t.target,
+                        TargetRule::Ids(ids) => ids.contains(&t.id),
+                        _ => false,
+                    });
+                for (i, _) in wanted {
+                    if !candidates.iter().any(|c| c.track == i) && dataset_time {
+                        stats.target_unobserved += 1;
+                    }
+                }
+            }
+            k0 += stride;
+        }
+        Ok(())
+    }
 }
 
 /// Packs scenes into a batch with the metadata of [`keys`].
 pub fn to_batch(scenes: &[Scene], opts: &BuildOptions, split: &str) -> Batch {
     let l = opts.history_len;
+    // The truth is written when the log holds some of it, with the mask of known steps
+    // when it does not hold all of it.
+    let known = |s: &Scene| s.future_known.iter().filter(|&&k| k == 1).count();
+    let any_known = opts.future == FutureRule::Required || scenes.iter().any(|s| known(s) > 0);
+    let all_known = scenes.iter().all(|s| known(s) == opts.future_len);
     let mut b = Batch {
         history_len: l,
-        future_len: opts.future_len,
-        future: Some(Vec::with_capacity(scenes.len() * opts.future_len * 2)),
+        future_len: if any_known { opts.future_len } else { 0 },
+        future: any_known.then(|| Vec::with_capacity(scenes.len() * opts.future_len * 2)),
+        future_observed: (any_known && !all_known)
+            .then(|| scenes.iter().flat_map(|s| s.future_known.iter().copied()).collect()),
         ..Batch::default()
     };
     let mut sources: Vec<String> = Vec::new();

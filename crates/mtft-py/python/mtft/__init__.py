@@ -14,6 +14,9 @@ Example::
     pred = model.predict(batch["history"], batch["observed"], batch["scene_sizes"])
     print(mtft.metrics(pred, batch["future"], preset="highd")["overall"])
 
+    f = mtft.forecast("tracks.mcap", at="end")           # every vehicle, at the log's end
+    print(f["target_ids"], f["prediction"][0])           # [B, T, 2] in the log's frame
+
 Arrays follow the batch format: ``history`` ``[N, L, 2]`` float32 metres (relative to
 each scene's target), ``observed`` ``[N, L]`` 0/1, ``scene_sizes`` ``[B]`` (rows per
 scene, target first), ``future`` and predictions ``[B, T, 2]``.
@@ -32,5 +35,6 @@ from ._mtft import (
     read_batch as read_batch,
     write_batch as write_batch,
 )
+from .forecast import forecast as forecast
 
-__all__ = ["Model", "metrics", "prepare", "read_batch", "write_batch", "__version__"]
+__all__ = ["Model", "forecast", "metrics", "prepare", "read_batch", "write_batch", "__version__"]

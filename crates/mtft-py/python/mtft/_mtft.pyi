@@ -26,7 +26,9 @@ class _Batch(TypedDict):
     scene_sizes: npt.NDArray[np.int64]
     """``[B]`` rows per scene; the first row of each scene is its target."""
     future: Optional[npt.NDArray[np.float32]]
-    """``[B, T, 2]`` ground truth of the targets, when known."""
+    """``[B, T, 2]`` ground truth of the targets, when known (0 at unknown steps)."""
+    future_observed: Optional[npt.NDArray[np.uint8]]
+    """``[B, T]``: 1 where the truth of a future step is known; None when all are."""
     preset: Optional[str]
     target_ids: Optional[List[str]]
     """Per scene: the target's track id in its log."""
@@ -57,6 +59,14 @@ class _PrepareStats(TypedDict):
     target_unobserved: int
     future_incomplete: int
     future_filled: int
+    target_tracks: int
+    """Forecasts: tracks that were a target at least once."""
+    outside_windows: int
+    """Forecasts: tracks observed in no prediction window."""
+    few_observed: int
+    """Forecasts: tracks with fewer than ``min_history`` observed steps in every window."""
+    future_unknown: int
+    """Forecasts: targets' future steps the log does not hold."""
 
 class _Prepared(_Batch):
     """:func:`prepare`'s result: a batch plus the report of the run."""
@@ -154,6 +164,7 @@ def write_batch(
     scene_sizes: Optional[_ArrayLike] = None,
     future: Optional[_ArrayLike] = None,
     *,
+    future_observed: Optional[_ArrayLike] = None,
     metadata: Optional[Mapping[str, str]] = None,
     preset: Optional[_Preset] = None,
 ) -> None:
@@ -187,9 +198,12 @@ def prepare(
     time_unit: Optional[str] = None,
     frame_rate: Optional[float] = None,
     length_unit: Literal["m", "ft"] = "m",
+    future: Literal["required", "optional"] = "required",
+    at: Union[float, str, Sequence[Union[float, str]], None] = None,
 ) -> _Prepared:
     """Reads track logs and builds the scenes of ``mtft prepare PATH --preset P --split
-    none`` in memory (same arrays, same order, same metadata)."""
+    none`` in memory (same arrays, same order, same metadata); ``future="optional"``
+    builds the forecasts of ``mtft predict`` (times up to each log's end, or ``at``)."""
 
 def metrics(
     prediction: _ArrayLike,
