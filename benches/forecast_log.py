@@ -8,9 +8,10 @@ dropped at random as perception dropouts), converts it to our MCAP track schema 
 the shipped default model for each --strides value (grid steps of 0.1 s: 5 = every
 0.5 s). Every vehicle is forecast at every prediction time with its neighbours within
 30 m (at most 12), so a scene has about 13 vehicles. Prints, per stride: prediction
-times, scenes, vehicle encodings per prediction time, wall time, and the real-time
-factor (log duration / wall time; above 1 is faster than real time). Threads: mtft uses
-RAYON_NUM_THREADS (default: all cores).
+times, scenes, vehicle encodings per prediction time, wall time, CPU time, and the
+real-time factor (log duration / wall time; above 1 is faster than real time) and the
+same from CPU time spread over the cores (log duration / (CPU time / cores)), which a
+busy machine disturbs less. Threads: mtft uses RAYON_NUM_THREADS (default: all cores).
 
 Usage:
     python3 benches/forecast_log.py [--minutes 10] [--vehicles 50] [--strides 5,1]
@@ -21,6 +22,7 @@ import math
 import os
 import random
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -74,13 +76,18 @@ def main():
     subprocess.run([args.binary, "convert", csv, mcap], check=True, capture_output=True)
     print(f"log: {args.vehicles} vehicles, {duration:.0f} s at 10 Hz ({mcap}); "
           f"threads: {os.environ.get('RAYON_NUM_THREADS', os.cpu_count())}")
-    print("stride | prediction times | scenes | vehicles per time | wall s | real-time factor")
+    cores = int(os.environ.get("RAYON_NUM_THREADS", os.cpu_count()))
+    print("stride | prediction times | scenes | vehicles per time | wall s | CPU s | "
+          "real-time factor (wall) | (CPU / cores)")
     for stride in [int(s) for s in args.strides.split(",")]:
         pred = os.path.join(out_dir, f"forecast-{stride}.csv")
         start = time.perf_counter()
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         p = subprocess.run([args.binary, "predict", "-i", mcap, "--stride", str(stride), "-o", pred],
                            capture_output=True, text=True)
         wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
         if p.returncode != 0:
             sys.exit(p.stderr)
         m = re.search(r"in ([\d,]+) scenes? \(?.*?at ([\d,]+) prediction times?", p.stderr)
@@ -92,7 +99,8 @@ def main():
             vehicles = f"{int(b['scene_sizes'].sum()) / times:.0f}"
         except ImportError:
             pass
-        print(f"{stride} ({stride / 10:.1f} s) | {times} | {scenes} | {vehicles} | {wall:.1f} | {duration / wall:.2f}x")
+        print(f"{stride} ({stride / 10:.1f} s) | {times} | {scenes} | {vehicles} | {wall:.1f} | {cpu:.1f} | "
+              f"{duration / wall:.2f}x | {duration / (cpu / cores):.2f}x")
 
 
 if __name__ == "__main__":

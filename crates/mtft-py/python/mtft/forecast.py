@@ -10,11 +10,14 @@ log's last timestamp, every track observed in the window a target, gaps and all)
 from __future__ import annotations
 
 import os
-from typing import Any, Dict, Optional, Sequence, Union
+from typing import TYPE_CHECKING, Any, Dict, Optional, Sequence, Union, cast
 
 import numpy as np
 
 from ._mtft import Model, prepare
+
+if TYPE_CHECKING:
+    from ._mtft import _Preset
 
 _Path = Union[str, "os.PathLike[str]"]
 
@@ -29,7 +32,7 @@ def forecast(
     path: Union[_Path, Sequence[_Path]],
     model: Union[Model, _Path, None] = None,
     *,
-    preset: Optional[str] = None,
+    preset: "Optional[_Preset]" = None,
     at: Union[float, str, Sequence[Union[float, str]], None] = None,
     stride: Optional[int] = None,
     min_history: Optional[int] = None,
@@ -62,7 +65,7 @@ def forecast(
         model = Model.load(model, preset=preset)
     scenes = prepare(
         path,
-        preset or model.preset,
+        preset if preset is not None else cast("_Preset", model.preset),
         future="optional",
         at=at,
         stride=stride,
