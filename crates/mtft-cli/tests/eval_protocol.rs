@@ -130,7 +130,11 @@ fn metrics_of_hand_made_predictions_equal_the_hand_computed_values() {
         let o = mtft(&args!["eval", "-i", b, "--predictions", p, "-o", out]);
         ok(&o);
         let stdout = String::from_utf8_lossy(&o.stdout);
-        assert!(stdout.contains("as observed  theirs"), "{stdout}");
+        let words = |l: &str| l.split_whitespace().take(3).collect::<Vec<_>>().join(" ");
+        assert!(
+            stdout.lines().any(|l| words(l) == "as observed theirs"),
+            "{stdout}"
+        );
         let (rmse1, rmse2) = (2.5, 18.75f64.sqrt());
         let (step1, step2) = (12.5f64.sqrt(), 62.5f64.sqrt());
         if ext == "csv" {
@@ -186,10 +190,14 @@ fn cv_is_exact_on_constant_speed_logs_in_every_bucket_and_rule() {
             out
         ]));
         let t = table(&out);
-        assert_eq!(t.len(), 4 * 3, "as observed + 3 buckets, 3 models");
+        assert_eq!(
+            t.len(),
+            5 * 3,
+            "as observed + 3 buckets + last step missing, 3 models"
+        );
         for ((bucket, model), r) in &t {
             assert_eq!(r["rule"], rule);
-            if bucket != "as observed" {
+            if bucket != "as observed" && bucket != "last step missing" {
                 assert_eq!(
                     format!(
                         "({},{}%]",
@@ -212,6 +220,8 @@ fn cv_is_exact_on_constant_speed_logs_in_every_bucket_and_rule() {
             );
             assert!(scenes > 0.0, "{bucket}");
             match (rule, bucket.as_str()) {
+                // Copies of the bucket rows: (0, 90%] by either rule.
+                (_, "last step missing") => assert!(lo > 0.0 && hi <= 0.9 + 1e-12, "{lo} {hi}"),
                 (_, "as observed") => assert_eq!(hi, 0.0, "highway fixture targets are complete"),
                 // The released rule hides k in int(L*lo)..int(L*hi)-1 of L = 15 steps.
                 ("released", "(0,30%]") => {
@@ -299,7 +309,7 @@ fn urban_presets_report_up_to_three_seconds() {
         "{head}"
     );
     let t = table(&out);
-    assert_eq!(t.len(), 2 * 2);
+    assert_eq!(t.len(), 3 * 2);
     assert_eq!(
         num(&t[&("(0,30%]".to_string(), "cv".to_string())], "scenes"),
         4.0
@@ -327,22 +337,27 @@ fn a_prepared_folder_gives_the_same_table_as_its_logs() {
         prepared,
         "-q"
     ]));
-    let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
-    ok(&mtft(&args![
-        "eval",
-        "-i",
-        logs("highd/01_tracks.csv"),
-        "-m",
-        "kf-cv",
-        "--rule",
-        "exact",
-        "-o",
-        a
-    ]));
-    ok(&mtft(&args![
-        "eval", "-i", prepared, "-m", "kf-cv", "--rule", "exact", "-o", b
-    ]));
-    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    for origin in ["last-observed", "current"] {
+        let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
+        ok(&mtft(&args![
+            "eval",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-m",
+            "kf-cv",
+            "--rule",
+            "exact",
+            "--origin",
+            origin,
+            "-o",
+            a
+        ]));
+        ok(&mtft(&args![
+            "eval", "-i", prepared, "-m", "kf-cv", "--rule", "exact", "--origin", origin, "-o", b
+        ]));
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        assert!(table(&b).values().all(|r| r["origin"] == origin));
+    }
 }
 
 #[test]
@@ -488,4 +503,259 @@ fn ablations_named_on_the_command_line_share_one_table() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("`cv` is given twice"), "{}", stderr(&o));
+}
+
+/// The tables of the main binary before the origin and the hiding patterns existed
+/// (`tests/expected/*.csv`, each written by that binary with the command in its name's
+/// comment below): `--origin current` with the default pattern must give every one of
+/// their cells, byte for byte.
+#[test]
+fn origin_current_reproduces_the_released_tables_bit_for_bit() {
+    let expected = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/expected");
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, Vec<std::ffi::OsString>); 2] = [
+        // mtft eval -i fixtures/logs/highd/01_tracks.csv -w fixtures/tiny/tiny.safetensors
+        //   -m mtft,cv,kf-cv,kf-ca -o eval-highd-tiny-released.csv
+        (
+            "eval-highd-tiny-released.csv",
+            args![
+                "eval",
+                "-i",
+                logs("highd/01_tracks.csv"),
+                "-w",
+                tiny(),
+                "-m",
+                "mtft,cv,kf-cv,kf-ca"
+            ]
+            .to_vec(),
+        ),
+        // mtft eval -i fixtures/logs/argoverse1 -m mtft,kf-cv,kf-ca --rule exact
+        //   -o eval-argoverse-exact.csv (the shipped models/argoverse.safetensors)
+        (
+            "eval-argoverse-exact.csv",
+            args![
+                "eval",
+                "-i",
+                logs("argoverse1"),
+                "-m",
+                "mtft,kf-cv,kf-ca",
+                "--rule",
+                "exact"
+            ]
+            .to_vec(),
+        ),
+    ];
+    for (name, mut a) in cases {
+        let out = dir.path().join(name);
+        a.extend(args!["--origin", "current", "-o", out]);
+        ok(&mtft(&a));
+        let (want, got) = (table(&expected.join(name)), table(&out));
+        assert!(!want.is_empty());
+        for (key, row) in &want {
+            let ours = got.get(key).unwrap_or_else(|| panic!("{name}: no row {key:?}"));
+            for (col, v) in row {
+                assert_eq!(&ours[col], v, "{name} {key:?} {col}");
+            }
+            assert_eq!(ours["origin"], "current");
+            assert_eq!(ours["pattern"], "uniform");
+        }
+        // The only rows added are "last step missing", one per model.
+        let models: std::collections::BTreeSet<_> = want.keys().map(|k| &k.1).collect();
+        let extra: Vec<_> = got.keys().filter(|k| !want.contains_key(*k)).collect();
+        assert_eq!(extra.len(), models.len(), "{extra:?}");
+        assert!(extra.iter().all(|k| k.0 == "last step missing"), "{extra:?}");
+    }
+}
+
+/// Two scenes of one target and one neighbour at 5 Hz (L = 15, T = 25): the target at
+/// (0.25 (i - 14), 6 (i - 14)) at step i, the neighbour 3 m to its side, the frame's
+/// origin at the target's true position at the prediction time (step 14). Scene 1's
+/// target misses its last 3 steps. `recentred` gives the same scenes moved by hand to
+/// the 4th-last step, (-0.75, -18): every position of both rows and the future
+/// + (0.75, 18). (All values are exact in f32.)
+fn gap_scenes(recentred: bool) -> Batch {
+    let (l, t) = (15, 25);
+    let mut b = Batch {
+        history_len: l,
+        future_len: t,
+        future: Some(Vec::new()),
+        ..Batch::default()
+    };
+    for s in 0..2 {
+        let (sx, sy) = if recentred && s == 1 { (0.75, 18.0) } else { (0.0, 0.0) };
+        for row in 0..2 {
+            for i in 0..l {
+                let d = i as f32 - 14.0;
+                let (x, y) = (0.25 * d + 3.0 * row as f32, 6.0 * d + 1.5 * row as f32);
+                b.history.extend([x + sx, y + sy]);
+                b.observed.push(u8::from(!(s == 1 && row == 0 && i >= 12)));
+            }
+        }
+        b.scene_sizes.push(2);
+        for k in 1..=t {
+            let k = k as f32;
+            b.future
+                .as_mut()
+                .unwrap()
+                .extend([0.25 * k + sx, 6.0 * k + sy]);
+        }
+    }
+    b.metadata.insert(PRESET_KEY.into(), "highd".into());
+    b
+}
+
+#[test]
+fn the_last_observed_origin_re_centres_on_the_fourth_last_step_with_neighbours_and_future() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        dir.path().join("gap.safetensors"),
+        dir.path().join("recentred.safetensors"),
+    );
+    gap_scenes(false).write(&a).unwrap();
+    gap_scenes(true).write(&b).unwrap();
+    let run = |input: &Path, origin: &str, name: &str| {
+        let out = dir.path().join(name);
+        ok(&mtft(&args![
+            "eval", "-i", input, "-w", tiny(), "-m", "mtft,kf-cv", "--buckets", "none",
+            "--origin", origin, "-o", out
+        ]));
+        table(&out)
+    };
+    let last = run(&a, "last-observed", "a.csv");
+    let by_hand = run(&b, "current", "b.csv");
+    let current = run(&a, "current", "c.csv");
+    let metrics = |t: &BTreeMap<(String, String), BTreeMap<String, String>>, row: &str| {
+        let r = &t[&(row.to_string(), "mtft".to_string())];
+        ["ade", "fde", "paper_rmse_2s", "per_step_rmse_1s"].map(|k| r[k].clone())
+    };
+    // The model sees exactly the scenes moved by hand: the target's history, its
+    // neighbour (through the interaction) and the future all moved by (0, 18).
+    for row in ["as observed", "last step missing"] {
+        assert_eq!(metrics(&last, row), metrics(&by_hand, row), "{row}");
+    }
+    // The released frame is another input for MTFT (it is not translation invariant).
+    assert_ne!(
+        metrics(&last, "last step missing"),
+        metrics(&current, "last step missing")
+    );
+    // Only scene 1 lacks its last step.
+    let r = &last[&("last step missing".to_string(), "kf-cv".to_string())];
+    assert_eq!(r["scenes"], "1");
+    close(num(r, "missing_share_mean"), 3.0 / 15.0);
+    assert_eq!(r["origin"], "last-observed");
+}
+
+/// Scene 0: complete history, predictions off by (3, 4) m at every step; scene 1: its
+/// target's last step missing, predicted exactly. The "last step missing" row is scene 1.
+#[test]
+fn the_last_step_missing_row_holds_the_scenes_without_their_last_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let (l, t) = (15, 25);
+    let mut b = Batch {
+        history_len: l,
+        future_len: t,
+        future: Some(Vec::new()),
+        ..Batch::default()
+    };
+    let mut pred = Vec::new();
+    for s in 0..2 {
+        for i in 0..l {
+            b.history.extend([0.0, (i as f32 - 14.0) * 6.0]);
+            b.observed.push(u8::from(s == 0 || i != 14));
+        }
+        b.scene_sizes.push(1);
+        for k in 1..=t {
+            let y = k as f32 * 6.0;
+            b.future.as_mut().unwrap().extend([0.0, y]);
+            let d = if s == 0 { 1.0 } else { 0.0 };
+            pred.extend([3.0 * d, y + 4.0 * d]);
+        }
+    }
+    b.metadata.insert(PRESET_KEY.into(), "highd".into());
+    let (bp, pp) = (dir.path().join("b.safetensors"), dir.path().join("p.safetensors"));
+    b.write(&bp).unwrap();
+    write_prediction(&pp, &pred, t, &BTreeMap::new()).unwrap();
+    let out = dir.path().join("t.csv");
+    let o = mtft(&args!["eval", "-i", bp, "--predictions", pp, "-o", out]);
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("\nlast step missing  p "));
+    let tab = table(&out);
+    let obs = &tab[&("as observed".to_string(), "p".to_string())];
+    let last = &tab[&("last step missing".to_string(), "p".to_string())];
+    close(num(obs, "ade"), 2.5);
+    assert_eq!(last["scenes"], "1");
+    close(num(last, "ade"), 0.0);
+    close(num(last, "missing_share_mean"), 1.0 / 15.0);
+
+    // Through the protocol: trailing hiding with the exact rule hides at least the last
+    // step of every target, so the row pools the one real gap (as observed) and every
+    // scene of the bucket; uniform hiding leaves some last steps.
+    let run = |pattern: &str| {
+        let out = dir.path().join(format!("{pattern}.json"));
+        ok(&mtft(&args![
+            "eval", "-i", bp, "-m", "cv", "--rule", "exact", "--buckets", "0-30",
+            "--hide-pattern", pattern, "-o", out
+        ]));
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(v["pattern"], pattern);
+        assert_eq!(v["origin"], "last-observed");
+        let rows = v["rows"].as_array().unwrap().clone();
+        assert_eq!(rows.len(), 3);
+        assert_eq!(rows[2]["bucket"], "last step missing");
+        rows[2]["scenes"].as_u64().unwrap()
+    };
+    assert_eq!(run("trailing"), 1 + 2);
+    assert!(run("uniform") >= 1);
+}
+
+#[test]
+fn every_pattern_hides_the_rule_s_share_and_trailing_hides_the_last_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut last_rows = BTreeMap::new();
+    for pattern in ["uniform", "contiguous", "trailing", "mix"] {
+        let out = dir.path().join(format!("{pattern}.csv"));
+        let o = mtft(&args![
+            "eval",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-m",
+            "cv",
+            "--rule",
+            "exact",
+            "--hide-pattern",
+            pattern,
+            "-o",
+            out
+        ]);
+        ok(&o);
+        assert!(
+            stderr(&o).contains(&format!("pattern {pattern}, origin last-observed")),
+            "{}",
+            stderr(&o)
+        );
+        let t = table(&out);
+        assert_eq!(t.len(), 5, "as observed, 3 buckets, last step missing");
+        let mut bucket_scenes = 0.0;
+        for ((bucket, _), r) in &t {
+            let (lo, hi) = (num(r, "missing_share_min"), num(r, "missing_share_max"));
+            match bucket.as_str() {
+                "(0,30%]" => assert!(lo > 0.0 && hi <= 0.3 + 1e-12, "{pattern} {lo} {hi}"),
+                "(30,60%]" => assert!(lo > 0.3 && hi <= 0.6 + 1e-12, "{pattern} {lo} {hi}"),
+                "(60,90%]" => assert!(lo > 0.6 && hi <= 0.9 + 1e-12, "{pattern} {lo} {hi}"),
+                _ => continue,
+            }
+            bucket_scenes += num(r, "scenes");
+            // CV does not care where the origin is: still exact on constant speed.
+            assert!(num(r, "ade") < 1e-4, "{pattern} {bucket}");
+        }
+        let last = num(&t[&("last step missing".to_string(), "cv".to_string())], "scenes");
+        if pattern == "trailing" {
+            assert_eq!(last, bucket_scenes, "every hidden copy misses its last step");
+        } else {
+            assert!(last < bucket_scenes, "{pattern}");
+        }
+        last_rows.insert(pattern, last);
+    }
+    assert!(last_rows["uniform"] < last_rows["trailing"] && last_rows["mix"] < last_rows["trailing"]);
 }

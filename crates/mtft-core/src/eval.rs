@@ -4,8 +4,17 @@
 //! For every row of the table, the scenes are copied, target steps are hidden by the
 //! chosen [`MaskRule`] (seeded), every model predicts the same masked copy, and the
 //! errors against the ground truth go to one [`MetricsAccumulator`] per (row, model).
-//! The rows are "as observed" (the scenes' own gaps, nothing hidden) and one per bucket
-//! (by default the paper's (0,30%], (30,60%], (60,90%]).
+//! The rows are "as observed" (the scenes' own gaps, nothing hidden), one per bucket
+//! (by default the paper's (0,30%], (30,60%], (60,90%]), and "last step missing": the
+//! masked copies, pooled over all the other rows, whose target's last history step is
+//! not observed (hidden or a real gap), the scenes where the model is not told where the
+//! vehicle is now. It is always printed, with no scene when there is none.
+//!
+//! The hidden steps are placed by the [`HidePattern`] (`uniform` is the release's), and
+//! after hiding each masked copy is put in the frame of the [`Origin`]: by default
+//! re-centred on the target's last observed position ([`crate::data::origin`]);
+//! `current` keeps the release's frame, and with `uniform` it gives the release's
+//! protocol, number for number.
 //!
 //! ## Rules
 //! * [`MaskRule::Released`]: the released test code. For the bucket `(lo, hi]`, draw
@@ -22,7 +31,8 @@
 //! Scenes are taken in input order and cut into chunks of exactly
 //! [`EvalOptions::chunk_scenes`] scenes (the last may be shorter), whatever the files
 //! they came from. The masks of chunk `c` in row `r` are drawn from a stream named by the
-//! seed, the rule, the bucket and `c`. Sums are f64 in a fixed order. So the same inputs,
+//! seed, the rule, the pattern (except `uniform`, whose names are the release's), the
+//! bucket and `c`. Sums are f64 in a fixed order. So the same inputs,
 //! options and seed give the same table, byte for byte, on every run and thread count.
 
 use std::fmt::Write as _;
@@ -33,7 +43,8 @@ use serde::Serialize;
 
 use crate::baselines::BaselineKind;
 use crate::batch::{Batch, PRESET_KEY};
-use crate::data::masking;
+use crate::data::masking::{self, HidePattern};
+use crate::data::origin::{self, Origin};
 use crate::error::{Error, Result};
 use crate::metrics::{MetricsAccumulator, MetricsReport, DEFAULT_MISS_THRESHOLD_M};
 use crate::model::Mtft;
@@ -215,6 +226,10 @@ pub fn select_scenes(batch: &Batch, keep: &[bool]) -> Batch {
 #[derive(Clone, Debug, PartialEq)]
 pub struct EvalOptions {
     pub rule: MaskRule,
+    /// Where the hidden steps are.
+    pub pattern: HidePattern,
+    /// The frame of the masked scenes.
+    pub origin: Origin,
     pub seed: u64,
     /// Missing-rate buckets `(lo, hi]`, shares of L.
     pub buckets: Vec<(f64, f64)>,
@@ -228,11 +243,14 @@ pub struct EvalOptions {
 }
 
 impl EvalOptions {
-    /// The paper's protocol: released rule, seed 0, the three buckets and the as-observed
-    /// row, horizons 1 s .. the whole future in whole seconds, 2 m miss threshold.
+    /// The paper's protocol: released rule, uniform pattern, the origin at the current
+    /// position, seed 0, the three buckets and the as-observed row, horizons 1 s .. the
+    /// whole future in whole seconds, 2 m miss threshold.
     pub fn paper(future_len: usize, rate_hz: f64) -> Self {
         EvalOptions {
             rule: MaskRule::Released,
+            pattern: HidePattern::Uniform,
+            origin: Origin::Current,
             seed: 0,
             buckets: masking::BUCKETS.to_vec(),
             as_observed: true,
@@ -265,6 +283,9 @@ pub fn bucket_label(lo: f64, hi: f64) -> String {
 /// Label of the row without extra hiding.
 pub const AS_OBSERVED: &str = "as observed";
 
+/// Label of the row of masked copies whose target's last step is not observed.
+pub const LAST_STEP_MISSING: &str = "last step missing";
+
 struct RowState {
     label: String,
     bounds: Option<(f64, f64)>,
@@ -276,6 +297,77 @@ struct RowState {
     missing_min: f64,
 }
 
+impl RowState {
+    fn new(label: String, bounds: Option<(f64, f64)>, accs: Vec<MetricsAccumulator>) -> Self {
+        RowState {
+            label,
+            bounds,
+            accs,
+            scenes: 0,
+            excluded: 0,
+            missing_sum: 0.0,
+            missing_max: 0.0,
+            missing_min: f64::INFINITY,
+        }
+    }
+
+    /// Counts the scenes of `batch` and their targets' missing shares.
+    fn count(&mut self, batch: &Batch) {
+        let l = batch.history_len;
+        self.scenes += batch.num_scenes() as u64;
+        for range in batch.scene_ranges() {
+            let t = range.start;
+            let missing = batch.observed[t * l..(t + 1) * l]
+                .iter()
+                .filter(|&&o| o == 0)
+                .count();
+            let share = missing as f64 / l as f64;
+            self.missing_sum += share;
+            self.missing_max = self.missing_max.max(share);
+            self.missing_min = self.missing_min.min(share);
+        }
+    }
+
+    /// Its lines of the table, one per model (`models`: their names).
+    fn finish(&self, models: &[&str]) -> Result<Vec<EvalRow>> {
+        models
+            .iter()
+            .enumerate()
+            .map(|(m, model)| {
+                Ok(EvalRow {
+                    bucket: self.label.clone(),
+                    bounds: self.bounds.map(|(lo, hi)| [lo, hi]),
+                    model: model.to_string(),
+                    scenes: self.scenes,
+                    excluded: self.excluded,
+                    missing_share_mean: if self.scenes > 0 {
+                        self.missing_sum / self.scenes as f64
+                    } else {
+                        0.0
+                    },
+                    missing_share_min: if self.scenes > 0 { self.missing_min } else { 0.0 },
+                    missing_share_max: self.missing_max,
+                    metrics: if self.scenes > 0 {
+                        Some(self.accs[m].finish()?)
+                    } else {
+                        None
+                    },
+                })
+            })
+            .collect()
+    }
+}
+
+/// The values of the scenes `keep` of `[B, T, 2]` predictions or futures.
+fn keep_scenes(values: &[f32], future_len: usize, keep: &[bool]) -> Vec<f32> {
+    values
+        .chunks_exact(future_len * 2)
+        .zip(keep)
+        .filter(|(_, &k)| k)
+        .flat_map(|(v, _)| v.iter().copied())
+        .collect()
+}
+
 /// Streams batches of scenes through the protocol; [`Evaluator::finish`] gives the table.
 #[derive(Debug)]
 pub struct Evaluator {
@@ -285,6 +377,8 @@ pub struct Evaluator {
     future_len: usize,
     rate_hz: f64,
     rows: Vec<RowState>,
+    /// The "last step missing" row, pooled over `rows`.
+    last_missing: RowState,
     pending: Option<Batch>,
     chunks: u64,
     scenes: u64,
@@ -348,8 +442,8 @@ impl Evaluator {
                 "no rows: give buckets or the as-observed row".into(),
             ));
         }
-        for (label, bounds) in labels {
-            let accs = models
+        let accs = || {
+            models
                 .iter()
                 .map(|_| {
                     MetricsAccumulator::new(
@@ -359,18 +453,12 @@ impl Evaluator {
                         opts.miss_threshold_m,
                     )
                 })
-                .collect::<Result<Vec<_>>>()?;
-            rows.push(RowState {
-                label,
-                bounds,
-                accs,
-                scenes: 0,
-                excluded: 0,
-                missing_sum: 0.0,
-                missing_max: 0.0,
-                missing_min: f64::INFINITY,
-            });
+                .collect::<Result<Vec<_>>>()
+        };
+        for (label, bounds) in labels {
+            rows.push(RowState::new(label, bounds, accs()?));
         }
+        let last_missing = RowState::new(LAST_STEP_MISSING.to_string(), None, accs()?);
         Ok(Evaluator {
             opts,
             models,
@@ -378,6 +466,7 @@ impl Evaluator {
             future_len,
             rate_hz,
             rows,
+            last_missing,
             pending: None,
             chunks: 0,
             scenes: 0,
@@ -441,28 +530,33 @@ impl Evaluator {
     }
 
     fn chunk_seed(&self, bounds: Option<(f64, f64)>) -> u64 {
+        // `uniform` keeps the release's stream names (and so its masks).
+        let rule = match self.opts.pattern {
+            HidePattern::Uniform => self.opts.rule.to_string(),
+            p => format!("{}/{p}", self.opts.rule),
+        };
         let name = match bounds {
-            Some((lo, hi)) => format!("eval/{}/{lo}/{hi}/chunk{}", self.opts.rule, self.chunks),
+            Some((lo, hi)) => format!("eval/{rule}/{lo}/{hi}/chunk{}", self.chunks),
             None => format!("eval/observed/chunk{}", self.chunks),
         };
         SplitMix64::named(self.opts.seed, &name).next_u64()
     }
 
     fn run_chunk(&mut self, chunk: &Batch) -> Result<()> {
-        let l = self.history_len;
+        let pattern = self.opts.pattern;
         for r in 0..self.rows.len() {
             let bounds = self.rows[r].bounds;
             let seed = self.chunk_seed(bounds);
             let mut masked = chunk.clone();
-            let masked = match bounds {
+            let mut masked = match bounds {
                 None => masked,
                 Some((lo, hi)) => match self.opts.rule {
                     MaskRule::Released => {
-                        masking::mask_targets_released(&mut masked, lo, hi, seed);
+                        masking::mask_targets_released(&mut masked, lo, hi, pattern, seed);
                         masked
                     }
                     MaskRule::Exact => {
-                        let m = masking::mask_targets_exact(&mut masked, lo, hi, seed);
+                        let m = masking::mask_targets_exact(&mut masked, lo, hi, pattern, seed);
                         let keep: Vec<bool> = m.iter().map(Option::is_some).collect();
                         let excluded = keep.iter().filter(|k| !**k).count() as u64;
                         self.rows[r].excluded += excluded;
@@ -474,27 +568,25 @@ impl Evaluator {
                     }
                 },
             };
-            let b = masked.num_scenes();
-            if b == 0 {
+            if masked.num_scenes() == 0 {
                 continue;
             }
-            let row = &mut self.rows[r];
-            row.scenes += b as u64;
-            for range in masked.scene_ranges() {
-                let t = range.start;
-                let missing = masked.observed[t * l..(t + 1) * l]
-                    .iter()
-                    .filter(|&&o| o == 0)
-                    .count();
-                let share = missing as f64 / l as f64;
-                row.missing_sum += share;
-                row.missing_max = row.missing_max.max(share);
-                row.missing_min = row.missing_min.min(share);
+            self.opts.origin.apply(&mut masked)?;
+            self.rows[r].count(&masked);
+            let last = origin::last_step_missing(&masked);
+            let any_last = last.contains(&true);
+            if any_last {
+                self.last_missing.count(&select_scenes(&masked, &last));
             }
             let future = masked.future.as_deref().unwrap_or(&[]);
+            let t = self.future_len;
             for (m, model) in self.models.iter().enumerate() {
-                let pred = model.predict(&masked, self.future_len)?;
+                let pred = model.predict(&masked, t)?;
                 self.rows[r].accs[m].add(&pred, future)?;
+                if any_last {
+                    self.last_missing.accs[m]
+                        .add(&keep_scenes(&pred, t, &last), &keep_scenes(future, t, &last))?;
+                }
             }
         }
         self.chunks += 1;
@@ -509,34 +601,18 @@ impl Evaluator {
         if self.scenes == 0 {
             return Err(Error::Input("no scenes were evaluated".into()));
         }
+        let names: Vec<&str> = self.models.iter().map(Predictor::name).collect();
         let mut rows = Vec::new();
-        for row in &self.rows {
-            for (m, model) in self.models.iter().enumerate() {
-                let metrics = if row.scenes > 0 {
-                    Some(row.accs[m].finish()?)
-                } else {
-                    None
-                };
-                rows.push(EvalRow {
-                    bucket: row.label.clone(),
-                    bounds: row.bounds.map(|(lo, hi)| [lo, hi]),
-                    model: model.name().to_string(),
-                    scenes: row.scenes,
-                    excluded: row.excluded,
-                    missing_share_mean: if row.scenes > 0 {
-                        row.missing_sum / row.scenes as f64
-                    } else {
-                        0.0
-                    },
-                    missing_share_min: if row.scenes > 0 { row.missing_min } else { 0.0 },
-                    missing_share_max: row.missing_max,
-                    metrics,
-                });
-            }
+        for row in self.rows.iter().chain([&self.last_missing]) {
+            rows.extend(row.finish(&names)?);
         }
         Ok(EvalTable {
             rule: self.opts.rule,
             rule_description: self.opts.rule.description().to_string(),
+            pattern: self.opts.pattern,
+            pattern_description: self.opts.pattern.description().to_string(),
+            origin: self.opts.origin,
+            origin_description: self.opts.origin.description().to_string(),
             seed: self.opts.seed,
             preset: None,
             rate_hz: self.rate_hz,
@@ -554,8 +630,9 @@ impl Evaluator {
 }
 
 /// The table of predictions made elsewhere (`[B, T, 2]` in the scenes' frames, for
-/// example by another implementation) against the ground truth of `batch`: one
-/// "as observed" row, since the hiding must happen before predicting.
+/// example by another implementation) against the ground truth of `batch`: the
+/// "as observed" row (the hiding must happen before predicting) and the "last step
+/// missing" row of its scenes whose target's last step is not observed.
 pub fn evaluate_predictions(
     batch: &Batch,
     name: &str,
@@ -578,56 +655,46 @@ pub fn evaluate_predictions(
             future.len()
         )));
     }
-    let mut acc = MetricsAccumulator::new(
-        batch.future_len,
-        rate_hz,
-        &opts.horizons_s,
-        opts.miss_threshold_m,
-    )?;
-    acc.add(prediction, future)?;
-    let l = batch.history_len;
-    let shares: Vec<f64> = batch
-        .scene_ranges()
-        .into_iter()
-        .map(|r| {
-            batch.observed[r.start * l..(r.start + 1) * l]
-                .iter()
-                .filter(|&&o| o == 0)
-                .count() as f64
-                / l as f64
-        })
-        .collect();
-    let b = shares.len().max(1) as f64;
+    let t = batch.future_len;
+    let acc = || {
+        MetricsAccumulator::new(t, rate_hz, &opts.horizons_s, opts.miss_threshold_m)
+            .map(|a| vec![a])
+    };
+    let mut observed = RowState::new(AS_OBSERVED.into(), None, acc()?);
+    observed.count(batch);
+    observed.accs[0].add(prediction, future)?;
+    let mut last_missing = RowState::new(LAST_STEP_MISSING.into(), None, acc()?);
+    let last = origin::last_step_missing(batch);
+    if last.contains(&true) {
+        last_missing.count(&select_scenes(batch, &last));
+        last_missing.accs[0].add(
+            &keep_scenes(prediction, t, &last),
+            &keep_scenes(future, t, &last),
+        )?;
+    }
+    let mut rows = observed.finish(&[name])?;
+    rows.extend(last_missing.finish(&[name])?);
+    let not_applied = "not applied (predictions were given: the scenes are evaluated as observed)";
     Ok(EvalTable {
         rule: opts.rule,
-        rule_description:
-            "not applied (predictions were given: the scenes are evaluated as observed)".into(),
+        rule_description: not_applied.into(),
+        pattern: opts.pattern,
+        pattern_description: not_applied.into(),
+        origin: opts.origin,
+        origin_description: "not applied (predictions were given: the scenes keep their own frames)"
+            .into(),
         seed: opts.seed,
         preset: None,
         rate_hz,
-        history_len: l,
-        future_len: batch.future_len,
+        history_len: batch.history_len,
+        future_len: t,
         horizons_s: opts.horizons_s.clone(),
         miss_threshold_m: opts.miss_threshold_m,
         chunk_scenes: opts.chunk_scenes,
         scenes: batch.num_scenes() as u64,
         models: vec![name.to_string()],
         inputs: Vec::new(),
-        rows: vec![EvalRow {
-            bucket: AS_OBSERVED.into(),
-            bounds: None,
-            model: name.to_string(),
-            scenes: batch.num_scenes() as u64,
-            excluded: 0,
-            missing_share_mean: shares.iter().sum::<f64>() / b,
-            missing_share_min: shares
-                .iter()
-                .copied()
-                .fold(f64::INFINITY, f64::min)
-                .min(1.0),
-            missing_share_max: shares.iter().copied().fold(0.0, f64::max),
-            metrics: Some(acc.finish()?),
-        }],
+        rows,
     })
 }
 
@@ -658,6 +725,10 @@ pub struct EvalRow {
 pub struct EvalTable {
     pub rule: MaskRule,
     pub rule_description: String,
+    pub pattern: HidePattern,
+    pub pattern_description: String,
+    pub origin: Origin,
+    pub origin_description: String,
     pub seed: u64,
     /// Set by the caller.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -706,6 +777,17 @@ impl EvalTable {
             self.seed
         );
         let _ = writeln!(s, "rule {}: {}", self.rule, self.rule_description);
+        let _ = writeln!(
+            s,
+            "pattern {}: {}",
+            self.pattern, self.pattern_description
+        );
+        let _ = writeln!(s, "origin {}: {}", self.origin, self.origin_description);
+        let _ = writeln!(
+            s,
+            "{LAST_STEP_MISSING}: the scenes of the rows above whose target's last history step \
+             is not observed (hidden or a real gap), pooled"
+        );
         let bw = self
             .rows
             .iter()
@@ -804,10 +886,10 @@ impl EvalTable {
         s
     }
 
-    /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,seed,model,scenes,
+    /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,model,scenes,
     /// excluded,missing_share_mean,_min,_max,paper_rmse_1s,...,per_step_rmse_1s,...,
     /// ade_1s,...,fde_1s,...,mr_1s,...,ade,fde,mr` (the last three over the whole future). `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
-    /// and `bucket_hi` its shares (empty for the as-observed row). Full precision; empty
+    /// and `bucket_hi` its shares (empty for the as-observed and last-step-missing rows). Full precision; empty
     /// cells where a row has no scene or a horizon is beyond the future.
     pub fn to_csv(&self) -> String {
         let mut s = String::new();
@@ -818,7 +900,7 @@ impl EvalTable {
                 format!("{h}s")
             }
         };
-        s.push_str("bucket,bucket_lo,bucket_hi,rule,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
+        s.push_str("bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
         for &h in &self.horizons_s {
             let _ = write!(s, ",paper_rmse_{}", tag(h));
         }
@@ -835,9 +917,11 @@ impl EvalTable {
             };
             let _ = write!(
                 s,
-                "{},{lo},{hi},{},{},{},{},{},{},{},{}",
+                "{},{lo},{hi},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&r.bucket),
                 self.rule,
+                self.pattern,
+                self.origin,
                 self.seed,
                 csv_field(&r.model),
                 r.scenes,
@@ -941,23 +1025,40 @@ mod tests {
 
     #[test]
     fn cv_is_exact_on_straight_lines_in_every_row() {
-        let opts = EvalOptions {
-            chunk_scenes: 3,
-            ..EvalOptions::paper(25, 5.0)
-        };
-        let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
-        e.add(&straight(7, 15, 25)).unwrap();
-        let table = e.finish().unwrap();
-        assert_eq!(table.rows.len(), 4);
-        for r in &table.rows {
-            assert_eq!(r.scenes, 7);
-            let m = r.metrics.as_ref().unwrap();
-            assert!(m.overall.ade < 1e-5 && m.overall.fde < 1e-5, "{r:?}");
+        for origin in [Origin::Current, Origin::LastObserved] {
+            for pattern in [HidePattern::Uniform, HidePattern::Trailing] {
+                let opts = EvalOptions {
+                    chunk_scenes: 3,
+                    origin,
+                    pattern,
+                    ..EvalOptions::paper(25, 5.0)
+                };
+                let mut e = Evaluator::new(opts, vec![cv(5.0)], 15, 25, 5.0).unwrap();
+                e.add(&straight(7, 15, 25)).unwrap();
+                let table = e.finish().unwrap();
+                assert_eq!(table.rows.len(), 5);
+                for r in &table.rows[..4] {
+                    assert_eq!(r.scenes, 7);
+                }
+                let last = &table.rows[4];
+                assert_eq!(last.bucket, LAST_STEP_MISSING);
+                assert!(last.scenes > 0 && last.scenes <= 3 * 7, "{last:?}");
+                if pattern == HidePattern::Trailing {
+                    // Only the released "(0,30%]" row may draw k = 0.
+                    assert!(last.scenes >= 2 * 7, "{last:?}");
+                }
+                // (f32 rounding of the re-centred positions: some 1e-5 m.)
+                for r in &table.rows {
+                    let m = r.metrics.as_ref().unwrap();
+                    assert!(m.overall.ade < 1e-4 && m.overall.fde < 1e-4, "{r:?}");
+                }
+                // Released rule at L = 15: (0,30%] hides 0..=3 steps, (60,90%] 9..=12.
+                assert!(table.rows[1].missing_share_max <= 3.0 / 15.0 + 1e-12);
+                assert!(table.rows[3].missing_share_min >= 9.0 / 15.0 - 1e-12);
+                let text = table.to_text();
+                assert!(text.contains("(60,90%]") && text.contains(&format!("origin {origin}")));
+            }
         }
-        // Released rule at L = 15: (0,30%] hides 0..=3 steps, (60,90%] 9..=12.
-        assert!(table.rows[1].missing_share_max <= 3.0 / 15.0 + 1e-12);
-        assert!(table.rows[3].missing_share_min >= 9.0 / 15.0 - 1e-12);
-        assert!(table.to_text().contains("(60,90%]"));
     }
 
     #[test]

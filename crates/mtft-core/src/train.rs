@@ -2,6 +2,8 @@
 //! the learning rate halved every 25 epochs, batches of 256 scenes, random hiding of
 //! target steps, MSE for the highway presets and, for the urban ones, the mean absolute
 //! error plus the same at the last step with every scene rotated by a random angle.
+//! Two choices about the hiding are ours ([`TrainOptions::hide_pattern`],
+//! [`TrainOptions::origin`]); [`TrainOptions::released`] keeps the release's.
 //!
 //! Everything random (initial weights, shuffling, hiding, rotation, dropout) comes from
 //! one seed through SplitMix64 streams, so a run is reproducible. The trainer's state
@@ -16,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{write_tensors, Batch};
 use crate::config::Config;
-use crate::data::masking;
+use crate::data::masking::{self, HidePattern};
+use crate::data::origin::Origin;
 use crate::error::{Error, Result};
 use crate::heading;
 use crate::model::Mtft;
@@ -49,6 +52,13 @@ pub struct TrainOptions {
     /// Random hiding of target steps: k uniform in `int(L*lo) .. int(L*hi) - 1`.
     pub hide_lo: f64,
     pub hide_hi: f64,
+    /// Where the hidden steps are (the release: uniform).
+    #[serde(default)]
+    pub hide_pattern: HidePattern,
+    /// The frame of a scene after hiding (the release: current, the true position at the
+    /// prediction time even when hidden; `last-observed` re-centres, as a real gap is).
+    #[serde(default)]
+    pub origin: Origin,
     pub seed: u64,
     /// Scenes per epoch (default: all). Smaller epochs on a large set mean more
     /// frequent validation and checkpoints; the scenes are still drawn from one
@@ -97,6 +107,8 @@ impl TrainOptions {
             rotate: urban,
             hide_lo: 0.0,
             hide_hi: 0.9,
+            hide_pattern: HidePattern::Uniform,
+            origin: Origin::Current,
             seed: 0,
             epoch_scenes: None,
             forget_bias: 0.0,
@@ -323,12 +335,7 @@ impl Trainer {
         let (mut sum, mut count) = (0.0, 0);
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(train, &ranges, chunk);
-            hide_target_steps(
-                &mut sub,
-                self.options.hide_lo,
-                self.options.hide_hi,
-                &mut self.rng,
-            );
+            hide_target_steps(&mut sub, &self.options, &mut self.rng)?;
             if self.config.align_heading {
                 align_scenes(&mut sub);
             } else if self.options.rotate {
@@ -389,12 +396,7 @@ impl Trainer {
         let t = self.config.future_len;
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(data, &ranges, chunk);
-            hide_target_steps(
-                &mut sub,
-                self.options.hide_lo,
-                self.options.hide_hi,
-                &mut rng,
-            );
+            hide_target_steps(&mut sub, &self.options, &mut rng)?;
             if self.config.align_heading {
                 align_scenes(&mut sub);
             }
@@ -607,14 +609,16 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
     sub
 }
 
-/// The release's random hiding ([`masking::hide_released`]) on every scene's target,
-/// drawing from the trainer's own stream.
-fn hide_target_steps(batch: &mut Batch, lo: f64, hi: f64, rng: &mut SplitMix64) {
+/// The release's count rule ([`masking::hide_released_as`]) with the options' pattern on
+/// every scene's target, drawing from the trainer's own stream, then the options' origin.
+fn hide_target_steps(batch: &mut Batch, o: &TrainOptions, rng: &mut SplitMix64) -> Result<()> {
     let l = batch.history_len;
     for range in batch.scene_ranges() {
         let row = range.start;
-        masking::hide_released(rng, &mut batch.observed[row * l..(row + 1) * l], lo, hi);
+        let observed = &mut batch.observed[row * l..(row + 1) * l];
+        masking::hide_released_as(rng, observed, o.hide_lo, o.hide_hi, o.hide_pattern);
     }
+    o.origin.apply(batch)
 }
 
 /// Rotates every scene (history and future) to its target's heading, as

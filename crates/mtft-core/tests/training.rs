@@ -74,6 +74,8 @@ fn options(seed: u64) -> TrainOptions {
         rotate: true,
         hide_lo: 0.0,
         hide_hi: 0.5,
+        hide_pattern: mtft_core::data::masking::HidePattern::Uniform,
+        origin: mtft_core::data::origin::Origin::Current,
         seed,
         epoch_scenes: None,
         forget_bias: 0.0,
@@ -318,9 +320,12 @@ fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     let dir = tempfile::tempdir().unwrap();
     let state = dir.path().join("state.safetensors");
 
-    // Epochs of 7 of the 20 scenes: the resumed run must continue the same pass.
+    // Epochs of 7 of the 20 scenes: the resumed run must continue the same pass, with
+    // the hiding pattern and origin it started with.
     let opts = TrainOptions {
         epoch_scenes: Some(7),
+        hide_pattern: mtft_core::data::masking::HidePattern::Mix,
+        origin: mtft_core::data::origin::Origin::LastObserved,
         ..options(1)
     };
     let mut straight = Trainer::new(&config, opts.clone()).unwrap();
@@ -332,6 +337,7 @@ fn resuming_gives_the_same_weights_as_an_uninterrupted_run() {
     first.save_state(&state).unwrap();
     let mut resumed = Trainer::resume(&state, None).unwrap();
     assert_eq!(resumed.epoch, 1);
+    assert_eq!(resumed.options, first.options);
     for _ in 0..2 {
         resumed.train_epoch(&data, &mut |_, _, _| {}).unwrap();
     }

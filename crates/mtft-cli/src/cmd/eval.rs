@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use mtft_core::data::masking::BUCKETS;
+use mtft_core::data::masking::{HidePattern, BUCKETS};
+use mtft_core::data::origin::Origin;
 use mtft_core::data::scene;
 use mtft_core::eval::{self, EvalOptions, Evaluator, MaskRule};
 use mtft_core::metrics::DEFAULT_MISS_THRESHOLD_M;
@@ -20,12 +21,27 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 /// --seed), every model predicts the same masked scenes, and the errors are accumulated:
 ///   as observed   the scenes' own gaps only (omit with --no-observed-row)
 ///   (0,30%] ...   one row per --buckets interval of the target's history
+///   last step missing
+///                 the masked scenes of all the rows above whose target's last history
+///                 step is not observed (hidden or a real gap), pooled: the scenes where
+///                 the model is not told where the vehicle is now
 /// Rules (--rule):
 ///   released      the released test code: k hidden steps drawn uniformly from
 ///                 int(L*lo) to int(L*hi)-1 (so its "(0,30%]" row hides 0-20% at L = 15);
 ///                 real gaps come on top
 ///   exact         the target's total missing share, real gaps included, lies in (lo, hi];
 ///                 scenes whose real gaps already exceed hi are left out of that row
+/// Patterns (--hide-pattern), which steps the rule hides:
+///   uniform       distinct steps drawn uniformly (the release)
+///   contiguous    one run of consecutive steps at a uniformly drawn place
+///   trailing      the last steps of the history, the prediction time included
+///   mix           one of the three per scene, uniformly
+/// Origin (--origin), the scenes' frame after hiding:
+///   last-observed each scene is re-centred on its target's last observed position (its
+///                 neighbours and future with it), as a real gap arrives
+///   current       the origin stays at the true position at the prediction time, even
+///                 when that step is hidden: the released protocol (with --rule released
+///                 --hide-pattern uniform, the release's numbers)
 /// Metrics (MODEL.md): paper RMSE at 1..N s (cumulative over steps and both coordinates),
 /// per-step RMSE at 1..N s (CS-LSTM: Euclidean error at that step), ADE, FDE and MR
 /// (FDE > 2 m) over the whole future. 5 Hz presets: 1 s = 5 steps, up to 5 s;
@@ -66,6 +82,12 @@ pub struct Args {
     /// Hiding rule: released or exact.
     #[arg(long, value_name = "RULE", default_value = "released")]
     pub rule: MaskRule,
+    /// Which steps are hidden: uniform, contiguous, trailing or mix.
+    #[arg(long, value_name = "PATTERN", default_value = "uniform")]
+    pub hide_pattern: HidePattern,
+    /// The scenes' frame after hiding: last-observed or current (the release).
+    #[arg(long, value_name = "ORIGIN", default_value = "last-observed")]
+    pub origin: Origin,
     /// Seed of the hiding.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -190,6 +212,8 @@ pub fn run(args: Args) -> Result<()> {
     let (l, t) = (resolved.history_len, resolved.future_len);
     let opts = EvalOptions {
         rule: args.rule,
+        pattern: args.hide_pattern,
+        origin: args.origin,
         seed: args.seed,
         buckets,
         as_observed: !args.no_observed_row,
@@ -255,13 +279,15 @@ pub fn run(args: Args) -> Result<()> {
     finish(&args, &table, format)?;
     if !args.quiet {
         eprintln!(
-            "evaluated {} ({}) from {}, {} x {}, rule {}, seed {}; skipped: {skipped}; {}{}",
+            "evaluated {} ({}) from {}, {} x {}, rule {}, pattern {}, origin {}, seed {}; skipped: {skipped}; {}{}",
             inputs::plural(scenes as usize, "scene"),
             inputs::plural(targets.len(), "target"),
             inputs::plural(n_inputs, "input"),
             inputs::plural(n_models, "model"),
             inputs::plural(table.rows.len() / n_models.max(1), "row"),
             args.rule,
+            args.hide_pattern,
+            args.origin,
             args.seed,
             inputs::elapsed(start.elapsed()),
             args.output
@@ -376,6 +402,9 @@ fn run_fixed(
     }
     let rate = preset.rate_hz();
     let opts = EvalOptions {
+        rule: args.rule,
+        pattern: args.hide_pattern,
+        origin: args.origin,
         seed: args.seed,
         horizons_s: if args.horizons.is_empty() {
             eval::default_horizons(t, rate)

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use mtft_core::data::masking::HidePattern;
+use mtft_core::data::origin::Origin;
 use mtft_core::train::{EpochRecord, Loss, TrainOptions, Trainer};
 use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 
@@ -14,6 +16,10 @@ use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 /// 200 epochs, batches of 256 scenes, random hiding of 0 to 90% of each target's
 /// history, MSE for highway presets, L1 + final-step L1 with random rotation for urban
 /// ones. On a CPU, a higher learning rate and fewer epochs are the usual change.
+/// Two defaults are not the release's, so that hiding looks like real occlusion: the
+/// hidden steps are uniform, one run, or the last ones, one of the three per scene
+/// (--hide-pattern mix), and each scene is then re-centred on its target's last observed
+/// position (--origin last-observed). The release: --hide-pattern uniform --origin current.
 ///
 /// Every epoch ends with a validation pass (hiding drawn from a fixed seed); the model
 /// with the lowest validation loss is written to --output, with its config and training
@@ -71,6 +77,15 @@ pub struct Args {
     pub hide_lo: f64,
     #[arg(long, default_value_t = 0.9)]
     pub hide_hi: f64,
+    /// Which steps are hidden: uniform (the release), contiguous (one run), trailing
+    /// (the last k steps) or mix (one of the three per scene).
+    #[arg(long, value_name = "PATTERN", default_value = "mix")]
+    pub hide_pattern: HidePattern,
+    /// The scene's frame after hiding: last-observed (re-centred on the target's last
+    /// observed position, as a real gap) or current (the release: the true position at
+    /// the prediction time, even when hidden).
+    #[arg(long, value_name = "ORIGIN", default_value = "last-observed")]
+    pub origin: Origin,
     /// Rotate every scene to its target's heading, in training and in every later
     /// prediction of the model (recorded in its config). Not in the release: it makes
     /// an urban model learnable on a CPU budget, where random rotation alone leaves it
@@ -244,6 +259,8 @@ pub fn run(args: Args) -> Result<()> {
             options.rotate = args.rotate.unwrap_or(options.rotate);
             options.hide_lo = args.hide_lo;
             options.hide_hi = args.hide_hi;
+            options.hide_pattern = args.hide_pattern;
+            options.origin = args.origin;
             options.seed = args.seed;
             options.epoch_scenes = args.epoch_scenes;
             options.forget_bias = args.forget_bias;
@@ -258,7 +275,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let epochs = trainer.options.epochs;
     eprintln!(
-        "training {} ({}, D = {}, {} parameters) on {} scenes ({} vehicles), validating on {}; epochs {}..{}",
+        "training {} ({}, D = {}, {} parameters) on {} scenes ({} vehicles), validating on {}; epochs {}..{}; hiding {}, origin {}",
         trainer.config.preset,
         trainer.config.variant,
         trainer.config.hidden,
@@ -267,7 +284,9 @@ pub fn run(args: Args) -> Result<()> {
         train.num_rows(),
         val.num_scenes(),
         trainer.epoch + 1,
-        epochs
+        epochs,
+        trainer.options.hide_pattern,
+        trainer.options.origin
     );
     if trainer.epoch == 0 || !log_path.exists() {
         std::fs::write(

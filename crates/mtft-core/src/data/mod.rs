@@ -4,7 +4,8 @@
 //! positions in metres, in the log's own frame. The [`scene`] builder resamples them to a
 //! preset's rate, cuts history/future windows around prediction times, chooses targets
 //! and neighbours, and produces [`crate::Batch`]es; [`split`] assigns vehicles (or
-//! sequences) to train/val/test; [`masking`] is the missing-data protocol of MODEL.md.
+//! sequences) to train/val/test; [`masking`] is the missing-data protocol of MODEL.md
+//! (which steps are hidden) and [`origin`] the scene's frame once they are.
 //!
 //! | module | format | rate, units |
 //! | --- | --- | --- |
@@ -47,6 +48,7 @@ pub mod interaction;
 pub mod masking;
 pub mod mcap;
 pub mod ngsim;
+pub mod origin;
 pub mod prepare;
 pub mod resample;
 pub mod scene;
