@@ -14,6 +14,14 @@ fn mtft(args: &[&str]) -> Output {
         .expect("run mtft")
 }
 
+/// The `mtft.training.options` a model file records.
+fn training_options(path: &str) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let text = &meta.metadata().as_ref().unwrap()["mtft.training.options"];
+    serde_json::from_str(text).unwrap()
+}
+
 fn ok(o: Output) -> Output {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     o
@@ -63,6 +71,13 @@ fn trains_keeps_the_best_model_and_resumes() {
         err.contains("epoch 2/2") && err.contains("best model"),
         "{err}"
     );
+    // Hiding like real gaps by default: the three patterns mixed, the origin re-centred.
+    assert!(err.contains("hiding mix, origin last-observed"), "{err}");
+    let opts = training_options(&d("m.safetensors"));
+    assert_eq!(
+        (&opts["hide_pattern"], &opts["origin"]),
+        (&"mix".into(), &"last-observed".into())
+    );
     let csv = std::fs::read_to_string(d("m.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
     assert!(csv.starts_with("epoch,learning_rate,train_loss,val_loss,val_ade,val_fde,seconds"));
@@ -107,8 +122,18 @@ fn trains_keeps_the_best_model_and_resumes() {
         "1",
         "--batch-size",
         "4",
+        "--hide-pattern",
+        "uniform",
+        "--origin",
+        "current",
     ]));
     assert!(String::from_utf8_lossy(&o.stderr).contains("D = 8"));
+    let opts = training_options(&d("f.safetensors"));
+    assert_eq!(
+        (&opts["hide_pattern"], &opts["origin"]),
+        (&"uniform".into(), &"current".into()),
+        "the release's hiding"
+    );
     // The argoverse model fine-tunes as iargoverse (same L and T); a highd one cannot.
     ok(mtft(&[
         "prepare",
