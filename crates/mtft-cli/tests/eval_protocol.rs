@@ -85,11 +85,15 @@ fn close(a: f64, b: f64) {
     assert!((a - b).abs() < 1e-9, "{a} != {b}");
 }
 
-/// Two scenes at 5 Hz, T = 10 (2 s), ground truth straight ahead; predictions off by:
-///   scene 0: (3, 4) at every step          -> 5 m at every step
-///   scene 1: 0 at steps 1-5, (6, 8) at 6-10 -> 0 m, then 10 m
-fn hand_made(dir: &Path) -> (PathBuf, PathBuf) {
-    let (l, t) = (15, 10);
+/// Two highd scenes of a lone target driving 6 m per step along y (L = 15, T steps),
+/// observed where `observed(scene, step)`; and predictions off the truth by
+/// `off(scene, step)` (steps 1..=T).
+fn straight_ahead(
+    t: usize,
+    observed: impl Fn(usize, usize) -> bool,
+    off: impl Fn(usize, usize) -> (f32, f32),
+) -> (Batch, Vec<f32>) {
+    let l = 15;
     let mut b = Batch {
         history_len: l,
         future_len: t,
@@ -100,25 +104,45 @@ fn hand_made(dir: &Path) -> (PathBuf, PathBuf) {
     for s in 0..2 {
         for i in 0..l {
             b.history.extend([0.0, (i as f32 - 14.0) * 6.0]);
-            b.observed.push(u8::from(i % 3 != 0 || s == 0));
+            b.observed.push(u8::from(observed(s, i)));
         }
         b.scene_sizes.push(1);
         for k in 1..=t {
             let y = k as f32 * 6.0;
             b.future.as_mut().unwrap().extend([0.0, y]);
-            let (dx, dy) = match (s, k) {
-                (0, _) => (3.0, 4.0),
-                (_, k) if k <= 5 => (0.0, 0.0),
-                _ => (6.0, 8.0),
-            };
+            let (dx, dy) = off(s, k);
             pred.extend([dx, y + dy]);
         }
     }
     b.metadata.insert(PRESET_KEY.into(), "highd".into());
-    let (bp, pp) = (dir.join("b.safetensors"), dir.join("theirs.safetensors"));
+    (b, pred)
+}
+
+/// Writes [`straight_ahead`]'s scenes and predictions into `dir`.
+fn write_case(dir: &Path, (b, pred): (Batch, Vec<f32>), name: &str) -> (PathBuf, PathBuf) {
+    let (bp, pp) = (
+        dir.join("b.safetensors"),
+        dir.join(format!("{name}.safetensors")),
+    );
     b.write(&bp).unwrap();
-    write_prediction(&pp, &pred, t, &BTreeMap::new()).unwrap();
+    write_prediction(&pp, &pred, b.future_len, &BTreeMap::new()).unwrap();
     (bp, pp)
+}
+
+/// Two scenes at 5 Hz, T = 10 (2 s), ground truth straight ahead; predictions off by:
+///   scene 0: (3, 4) at every step          -> 5 m at every step
+///   scene 1: 0 at steps 1-5, (6, 8) at 6-10 -> 0 m, then 10 m
+fn hand_made(dir: &Path) -> (PathBuf, PathBuf) {
+    let case = straight_ahead(
+        10,
+        |s, i| i % 3 != 0 || s == 0,
+        |s, k| match (s, k) {
+            (0, _) => (3.0, 4.0),
+            (_, k) if k <= 5 => (0.0, 0.0),
+            _ => (6.0, 8.0),
+        },
+    );
+    write_case(dir, case, "theirs")
 }
 
 #[test]
@@ -552,7 +576,9 @@ fn origin_current_reproduces_the_released_tables_bit_for_bit() {
         let (want, got) = (table(&expected.join(name)), table(&out));
         assert!(!want.is_empty());
         for (key, row) in &want {
-            let ours = got.get(key).unwrap_or_else(|| panic!("{name}: no row {key:?}"));
+            let ours = got
+                .get(key)
+                .unwrap_or_else(|| panic!("{name}: no row {key:?}"));
             for (col, v) in row {
                 assert_eq!(&ours[col], v, "{name} {key:?} {col}");
             }
@@ -563,7 +589,10 @@ fn origin_current_reproduces_the_released_tables_bit_for_bit() {
         let models: std::collections::BTreeSet<_> = want.keys().map(|k| &k.1).collect();
         let extra: Vec<_> = got.keys().filter(|k| !want.contains_key(*k)).collect();
         assert_eq!(extra.len(), models.len(), "{extra:?}");
-        assert!(extra.iter().all(|k| k.0 == "last step missing"), "{extra:?}");
+        assert!(
+            extra.iter().all(|k| k.0 == "last step missing"),
+            "{extra:?}"
+        );
     }
 }
 
@@ -582,7 +611,11 @@ fn gap_scenes(recentred: bool) -> Batch {
         ..Batch::default()
     };
     for s in 0..2 {
-        let (sx, sy) = if recentred && s == 1 { (0.75, 18.0) } else { (0.0, 0.0) };
+        let (sx, sy) = if recentred && s == 1 {
+            (0.75, 18.0)
+        } else {
+            (0.0, 0.0)
+        };
         for row in 0..2 {
             for i in 0..l {
                 let d = i as f32 - 14.0;
@@ -616,8 +649,19 @@ fn the_last_observed_origin_re_centres_on_the_fourth_last_step_with_neighbours_a
     let run = |input: &Path, origin: &str, name: &str| {
         let out = dir.path().join(name);
         ok(&mtft(&args![
-            "eval", "-i", input, "-w", tiny(), "-m", "mtft,kf-cv", "--buckets", "none",
-            "--origin", origin, "-o", out
+            "eval",
+            "-i",
+            input,
+            "-w",
+            tiny(),
+            "-m",
+            "mtft,kf-cv",
+            "--buckets",
+            "none",
+            "--origin",
+            origin,
+            "-o",
+            out
         ]));
         table(&out)
     };
@@ -650,31 +694,12 @@ fn the_last_observed_origin_re_centres_on_the_fourth_last_step_with_neighbours_a
 #[test]
 fn the_last_step_missing_row_holds_the_scenes_without_their_last_step() {
     let dir = tempfile::tempdir().unwrap();
-    let (l, t) = (15, 25);
-    let mut b = Batch {
-        history_len: l,
-        future_len: t,
-        future: Some(Vec::new()),
-        ..Batch::default()
-    };
-    let mut pred = Vec::new();
-    for s in 0..2 {
-        for i in 0..l {
-            b.history.extend([0.0, (i as f32 - 14.0) * 6.0]);
-            b.observed.push(u8::from(s == 0 || i != 14));
-        }
-        b.scene_sizes.push(1);
-        for k in 1..=t {
-            let y = k as f32 * 6.0;
-            b.future.as_mut().unwrap().extend([0.0, y]);
-            let d = if s == 0 { 1.0 } else { 0.0 };
-            pred.extend([3.0 * d, y + 4.0 * d]);
-        }
-    }
-    b.metadata.insert(PRESET_KEY.into(), "highd".into());
-    let (bp, pp) = (dir.path().join("b.safetensors"), dir.path().join("p.safetensors"));
-    b.write(&bp).unwrap();
-    write_prediction(&pp, &pred, t, &BTreeMap::new()).unwrap();
+    let case = straight_ahead(
+        25,
+        |s, i| s == 0 || i != 14,
+        |s, _| if s == 0 { (3.0, 4.0) } else { (0.0, 0.0) },
+    );
+    let (bp, pp) = write_case(dir.path(), case, "p");
     let out = dir.path().join("t.csv");
     let o = mtft(&args!["eval", "-i", bp, "--predictions", pp, "-o", out]);
     ok(&o);
@@ -693,8 +718,19 @@ fn the_last_step_missing_row_holds_the_scenes_without_their_last_step() {
     let run = |pattern: &str| {
         let out = dir.path().join(format!("{pattern}.json"));
         ok(&mtft(&args![
-            "eval", "-i", bp, "-m", "cv", "--rule", "exact", "--buckets", "0-30",
-            "--hide-pattern", pattern, "-o", out
+            "eval",
+            "-i",
+            bp,
+            "-m",
+            "cv",
+            "--rule",
+            "exact",
+            "--buckets",
+            "0-30",
+            "--hide-pattern",
+            pattern,
+            "-o",
+            out
         ]));
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
@@ -749,13 +785,21 @@ fn every_pattern_hides_the_rule_s_share_and_trailing_hides_the_last_step() {
             // CV does not care where the origin is: still exact on constant speed.
             assert!(num(r, "ade") < 1e-4, "{pattern} {bucket}");
         }
-        let last = num(&t[&("last step missing".to_string(), "cv".to_string())], "scenes");
+        let last = num(
+            &t[&("last step missing".to_string(), "cv".to_string())],
+            "scenes",
+        );
         if pattern == "trailing" {
-            assert_eq!(last, bucket_scenes, "every hidden copy misses its last step");
+            assert_eq!(
+                last, bucket_scenes,
+                "every hidden copy misses its last step"
+            );
         } else {
             assert!(last < bucket_scenes, "{pattern}");
         }
         last_rows.insert(pattern, last);
     }
-    assert!(last_rows["uniform"] < last_rows["trailing"] && last_rows["mix"] < last_rows["trailing"]);
+    assert!(
+        last_rows["uniform"] < last_rows["trailing"] && last_rows["mix"] < last_rows["trailing"]
+    );
 }

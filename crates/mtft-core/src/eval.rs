@@ -7,14 +7,14 @@
 //! The rows are "as observed" (the scenes' own gaps, nothing hidden), one per bucket
 //! (by default the paper's (0,30%], (30,60%], (60,90%]), and "last step missing": the
 //! masked copies, pooled over all the other rows, whose target's last history step is
-//! not observed (hidden or a real gap), the scenes where the model is not told where the
-//! vehicle is now. It is always printed, with no scene when there is none.
+//! not observed (hidden or a real gap): the vehicle's position at the prediction time is
+//! not observed. It is always printed, with no scene when there is none.
 //!
 //! The hidden steps are placed by the [`HidePattern`] (`uniform` is the release's), and
 //! after hiding each masked copy is put in the frame of the [`Origin`]: by default
 //! re-centred on the target's last observed position ([`crate::data::origin`]);
-//! `current` keeps the release's frame, and with `uniform` it gives the release's
-//! protocol, number for number.
+//! `current` keeps the release's frame, and with `uniform` it gives the tables of the
+//! release's protocol, number for number.
 //!
 //! ## Rules
 //! * [`MaskRule::Released`]: the released test code. For the bucket `(lo, hi]`, draw
@@ -345,7 +345,11 @@ impl RowState {
                     } else {
                         0.0
                     },
-                    missing_share_min: if self.scenes > 0 { self.missing_min } else { 0.0 },
+                    missing_share_min: if self.scenes > 0 {
+                        self.missing_min
+                    } else {
+                        0.0
+                    },
                     missing_share_max: self.missing_max,
                     metrics: if self.scenes > 0 {
                         Some(self.accs[m].finish()?)
@@ -584,8 +588,10 @@ impl Evaluator {
                 let pred = model.predict(&masked, t)?;
                 self.rows[r].accs[m].add(&pred, future)?;
                 if any_last {
-                    self.last_missing.accs[m]
-                        .add(&keep_scenes(&pred, t, &last), &keep_scenes(future, t, &last))?;
+                    self.last_missing.accs[m].add(
+                        &keep_scenes(&pred, t, &last),
+                        &keep_scenes(future, t, &last),
+                    )?;
                 }
             }
         }
@@ -681,8 +687,8 @@ pub fn evaluate_predictions(
         pattern: opts.pattern,
         pattern_description: not_applied.into(),
         origin: opts.origin,
-        origin_description: "not applied (predictions were given: the scenes keep their own frames)"
-            .into(),
+        origin_description:
+            "not applied (predictions were given: the scenes keep their own frames)".into(),
         seed: opts.seed,
         preset: None,
         rate_hz,
@@ -777,11 +783,7 @@ impl EvalTable {
             self.seed
         );
         let _ = writeln!(s, "rule {}: {}", self.rule, self.rule_description);
-        let _ = writeln!(
-            s,
-            "pattern {}: {}",
-            self.pattern, self.pattern_description
-        );
+        let _ = writeln!(s, "pattern {}: {}", self.pattern, self.pattern_description);
         let _ = writeln!(s, "origin {}: {}", self.origin, self.origin_description);
         let _ = writeln!(
             s,

@@ -609,14 +609,14 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
     sub
 }
 
-/// The release's count rule ([`masking::hide_released_as`]) with the options' pattern on
+/// The release's count rule ([`masking::hide_released`]) with the options' pattern on
 /// every scene's target, drawing from the trainer's own stream, then the options' origin.
 fn hide_target_steps(batch: &mut Batch, o: &TrainOptions, rng: &mut SplitMix64) -> Result<()> {
     let l = batch.history_len;
     for range in batch.scene_ranges() {
         let row = range.start;
         let observed = &mut batch.observed[row * l..(row + 1) * l];
-        masking::hide_released_as(rng, observed, o.hide_lo, o.hide_hi, o.hide_pattern);
+        masking::hide_released(rng, observed, o.hide_lo, o.hide_hi, o.hide_pattern);
     }
     o.origin.apply(batch)
 }

@@ -4,6 +4,7 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+use mtft_core::data::masking::HidePattern;
 use mtft_core::data::prepare::{prepare, PrepareOptions};
 use mtft_core::data::scene::{self, build_scenes, keys, BuildOptions, NeighbourRule, TargetRule};
 use mtft_core::data::split::Fractions;
@@ -397,10 +398,10 @@ fn masking_touches_targets_only() {
     );
     let l = batch.history_len;
     let mut b = batch.clone();
-    let ks = masking::mask_targets_released(&mut b, 0.0, 0.9, 42);
+    let ks = masking::mask_targets_released(&mut b, 0.0, 0.9, HidePattern::Uniform, 42);
     let mut c = batch.clone();
     assert_eq!(
-        masking::mask_targets_released(&mut c, 0.0, 0.9, 42),
+        masking::mask_targets_released(&mut c, 0.0, 0.9, HidePattern::Uniform, 42),
         ks,
         "seeded"
     );
@@ -423,7 +424,7 @@ fn masking_touches_targets_only() {
         }
     }
     let mut e = batch.clone();
-    let ms = masking::mask_targets_exact(&mut e, 0.6, 0.9, 1);
+    let ms = masking::mask_targets_exact(&mut e, 0.6, 0.9, HidePattern::Uniform, 1);
     for (scene, range) in batch.scene_ranges().into_iter().enumerate() {
         let m = ms[scene].unwrap();
         let missing = e.observed[range.start * l..(range.start + 1) * l]

@@ -23,8 +23,8 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 ///   (0,30%] ...   one row per --buckets interval of the target's history
 ///   last step missing
 ///                 the masked scenes of all the rows above whose target's last history
-///                 step is not observed (hidden or a real gap), pooled: the scenes where
-///                 the model is not told where the vehicle is now
+///                 step is not observed (hidden or a real gap), pooled: the vehicle's
+///                 position at the prediction time is unknown
 /// Rules (--rule):
 ///   released      the released test code: k hidden steps drawn uniformly from
 ///                 int(L*lo) to int(L*hi)-1 (so its "(0,30%]" row hides 0-20% at L = 15);

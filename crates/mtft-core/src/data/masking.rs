@@ -95,9 +95,15 @@ impl HidePattern {
     /// One sentence for reports.
     pub fn description(self) -> &'static str {
         match self {
-            HidePattern::Uniform => "the hidden steps are drawn uniformly among the history (the release)",
-            HidePattern::Contiguous => "the hidden steps are one run of consecutive steps at a uniformly drawn place",
-            HidePattern::Trailing => "the hidden steps are the last ones of the history (the prediction time included)",
+            HidePattern::Uniform => {
+                "the hidden steps are drawn uniformly among the history (the release)"
+            }
+            HidePattern::Contiguous => {
+                "the hidden steps are one run of consecutive steps at a uniformly drawn place"
+            }
+            HidePattern::Trailing => {
+                "the hidden steps are the last ones of the history (the prediction time included)"
+            }
             HidePattern::Mix => "per scene one of uniform, contiguous and trailing, uniformly",
         }
     }
@@ -198,6 +204,7 @@ pub fn hide_count(
     let any_observed = observed.contains(&1);
     match pattern.resolve(rng) {
         HidePattern::Uniform | HidePattern::Mix => {
+            // (resolved: never Mix)
             hide_steps(rng, observed, k);
             k
         }
@@ -229,14 +236,9 @@ pub fn hide_count(
     }
 }
 
-/// The released rule on one target row with the release's pattern: returns `k`.
-pub fn hide_released(rng: &mut SplitMix64, observed: &mut [u8], lo: f64, hi: f64) -> usize {
-    hide_released_as(rng, observed, lo, hi, HidePattern::Uniform)
-}
-
 /// The released count rule on one target row with `pattern`: returns the steps in the
-/// hidden set ([`hide_count`]).
-pub fn hide_released_as(
+/// hidden set (`k`, see [`hide_count`]). `uniform` is the release's draw.
+pub fn hide_released(
     rng: &mut SplitMix64,
     observed: &mut [u8],
     lo: f64,
@@ -254,14 +256,10 @@ pub fn exact_range(history_len: usize, lo: f64, hi: f64) -> std::ops::RangeInclu
     m_min..=m_max
 }
 
-/// The exact-interval rule on one target row: returns the total of missing steps after
-/// masking, or `None` (row untouched) when the row cannot be in the bucket.
-pub fn hide_exact(rng: &mut SplitMix64, observed: &mut [u8], lo: f64, hi: f64) -> Option<usize> {
-    hide_exact_as(rng, observed, lo, hi, HidePattern::Uniform)
-}
-
-/// The exact-interval rule on one target row with `pattern` (see the module doc).
-pub fn hide_exact_as(
+/// The exact-interval rule on one target row with `pattern` (see the module doc): returns
+/// the total of missing steps after masking, or `None` (row untouched) when the row
+/// cannot be in the bucket.
+pub fn hide_exact(
     rng: &mut SplitMix64,
     observed: &mut [u8],
     lo: f64,
@@ -282,6 +280,7 @@ pub fn hide_exact_as(
     let n = visible.len();
     match pattern.resolve(rng) {
         HidePattern::Uniform | HidePattern::Mix => {
+            // (resolved: never Mix)
             for i in 0..hide {
                 let j = i + rng.below((n - i) as u64) as usize;
                 visible.swap(i, j);
@@ -321,7 +320,7 @@ pub fn mask_targets_released(
     target_rows(batch)
         .into_iter()
         .map(|row| {
-            hide_released_as(
+            hide_released(
                 &mut rng,
                 &mut batch.observed[row * l..(row + 1) * l],
                 lo,
@@ -346,7 +345,7 @@ pub fn mask_targets_exact(
     target_rows(batch)
         .into_iter()
         .map(|row| {
-            hide_exact_as(
+            hide_exact(
                 &mut rng,
                 &mut batch.observed[row * l..(row + 1) * l],
                 lo,
@@ -432,7 +431,7 @@ mod tests {
             let k = draw_hidden_count(&mut a, 15, 0.0, 0.9);
             hide_steps(&mut a, &mut x, k);
             assert_eq!(
-                hide_released_as(&mut b, &mut y, 0.0, 0.9, HidePattern::Uniform),
+                hide_released(&mut b, &mut y, 0.0, 0.9, HidePattern::Uniform),
                 k
             );
             assert_eq!(x, y);
@@ -449,7 +448,14 @@ mod tests {
             let mut o = before.clone();
             let k = hide_count(&mut rng, &mut o, 9, HidePattern::Trailing);
             assert_eq!(k, 6, "stops just after step 3");
-            assert_eq!(o, before.iter().enumerate().map(|(i, &v)| u8::from(i == 3) & v).collect::<Vec<_>>());
+            assert_eq!(
+                o,
+                before
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| u8::from(i == 3) & v)
+                    .collect::<Vec<_>>()
+            );
             let mut o = before.clone();
             let k = hide_count(&mut rng, &mut o, 9, HidePattern::Contiguous);
             // The longest run that leaves step 3 or 4 observed: 4..=9.
@@ -458,7 +464,7 @@ mod tests {
             let mut o = before.clone();
             hide_count(&mut rng, &mut o, 9, HidePattern::Mix);
             let mut o2 = before.clone();
-            let _ = hide_exact_as(&mut rng, &mut o2, 0.0, 0.9, HidePattern::Contiguous);
+            let _ = hide_exact(&mut rng, &mut o2, 0.0, 0.9, HidePattern::Contiguous);
             assert!(o2.contains(&1));
         }
     }
@@ -471,23 +477,26 @@ mod tests {
             let mut before = vec![1u8; 20];
             before[5] = 0; // a real gap inside a run stays a gap
             let mut o = before.clone();
-            let m = hide_exact_as(&mut rng, &mut o, 0.3, 0.6, HidePattern::Trailing).unwrap();
+            let m = hide_exact(&mut rng, &mut o, 0.3, 0.6, HidePattern::Trailing).unwrap();
             assert_eq!(o.iter().filter(|&&v| v == 0).count(), m);
             let h = hidden(&before, &o);
             assert_eq!(*h.last().unwrap(), 19);
             assert!((h[0]..20).all(|i| o[i] == 0), "{o:?}");
             let mut o = before.clone();
-            let m = hide_exact_as(&mut rng, &mut o, 0.3, 0.6, HidePattern::Contiguous).unwrap();
+            let m = hide_exact(&mut rng, &mut o, 0.3, 0.6, HidePattern::Contiguous).unwrap();
             assert_eq!(o.iter().filter(|&&v| v == 0).count(), m);
             let h = hidden(&before, &o);
             assert!((h[0]..=*h.last().unwrap()).all(|i| o[i] == 0), "{o:?}");
             let mut o = before.clone();
-            let m = hide_exact_as(&mut rng, &mut o, 0.3, 0.6, HidePattern::Mix).unwrap();
+            let m = hide_exact(&mut rng, &mut o, 0.3, 0.6, HidePattern::Mix).unwrap();
             assert_eq!(o.iter().filter(|&&v| v == 0).count(), m);
             used.insert(o[19] == 0 && o[18] == 0);
         }
         assert_eq!(used.len(), 2, "mix is not always trailing");
-        assert_eq!("trailing".parse::<HidePattern>().unwrap(), HidePattern::Trailing);
+        assert_eq!(
+            "trailing".parse::<HidePattern>().unwrap(),
+            HidePattern::Trailing
+        );
         assert!("x".parse::<HidePattern>().is_err());
     }
 
@@ -503,7 +512,7 @@ mod tests {
             for _ in 0..300 {
                 let mut o = vec![1u8; 15];
                 o[3] = 0; // a real gap counts
-                let m = hide_exact(&mut rng, &mut o, lo, hi).unwrap();
+                let m = hide_exact(&mut rng, &mut o, lo, hi, HidePattern::Uniform).unwrap();
                 let missing = o.iter().filter(|&&v| v == 0).count();
                 assert_eq!(missing, m);
                 let share = missing as f64 / 15.0;
@@ -516,7 +525,10 @@ mod tests {
         }
         let mut o = vec![0u8; 15];
         o[0] = 1;
-        assert_eq!(hide_exact(&mut rng, &mut o, 0.0, 0.3), None);
+        assert_eq!(
+            hide_exact(&mut rng, &mut o, 0.0, 0.3, HidePattern::Uniform),
+            None
+        );
         assert_eq!(o.iter().filter(|&&v| v == 1).count(), 1);
     }
 }

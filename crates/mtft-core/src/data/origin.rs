@@ -219,7 +219,11 @@ mod tests {
         assert_eq!(&b.history[4..6], &[0.0, 0.0]);
         assert_eq!(&b.history[0..2], &[-2.0, 0.0]);
         assert_eq!(&b.history[10..12], &[3.0, 0.0], "hidden steps move too");
-        assert_eq!(&b.history[12..14], &[-2.0, 4.0], "the neighbour moves with it");
+        assert_eq!(
+            &b.history[12..14],
+            &[-2.0, 4.0],
+            "the neighbour moves with it"
+        );
         assert_eq!(b.future.as_deref().unwrap(), &[4.0, 0.0, 5.0, 0.0]);
         assert_eq!(b.observed, before.observed);
         // Origin in log axes: (100, 200) + A * (-3, 0) with A = [[0, -1], [1, 0]].
