@@ -443,6 +443,19 @@ fn errors_are_explained() {
         .code(),
         Some(2)
     );
+    for (flag, bad) in [("--origin", "nowhere"), ("--hide-pattern", "sometimes")] {
+        let o = mtft(&args![
+            "eval",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-m",
+            "cv",
+            flag,
+            bad
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{flag}");
+        assert!(stderr(&o).contains(bad), "{}", stderr(&o));
+    }
     // Nothing to evaluate: exit code 3.
     let short = dir.path().join("short.csv");
     std::fs::write(&short, "time,id,x,y\n0.0,a,1.0,2.0\n0.1,a,2.0,2.0\n").unwrap();
