@@ -16,10 +16,27 @@ turn after a pause and a warm-up, so that a shared machine's slow spells fall on
 the times are medians over all calls, and the last column shows how far the ratio moved
 from round to round.
 
+With --train it times training steps instead: one step is forward, loss, backward and an
+Adam update of every weight, at the preset's loss (L1 plus final-step L1 for urban presets,
+MSE for highway ones), on batches of the same scenes (seeded synthetic ones, or a batch file
+with futures given by --data, say the train split of `mtft prepare`). PyTorch runs the model
+above with its weights as parameters and torch.optim.Adam, cycling through the scenes in
+order; mtft runs the steps of `mtft train` (its random hiding, rotation and decoder
+dropout included; PyTorch has none of the three, which favours PyTorch slightly) through
+the `train_steps` example, one process per round, started before its round and timed by
+itself step by step. It prints
+
+    batch size | PyTorch scenes/s | mtft scenes/s | ratio | ratio per round (lowest-highest)
+
+from the median step times (the first two steps of each turn are warm-up, not counted).
+
 Usage (installs torch if it is missing; not part of CI):
     python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20] [--rounds 5]
         [--batches 1,8,32,256] [--checkpoint models/argoverse.safetensors]
-Needs the mtft Python package (bash scripts/setup.sh builds and installs it).
+    python3 benches/compare_pytorch.py --train [--preset argoverse] [--batches 8,32] [--repeats 10]
+        [--rounds 3] [--data prepared/train.safetensors]
+The forward comparison needs the mtft Python package (bash scripts/setup.sh builds and
+installs it); --train needs `cargo build --release -p mtft-benches --example train_steps`.
 """
 import argparse
 import json
@@ -48,7 +65,9 @@ def build_torch_model(torch, weights, L, T, D=128, H=5):
     F = torch.nn.functional
 
     def t(name):
-        return torch.from_numpy(np.ascontiguousarray(weights[name], dtype=np.float32))
+        # Tensors are used as given (parameters being trained, float64 for gradient checks).
+        w = weights[name]
+        return w if torch.is_tensor(w) else torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32))
 
     def linear(prefix):
         return lambda x: F.linear(x, t(prefix + ".weight"), t(prefix + ".bias"))
@@ -163,6 +182,106 @@ def rounds_of(engines, repeats, rounds):
     return [[timed(fn, per_round) for fn in engines] for _ in range(rounds)]
 
 
+URBAN = ("argoverse", "iargoverse")
+WARMUP_STEPS = 2
+
+
+def train_scenes(args, L, T):
+    """history, observed, scene_sizes, future of the scenes both engines train on."""
+    if args.data:
+        from safetensors.numpy import load_file
+
+        data = load_file(args.data)
+        return data["history"], data["observed"], data["scene_sizes"], data["future"]
+    rng = np.random.default_rng(0)
+    count = 256
+    history, observed, sizes = make_scenes(rng, count, L)
+    speed = rng.uniform(0.5, 3.0, size=(count, 1))
+    future = np.zeros((count, T, 2), np.float32)
+    future[..., 0] = speed * np.arange(1, T + 1)[None, :]
+    return history, observed, sizes, future
+
+
+def batches_of(scenes, b):
+    """An endless cycle over the scenes in order, b at a time (numpy arrays)."""
+    history, observed, sizes, future = scenes
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    s = 0
+    while True:
+        idx = [(s + i) % len(sizes) for i in range(b)]
+        rows = np.concatenate([np.arange(starts[i], starts[i + 1]) for i in idx])
+        yield history[rows], observed[rows], sizes[idx], future[idx]
+        s = (s + b) % len(sizes)
+
+
+def torch_train_step(torch, forward, optimizer, urban, batch):
+    history, observed, sizes, future = (torch.from_numpy(np.ascontiguousarray(a)) for a in batch)
+    diff = forward(history, observed.bool(), sizes) - future
+    loss = diff.abs().mean() + diff[:, -1].abs().mean() if urban else (diff * diff).mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
+def compare_training(args, torch, L, T):
+    from safetensors.numpy import save_file
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "reference"))
+    import mtft_reference as reference
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    binary = os.path.join(here, "..", "target", "release", "examples", "train_steps")
+    if not os.path.exists(binary):
+        sys.exit(f"{binary} is missing: cargo build --release -p mtft-benches --example train_steps")
+    scenes = train_scenes(args, L, T)
+    urban = args.preset in URBAN
+    cfg = reference.Config.from_preset(args.preset)
+    weights = reference.make_weights(cfg, 0)
+    params = {k: torch.tensor(v, requires_grad=True) for k, v in weights.items()}
+    forward = build_torch_model(torch, params, L, T)
+    optimizer = torch.optim.Adam(list(params.values()), lr=1e-4)
+    per_round = max(1, math.ceil(args.repeats / args.rounds))
+    source = args.data or "seeded synthetic scenes of 9 vehicles"
+    mean_size = float(np.mean(scenes[2]))
+    print(f"training, preset {args.preset}, {source} ({mean_size:.1f} vehicles a scene), {args.threads} threads "
+          f"(torch {torch.__version__}), median of {args.repeats} steps each, in {args.rounds} rounds taking turns")
+    print(f"{'scenes':>7} | {'PyTorch scenes/s':>16} | {'mtft scenes/s':>13} | {'ratio':>6} | per round")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "scenes.safetensors")
+        history, observed, sizes, future = scenes
+        save_file({"history": history.astype(np.float32), "observed": observed.astype(np.uint8),
+                   "scene_sizes": sizes.astype(np.int64), "future": future.astype(np.float32)},
+                  path, metadata={"mtft.preset": args.preset})
+        for b in map(int, args.batches.split(",")):
+            stream = batches_of(scenes, b)
+            times = []
+            for _ in range(args.rounds):
+                time.sleep(0.5)
+                for _ in range(WARMUP_STEPS):
+                    torch_train_step(torch, forward, optimizer, urban, next(stream))
+                torch_ms = []
+                for _ in range(per_round):
+                    batch = next(stream)
+                    start = time.perf_counter()
+                    torch_train_step(torch, forward, optimizer, urban, batch)
+                    torch_ms.append(1e3 * (time.perf_counter() - start))
+                time.sleep(0.5)
+                env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
+                out = subprocess.run([binary, args.preset, str(b), str(per_round + WARMUP_STEPS), path],
+                                     check=True, capture_output=True, text=True, env=env).stdout
+                mtft_ms = json.loads(out.strip().splitlines()[-1])["step_ms"][WARMUP_STEPS:]
+                times.append((torch_ms, mtft_ms))
+            torch_rate = b / (1e-3 * float(np.median([t for tt, _ in times for t in tt])))
+            mtft_rate = b / (1e-3 * float(np.median([t for _, mt in times for t in mt])))
+            ratios = [np.median(tt) / np.median(mt) for tt, mt in times]
+            rows.append(dict(scenes=b, torch_scenes_per_s=torch_rate, mtft_scenes_per_s=mtft_rate,
+                             ratio=mtft_rate / torch_rate, round_ratios=ratios))
+            print(f"{b:>7} | {torch_rate:>16.1f} | {mtft_rate:>13.1f} | {mtft_rate / torch_rate:>5.2f}x | "
+                  f"{min(ratios):.2f}-{max(ratios):.2f}x")
+    print(json.dumps(rows))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="argoverse", choices=sorted(PRESETS))
@@ -171,15 +290,21 @@ def main():
     ap.add_argument("--rounds", type=int, default=5, help="rounds the repeats are split into, the engines taking turns")
     ap.add_argument("--batches", default="1,8,32,256")
     ap.add_argument("--checkpoint", help="a model file of the preset instead of seeded weights")
+    ap.add_argument("--train", action="store_true", help="time training steps instead of the forward pass")
+    ap.add_argument("--data", help="--train: a batch file with futures to train on (default: seeded scenes)")
     args = ap.parse_args()
 
     os.environ.setdefault("RAYON_NUM_THREADS", str(args.threads))
     ensure_torch()
     import torch
-    import mtft
 
     torch.set_num_threads(args.threads)
     L, T = PRESETS[args.preset]
+    if args.train:
+        if args.batches == "1,8,32,256":
+            args.batches = "8,32"
+        return compare_training(args, torch, L, T)
+    import mtft
     # Seeded weights by the fixture rule (fixtures/reference), saved for mtft to load.
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "reference"))
     import mtft_reference as reference

@@ -7,7 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{masked_fill, softmax_last, LayerNorm, Linear, Mode};
+use crate::nn::{masked_softmax, LayerNorm, Linear};
 
 #[derive(Clone, Debug)]
 pub struct MultiScaleAttention {
@@ -32,29 +32,23 @@ impl MultiScaleAttention {
     }
 
     /// `x [N, S, D]`, `blocked` u8 broadcastable to `[N, H, S, S]` -> `[N, H, S, D]`.
-    pub fn forward(&self, x: &Tensor, blocked: &Tensor, mode: &Mode) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, blocked: &Tensor) -> Result<Tensor> {
         let q = self.split_heads(&self.w_q.forward(x)?)?;
         let k_t = self
             .split_heads(&self.w_k.forward(x)?)?
             .transpose(2, 3)?
             .contiguous()?;
         let v = self.split_heads(&self.w_v.forward(x)?)?;
-        let scores = (q.matmul(&k_t)? / (self.hidden as f64).sqrt())?;
-        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
+        let scale = 1.0 / (self.hidden as f64).sqrt();
+        let attn = masked_softmax(&q.matmul(&k_t)?, blocked, scale)?;
         let ctx = attn.matmul(&v)?;
-        self.layer_norm.forward(&(ctx + q)?, mode)
+        self.layer_norm.forward(&(ctx + q)?)
     }
 
     /// Head 0 only, for one query row per group: `query [B, D]`, `keys [B, S, D]`,
     /// `blocked` u8 `[B, 1, S]` -> `[B, D]`. Equal to head 0 of [`Self::forward`] at
     /// the query row, since heads do not mix before the layer norm.
-    pub fn forward_head0(
-        &self,
-        query: &Tensor,
-        keys: &Tensor,
-        blocked: &Tensor,
-        mode: &Mode,
-    ) -> Result<Tensor> {
+    pub fn forward_head0(&self, query: &Tensor, keys: &Tensor, blocked: &Tensor) -> Result<Tensor> {
         let d = self.hidden;
         let q = self.w_q.rows(d)?.forward(query)?.unsqueeze(1)?; // [B, 1, D]
         let k_t = self
@@ -64,10 +58,9 @@ impl MultiScaleAttention {
             .transpose(1, 2)?
             .contiguous()?; // [B, D, S]
         let v = self.w_v.rows(d)?.forward(keys)?; // [B, S, D]
-        let scores = (q.matmul(&k_t)? / (d as f64).sqrt())?;
-        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
+        let attn = masked_softmax(&q.matmul(&k_t)?, blocked, 1.0 / (d as f64).sqrt())?;
         let ctx = attn.matmul(&v)?;
-        self.layer_norm.forward(&(ctx + q)?, mode)?.squeeze(1)
+        self.layer_norm.forward(&(ctx + q)?)?.squeeze(1)
     }
 
     /// `[N, S, H*D]` -> `[N, H, S, D]` (head h takes features h*D .. h*D+D-1).

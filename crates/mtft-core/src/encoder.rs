@@ -6,7 +6,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::attention::MultiScaleAttention;
-use crate::nn::{LayerNorm, Linear, Mode};
+use crate::nn::{LayerNorm, Linear};
 
 /// Passes of the shared encoder layer.
 pub const PASSES: usize = 4;
@@ -28,9 +28,9 @@ impl FeedForward {
     }
 
     /// `LN(Linear2(relu(Linear1(y))) + y)`.
-    fn forward(&self, y: &Tensor, mode: &Mode) -> Result<Tensor> {
+    fn forward(&self, y: &Tensor) -> Result<Tensor> {
         let z = self.linear2.forward(&self.linear1.forward(y)?.relu()?)?;
-        self.layer_norm.forward(&(z + y)?, mode)
+        self.layer_norm.forward(&(z + y)?)
     }
 }
 
@@ -57,18 +57,17 @@ impl TemporalEncoder {
     }
 
     /// Embedded history `[N, L, D]` and observation mask `[N, H, L, L]` -> `R_m [N, H, L, D]`.
-    pub fn forward(&self, embedded: &Tensor, observation: &Tensor, mode: &Mode) -> Result<Tensor> {
+    pub fn forward(&self, embedded: &Tensor, observation: &Tensor) -> Result<Tensor> {
         let mut x = embedded.clone();
         for _ in 1..PASSES {
-            x = self.merge_heads(&self.layer(&x, observation, mode)?)?;
+            x = self.merge_heads(&self.layer(&x, observation)?)?;
         }
-        self.layer(&x, observation, mode)
+        self.layer(&x, observation)
     }
 
     /// One pass of `TempEL`: `[N, L, D]` -> `[N, H, L, D]`.
-    fn layer(&self, x: &Tensor, observation: &Tensor, mode: &Mode) -> Result<Tensor> {
-        self.ffn
-            .forward(&self.self_attn.forward(x, observation, mode)?, mode)
+    fn layer(&self, x: &Tensor, observation: &Tensor) -> Result<Tensor> {
+        self.ffn.forward(&self.self_attn.forward(x, observation)?)
     }
 
     /// `[N, H, L, D]` -> `enc_l2` of the heads concatenated per step (head-major) -> `[N, L, D]`.

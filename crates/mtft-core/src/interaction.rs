@@ -12,7 +12,6 @@ use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::attention::MultiScaleAttention;
-use crate::nn::Mode;
 
 /// Where each scene's rows are in the batch, as index tensors built once per batch.
 #[derive(Clone, Debug)]
@@ -68,14 +67,13 @@ impl Interaction {
     }
 
     /// Temporal features `e_temp [N, D]` -> `v_tar [B, D]`.
-    pub fn forward(&self, e_temp: &Tensor, index: &SceneIndex, mode: &Mode) -> Result<Tensor> {
+    pub fn forward(&self, e_temp: &Tensor, index: &SceneIndex) -> Result<Tensor> {
         let d = e_temp.dim(1)?;
         let query = e_temp.index_select(&index.targets, 0)?;
         let keys =
             e_temp
                 .index_select(&index.members, 0)?
                 .reshape((index.scenes, index.max_size, d))?;
-        self.attention
-            .forward_head0(&query, &keys, &index.padding, mode)
+        self.attention.forward_head0(&query, &keys, &index.padding)
     }
 }

@@ -23,6 +23,7 @@ pub mod encoder;
 pub mod error;
 pub mod eval;
 pub mod foxglove;
+pub mod fused;
 pub mod heading;
 pub mod infer;
 pub mod interaction;

@@ -220,15 +220,14 @@ impl Mtft {
                     &history.narrow(0, start, len)?,
                     &masks.observation.narrow(0, start, len)?,
                     &masks.continuity.narrow(0, start, len)?,
-                    &Mode::Eval,
                 )
             };
             let (a, b) = rayon::join(|| part(0, half), || part(half, n - half));
             Tensor::cat(&[a?, b?], 0)?
         } else {
-            self.temporal(history, &masks.observation, &masks.continuity, mode)?
+            self.temporal(history, &masks.observation, &masks.continuity)?
         };
-        let v_tar = self.interaction.forward(&e_temp, &inputs.scenes, mode)?;
+        let v_tar = self.interaction.forward(&e_temp, &inputs.scenes)?;
         let prediction = self.decoder.forward(&v_tar, mode)?;
         Ok(Outputs {
             prediction,
@@ -244,13 +243,12 @@ impl Mtft {
         history: &Tensor,
         observation: &Tensor,
         continuity: &Tensor,
-        mode: &Mode,
     ) -> candle_core::Result<Tensor> {
         let embedded = self
             .enc_l1
             .forward(history)?
             .broadcast_add(&self.positional)?;
-        let r_m = self.encoder.forward(&embedded, observation, mode)?;
+        let r_m = self.encoder.forward(&embedded, observation)?;
         let rows = match &self.fusion {
             Some(fusion) => fusion.forward(&r_m, continuity)?,
             None => self.encoder.merge_heads(&r_m)?,

@@ -1,15 +1,14 @@
 //! Small building blocks shared by the layers: a Linear that flattens leading axes,
-//! layer norm and softmax in a fused (inference) or differentiable (training) form,
-//! and the seeded dropout.
+//! layer norm and the masked softmax ([`crate::fused`], one op each with its own backward
+//! pass), and the seeded dropout.
 //!
 //! candle's fused `softmax_last_dim` and `layer_norm` have no backward pass: a gradient
-//! through them silently vanishes (STACK.md). [`Mode`] picks the fused kernels for
-//! inference and the composed, differentiable ones for training; both compute the same
-//! function.
+//! through them silently vanishes (so they are not used here).
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::fused;
 use crate::rng::SplitMix64;
 
 /// Inference, or training with dropout drawn from a seeded stream.
@@ -109,33 +108,16 @@ impl LayerNorm {
         })
     }
 
-    pub fn forward(&self, x: &Tensor, mode: &Mode) -> Result<Tensor> {
-        if mode.is_train() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, Self::EPS)
-        } else {
-            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, Self::EPS)
-        }
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        fused::layer_norm(x, &self.weight, &self.bias, f64::from(Self::EPS))
     }
 }
 
-/// Softmax over the last axis.
-pub fn softmax_last(x: &Tensor, mode: &Mode) -> Result<Tensor> {
-    if mode.is_train() {
-        candle_nn::ops::softmax(x, D::Minus1)
-    } else {
-        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
-    }
-}
-
-/// Replaces the scores at blocked places (mask != 0) by -1e9, as the released model's
+/// `softmax(scores * scale)` over the last axis with the scores at blocked places
+/// (`blocked != 0`, u8 of the scores' shape) replaced by -1e9, as the released model's
 /// `masked_fill_`: a row with every key blocked becomes uniform, never NaN.
-pub fn masked_fill(scores: &Tensor, blocked: &Tensor) -> Result<Tensor> {
-    let fill = Tensor::new(-1e9f32, scores.device())?
-        .to_dtype(scores.dtype())?
-        .broadcast_as(scores.shape())?;
-    blocked
-        .broadcast_as(scores.shape())?
-        .where_cond(&fill, scores)
+pub fn masked_softmax(scores: &Tensor, blocked: &Tensor, scale: f64) -> Result<Tensor> {
+    fused::masked_softmax(scores, blocked, scale)
 }
 
 pub fn leaky_relu(x: &Tensor) -> Result<Tensor> {

@@ -161,11 +161,13 @@ pub struct Evaluation {
     pub fde: f64,
 }
 
-/// Adam as torch.optim.Adam (betas 0.9, 0.999, eps 1e-8, no weight decay).
+/// Adam as torch.optim.Adam (betas 0.9, 0.999, eps 1e-8, no weight decay), on plain
+/// buffers: one pass over each weight, its gradient and its moments (as candle ops, the
+/// update was a dozen passes, each allocating a new tensor the size of `enc_l3`).
 #[derive(Debug)]
 struct Adam {
-    m: HashMap<String, Tensor>,
-    v: HashMap<String, Tensor>,
+    m: HashMap<String, Vec<f32>>,
+    v: HashMap<String, Vec<f32>>,
     step: u64,
 }
 
@@ -174,49 +176,55 @@ impl Adam {
     const B2: f64 = 0.999;
     const EPS: f64 = 1e-8;
 
-    fn new(vars: &BTreeMap<String, Var>) -> Result<Self> {
-        let zeros = |v: &Var| v.zeros_like();
-        Ok(Adam {
-            m: vars
-                .iter()
-                .map(|(k, v)| Ok((k.clone(), zeros(v)?)))
-                .collect::<Result<_>>()?,
-            v: vars
-                .iter()
-                .map(|(k, v)| Ok((k.clone(), zeros(v)?)))
-                .collect::<Result<_>>()?,
+    fn new(vars: &BTreeMap<String, Var>) -> Self {
+        let zeros = || -> HashMap<String, Vec<f32>> {
+            vars.iter()
+                .map(|(k, v)| (k.clone(), vec![0.0; v.elem_count()]))
+                .collect()
+        };
+        Adam {
+            m: zeros(),
+            v: zeros(),
             step: 0,
-        })
+        }
     }
 
-    /// One step. With `fan_in_base = Some(D)` a weight matrix with more than D inputs
-    /// takes the learning rate times D / inputs ([`TrainOptions::lr_fan_in`]).
+    /// One step with the gradient `grad(name)` of each weight (None: the weight gets
+    /// none, as the unused `enc_l5`, and stays as it is). With `fan_in_base = Some(D)` a
+    /// weight matrix with more than D inputs takes the learning rate times D / inputs
+    /// ([`TrainOptions::lr_fan_in`]).
     fn update(
         &mut self,
         vars: &BTreeMap<String, Var>,
-        grads: &GradStore,
+        grad: &mut dyn FnMut(&str, &Var) -> Result<Option<Vec<f32>>>,
         lr: f64,
         fan_in_base: Option<usize>,
     ) -> Result<()> {
         self.step += 1;
+        // torch's order of operations: m and v updated in place, then
+        // w -= (lr / c1) m / (sqrt(v) / sqrt(c2) + eps).
         let c1 = 1.0 - Self::B1.powi(self.step as i32);
-        let c2 = 1.0 - Self::B2.powi(self.step as i32);
+        let c2_sqrt = (1.0 - Self::B2.powi(self.step as i32)).sqrt();
+        let (b1, b2, eps) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32);
         for (name, var) in vars {
-            // Unused tensors (enc_l5) get no gradient and stay as they are.
-            let Some(g) = grads.get(var.as_tensor()) else {
+            let Some(g) = grad(name, var)? else {
                 continue;
             };
-            let m = ((&self.m[name] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
-            let v = ((&self.v[name] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
-            let denom = ((&v / c2)?.sqrt()? + Self::EPS)?;
-            let delta = ((&m / c1)? / denom)?;
             let scale = match (fan_in_base, var.dims()) {
                 (Some(base), &[_, inputs]) if inputs > base => base as f64 / inputs as f64,
                 _ => 1.0,
             };
-            var.set(&(var.as_tensor() - (delta * (lr * scale))?)?)?;
-            self.m.insert(name.clone(), m);
-            self.v.insert(name.clone(), v);
+            let step_size = (lr * scale / c1) as f32;
+            let c2_sqrt = c2_sqrt as f32;
+            let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let m = self.m.get_mut(name).expect("moments of every weight");
+            let v = self.v.get_mut(name).expect("moments of every weight");
+            for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(&g) {
+                *m += (1.0 - b1) * (g - *m);
+                *v = *v * b2 + (1.0 - b2) * g * g;
+                *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
+            }
+            var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?)?;
         }
         Ok(())
     }
@@ -292,7 +300,7 @@ impl Trainer {
         )?;
         Ok(Trainer {
             config: config.clone(),
-            adam: Adam::new(&vars)?,
+            adam: Adam::new(&vars),
             rng: SplitMix64::named(options.seed, "training"),
             options,
             vars,
@@ -334,30 +342,79 @@ impl Trainer {
             } else if self.options.rotate {
                 rotate_scenes(&mut sub, &mut self.rng);
             }
-            let inputs = self
-                .model
-                .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
-            let out = self
-                .model
-                .forward(&inputs, &mut Mode::Train(&mut self.rng))?;
-            let future = future_tensor(&sub)?;
-            let loss = loss(self.options.loss, &out.prediction, &future)?;
-            let value = f64::from(loss.to_scalar::<f32>()?);
-            if !value.is_finite() {
-                return Err(Error::Input(format!(
-                    "the training loss became {value} at epoch {}; lower the learning rate",
-                    self.epoch + 1
-                )));
-            }
-            let grads = loss.backward()?;
-            let base = self.options.lr_fan_in.then_some(self.config.hidden);
-            self.adam.update(&self.vars, &grads, lr, base)?;
+            let value = self.step(&sub, lr)?;
             sum += value * chunk.len() as f64;
             count += chunk.len();
             progress(count, order.len(), sum / count as f64);
         }
         self.epoch += 1;
         Ok(sum / count.max(1) as f64)
+    }
+
+    /// One optimiser step on a batch as given (already hidden, rotated or aligned):
+    /// forward in training mode, backward, Adam at learning rate `lr`. Returns the loss.
+    pub fn step(&mut self, batch: &Batch, lr: f64) -> Result<f64> {
+        let (value, grads) = self.loss_and_gradients(batch)?;
+        if !value.is_finite() {
+            return Err(Error::Input(format!(
+                "the training loss became {value} at epoch {}; lower the learning rate",
+                self.epoch + 1
+            )));
+        }
+        let base = self.options.lr_fan_in.then_some(self.config.hidden);
+        let mut grad = |_: &str, var: &Var| -> Result<Option<Vec<f32>>> {
+            Ok(match grads.get(var.as_tensor()) {
+                Some(g) => Some(g.flatten_all()?.to_vec1::<f32>()?),
+                None => None,
+            })
+        };
+        self.adam.update(&self.vars, &mut grad, lr, base)?;
+        Ok(value)
+    }
+
+    /// One Adam step with given gradients by tensor name (a weight not named stays as it
+    /// is), for checks against other implementations of the optimiser.
+    pub fn apply_gradients(&mut self, grads: &HashMap<String, Vec<f32>>, lr: f64) -> Result<()> {
+        let base = self.options.lr_fan_in.then_some(self.config.hidden);
+        let mut grad = |name: &str, var: &Var| -> Result<Option<Vec<f32>>> {
+            match grads.get(name) {
+                Some(g) if g.len() != var.elem_count() => Err(Error::Input(format!(
+                    "gradient of {name}: {} values for {:?}",
+                    g.len(),
+                    var.dims()
+                ))),
+                g => Ok(g.cloned()),
+            }
+        };
+        self.adam.update(&self.vars, &mut grad, lr, base)
+    }
+
+    /// The training loss of a batch as given and its gradient with respect to every
+    /// weight (training mode: dropout draws from the trainer's generator).
+    fn loss_and_gradients(&mut self, batch: &Batch) -> Result<(f64, GradStore)> {
+        let inputs = self
+            .model
+            .inputs(&batch.history, &batch.observed, &batch.scene_sizes)?;
+        let out = self
+            .model
+            .forward(&inputs, &mut Mode::Train(&mut self.rng))?;
+        let future = future_tensor(batch)?;
+        let loss = loss(self.options.loss, &out.prediction, &future)?;
+        let value = f64::from(loss.to_scalar::<f32>()?);
+        Ok((value, loss.backward()?))
+    }
+
+    /// [`Trainer::loss_and_gradients`] by tensor name (weights that get no gradient, such
+    /// as the unused `enc_l5`, are left out), for checks against other implementations.
+    pub fn gradients(&mut self, batch: &Batch) -> Result<(f64, HashMap<String, Vec<f32>>)> {
+        let (value, grads) = self.loss_and_gradients(batch)?;
+        let mut named = HashMap::new();
+        for (name, var) in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                named.insert(name.clone(), g.flatten_all()?.to_vec1::<f32>()?);
+            }
+        }
+        Ok((value, named))
     }
 
     /// The scenes of the next epoch: the next `epoch_scenes` of the current shuffled
@@ -445,22 +502,19 @@ impl Trainer {
     /// Writes everything needed to resume: weights, Adam moments, epoch, generator.
     pub fn save_state(&self, path: &Path) -> Result<()> {
         let mut raw = Vec::new();
-        for (prefix, map) in [
-            ("weight", self.tensors()),
-            ("adam_m", self.adam.m.clone()),
-            ("adam_v", self.adam.v.clone()),
-        ] {
-            for (name, t) in map {
-                let data = t
-                    .flatten_all()?
-                    .to_vec1::<f32>()?
-                    .iter()
-                    .flat_map(|v| v.to_le_bytes())
-                    .collect();
+        let le_bytes = |v: &[f32]| v.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>();
+        for (name, var) in &self.vars {
+            let dims = var.dims().to_vec();
+            let w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            for (prefix, data) in [
+                ("weight", le_bytes(&w)),
+                ("adam_m", le_bytes(&self.adam.m[name])),
+                ("adam_v", le_bytes(&self.adam.v[name])),
+            ] {
                 raw.push((
                     format!("{prefix}/{name}"),
                     safetensors::Dtype::F32,
-                    t.dims().to_vec(),
+                    dims.clone(),
                     data,
                 ));
             }
@@ -511,8 +565,23 @@ impl Trainer {
         let weights = part("weight/");
         weights::check(path, &weights, &state.config)?;
         let mut trainer = Trainer::from_tensors(&state.config, options, weights)?;
-        trainer.adam.m = part("adam_m/");
-        trainer.adam.v = part("adam_v/");
+        for (prefix, moments) in [
+            ("adam_m/", &mut trainer.adam.m),
+            ("adam_v/", &mut trainer.adam.v),
+        ] {
+            for (name, t) in part(prefix) {
+                let expected = moments.get(&name).map(Vec::len);
+                if expected != Some(t.elem_count()) {
+                    return Err(bad(format!(
+                        "{prefix}{name}: not a moment of the model's weights"
+                    )));
+                }
+                moments.insert(
+                    name,
+                    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?,
+                );
+            }
+        }
         trainer.adam.step = state.adam_step;
         trainer.rng = SplitMix64::new(state.rng);
         trainer.order = state.order;
