@@ -13,6 +13,8 @@ use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
 };
 
+use crate::matmul::{matmul_on, Mat, MatMut};
+
 /// `LN(x) * weight + bias` over the last axis of `x`.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
@@ -20,6 +22,13 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
         &bias.contiguous()?,
         LayerNormOp { eps },
     )
+}
+
+/// `x W^T + b` over the last axis of `x` (any rank), `W [out, in]` as stored: one op
+/// instead of a reshape, a product, a broadcast, an addition and a reshape.
+pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, LinearOp)
 }
 
 /// `softmax(masked(scores * scale))` over the last axis, where `masked` replaces the
@@ -169,6 +178,94 @@ fn grad_tensors<T: WithDType>([dx, dw, db]: [Vec<T>; 3], x: &Tensor) -> Result<G
         Some(Tensor::from_vec(dw, d, x.device())?),
         Some(Tensor::from_vec(db, d, x.device())?),
     ))
+}
+
+struct LinearOp;
+
+impl LinearOp {
+    /// `y [rows, out]` for `x [rows, in]`, in f64 (the gradient checks) by plain loops.
+    fn forward_f64(x: &[f64], w: &[f64], b: &[f64]) -> Vec<f64> {
+        let (out, inputs) = (b.len(), w.len() / b.len());
+        let mut y = Vec::with_capacity(x.len() / inputs * out);
+        for row in x.chunks_exact(inputs) {
+            y.extend(
+                w.chunks_exact(inputs)
+                    .zip(b)
+                    .map(|(w, &b)| b + row.iter().zip(w).map(|(x, w)| x * w).sum::<f64>()),
+            );
+        }
+        y
+    }
+
+    fn forward_f32(x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+        let (out, inputs) = (b.len(), w.len() / b.len());
+        let rows = x.len() / inputs;
+        let mut y = Vec::with_capacity(rows * out);
+        for _ in 0..rows {
+            y.extend_from_slice(b);
+        }
+        if rows > 0 {
+            matmul_on(
+                MatMut::new(&mut y, rows, out, out),
+                Mat::new(x, rows, inputs, inputs),
+                Mat::new(w, out, inputs, inputs).t(),
+                true,
+                candle_core::utils::get_num_threads(),
+            );
+        }
+        y
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "mtft-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (w_dims, x_dims) = (l2.dims(), l1.dims());
+        let out = l3.shape().elem_count();
+        if w_dims.len() != 2 || w_dims[0] != out || x_dims.last() != Some(&w_dims[1]) {
+            bail!("linear: x {x_dims:?}, W {w_dims:?}, b [{out}]");
+        }
+        let y = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(Self::forward_f32(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(Self::forward_f64(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+            )),
+            _ => bail!("linear: f32 or f64 only"),
+        };
+        let mut dims = x_dims.to_vec();
+        *dims.last_mut().expect("rank >= 1") = out;
+        Ok((y, Shape::from(dims)))
+    }
+
+    /// `dx = dy W`, `dW = dy^T x`, `db = sum of dy's rows`, as candle products of detached
+    /// tensors (no graph of their own).
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Grads3> {
+        let (out, inputs) = w.dims2()?;
+        let rows = x.elem_count() / inputs;
+        let dy = dy.detach().contiguous()?.reshape((rows, out))?;
+        let x2 = x.detach().reshape((rows, inputs))?;
+        let dx = dy.matmul(&w.detach())?.reshape(x.shape())?;
+        let dw = dy.t()?.matmul(&x2)?;
+        let db = dy.sum(0)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
 }
 
 struct MaskedSoftmax {
@@ -333,6 +430,40 @@ mod tests {
         for v in [&x, &w, &b] {
             close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-10);
         }
+    }
+
+    #[test]
+    fn linear_and_its_gradients_match_the_composed_op() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, 4), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f64, 1.0, (5, 4), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f64, 1.0, (2, 3, 5), &dev).unwrap();
+        let ours = linear(&x, &w, &b).unwrap();
+        let theirs = x
+            .broadcast_matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap();
+        close(&ours, &theirs, 1e-12);
+        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (theirs * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in [&x, &w, &b] {
+            close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-10);
+        }
+        // f32 goes through gemm.
+        let to32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        let y32 = linear(&to32(&x), &to32(&w), &to32(&b)).unwrap();
+        close(
+            &y32.to_dtype(DType::F64).unwrap(),
+            &linear(&x, &w, &b).unwrap(),
+            1e-5,
+        );
     }
 
     #[test]

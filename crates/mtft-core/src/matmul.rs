@@ -86,6 +86,12 @@ impl<'a> MatMut<'a> {
 /// `c = a b`, or `c += a b` with `accumulate`. Single-threaded: the callers split work
 /// between threads themselves.
 pub fn matmul(c: MatMut, a: Mat, b: Mat, accumulate: bool) {
+    matmul_on(c, a, b, accumulate, 1);
+}
+
+/// [`matmul`] with gemm sharing the product out between `threads` threads of the current
+/// rayon pool (for callers that do not split the work themselves).
+pub fn matmul_on(c: MatMut, a: Mat, b: Mat, accumulate: bool, threads: usize) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert!(
         b.rows == k && c.rows == m && c.cols == n,
@@ -120,7 +126,11 @@ pub fn matmul(c: MatMut, a: Mat, b: Mat, accumulate: bool) {
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
         );
     }
 }

@@ -76,11 +76,11 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim.max(1);
-        let weight_t = if self.transposed {
-            self.weight.clone()
-        } else {
-            self.weight.t()?
-        };
+        if !self.transposed {
+            // A weight being trained: one op with its own backward pass.
+            return fused::linear(x, &self.weight, &self.bias);
+        }
+        let weight_t = self.weight.clone();
         let y = x
             .reshape((rows, in_dim))?
             .matmul(&weight_t)?
