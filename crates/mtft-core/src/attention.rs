@@ -7,6 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::fused;
 use crate::nn::{masked_softmax, LayerNorm, Linear};
 
 #[derive(Clone, Debug)]
@@ -31,18 +32,13 @@ impl MultiScaleAttention {
         })
     }
 
-    /// `x [N, S, D]`, `blocked` u8 broadcastable to `[N, H, S, S]` -> `[N, H, S, D]`.
+    /// `x [N, S, D]`, `blocked` u8 `[N, H, S, S]` -> `[N, H, S, D]`.
     pub fn forward(&self, x: &Tensor, blocked: &Tensor) -> Result<Tensor> {
-        let q = self.split_heads(&self.w_q.forward(x)?)?;
-        let k_t = self
-            .split_heads(&self.w_k.forward(x)?)?
-            .transpose(2, 3)?
-            .contiguous()?;
-        let v = self.split_heads(&self.w_v.forward(x)?)?;
-        let scale = 1.0 / (self.hidden as f64).sqrt();
-        let attn = masked_softmax(&q.matmul(&k_t)?, blocked, scale)?;
-        let ctx = attn.matmul(&v)?;
-        self.layer_norm.forward(&(ctx + q)?)
+        let q = self.w_q.forward(x)?;
+        let k = self.w_k.forward(x)?;
+        let v = self.w_v.forward(x)?;
+        let ctx_q = fused::attention(&q, &k, &v, blocked, self.heads)?;
+        self.layer_norm.forward(&ctx_q)
     }
 
     /// Head 0 only, for one query row per group: `query [B, D]`, `keys [B, S, D]`,
@@ -61,13 +57,5 @@ impl MultiScaleAttention {
         let attn = masked_softmax(&q.matmul(&k_t)?, blocked, 1.0 / (d as f64).sqrt())?;
         let ctx = attn.matmul(&v)?;
         self.layer_norm.forward(&(ctx + q)?)?.squeeze(1)
-    }
-
-    /// `[N, S, H*D]` -> `[N, H, S, D]` (head h takes features h*D .. h*D+D-1).
-    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, s, _) = x.dims3()?;
-        x.reshape((n, s, self.heads, self.hidden))?
-            .transpose(1, 2)?
-            .contiguous()
     }
 }

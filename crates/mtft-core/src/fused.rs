@@ -13,6 +13,8 @@ use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, WithDType,
 };
 
+use rayon::prelude::*;
+
 use crate::matmul::{matmul_on, Mat, MatMut};
 
 /// `LN(x) * weight + bias` over the last axis of `x`.
@@ -22,6 +24,37 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
         &bias.contiguous()?,
         LayerNormOp { eps },
     )
+}
+
+/// Multi-scale attention's core for `q`, `k`, `v` `[N, S, H*D]` as the projections give
+/// them (head h in features h*D .. h*D+D-1) and `blocked` u8 `[N, H, S, S]`:
+/// `softmax(masked(q k^T / sqrt(D))) v + q` per head, `[N, H, S, D]`. One op instead of
+/// the head split's copies, the two batched products of S x S blocks, the softmax and the
+/// residual; the vehicles are shared between the threads.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    blocked: &Tensor,
+    heads: usize,
+) -> Result<Tensor> {
+    let (n, s, width) = q.dims3()?;
+    if blocked.dims() != [n, heads, s, s] || blocked.dtype() != DType::U8 || width % heads != 0 {
+        bail!(
+            "attention: mask {:?} {:?} for queries {:?} and {heads} heads",
+            blocked.dtype(),
+            blocked.dims(),
+            q.dims()
+        );
+    }
+    let op = Attention {
+        blocked: values::<u8>(blocked)?,
+        heads,
+        steps: s,
+        hidden: width / heads,
+    };
+    q.contiguous()?
+        .apply_op3(&k.contiguous()?, &v.contiguous()?, op)
 }
 
 /// `x W^T + b` over the last axis of `x` (any rank), `W [out, in]` as stored: one op
@@ -180,6 +213,240 @@ fn grad_tensors<T: WithDType>([dx, dw, db]: [Vec<T>; 3], x: &Tensor) -> Result<G
     ))
 }
 
+struct Attention {
+    /// `[N, H, S, S]`, 1 = blocked.
+    blocked: Vec<u8>,
+    heads: usize,
+    steps: usize,
+    hidden: usize,
+}
+
+impl Attention {
+    /// The attention weights of query step `a` at head `h` of one vehicle (`q`, `k` its
+    /// `[S, H*D]` rows), into `p`.
+    fn weights<T: WithDType>(
+        &self,
+        q: &[T],
+        k: &[T],
+        keys: &[u8],
+        a: usize,
+        h: usize,
+        p: &mut [T],
+    ) {
+        let (d, width) = (self.hidden, self.heads * self.hidden);
+        let scale = 1.0 / (d as f64).sqrt();
+        let qa = &q[a * width + h * d..][..d];
+        let mut max = f64::NEG_INFINITY;
+        for (b, (p, &key)) in p.iter_mut().zip(keys).enumerate() {
+            if key == 0 {
+                let kb = &k[b * width + h * d..][..d];
+                let score = qa
+                    .iter()
+                    .zip(kb)
+                    .fold(T::zero(), |acc, (&x, &y)| acc + x * y)
+                    .to_f64()
+                    * scale;
+                max = max.max(score);
+                *p = T::from_f64(score);
+            }
+        }
+        if max == f64::NEG_INFINITY {
+            p.fill(T::from_f64(1.0 / p.len() as f64));
+            return;
+        }
+        let mut sum = 0.0;
+        for (p, &key) in p.iter_mut().zip(keys) {
+            let e = if key == 0 {
+                (p.to_f64() - max).exp()
+            } else {
+                0.0
+            };
+            sum += e;
+            *p = T::from_f64(e);
+        }
+        p.iter_mut()
+            .for_each(|p| *p = T::from_f64(p.to_f64() / sum));
+    }
+
+    /// One vehicle's output `[H, S, D]` from its `q`, `k`, `v` `[S, H*D]`.
+    fn forward_one<T: WithDType>(&self, q: &[T], k: &[T], v: &[T], blocked: &[u8], out: &mut [T]) {
+        let (s, d, width) = (self.steps, self.hidden, self.heads * self.hidden);
+        let mut p = vec![T::zero(); s];
+        for h in 0..self.heads {
+            for a in 0..s {
+                self.weights(q, k, &blocked[(h * s + a) * s..][..s], a, h, &mut p);
+                let o = &mut out[(h * s + a) * d..][..d];
+                o.copy_from_slice(&q[a * width + h * d..][..d]);
+                for (b, &w) in p.iter().enumerate() {
+                    if w != T::zero() {
+                        let vb = &v[b * width + h * d..][..d];
+                        o.iter_mut().zip(vb).for_each(|(o, &x)| *o += w * x);
+                    }
+                }
+            }
+        }
+    }
+
+    /// One vehicle's `dq`, `dk`, `dv` `[S, H*D]` from its inputs and the output's gradient
+    /// `dout [H, S, D]`.
+    #[allow(clippy::too_many_arguments)]
+    fn backward_one<T: WithDType>(
+        &self,
+        (q, k, v): (&[T], &[T], &[T]),
+        blocked: &[u8],
+        dout: &[T],
+        dq: &mut [T],
+        dk: &mut [T],
+        dv: &mut [T],
+    ) {
+        let (s, d, width) = (self.steps, self.hidden, self.heads * self.hidden);
+        let scale = T::from_f64(1.0 / (d as f64).sqrt());
+        let (mut p, mut dp) = (vec![T::zero(); s], vec![T::zero(); s]);
+        for h in 0..self.heads {
+            for a in 0..s {
+                let keys = &blocked[(h * s + a) * s..][..s];
+                self.weights(q, k, keys, a, h, &mut p);
+                let g = &dout[(h * s + a) * d..][..d];
+                // The residual, and dv_b += p_b g.
+                let at = a * width + h * d;
+                dq[at..at + d].iter_mut().zip(g).for_each(|(x, &y)| *x += y);
+                for (b, (&w, dp)) in p.iter().zip(dp.iter_mut()).enumerate() {
+                    let vb = &v[b * width + h * d..][..d];
+                    *dp = g
+                        .iter()
+                        .zip(vb)
+                        .fold(T::zero(), |acc, (&x, &y)| acc + x * y);
+                    if w != T::zero() {
+                        let dvb = &mut dv[b * width + h * d..][..d];
+                        dvb.iter_mut().zip(g).for_each(|(x, &y)| *x += w * y);
+                    }
+                }
+                if keys.iter().all(|&key| key != 0) {
+                    continue; // uniform whatever the scores: no gradient through them
+                }
+                let inner = p
+                    .iter()
+                    .zip(&dp)
+                    .fold(T::zero(), |acc, (&w, &g)| acc + w * g);
+                for (b, (&w, &g)) in p.iter().zip(&dp).enumerate() {
+                    if w == T::zero() {
+                        continue;
+                    }
+                    let ds = scale * w * (g - inner);
+                    let (qa, kb) = (a * width + h * d, b * width + h * d);
+                    for j in 0..d {
+                        dq[qa + j] += ds * k[kb + j];
+                        dk[kb + j] += ds * q[qa + j];
+                    }
+                }
+            }
+        }
+    }
+
+    fn forward<T: WithDType>(&self, q: &[T], k: &[T], v: &[T]) -> Vec<T> {
+        let (s, width) = (self.steps, self.heads * self.hidden);
+        let mut out = vec![T::zero(); q.len()];
+        out.par_chunks_mut(s * width)
+            .zip(
+                q.par_chunks(s * width)
+                    .zip(k.par_chunks(s * width))
+                    .zip(v.par_chunks(s * width)),
+            )
+            .zip(self.blocked.par_chunks(self.heads * s * s))
+            .for_each(|((out, ((q, k), v)), blocked)| self.forward_one(q, k, v, blocked, out));
+        out
+    }
+
+    fn backward<T: WithDType>(&self, q: &[T], k: &[T], v: &[T], dout: &[T]) -> [Vec<T>; 3] {
+        let (s, width) = (self.steps, self.heads * self.hidden);
+        let len = s * width;
+        let (mut dq, mut dk, mut dv) = (
+            vec![T::zero(); q.len()],
+            vec![T::zero(); q.len()],
+            vec![T::zero(); q.len()],
+        );
+        dq.par_chunks_mut(len)
+            .zip(dk.par_chunks_mut(len).zip(dv.par_chunks_mut(len)))
+            .zip(
+                q.par_chunks(len)
+                    .zip(k.par_chunks(len))
+                    .zip(v.par_chunks(len)),
+            )
+            .zip(
+                self.blocked
+                    .par_chunks(self.heads * s * s)
+                    .zip(dout.par_chunks(len)),
+            )
+            .for_each(|(((dq, (dk, dv)), ((q, k), v)), (blocked, dout))| {
+                self.backward_one((q, k, v), blocked, dout, dq, dk, dv)
+            });
+        [dq, dk, dv]
+    }
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "mtft-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l2.dims() != l1.dims() || l3.dims() != l1.dims() {
+            bail!(
+                "attention: q {:?}, k {:?}, v {:?}",
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let out = match s1 {
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(self.forward::<f32>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(self.forward::<f64>(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?))
+            }
+            _ => bail!("attention: f32 or f64 only"),
+        };
+        let n = l1.dims()[0];
+        Ok((out, Shape::from((n, self.heads, self.steps, self.hidden))))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _out: &Tensor,
+        dout: &Tensor,
+    ) -> Result<Grads3> {
+        match q.dtype() {
+            DType::F32 => shaped_like(
+                self.backward::<f32>(&values(q)?, &values(k)?, &values(v)?, &values(dout)?),
+                q,
+            ),
+            DType::F64 => shaped_like(
+                self.backward::<f64>(&values(q)?, &values(k)?, &values(v)?, &values(dout)?),
+                q,
+            ),
+            _ => bail!("attention: f32 or f64 only"),
+        }
+    }
+}
+
+/// Three gradients shaped as `like`.
+fn shaped_like<T: WithDType>([a, b, c]: [Vec<T>; 3], like: &Tensor) -> Result<Grads3> {
+    let t = |g| Tensor::from_vec(g, like.shape(), like.device()).map(Some);
+    Ok((t(a)?, t(b)?, t(c)?))
+}
+
 struct LinearOp;
 
 impl LinearOp {
@@ -263,9 +530,23 @@ impl CustomOp3 for LinearOp {
         let x2 = x.detach().reshape((rows, inputs))?;
         let dx = dy.matmul(&w.detach())?.reshape(x.shape())?;
         let dw = dy.t()?.matmul(&x2)?;
-        let db = dy.sum(0)?;
+        // (candle's sum over rows was a tenth of the step.)
+        let db = match dy.dtype() {
+            DType::F32 => column_sums::<f32>(&values(&dy)?, out, dy.device())?,
+            DType::F64 => column_sums::<f64>(&values(&dy)?, out, dy.device())?,
+            _ => bail!("linear: f32 or f64 only"),
+        };
         Ok((Some(dx), Some(dw), Some(db)))
     }
+}
+
+/// The sums of the columns of a row-major `[rows, cols]` matrix, as a `[cols]` tensor.
+fn column_sums<T: WithDType>(m: &[T], cols: usize, device: &candle_core::Device) -> Result<Tensor> {
+    let mut sums = vec![T::zero(); cols];
+    for row in m.chunks_exact(cols) {
+        sums.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+    }
+    Tensor::from_vec(sums, cols, device)
 }
 
 struct MaskedSoftmax {
