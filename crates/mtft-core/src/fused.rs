@@ -688,55 +688,46 @@ mod tests {
         }
     }
 
-    #[test]
-    fn layer_norm_and_its_gradients_match_the_composed_op() {
-        let dev = Device::Cpu;
-        let x =
-            Var::from_tensor(&(Tensor::randn(0f64, 2.0, (3, 4, 6), &dev).unwrap() + 1.0).unwrap())
-                .unwrap();
-        let w = Var::from_tensor(&Tensor::randn(1f64, 0.3, 6, &dev).unwrap()).unwrap();
-        let b = Var::from_tensor(&Tensor::randn(0f64, 0.3, 6, &dev).unwrap()).unwrap();
-        // A weighted sum, so that every output's gradient differs.
-        let r = Tensor::randn(0f64, 1.0, (3, 4, 6), &dev).unwrap();
-        let ours = layer_norm(&x, &w, &b, 1e-5).unwrap();
-        let theirs = composed_layer_norm(&x, &w, &b);
+    /// The same outputs, and the same gradients of a random weighted sum of them (so that
+    /// every output's gradient differs) with respect to `vars`.
+    fn same_function_and_gradients(ours: Tensor, theirs: Tensor, vars: &[&Var]) {
         close(&ours, &theirs, 1e-12);
-        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        for v in [&x, &w, &b] {
+        let r = Tensor::randn(0f64, 1.0, ours.shape(), ours.device()).unwrap();
+        let grads = |y: Tensor| (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let (g1, g2) = (grads(ours), grads(theirs));
+        for v in vars {
             close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-10);
         }
     }
 
+    fn var(mean: f64, std: f64, shape: &[usize]) -> Var {
+        Var::from_tensor(&Tensor::randn(mean, std, shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn layer_norm_and_its_gradients_match_the_composed_op() {
+        let (x, w, b) = (
+            var(1.0, 2.0, &[3, 4, 6]),
+            var(1.0, 0.3, &[6]),
+            var(0.0, 0.3, &[6]),
+        );
+        let ours = layer_norm(&x, &w, &b, 1e-5).unwrap();
+        same_function_and_gradients(ours, composed_layer_norm(&x, &w, &b), &[&x, &w, &b]);
+    }
+
     #[test]
     fn linear_and_its_gradients_match_the_composed_op() {
-        let dev = Device::Cpu;
-        let x = Var::from_tensor(&Tensor::randn(0f64, 1.0, (2, 3, 4), &dev).unwrap()).unwrap();
-        let w = Var::from_tensor(&Tensor::randn(0f64, 1.0, (5, 4), &dev).unwrap()).unwrap();
-        let b = Var::from_tensor(&Tensor::randn(0f64, 1.0, 5, &dev).unwrap()).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (2, 3, 5), &dev).unwrap();
-        let ours = linear(&x, &w, &b).unwrap();
+        let (x, w, b) = (
+            var(0.0, 1.0, &[2, 3, 4]),
+            var(0.0, 1.0, &[5, 4]),
+            var(0.0, 1.0, &[5]),
+        );
         let theirs = x
             .broadcast_matmul(&w.t().unwrap())
             .unwrap()
             .broadcast_add(&b)
             .unwrap();
-        close(&ours, &theirs, 1e-12);
-        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        for v in [&x, &w, &b] {
-            close(g1.get(v).unwrap(), g2.get(v).unwrap(), 1e-10);
-        }
+        same_function_and_gradients(linear(&x, &w, &b).unwrap(), theirs, &[&x, &w, &b]);
         // f32 goes through gemm.
         let to32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
         let y32 = linear(&to32(&x), &to32(&w), &to32(&b)).unwrap();
@@ -749,25 +740,43 @@ mod tests {
 
     #[test]
     fn masked_softmax_and_its_gradient_match_the_composed_op() {
-        let dev = Device::Cpu;
-        let s = Var::from_tensor(&Tensor::randn(0f64, 3.0, (2, 3, 5), &dev).unwrap()).unwrap();
+        let s = var(0.0, 3.0, &[2, 3, 5]);
         // Row 0 of each group fully blocked, the others partly.
-        let mut mask = vec![0u8; 30];
-        for (i, m) in mask.iter_mut().enumerate() {
-            *m = u8::from(i % 15 < 5 || i % 3 == 1);
-        }
-        let blocked = Tensor::from_vec(mask, (2, 3, 5), &dev).unwrap();
-        let r = Tensor::randn(0f64, 1.0, (2, 3, 5), &dev).unwrap();
+        let mask: Vec<u8> = (0..30)
+            .map(|i| u8::from(i % 15 < 5 || i % 3 == 1))
+            .collect();
+        let blocked = Tensor::from_vec(mask, (2, 3, 5), &Device::Cpu).unwrap();
         let ours = masked_softmax(&s, &blocked, 0.5).unwrap();
-        let theirs = composed_masked_softmax(&s, &blocked, 0.5);
-        close(&ours, &theirs, 1e-12);
-        let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (theirs * &r)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        close(g1.get(&s).unwrap(), g2.get(&s).unwrap(), 1e-10);
+        same_function_and_gradients(ours, composed_masked_softmax(&s, &blocked, 0.5), &[&s]);
+    }
+
+    #[test]
+    fn attention_and_its_gradients_match_the_composed_ops() {
+        // N = 2 vehicles, S = 4 steps, H = 2 heads of D = 3; vehicle 1 step 2's queries see
+        // nothing at head 1.
+        let (n, s, h, d) = (2, 4, 2, 3);
+        let (q, k, v) = (
+            var(0.0, 1.0, &[n, s, h * d]),
+            var(0.0, 1.0, &[n, s, h * d]),
+            var(0.0, 1.0, &[n, s, h * d]),
+        );
+        let mask: Vec<u8> = (0..n * h * s * s)
+            .map(|i| u8::from(i % 5 == 1 || (24..28).contains(&(i % 32)) && i >= 32))
+            .collect();
+        let blocked = Tensor::from_vec(mask, (n, h, s, s), &Device::Cpu).unwrap();
+        let ours = attention(&q, &k, &v, &blocked, h).unwrap();
+        let split = |x: &Var| {
+            x.reshape((n, s, h, d))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let (qh, kh, vh) = (split(&q), split(&k), split(&v));
+        let scores = qh.matmul(&kh.t().unwrap()).unwrap();
+        let p = composed_masked_softmax(&scores, &blocked, 1.0 / (d as f64).sqrt());
+        let theirs = (p.matmul(&vh).unwrap() + qh).unwrap();
+        same_function_and_gradients(ours, theirs, &[&q, &k, &v]);
     }
 }
