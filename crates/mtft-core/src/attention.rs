@@ -7,7 +7,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{masked_fill, softmax_last, LayerNorm, Linear, Mode};
+use crate::fused;
+use crate::nn::{masked_softmax, LayerNorm, Linear};
 
 #[derive(Clone, Debug)]
 pub struct MultiScaleAttention {
@@ -31,30 +32,19 @@ impl MultiScaleAttention {
         })
     }
 
-    /// `x [N, S, D]`, `blocked` u8 broadcastable to `[N, H, S, S]` -> `[N, H, S, D]`.
-    pub fn forward(&self, x: &Tensor, blocked: &Tensor, mode: &Mode) -> Result<Tensor> {
-        let q = self.split_heads(&self.w_q.forward(x)?)?;
-        let k_t = self
-            .split_heads(&self.w_k.forward(x)?)?
-            .transpose(2, 3)?
-            .contiguous()?;
-        let v = self.split_heads(&self.w_v.forward(x)?)?;
-        let scores = (q.matmul(&k_t)? / (self.hidden as f64).sqrt())?;
-        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
-        let ctx = attn.matmul(&v)?;
-        self.layer_norm.forward(&(ctx + q)?, mode)
+    /// `x [N, S, D]`, `blocked` u8 `[N, H, S, S]` -> `[N, H, S, D]`.
+    pub fn forward(&self, x: &Tensor, blocked: &Tensor) -> Result<Tensor> {
+        let q = self.w_q.forward(x)?;
+        let k = self.w_k.forward(x)?;
+        let v = self.w_v.forward(x)?;
+        let ctx_q = fused::attention(&q, &k, &v, blocked, self.heads)?;
+        self.layer_norm.forward(&ctx_q)
     }
 
     /// Head 0 only, for one query row per group: `query [B, D]`, `keys [B, S, D]`,
     /// `blocked` u8 `[B, 1, S]` -> `[B, D]`. Equal to head 0 of [`Self::forward`] at
     /// the query row, since heads do not mix before the layer norm.
-    pub fn forward_head0(
-        &self,
-        query: &Tensor,
-        keys: &Tensor,
-        blocked: &Tensor,
-        mode: &Mode,
-    ) -> Result<Tensor> {
+    pub fn forward_head0(&self, query: &Tensor, keys: &Tensor, blocked: &Tensor) -> Result<Tensor> {
         let d = self.hidden;
         let q = self.w_q.rows(d)?.forward(query)?.unsqueeze(1)?; // [B, 1, D]
         let k_t = self
@@ -64,17 +54,8 @@ impl MultiScaleAttention {
             .transpose(1, 2)?
             .contiguous()?; // [B, D, S]
         let v = self.w_v.rows(d)?.forward(keys)?; // [B, S, D]
-        let scores = (q.matmul(&k_t)? / (d as f64).sqrt())?;
-        let attn = softmax_last(&masked_fill(&scores, blocked)?, mode)?;
+        let attn = masked_softmax(&q.matmul(&k_t)?, blocked, 1.0 / (d as f64).sqrt())?;
         let ctx = attn.matmul(&v)?;
-        self.layer_norm.forward(&(ctx + q)?, mode)?.squeeze(1)
-    }
-
-    /// `[N, S, H*D]` -> `[N, H, S, D]` (head h takes features h*D .. h*D+D-1).
-    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, s, _) = x.dims3()?;
-        x.reshape((n, s, self.heads, self.hidden))?
-            .transpose(1, 2)?
-            .contiguous()
+        self.layer_norm.forward(&(ctx + q)?)?.squeeze(1)
     }
 }
