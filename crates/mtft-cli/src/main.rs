@@ -1,7 +1,9 @@
 //! The `mtft` command. Each subcommand lives in its own file under `cmd/`.
 //!
-//! Exit codes: 0 success, 1 a runtime error (bad input, unreadable file, model
-//! failure), 2 a usage error (clap), 3 `predict`/`eval` found no scene in the input.
+//! Exit codes, the same for every command: 0 success, 1 a runtime error (bad input,
+//! unreadable file, model failure), 2 a usage error (clap's, or a flag value or output
+//! path the command refuses before reading anything), 3 no scene could be built from
+//! the input (`predict`, `eval`, `prepare`; nothing is written).
 
 use std::process::ExitCode;
 
@@ -31,6 +33,11 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    // Libraries (candle) append a backtrace to ordinary errors when RUST_BACKTRACE is
+    // set; panics still get theirs (RUST_LIB_BACKTRACE only concerns captured ones).
+    if std::env::var_os("RUST_LIB_BACKTRACE").is_none() {
+        std::env::set_var("RUST_LIB_BACKTRACE", "0");
+    }
     let cli = Cli::parse();
     // Bulk inference holds few, long-lived buffers; training's candle graph frees and
     // allocates large tensors at every op, so it keeps mimalloc's delay.
@@ -58,11 +65,21 @@ fn main() -> ExitCode {
                 return ExitCode::SUCCESS;
             }
             eprintln!("error: {e}");
+            // A cause already quoted by the message above it (an OS error inside
+            // "path: reason") is not printed again.
+            let mut above = e.to_string();
             for cause in e.chain().skip(1) {
-                eprintln!("  caused by: {cause}");
+                let text = cause.to_string();
+                if !above.contains(&text) {
+                    eprintln!("  caused by: {text}");
+                }
+                above = text;
             }
             if e.downcast_ref::<cmd::inputs::NoScenes>().is_some() {
                 return ExitCode::from(cmd::inputs::EXIT_NO_SCENES);
+            }
+            if e.downcast_ref::<cmd::inputs::Usage>().is_some() {
+                return ExitCode::from(cmd::inputs::EXIT_USAGE);
             }
             ExitCode::FAILURE
         }

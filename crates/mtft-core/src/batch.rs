@@ -41,9 +41,10 @@ pub struct Batch {
 }
 
 impl Batch {
-    /// Vehicles N over all scenes.
+    /// Vehicles N over all scenes (saturating: a sum past `usize::MAX` fails
+    /// [`Batch::validate`]).
     pub fn num_rows(&self) -> usize {
-        self.scene_sizes.iter().sum()
+        total_rows(&self.scene_sizes).unwrap_or(usize::MAX)
     }
 
     /// Scenes B.
@@ -106,14 +107,18 @@ impl Batch {
                 "scene {i} has no rows (scene_sizes[{i}] = 0)"
             )));
         }
-        let n = self.num_rows();
-        if self.history.len() != n * l * 2 {
+        let Some(n) = total_rows(&self.scene_sizes) else {
+            return Err(Error::Input(
+                "scene_sizes sum to more than 2^64 rows".into(),
+            ));
+        };
+        if n.checked_mul(l * 2) != Some(self.history.len()) {
             return Err(Error::Input(format!(
                 "history has {} values, expected N*L*2 = {n}*{l}*2 (N = sum of scene_sizes)",
                 self.history.len()
             )));
         }
-        if self.observed.len() != n * l {
+        if n.checked_mul(l) != Some(self.observed.len()) {
             return Err(Error::Input(format!(
                 "observed has {} values, expected N*L = {n}*{l}",
                 self.observed.len()
@@ -126,6 +131,11 @@ impl Batch {
                 i % l,
                 self.observed[i]
             )));
+        }
+        for (i, (&o, xy)) in self.observed.iter().zip(self.history.chunks_exact(2)).enumerate() {
+            if let Some(e) = (o == 1).then(|| position_error(i, l, xy)).flatten() {
+                return Err(Error::Input(e));
+            }
         }
         if let Some(f) = &self.future {
             let (b, t) = (self.num_scenes(), self.future_len);
@@ -210,12 +220,15 @@ impl Batch {
             future_len,
             metadata,
         };
-        if batch.num_rows() != n {
-            return Err(Error::Input(format!(
-                "{}: scene_sizes sum to {}, but history has N = {n} rows",
-                path.display(),
-                batch.num_rows()
-            )));
+        match total_rows(&batch.scene_sizes) {
+            Some(rows) if rows == n => {}
+            rows => {
+                return Err(Error::Input(format!(
+                    "{}: scene_sizes sum to {}, but history has N = {n} rows",
+                    path.display(),
+                    rows.map_or_else(|| "more than 2^64".to_string(), |r| r.to_string())
+                )))
+            }
         }
         batch
             .validate()
@@ -262,6 +275,38 @@ impl Batch {
         }
         write_tensors(path.as_ref(), tensors, &self.metadata)
     }
+}
+
+/// The largest observed position a batch may hold, metres from its scene's origin.
+/// Beyond it a value is no position on Earth but a forged or corrupted number, whose
+/// square (or the model's first layer) would overflow f32 into a NaN prediction.
+pub const MAX_POSITION: f32 = 1e9;
+
+/// Why the observed position `xy` of flat step `i` (row `i / l`, step `i % l`) is not
+/// usable, if it is not.
+pub fn position_error(i: usize, l: usize, xy: &[f32]) -> Option<String> {
+    let (row, step) = (i / l, i % l);
+    if !xy.iter().all(|v| v.is_finite()) {
+        Some(format!(
+            "history[{row}, {step}] = ({:?}, {:?}) is observed but not finite \
+             (mark it missing with observed = 0)",
+            xy[0], xy[1]
+        ))
+    } else if xy.iter().any(|v| v.abs() > MAX_POSITION) {
+        Some(format!(
+            "history[{row}, {step}] = ({:?}, {:?}) is observed but more than {MAX_POSITION:e} m \
+             from the scene's origin: not a position",
+            xy[0], xy[1]
+        ))
+    } else {
+        None
+    }
+}
+
+/// The rows N of scenes of these sizes, or `None` when the sum overflows (a forged
+/// `scene_sizes` such as `[2^63-1, 2^63-1, 11]` must not wrap around to a small N).
+pub fn total_rows(scene_sizes: &[usize]) -> Option<usize> {
+    scene_sizes.iter().try_fold(0usize, |a, &s| a.checked_add(s))
 }
 
 /// Writes `prediction` f32 `[B, T, 2]` with the given metadata.
@@ -352,9 +397,27 @@ fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
 }
 
 /// Writes `bytes` to a temporary file beside `path`, then renames it into place, so a
-/// reader never sees a half-written file.
+/// reader never sees a half-written file. What is at `path` decides how:
+/// * a device, FIFO or socket (`/dev/null`, `/dev/stdout`) is written into, never
+///   replaced by a regular file;
+/// * a symbolic link stays: its target is replaced, by a temporary file in the target's
+///   own folder (a rename across folders is not atomic);
+/// * an existing file keeps its permission bits (a private 0600 file stays private).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
+    match std::fs::metadata(path) {
+        Ok(m) if !m.is_file() && !m.is_dir() => {
+            let result = std::fs::OpenOptions::new()
+                .write(true)
+                .open(path)
+                .and_then(|mut f| f.write_all(bytes).and_then(|()| f.flush()));
+            return result.map_err(|e| Error::io(path, e));
+        }
+        _ => {}
+    }
+    let target = link_target(path).map_err(|e| Error::io(path, e))?;
+    let path = target.as_path();
+    let mode = std::fs::metadata(path).ok().map(|m| m.permissions());
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
@@ -366,6 +429,10 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
+        // Before any byte is written: the data is never readable under looser bits.
+        if let Some(mode) = &mode {
+            f.set_permissions(mode.clone())?;
+        }
         f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
@@ -374,6 +441,25 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
         Error::io(path, e)
     })
+}
+
+/// The file a chain of symbolic links at `path` ends at (`path` itself when it is not
+/// a link; the dangling end of a broken chain, which is then created).
+fn link_target(path: &Path) -> std::io::Result<std::path::PathBuf> {
+    let mut p = path.to_path_buf();
+    for _ in 0..40 {
+        match std::fs::symlink_metadata(&p) {
+            Ok(m) if m.file_type().is_symlink() => {
+                let next = std::fs::read_link(&p)?;
+                p = match p.parent() {
+                    Some(dir) if next.is_relative() => dir.join(next),
+                    _ => next,
+                };
+            }
+            _ => return Ok(p),
+        }
+    }
+    Err(std::io::Error::other("too many levels of symbolic links"))
 }
 
 fn tensor<'a>(

@@ -41,6 +41,12 @@ pub enum Error {
         expected: String,
         found: String,
     },
+    #[error("{}: tensor `{name}` holds {what}: weights must be finite", path.display())]
+    NonFiniteTensor {
+        path: PathBuf,
+        name: String,
+        what: String,
+    },
     #[error("{}: metadata `{key}`: {reason}", path.display())]
     Metadata {
         path: PathBuf,
@@ -54,8 +60,20 @@ pub enum Error {
     /// A track log could not be read (names the file, line and column or offset).
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
-    #[error(transparent)]
+    #[error("{}", candle_text(.0))]
     Candle(#[from] candle_core::Error),
+}
+
+/// A candle error's message without the backtrace candle appends to it when
+/// `RUST_BACKTRACE` is set (dozens of lines for an ordinary bad file), and on one line.
+pub fn candle_text(e: &candle_core::Error) -> String {
+    use candle_core::Error as E;
+    match e {
+        E::WithBacktrace { inner, .. } => candle_text(inner),
+        E::Context { inner, context } => format!("{context}: {}", candle_text(inner)),
+        E::WithPath { inner, path } => format!("{}: {}", path.display(), candle_text(inner)),
+        other => other.to_string().replace('\n', "; "),
+    }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

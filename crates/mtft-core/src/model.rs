@@ -162,14 +162,18 @@ impl Mtft {
         scene_sizes: &[usize],
     ) -> Result<Vec<f32>> {
         let l = self.config.history_len;
-        let n: usize = scene_sizes.iter().sum();
+        let Some(n) = crate::batch::total_rows(scene_sizes) else {
+            return Err(Error::Input(
+                "scene_sizes sum to more than 2^64 rows".into(),
+            ));
+        };
         if scene_sizes.is_empty() {
             return Err(Error::Input("the batch has no scenes".into()));
         }
         if let Some(i) = scene_sizes.iter().position(|&s| s == 0) {
             return Err(Error::Input(format!("scene {i} has no rows")));
         }
-        if history.len() != n * l * 2 || observed.len() != n * l {
+        if n.checked_mul(l * 2) != Some(history.len()) || n.checked_mul(l) != Some(observed.len()) {
             return Err(Error::Input(format!(
                 "the model expects history [N, {l}, 2] and observed [N, {l}] with N = {n} \
                  (the sum of scene_sizes); got {} and {} values",
@@ -181,17 +185,10 @@ impl Mtft {
         for (i, (&obs, xy)) in observed.iter().zip(history.chunks_exact(2)).enumerate() {
             match obs {
                 0 => filled.extend([0.0, 0.0]),
-                1 if xy.iter().all(|v| v.is_finite()) => filled.extend_from_slice(xy),
-                1 => {
-                    return Err(Error::Input(format!(
-                        "history[{}, {}] = ({}, {}) is observed but not finite \
-                         (mark it missing with observed = 0)",
-                        i / l,
-                        i % l,
-                        xy[0],
-                        xy[1]
-                    )))
-                }
+                1 => match crate::batch::position_error(i, l, xy) {
+                    None => filled.extend_from_slice(xy),
+                    Some(e) => return Err(Error::Input(e)),
+                },
                 v => {
                     return Err(Error::Input(format!(
                         "observed[{}, {}] = {v}, expected 0 or 1",
@@ -309,6 +306,15 @@ impl Mtft {
         }
         if let Some(headings) = &headings {
             heading::restore(&mut prediction, headings);
+        }
+        // The last guard: no caller (Python included) gets a NaN back as a prediction.
+        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "the model predicted a non-finite value for scene {} at step {} \
+                 (an input or weight out of range)",
+                i / (2 * t),
+                i % (2 * t) / 2 + 1
+            )));
         }
         Ok(prediction)
     }

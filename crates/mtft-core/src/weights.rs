@@ -53,6 +53,15 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<Strin
     // torch.save writes a zip archive ("PK"); anything else is taken for safetensors.
     let (tensors, metadata) = if bytes.starts_with(b"PK") {
         (read_pth(path)?, BTreeMap::new())
+    } else if bytes.first() == Some(&0x80) && bytes.get(1).is_some_and(|&p| p <= 5) {
+        // A bare pickle (protocol 2-5): torch.save before PyTorch 1.6, or with
+        // _use_new_zipfile_serialization=False.
+        return Err(Error::Pickle {
+            path: path.into(),
+            reason: "a legacy (non-zip) PyTorch checkpoint; save it again with a \
+                     PyTorch of 1.6 or later (torch.save writes a zip archive)"
+                .into(),
+        });
     } else {
         read_safetensors(path, &bytes)?
     };
@@ -65,7 +74,33 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<Strin
         .into_iter()
         .map(|(k, v)| Ok((k, to_f32(&v)?)))
         .collect::<Result<HashMap<_, _>>>()?;
+    check_finite(path, &tensors)?;
     Ok((config, tensors))
+}
+
+/// Weights holding NaN or infinity would only show later as a non-finite prediction:
+/// refuse them at load, naming the tensor (the first by name, for a stable message).
+/// A sum tells without copying the weights; only a bad tensor is searched.
+fn check_finite(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        let t = &tensors[name];
+        if t.sum_all()?.to_scalar::<f32>()?.is_finite() {
+            continue;
+        }
+        let values = t.flatten_all()?.to_vec1::<f32>()?;
+        let what = match values.iter().position(|v| !v.is_finite()) {
+            Some(i) => format!("{} at flat index {i}", values[i]),
+            None => "values so large that their sum overflows".into(),
+        };
+        return Err(Error::NonFiniteTensor {
+            path: path.into(),
+            name: name.clone(),
+            what,
+        });
+    }
+    Ok(())
 }
 
 /// The tensors of a `torch.save(model.state_dict())` file, without Python. A
@@ -74,7 +109,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<Strin
 pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
     let pickle_error = |e: candle_core::Error| Error::Pickle {
         path: path.into(),
-        reason: e.to_string(),
+        reason: crate::error::candle_text(&e),
     };
     let mut tensors = candle_core::pickle::read_all(path).map_err(pickle_error)?;
     for key in ["state_dict", "model"] {

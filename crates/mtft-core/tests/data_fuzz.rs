@@ -1,12 +1,16 @@
 //! No input may make a reader (or the scene builder after it) panic: random bytes and
-//! mutations of real and hand-made files go through every reader.
+//! mutations of real and hand-made files go through every reader: the log formats, MCAP,
+//! batch files, weight files (safetensors and `.pth`). Fixed seeds and case counts keep
+//! each reader to a few seconds.
 
 use std::path::{Path, PathBuf};
 
 use mtft_core::data::scene::{build_scenes, BuildOptions, TargetRule};
 use mtft_core::data::{highd, mcap, read_from_bytes, Format, ReadOptions, Recording};
-use mtft_core::Preset;
+use mtft_core::baselines::BaselineKind;
+use mtft_core::{Batch, LoadOptions, Mtft, Preset};
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 
 fn logs() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/logs")
@@ -156,8 +160,17 @@ fn apply(mut b: Vec<u8>, edits: &[Edit]) -> Vec<u8> {
     b
 }
 
+fn config(cases: u32) -> ProptestConfig {
+    ProptestConfig {
+        cases,
+        rng_seed: RngSeed::Fixed(18),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    }
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+    #![proptest_config(config(400))]
 
     #[test]
     fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
@@ -181,7 +194,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 40, ..ProptestConfig::default() })]
+    #![proptest_config(config(40))]
 
     /// highD reads three files from disk: mutate each of them.
     #[test]
@@ -218,5 +231,112 @@ fn every_truncation_of_an_mcap_is_handled() {
             &bytes[..cut],
             &ReadOptions::default(),
         );
+    }
+}
+
+fn tiny(name: &str) -> Vec<u8> {
+    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny").join(name))
+        .unwrap()
+}
+
+/// A batch file read back, then used as `predict` and `eval` use it.
+fn exercise_batch(bytes: &[u8]) {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("b.safetensors");
+    std::fs::write(&p, bytes).unwrap();
+    if let Ok(b) = Batch::read(&p) {
+        let _ = mtft_core::output::SceneMeta::of(&b, "b");
+        for kind in [BaselineKind::Cv, BaselineKind::KfCa] {
+            use mtft_core::baselines::Baseline;
+            let _ = kind.build().predict_targets(&b, 10.0, 3);
+        }
+        if b.num_rows() < 10_000 {
+            let _ = tiny_model().predict_batch(&b);
+        }
+    }
+    let _ = mtft_core::batch::read_prediction(&p);
+}
+
+fn tiny_model() -> &'static Mtft {
+    static MODEL: std::sync::OnceLock<Mtft> = std::sync::OnceLock::new();
+    MODEL.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny");
+        Mtft::load(dir.join("tiny.safetensors"), &LoadOptions::default()).unwrap()
+    })
+}
+
+/// A weight file (safetensors or .pth, told apart by its bytes) loaded as a model.
+fn exercise_weights(bytes: &[u8], ext: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join(format!("w.{ext}"));
+    std::fs::write(&p, bytes).unwrap();
+    let opts = LoadOptions {
+        preset: Some(Preset::Highd),
+        variant: None,
+    };
+    let _ = Mtft::load(&p, &LoadOptions::default());
+    let _ = Mtft::load(&p, &opts);
+}
+
+proptest! {
+    #![proptest_config(config(150))]
+
+    #[test]
+    fn mutated_batch_files_never_panic(which in 0usize..2, edits in prop::collection::vec(edit(), 1..6)) {
+        let seed = tiny(["tiny_case.safetensors", "tiny.safetensors"][which]);
+        exercise_batch(&apply(seed, &edits));
+    }
+
+    #[test]
+    fn random_batch_files_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..512)) {
+        exercise_batch(&bytes);
+    }
+
+    #[test]
+    fn mutated_weight_files_never_panic(edits in prop::collection::vec(edit(), 1..6)) {
+        exercise_weights(&apply(tiny("tiny.safetensors"), &edits), "safetensors");
+    }
+}
+
+proptest! {
+    #![proptest_config(config(60))]
+
+    #[test]
+    fn mutated_pth_checkpoints_never_panic(which in 0usize..2, edits in prop::collection::vec(edit(), 1..4)) {
+        let seed = tiny(["tiny.pth", "tiny_bad_shape.pth"][which]);
+        exercise_weights(&apply(seed, &edits), "pth");
+    }
+}
+
+/// Forged batch headers: sizes that wrap, shapes that overflow, offsets past the end.
+#[test]
+fn forged_batch_headers_are_errors() {
+    let body = |header: &str, data: usize| {
+        let mut h = header.as_bytes().to_vec();
+        h.resize(h.len().next_multiple_of(8), b' ');
+        let mut out = (h.len() as u64).to_le_bytes().to_vec();
+        out.extend(h);
+        out.extend(std::iter::repeat_n(0u8, data));
+        out
+    };
+    let cases = [
+        (r#"{"history":{"dtype":"F32","shape":[9,15,2],"data_offsets":[0,1080]},"observed":{"dtype":"U8","shape":[9,15],"data_offsets":[1080,1215]},"scene_sizes":{"dtype":"I64","shape":[3],"data_offsets":[1215,1239]}}"#, 1239),
+        (r#"{"history":{"dtype":"F32","shape":[4294967296,4294967296,2],"data_offsets":[0,0]}}"#, 0),
+        (r#"{"history":{"dtype":"F32","shape":[1,1,2],"data_offsets":[0,18446744073709551615]}}"#, 8),
+    ];
+    for (h, n) in cases {
+        let mut bytes = body(h, n);
+        // scene_sizes = [2^63-1, 2^63-1, 11] in the first case.
+        if n == 1239 {
+            let start = bytes.len() - 24;
+            for (i, v) in [i64::MAX, i64::MAX, 11].iter().enumerate() {
+                bytes[start + 8 * i..start + 8 * i + 8].copy_from_slice(&v.to_le_bytes());
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("f.safetensors");
+        std::fs::write(&p, &bytes).unwrap();
+        assert!(Batch::read(&p).is_err());
+        exercise_batch(&bytes);
     }
 }

@@ -47,8 +47,9 @@ pub fn checked_arrays(
         )));
     }
     let sizes = sizes_array(scene_sizes, "scene_sizes")?;
-    let total: usize = sizes.iter().sum();
-    if total != n {
+    if mtft_core::batch::total_rows(&sizes) != Some(n) {
+        let total = mtft_core::batch::total_rows(&sizes)
+            .map_or_else(|| "more than 2^64".to_string(), |t| t.to_string());
         return Err(value_error(format!(
             "scene_sizes sum to {total}, but history has N = {n} rows \
              (rows per scene, each scene's target first)"

@@ -7,6 +7,7 @@ use std::io::Write;
 use anyhow::{bail, Result};
 use mtft_core::data::{self, Format, ReadOptions};
 
+use super::inputs;
 use super::prepare::CsvArgs;
 
 /// Convert a track log to our MCAP track schema or to a generic CSV
@@ -47,15 +48,20 @@ pub fn run(args: Args) -> Result<()> {
         {
             Some("mcap") => Format::Mcap,
             Some("csv") => Format::Csv,
-            _ => bail!(
-                "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
-                args.output.display()
-            ),
+            _ => {
+                return Err(inputs::usage(anyhow::anyhow!(
+                    "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
+                    args.output.display()
+                )))
+            }
         },
     };
     if !matches!(to, Format::Mcap | Format::Csv) {
-        bail!("--to {to}: only mcap and csv can be written");
+        return Err(inputs::usage(anyhow::anyhow!(
+            "--to {to}: only mcap and csv can be written"
+        )));
     }
+    inputs::check_outputs(&[&args.input], &[("OUTPUT", &args.output)])?;
     let opts = ReadOptions {
         skip_bad_rows: args.skip_bad_rows,
         layout: args.csv.layout(),
@@ -69,19 +75,7 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     let input = &inputs[0];
-    let mut warning = None;
-    let recordings = if input.format == Format::Mcap && args.skip_bad_rows {
-        let r = data::mcap::read_lenient(&input.path, &opts)?;
-        if let Some(e) = r.error {
-            if r.recordings.is_empty() {
-                return Err(e.into());
-            }
-            warning = Some(format!("{e} (kept the {} messages before it)", r.messages));
-        }
-        r.recordings
-    } else {
-        data::read_input(input, &opts)?
-    };
+    let (recordings, warning) = data::read_input_lenient(input, &opts)?;
     match to {
         Format::Mcap => data::mcap::write(&recordings, &args.output)?,
         _ => data::generic::write(&recordings, &args.output)?,

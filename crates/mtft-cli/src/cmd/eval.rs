@@ -153,14 +153,24 @@ fn parse_buckets(s: &str) -> Result<Vec<(f64, f64)>> {
 
 pub fn run(args: Args) -> Result<()> {
     let start = Instant::now();
-    let format = args.output.as_deref().map(table_format).transpose()?;
-    let buckets = parse_buckets(&args.buckets)?;
+    let format = args
+        .output
+        .as_deref()
+        .map(table_format)
+        .transpose()
+        .map_err(inputs::usage)?;
+    let buckets = parse_buckets(&args.buckets).map_err(inputs::usage)?;
     if !(args.miss_threshold.is_finite() && args.miss_threshold >= 0.0) {
-        bail!(
+        return Err(inputs::usage(anyhow::anyhow!(
             "--miss-threshold {}: expected a number of metres >= 0",
             args.miss_threshold
-        );
+        )));
     }
+    let mut ins: Vec<&Path> = args.input.iter().map(PathBuf::as_path).collect();
+    ins.extend(args.weights.weights.as_deref());
+    ins.extend(args.predictions.as_deref());
+    let outs: Vec<(&str, &Path)> = args.output.iter().map(|o| ("--output", o.as_path())).collect();
+    inputs::check_outputs(&ins, &outs)?;
     let read = args.scene.read_options();
 
     if let Some(pred_path) = &args.predictions {

@@ -34,6 +34,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    super::inputs::check_outputs(&[&args.checkpoint], &[("--output", &args.output)])?;
     let options = mtft_core::LoadOptions {
         preset: Some(args.preset),
         variant: Some(args.variant),

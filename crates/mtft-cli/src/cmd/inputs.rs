@@ -30,6 +30,27 @@ impl std::error::Error for NoScenes {}
 /// Exit code of [`NoScenes`].
 pub const EXIT_NO_SCENES: u8 = 3;
 
+/// A usage error found by a command's own checks (a bad flag value, an output that is
+/// one of the inputs): exit code 2, as clap's own.
+#[derive(Debug)]
+pub struct Usage(pub String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// Exit code of [`Usage`].
+pub const EXIT_USAGE: u8 = 2;
+
+/// Marks an error as a usage error (its whole message kept).
+pub fn usage(e: anyhow::Error) -> anyhow::Error {
+    Usage(format!("{e:#}")).into()
+}
+
 /// Which weights to use for MTFT.
 #[derive(Debug, clap::Args)]
 pub struct ModelArgs {
@@ -119,8 +140,7 @@ impl SceneArgs {
         b.tolerance = self.tolerance;
         b.max_gap = self.max_gap;
         b.validate()
-            .map_err(anyhow::Error::msg)
-            .context("invalid scene options")?;
+            .map_err(|e| Usage(format!("invalid scene options: {e}")))?;
         Ok(b)
     }
 }
@@ -146,7 +166,12 @@ impl ModelSpec {
 }
 
 /// Parses `--model` values: comma lists of `mtft`, `cv`, `kf-cv`, `kf-ca`, `NAME=FILE`.
+/// A bad value is a usage error.
 pub fn parse_models(values: &[String]) -> Result<Vec<ModelSpec>> {
+    model_specs(values).map_err(usage)
+}
+
+fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
     let mut out: Vec<ModelSpec> = Vec::new();
     for v in values {
         for item in v.split(',').map(str::trim).filter(|s| !s.is_empty()) {
@@ -261,7 +286,7 @@ pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
             Format::Highd => Preset::Highd,
             Format::Ngsim => Preset::Ngsim,
             Format::Mcap => {
-                let recs = data::read_input(input, read)?;
+                let (recs, _) = data::read_input_lenient(input, read)?;
                 if recs
                     .iter()
                     .flat_map(|r| &r.tracks)
@@ -547,20 +572,8 @@ pub fn for_each_log(
 ) -> Result<LogStats> {
     let mut stats = LogStats::default();
     for input in inputs {
-        let recordings = if input.format == Format::Mcap && read.skip_bad_rows {
-            let r = data::mcap::read_lenient(&input.path, read)?;
-            if let Some(e) = r.error {
-                if r.recordings.is_empty() {
-                    return Err(e.into());
-                }
-                stats
-                    .warnings
-                    .push(format!("{e} (kept the {} messages before it)", r.messages));
-            }
-            r.recordings
-        } else {
-            data::read_input(input, read)?
-        };
+        let (recordings, warning) = data::read_input_lenient(input, read)?;
+        stats.warnings.extend(warning);
         let mut scenes = Vec::new();
         for rec in &recordings {
             stats.read.add(&rec.stats);
@@ -663,5 +676,87 @@ pub fn elapsed(d: std::time::Duration) -> String {
         format!("{s:.2} s")
     } else {
         format!("{:.0} ms", s * 1e3)
+    }
+}
+
+/// Refuses, before anything is read, outputs that would replace an input (the same
+/// file, also through a link or another spelling of its path; or a log file inside an
+/// input folder, which would be read as an input next time) or each other. `-`
+/// (stdout), devices and FIFOs are never refused: they are written into, not replaced.
+pub fn check_outputs(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<()> {
+    let same = |a: &Path, b: &Path| match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => same_file(&x, &y),
+        _ => false,
+    };
+    // A highD recording is read from three files.
+    let mut all: Vec<PathBuf> = inputs.iter().map(|p| p.to_path_buf()).collect();
+    for p in inputs {
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned());
+        if let Some(prefix) = name.as_deref().and_then(|n| n.strip_suffix("_tracks.csv")) {
+            all.push(p.with_file_name(format!("{prefix}_tracksMeta.csv")));
+            all.push(p.with_file_name(format!("{prefix}_recordingMeta.csv")));
+        }
+    }
+    let mut seen: Vec<(&str, PathBuf)> = Vec::new();
+    for &(flag, out) in outputs {
+        if out.as_os_str() == "-" {
+            continue;
+        }
+        let meta = std::fs::metadata(out).ok();
+        if meta.as_ref().is_some_and(|m| !m.is_file() && !m.is_dir()) {
+            continue;
+        }
+        for input in &all {
+            let input = input.as_path();
+            let inside = meta.as_ref().is_some_and(|m| m.is_file())
+                && std::fs::metadata(input).is_ok_and(|m| m.is_dir())
+                && data::detect::is_log_name(out)
+                && canonical(out).starts_with(canonical(input));
+            if same(out, input) || inside {
+                return Err(Usage(format!(
+                    "{flag} {}: {} the input {}; give another output path",
+                    out.display(),
+                    if inside { "is a log inside" } else { "is" },
+                    input.display()
+                ))
+                .into());
+            }
+        }
+        let key = canonical(out);
+        if let Some((other, _)) = seen.iter().find(|(_, k)| *k == key) {
+            return Err(Usage(format!(
+                "{flag} {}: the same file as the {other} output",
+                out.display()
+            ))
+            .into());
+        }
+        seen.push((flag, key));
+    }
+    Ok(())
+}
+
+#[cfg(unix)]
+fn same_file(a: &std::fs::Metadata, b: &std::fs::Metadata) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    a.dev() == b.dev() && a.ino() == b.ino()
+}
+
+#[cfg(not(unix))]
+fn same_file(_: &std::fs::Metadata, _: &std::fs::Metadata) -> bool {
+    false
+}
+
+/// `path` with links resolved, also when the file does not exist yet (its folder's).
+fn canonical(path: &Path) -> PathBuf {
+    if let Ok(p) = std::fs::canonicalize(path) {
+        return p;
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    match (std::fs::canonicalize(dir), path.file_name()) {
+        (Ok(d), Some(name)) => d.join(name),
+        _ => path.to_path_buf(),
     }
 }

@@ -38,6 +38,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    inputs::check_outputs(&[&args.input], &[("--output", &args.output)])?;
     let text = std::fs::read_to_string(&args.input)
         .with_context(|| format!("reading {}", args.input.display()))?;
     let predictions = Predictions::from_json(&text)

@@ -26,7 +26,8 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 /// logs (and generic CSVs read with --length-unit ft); highD positions are box centres.
 /// Times are seconds on the log's clock. The format follows the extension of --output:
 ///   .csv          recording,target_id,prediction_time,model,step,time,x,y,true_x,true_y
-///                 (true_x, true_y: the real future where the log has it); `-` = stdout
+///                 (true_x, true_y: the real future where the log has it); `-` = stdout,
+///                 also a device or FIFO without an extension (/dev/null)
 ///   .json         per scene: history, truth, times and each model's points
 ///   .mcap         the input tracks, the predictions (schema mtft.PredictionFrame) and
 ///                 foxglove.SceneUpdate lines and boxes: open it in Foxglove (metres)
@@ -106,6 +107,10 @@ impl OutputKind {
             Some("json") => OutputKind::Json,
             Some("mcap") => OutputKind::Mcap,
             Some("safetensors") => OutputKind::Safetensors,
+            // A device or FIFO without an extension (/dev/null, /dev/stdout) takes CSV, as `-`.
+            _ if std::fs::metadata(path).is_ok_and(|m| !m.is_file() && !m.is_dir()) => {
+                OutputKind::Csv
+            }
             _ => bail!(
                 "{}: cannot tell the output format from the extension: use .csv, .json, .mcap or .safetensors",
                 path.display()
@@ -127,6 +132,8 @@ struct Loaded {
 pub fn run(args: Args) -> Result<()> {
     let start = Instant::now();
     let specs = inputs::parse_models(&args.models)?;
+    let kind = OutputKind::of(&args.output).map_err(inputs::usage)?;
+    check_paths(&args, &specs)?;
     let read = args.scene.read_options();
     let mut classified: Option<Inputs> = None;
     let resolved = inputs::resolve(&specs, &args.weights, || {
@@ -141,7 +148,6 @@ pub fn run(args: Args) -> Result<()> {
         classified = Some(i);
         Ok(p)
     })?;
-    let kind = OutputKind::of(&args.output)?;
     if kind == OutputKind::Safetensors && specs.len() != 1 {
         bail!(
             "{}: a safetensors output holds one model's predictions; give one --model",
@@ -187,6 +193,9 @@ pub fn run(args: Args) -> Result<()> {
                 batches.push(b);
             }
             let scenes: usize = batches.iter().map(Batch::num_scenes).sum();
+            if scenes == 0 {
+                return Err(inputs::NoScenes("no scene: the batch files hold none".into()).into());
+            }
             let batch = if batches.len() == 1 {
                 batches.pop().context("one batch")?
             } else {
@@ -361,6 +370,19 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The outputs may replace neither an input nor each other.
+fn check_paths(args: &Args, specs: &[inputs::ModelSpec]) -> Result<()> {
+    let mut ins: Vec<&Path> = args.input.iter().map(PathBuf::as_path).collect();
+    ins.extend(args.weights.weights.as_deref());
+    ins.extend(specs.iter().filter_map(|s| match s {
+        inputs::ModelSpec::Named(_, f) => Some(f.as_path()),
+        _ => None,
+    }));
+    let mut outs = vec![("--output", args.output.as_path())];
+    outs.extend(args.plot.as_deref().map(|p| ("--plot", p)));
+    inputs::check_outputs(&ins, &outs)
 }
 
 /// Concatenates batch files, keeping the per-scene metadata of each (which

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use mtft_core::data::prepare::{prepare, PrepareOptions};
+use mtft_core::data::prepare::{prepare, PrepareOptions, NO_SCENE};
 use mtft_core::data::scene::{BuildOptions, NeighbourRule, TargetRule};
 use mtft_core::data::split::{Fractions, SplitBy};
 use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
@@ -158,6 +158,10 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<()> {
     let start = Instant::now();
+    let ins: Vec<&std::path::Path> = args.inputs.iter().map(PathBuf::as_path).collect();
+    let outs: Vec<(&str, &std::path::Path)> =
+        args.plot.iter().map(|p| ("--plot", p.as_path())).collect();
+    super::inputs::check_outputs(&ins, &outs)?;
     let mut build = BuildOptions::new(args.preset);
     if let Some(l) = args.history_len {
         build.history_len = l;
@@ -179,8 +183,7 @@ pub fn run(args: Args) -> Result<()> {
     build.min_speed_change_kmh = args.min_speed_change_kmh;
     build
         .validate()
-        .map_err(anyhow::Error::msg)
-        .context("invalid options")?;
+        .map_err(|e| super::inputs::Usage(format!("invalid options: {e}")))?;
     let incomplete = match build.targets {
         TargetRule::Incomplete => true,
         TargetRule::Auto => args.preset == Preset::Iargoverse,
@@ -224,7 +227,13 @@ pub fn run(args: Args) -> Result<()> {
             b.set_position(done as u64);
         }
     };
-    let report = prepare(&opts, &progress)?;
+    let report = match prepare(&opts, &progress) {
+        Ok(r) => r,
+        Err(e) if e.message.starts_with(NO_SCENE) => {
+            return Err(super::inputs::NoScenes(e.to_string()).into())
+        }
+        Err(e) => return Err(e.into()),
+    };
     if let Some(b) = bar {
         b.finish_and_clear();
     }

@@ -171,8 +171,6 @@ pub fn run(args: Args) -> Result<()> {
         Some(dir) => (split_files(dir, "train")?, split_files(dir, "val")?),
         None => (args.train.clone(), args.val.clone()),
     };
-    let train = read_all(&train_files)?;
-    let val = read_all(&val_files)?;
     let state_path = args
         .state
         .clone()
@@ -181,6 +179,18 @@ pub fn run(args: Args) -> Result<()> {
         .log
         .clone()
         .unwrap_or_else(|| sibling(&args.output, ".csv"));
+    // The data may not be replaced (a resumed state is read whole before it is rewritten).
+    let data: Vec<&Path> = train_files.iter().chain(&val_files).map(PathBuf::as_path).collect();
+    super::inputs::check_outputs(
+        &data,
+        &[
+            ("--output", &args.output),
+            ("--state", &state_path),
+            ("--log", &log_path),
+        ],
+    )?;
+    let train = read_all(&train_files)?;
+    let val = read_all(&val_files)?;
 
     let mut trainer = match &args.resume {
         Some(path) => Trainer::resume(path, args.epochs)

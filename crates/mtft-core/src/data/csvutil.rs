@@ -6,6 +6,7 @@ use std::path::Path;
 use csv::ByteRecord;
 
 use super::error::{DataError, DataResult, Location};
+use super::MAX_COORD;
 
 /// A reader over in-memory CSV bytes: trims cells, accepts ragged rows (the readers
 /// check the field count themselves, to name the line), skips a UTF-8 BOM.
@@ -59,6 +60,21 @@ impl Header {
             .find_map(|n| self.names.iter().position(|h| h.eq_ignore_ascii_case(n)))
     }
 
+    /// The header for a message: at most 20 names, each cut to 40 characters (a
+    /// "header" may be a 200 MB line without a newline).
+    fn listed(&self) -> String {
+        let mut names: Vec<String> = self
+            .names
+            .iter()
+            .take(20)
+            .map(|n| format!("`{}`", truncate(n)))
+            .collect();
+        if self.names.len() > 20 {
+            names.push(format!("... ({} columns)", self.names.len()));
+        }
+        names.join(", ")
+    }
+
     /// Like [`Header::find`], failing with an error that lists the header.
     pub fn require(&self, path: &Path, what: &str, names: &[&str]) -> DataResult<usize> {
         self.find(names).ok_or_else(|| {
@@ -72,11 +88,7 @@ impl Header {
                         .map(|n| format!("`{n}`"))
                         .collect::<Vec<_>>()
                         .join(" or "),
-                    self.names
-                        .iter()
-                        .map(|n| format!("`{n}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    self.listed()
                 ),
             )
         })
@@ -103,7 +115,7 @@ impl<'a> Cells<'a> {
     }
 
     fn name(&self, i: usize) -> String {
-        self.names.get(i).cloned().unwrap_or_default()
+        self.names.get(i).map(|n| truncate(n)).unwrap_or_default()
     }
 
     pub fn err(&self, i: usize, msg: impl Into<String>) -> DataError {
@@ -167,13 +179,16 @@ impl<'a> Cells<'a> {
         }
     }
 
-    /// A coordinate: NaN, infinities and empty cells are missing (returned as NaN).
+    /// A coordinate: NaN, infinities and empty cells are missing (returned as NaN); a
+    /// finite value beyond [`MAX_COORD`] is an error (a malformed row).
     pub fn coord(&self, i: usize) -> DataResult<f64> {
         let s = self.str(i)?;
         if s.is_empty() {
             return Ok(f64::NAN);
         }
-        parse_f64(s).ok_or_else(|| self.err(i, format!("not a number: `{}`", truncate(s))))
+        let v =
+            parse_f64(s).ok_or_else(|| self.err(i, format!("not a number: `{}`", truncate(s))))?;
+        check_coord(v).map_err(|m| self.err(i, m))
     }
 
     /// An integer (possibly written as `3.0`), or `None` for an empty cell.
@@ -189,6 +204,18 @@ impl<'a> Cells<'a> {
             Some(v) if v.is_finite() && v.fract() == 0.0 && v.abs() < 9.0e15 => Ok(Some(v as i64)),
             _ => Err(self.err(i, format!("expected an integer, found `{}`", truncate(s)))),
         }
+    }
+}
+
+/// `v` unless it is a finite number too large to be a coordinate (NaN and infinities
+/// pass: they mean "missing").
+pub(crate) fn check_coord(v: f64) -> Result<f64, String> {
+    if v.is_finite() && v.abs() > MAX_COORD {
+        Err(format!(
+            "{v:e} is out of range for a coordinate (more than {MAX_COORD:e} from the origin)"
+        ))
+    } else {
+        Ok(v)
     }
 }
 

@@ -99,6 +99,16 @@ pub fn discover(path: &Path, forced: Option<Format>) -> DataResult<Vec<Input>> {
     Ok(out)
 }
 
+/// Whether a folder's file is read as a log: `.csv`, `.txt` or `.mcap`.
+pub fn is_log_name(path: &Path) -> bool {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    matches!(ext.as_str(), "csv" | "txt" | "mcap")
+}
+
 fn collect(dir: &Path, out: &mut Vec<PathBuf>) -> DataResult<()> {
     let entries = std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))?;
     for entry in entries {
@@ -113,12 +123,7 @@ fn collect(dir: &Path, out: &mut Vec<PathBuf>) -> DataResult<()> {
         if ft.is_dir() {
             collect(&p, out)?;
         } else {
-            let ext = p
-                .extension()
-                .and_then(|e| e.to_str())
-                .unwrap_or("")
-                .to_ascii_lowercase();
-            if matches!(ext.as_str(), "csv" | "txt" | "mcap") {
+            if is_log_name(&p) {
                 out.push(p);
             }
         }

@@ -168,7 +168,7 @@ fn columns(path: &Path, h: &Header, layout: &CsvLayout) -> DataResult<Columns> {
             _ => {
                 return Err(DataError::new(
                     path,
-                    Location::cell(1, time + 1, h.names[time].clone()),
+                    Location::cell(1, time + 1, csvutil::truncate(&h.names[time])),
                     "the time column counts frames: give the frame rate (--frame-rate HZ)",
                 ))
             }

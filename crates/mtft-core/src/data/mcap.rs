@@ -29,6 +29,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::csvutil::check_coord;
 use super::{
     read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
     RecordingBuilder, IDENTITY, NO_LANE,
@@ -199,6 +200,21 @@ impl Walker<'_> {
                                     self.path,
                                     at.clone(),
                                     "message timestamp is not finite",
+                                );
+                                b.stats.skip(self.opts, e)?;
+                                return Ok(());
+                            }
+                            let out_of_range = frame.objects.iter().find_map(|o| {
+                                [o.x, o.y, o.length, o.width]
+                                    .into_iter()
+                                    .flatten()
+                                    .find_map(|v| check_coord(v).err())
+                            });
+                            if let Some(m) = out_of_range {
+                                let e = DataError::new(
+                                    self.path,
+                                    at.clone(),
+                                    format!("message {}: {m}", header.sequence),
                                 );
                                 b.stats.skip(self.opts, e)?;
                                 return Ok(());
@@ -507,11 +523,33 @@ fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
                 Record::Chunk { header, data } => w.chunk(header, &data, pos)?,
                 _ => return Err(DataError::new(path, at, "malformed chunk record")),
             },
-            op::DATA_END | op::FOOTER => return Ok(()),
+            // Every message is read by now, but a file cut inside its summary (or one
+            // whose footer is not followed by the closing magic) is still damaged.
+            op::DATA_END | op::FOOTER => return check_end(path, bytes, pos),
             _ => {}
         }
         pos += 9 + rlen;
     }
+}
+
+/// Whether `bytes` end as an MCAP file must: a footer record (opcode, length 20 and
+/// its 20 bytes), then the magic. `from` is the offset of the data-end or footer record.
+fn check_end(path: &Path, bytes: &[u8], from: u64) -> DataResult<()> {
+    const FOOTER_LEN: usize = 1 + 8 + 20;
+    let n = bytes.len();
+    let ok = n >= FOOTER_LEN + MAGIC.len()
+        && bytes.ends_with(MAGIC)
+        && bytes[n - MAGIC.len() - FOOTER_LEN] == ::mcap::records::op::FOOTER
+        && bytes[n - MAGIC.len() - FOOTER_LEN + 1..n - MAGIC.len() - 20] == 20u64.to_le_bytes();
+    if ok {
+        return Ok(());
+    }
+    Err(DataError::new(
+        path,
+        Location::offset(from),
+        "the file is cut after its messages: the summary or footer that follows is \
+         truncated (every message before it was read)",
+    ))
 }
 
 /// Writes recordings to an MCAP file of this schema (zstd chunks), one channel per

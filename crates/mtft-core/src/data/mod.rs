@@ -21,6 +21,9 @@
 //!   [`ReadStats::bad_rows`] instead.
 //! * NaN, infinite or empty coordinates are missing observations: the row is dropped from
 //!   its track and counted in [`ReadStats::non_finite`]. (A bad time or id is a bad row.)
+//!   A finite coordinate (or size) beyond [`MAX_COORD`] is a malformed row: such a number
+//!   is corruption, and relative to a scene's origin it would overflow the f32 the model
+//!   reads into infinity.
 //! * Duplicate (track, time) rows: the first row in file order with finite coordinates
 //!   is kept, the others are dropped and counted in [`ReadStats::duplicates`]. Times are
 //!   compared exactly after conversion to seconds (NGSIM `Global_Time` is integer ms, so
@@ -58,6 +61,10 @@ pub use generic::{CsvLayout, LengthUnit, TimeUnit};
 
 /// Feet to metres (exact, by definition of the international foot).
 pub const FEET: f64 = 0.3048;
+
+/// The largest coordinate or size a reader accepts, in the log's length unit (10^8 m is
+/// more than twice the Earth's circumference; projected coordinates stay far below).
+pub const MAX_COORD: f64 = 1e8;
 
 /// Marks a sample without a lane id.
 pub const NO_LANE: i32 = i32::MIN;
@@ -421,6 +428,27 @@ pub fn read_input(input: &Input, opts: &ReadOptions) -> DataResult<Vec<Recording
         Format::Argoverse => argoverse::read(&input.path, opts).map(|r| vec![r]),
         Format::Interaction => interaction::read(&input.path, opts).map(|r| vec![r]),
         Format::Mcap => mcap::read(&input.path, opts).map(|(recs, _)| recs),
+    }
+}
+
+/// [`read_input`], except that with [`ReadOptions::skip_bad_rows`] a damaged MCAP gives
+/// the messages before the damage and a warning saying where it stopped (an error still
+/// when nothing could be read).
+pub fn read_input_lenient(
+    input: &Input,
+    opts: &ReadOptions,
+) -> DataResult<(Vec<Recording>, Option<String>)> {
+    if input.format != Format::Mcap || !opts.skip_bad_rows {
+        return read_input(input, opts).map(|r| (r, None));
+    }
+    let r = mcap::read_lenient(&input.path, opts)?;
+    match r.error {
+        Some(e) if r.recordings.is_empty() => Err(e),
+        Some(e) => Ok((
+            r.recordings,
+            Some(format!("{e} (kept the {} messages before it)", r.messages)),
+        )),
+        None => Ok((r.recordings, None)),
     }
 }
 

@@ -159,6 +159,9 @@ fn process(input: &Input, seq_split: Option<u8>, opts: &PrepareOptions) -> DataR
     Ok(unit)
 }
 
+/// The start of the error when no scene came out of the inputs (the CLI's exit code 3).
+pub const NO_SCENE: &str = "no scene could be built";
+
 struct Writer<'a> {
     opts: &'a PrepareOptions,
     names: Vec<&'static str>,
@@ -223,6 +226,14 @@ pub fn prepare(
     for p in &opts.inputs {
         inputs.extend(discover(p, opts.format)?);
     }
+    // A folder this run creates is removed again when the run fails (if still empty).
+    let created = std::fs::metadata(&opts.out_dir).is_err();
+    let forget = |e: DataError| {
+        if created {
+            let _ = std::fs::remove_dir(&opts.out_dir);
+        }
+        e
+    };
     std::fs::create_dir_all(&opts.out_dir).map_err(|e| DataError::io(&opts.out_dir, e))?;
     let split_by = match opts.split_by {
         SplitBy::Auto if inputs.iter().all(|i| i.format == Format::Argoverse) => SplitBy::Sequence,
@@ -298,7 +309,7 @@ pub fn prepare(
         for f in &w.files {
             let _ = std::fs::remove_file(&f.path);
         }
-        return Err(e);
+        return Err(forget(e));
     }
     if build.scenes == 0 {
         let why = if build.without_dataset_target > 0 {
@@ -316,10 +327,10 @@ pub fn prepare(
                 opts.build.preset.rate_hz()
             )
         };
-        return Err(DataError::file(
+        return Err(forget(DataError::file(
             inputs.first().map_or(Path::new(""), |i| i.path.as_path()),
-            format!("no scene could be built: {why}"),
-        ));
+            format!("{NO_SCENE}: {why}"),
+        )));
     }
     // Remove batch files of earlier runs that this run did not write.
     let written: Vec<&Path> = w.files.iter().map(|f| f.path.as_path()).collect();

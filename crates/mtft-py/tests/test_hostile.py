@@ -1,0 +1,86 @@
+"""Hostile input: forged arrays and files raise an ordinary Exception (never a
+PanicException, never an abort), and no call returns a non-finite number."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file, save_file
+
+import mtft
+from conftest import TINY_WEIGHTS, arrays
+
+
+def test_scene_sizes_that_wrap_around_raise_value_error(tiny_model, tmp_path):
+    h = np.zeros((9, 15, 2), np.float32)
+    o = np.ones((9, 15), np.uint8)
+    wrap = np.array([2**63 - 1, 2**63 - 1, 11], np.int64)
+    with pytest.raises(ValueError, match=r"scene_sizes sum to more than 2\^64"):
+        tiny_model.predict(h, o, wrap)
+    path = tmp_path / "wrap.safetensors"
+    save_file({"history": h, "observed": o, "scene_sizes": wrap}, str(path))
+    with pytest.raises(ValueError, match=r"wrap.safetensors: scene_sizes sum to more than 2\^64"):
+        mtft.read_batch(path)
+    with pytest.raises(ValueError, match=r"scene_sizes sum to more than 2\^64"):
+        mtft.write_batch(tmp_path / "out.safetensors", h, o, wrap)
+
+
+def test_huge_history_values_raise_instead_of_predicting_nan(tiny_model, tiny_case):
+    h, o, s = arrays(tiny_case)
+    h = np.full_like(h, 3e38)
+    with pytest.raises(ValueError, match=r"history\[0, 0\] = \(3e38, 3e38\) is observed but more than 1e9 m"):
+        tiny_model.predict(h, o, s)
+    # Finite but large inputs within the bound still give finite predictions.
+    big = np.full_like(h, 9e8)
+    assert np.isfinite(tiny_model.predict(big, o, s)).all()
+
+
+def test_weights_holding_nan_are_refused_at_load_naming_the_tensor(tmp_path):
+    tensors = load_file(str(TINY_WEIGHTS))
+    with open(TINY_WEIGHTS, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        metadata = json.loads(f.read(n)).get("__metadata__")
+    w = tensors["dec_l3.weight"].copy()
+    w.flat[5] = np.nan
+    tensors["dec_l3.weight"] = w
+    path = tmp_path / "nan.safetensors"
+    save_file(tensors, str(path), metadata=metadata)
+    with pytest.raises(ValueError, match=r"nan.safetensors: tensor `dec_l3.weight` holds NaN at flat index 5"):
+        mtft.Model.load(path)
+
+
+def test_write_batch_refuses_observed_nan_as_predict_does(tmp_path):
+    h = np.zeros((2, 4, 2), np.float32)
+    h[1, 2] = np.nan
+    o = np.ones((2, 4), np.uint8)
+    with pytest.raises(ValueError, match=r"history\[1, 2\] = \(NaN, NaN\) is observed but not finite"):
+        mtft.write_batch(tmp_path / "b.safetensors", h, o, np.array([2]))
+    assert not (tmp_path / "b.safetensors").exists()
+    o[1, 2] = 0  # missing: NaN is fine there
+    mtft.write_batch(tmp_path / "b.safetensors", h, o, np.array([2]))
+
+
+def test_legacy_pth_is_named_as_such(tmp_path):
+    path = tmp_path / "old.pth"
+    path.write_bytes(b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19.")
+    with pytest.raises(ValueError, match=r"old.pth: .*legacy \(non-zip\) PyTorch checkpoint"):
+        mtft.Model.load(path, preset="highd")
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda m, p: m.predict(np.zeros((3, 15, 2)), np.ones((3, 15)), np.array([2**62, 2**62, 2**63 - 1 - 2**63 + 3])),
+        lambda m, p: m.predict(np.full((1, 15, 2), -3.4e38, np.float32), np.ones((1, 15)), np.array([1])),
+        lambda m, p: mtft.read_batch(p / "missing.safetensors"),
+        lambda m, p: mtft.prepare(p, preset="highd"),
+    ],
+)
+def test_every_failure_is_an_exception_subclass(tiny_model, tmp_path, call):
+    try:
+        call(tiny_model, tmp_path)
+    except Exception:
+        pass
+    except BaseException as e:  # a PanicException would land here
+        pytest.fail(f"{type(e).__name__} is not an Exception: {e}")
