@@ -116,12 +116,12 @@ fn convert_csv_to_mcap_and_back() {
     } else {
         assert!(stderr.contains("byte offset"), "{stderr}");
     }
-    // Unknown output extension.
+    // Unknown output extension: a usage error.
     let o = run(&[
         "convert",
         csv.to_str().unwrap(),
         dir.path().join("x.bin").to_str().unwrap(),
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).1.contains("--to mcap or --to csv"));
 }

@@ -378,7 +378,7 @@ fn errors_are_explained() {
         "-o",
         dir.path().join("t.xlsx")
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("t.xlsx"), "{}", stderr(&o));
     // Bad buckets and rules.
     let o = mtft(&args![
@@ -390,7 +390,7 @@ fn errors_are_explained() {
         "--buckets",
         "30-10"
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--buckets `30-10`"), "{}", stderr(&o));
     assert_eq!(
         mtft(&args![
@@ -486,6 +486,6 @@ fn ablations_named_on_the_command_line_share_one_table() {
         "--model",
         "cv,cv"
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("`cv` is given twice"), "{}", stderr(&o));
 }

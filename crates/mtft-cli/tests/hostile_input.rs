@@ -435,3 +435,39 @@ fn usage_errors_exit_2_and_no_scene_exits_3_for_every_command() {
     raw_batch(&empty, 0, 15, &[], Some(Vec::new()));
     exits(&predict_cv(&empty, &out, &[]), 3);
 }
+
+#[test]
+fn extra_fields_and_non_utf8_ids_are_malformed_rows_in_every_reader() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read(logs("argoverse1/1.csv")).unwrap();
+    let lines: Vec<&[u8]> = text.split(|&c| c == b'\n').collect();
+    for (what, bad, column) in [
+        ("an extra field", [lines[4], b",extra"].concat(), ":5:7"),
+        (
+            "a non-UTF-8 id",
+            [&b"315971499.0250085,00\xff00"[..], &lines[4][24..]].concat(),
+            ":5:2",
+        ),
+    ] {
+        let mut rows: Vec<Vec<u8>> = lines.iter().map(|l| l.to_vec()).collect();
+        rows[4] = bad;
+        let p = dir.path().join("bad.csv");
+        std::fs::write(&p, rows.join(&b'\n')).unwrap();
+        let out = dir.path().join("p.csv");
+        let o = predict_cv(&p, &out, &[]);
+        exits(&o, 1);
+        assert!(stderr(&o).contains(&format!("bad.csv{column}")), "{what}: {}", stderr(&o));
+        let o = mtft(&[
+            OsStr::new("predict"),
+            "-i".as_ref(),
+            p.as_os_str(),
+            "-m".as_ref(),
+            "cv".as_ref(),
+            "-o".as_ref(),
+            out.as_os_str(),
+            "--skip-bad-rows".as_ref(),
+        ]);
+        exits(&o, 0);
+        assert!(stderr(&o).contains("1 malformed rows"), "{what}: {}", stderr(&o));
+    }
+}

@@ -152,7 +152,7 @@ fn usage_errors_exit_2_and_missing_files_exit_1_naming_them() {
         arg("-i"),
         arg("x"),
         arg("-o"),
-        arg("y"),
+        arg("y.csv"),
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(

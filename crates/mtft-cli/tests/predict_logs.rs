@@ -464,7 +464,7 @@ fn errors_name_the_file_and_write_nothing() {
         "-m",
         "cv"
     ]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(
         stderr(&o).contains("p.txt") && stderr(&o).contains(".csv, .json, .mcap or .safetensors"),
         "{}",
@@ -484,7 +484,7 @@ fn errors_name_the_file_and_write_nothing() {
     assert!(stderr(&o).contains("no/such/p.csv"), "{}", stderr(&o));
     // Unknown model names are usage-level mistakes explained in words.
     let o = mtft(&args!["predict", "-i", short, "-o", out, "-m", "lstm"]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--model `lstm`"), "{}", stderr(&o));
     let left: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()

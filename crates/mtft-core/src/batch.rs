@@ -132,11 +132,7 @@ impl Batch {
                 self.observed[i]
             )));
         }
-        for (i, (&o, xy)) in self.observed.iter().zip(self.history.chunks_exact(2)).enumerate() {
-            if let Some(e) = (o == 1).then(|| position_error(i, l, xy)).flatten() {
-                return Err(Error::Input(e));
-            }
-        }
+
         if let Some(f) = &self.future {
             let (b, t) = (self.num_scenes(), self.future_len);
             if t == 0 || f.len() != b * t * 2 {
@@ -149,7 +145,19 @@ impl Batch {
         Ok(())
     }
 
-    /// Reads a batch file, checking names, dtypes and shapes.
+    /// Checks that every observed position is one (finite, within [`MAX_POSITION`]):
+    /// what the model refuses is neither read from nor written to a batch file.
+    pub fn check_positions(&self) -> Result<()> {
+        let l = self.history_len;
+        for (i, (&o, xy)) in self.observed.iter().zip(self.history.chunks_exact(2)).enumerate() {
+            if let Some(e) = (o == 1).then(|| position_error(i, l, xy)).flatten() {
+                return Err(Error::Input(e));
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads a batch file, checking names, dtypes, shapes and observed positions.
     pub fn read(path: impl AsRef<Path>) -> Result<Batch> {
         let path = path.as_ref();
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -232,6 +240,7 @@ impl Batch {
         }
         batch
             .validate()
+            .and_then(|()| batch.check_positions())
             .map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
         Ok(batch)
     }
@@ -239,6 +248,7 @@ impl Batch {
     /// Writes the batch whole or not at all (a temporary file renamed into place).
     pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
         self.validate()?;
+        self.check_positions()?;
         let (n, l) = (self.num_rows(), self.history_len);
         let sizes: Vec<u8> = self
             .scene_sizes

@@ -143,15 +143,21 @@ fn truncated_file_keeps_what_came_before_and_says_where() {
         e.contains(&format!("({} messages read before it)", r.messages)),
         "{e}"
     );
-    // Cutting the end magic alone still reads every message (data end comes first).
-    let r = read_from_bytes(
+    // Cutting the end magic alone leaves every message readable, but the file is still
+    // damaged: the strict reader says so, the lenient one keeps every message and warns.
+    let e = read_from_bytes(
         Format::Mcap,
         Path::new("c.mcap"),
         &bytes[..bytes.len() - 8],
         &ReadOptions::default(),
     )
-    .unwrap();
-    assert_eq!(r[0].num_samples(), orig.num_samples());
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("summary or footer"), "{e}");
+    std::fs::write(&p, &bytes[..bytes.len() - 8]).unwrap();
+    let r = mcap::read_lenient(&p, &ReadOptions::default()).unwrap();
+    assert!(r.error.is_some());
+    assert_eq!(r.recordings[0].num_samples(), orig.num_samples());
 }
 
 #[test]

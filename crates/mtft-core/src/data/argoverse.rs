@@ -69,7 +69,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             cells.expect_len(needed)?;
             let t = cells.finite(ct)?;
             let id = cells.id(ci)?;
-            let kind = cells.bytes(ck)?;
+            let kind = cells.str(ck)?.as_bytes();
             let x = cells.coord(cx)?;
             let y = cells.coord(cy)?;
             Ok((t, id, kind, x, y))

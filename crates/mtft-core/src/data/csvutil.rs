@@ -126,9 +126,20 @@ impl<'a> Cells<'a> {
         )
     }
 
-    /// Fails unless the row has at least `n` fields.
+    /// Fails unless the row has at least `n` fields (the columns the reader uses) and
+    /// no more than the header names: a longer row is misaligned or two rows run together.
     pub fn expect_len(&self, n: usize) -> DataResult<()> {
         let found = self.rec.len();
+        if !self.names.is_empty() && found > self.names.len() {
+            return Err(DataError::new(
+                self.path,
+                Location::cell(self.line, self.names.len() + 1, ""),
+                format!(
+                    "the row has {found} fields, more than the {} columns of the header",
+                    self.names.len()
+                ),
+            ));
+        }
         if found < n {
             return Err(DataError::new(
                 self.path,
@@ -157,9 +168,9 @@ impl<'a> Cells<'a> {
         std::str::from_utf8(b).map_err(|_| self.err(i, "not valid UTF-8"))
     }
 
-    /// A non-empty identifier.
+    /// A non-empty identifier (valid UTF-8, as every cell a reader uses).
     pub fn id(&self, i: usize) -> DataResult<&'a [u8]> {
-        let b = self.bytes(i)?;
+        let b = self.str(i)?.as_bytes();
         if b.is_empty() {
             return Err(self.err(i, "empty id"));
         }

@@ -278,7 +278,7 @@ pub(crate) fn read_bytes_as(
             let x = cells.coord(cols.x)? * metres;
             let y = cells.coord(cols.y)? * metres;
             let kind = match cols.kind {
-                Some(k) => cells.bytes(k)?,
+                Some(k) => cells.str(k)?.as_bytes(),
                 None => b"",
             };
             let lane = match cols.lane {

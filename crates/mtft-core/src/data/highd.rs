@@ -90,7 +90,7 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
                 }
             };
             let class = match cc {
-                Some(c) => String::from_utf8_lossy(cells.bytes(c)?).into_owned(),
+                Some(c) => cells.str(c)?.to_string(),
                 None => String::new(),
             };
             Ok((id, d, class))

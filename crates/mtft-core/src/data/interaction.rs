@@ -67,7 +67,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             cells.expect_len(needed)?;
             let id = cells.id(ci)?;
             let t = cells.finite(ct)? / 1000.0;
-            let kind = cells.bytes(ck)?;
+            let kind = cells.str(ck)?.as_bytes();
             let (x, y) = (cells.coord(cx)?, cells.coord(cy)?);
             let size = match (cl, cw) {
                 (Some(l), Some(w)) if rec.len() > l.max(w) => {

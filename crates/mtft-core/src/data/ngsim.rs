@@ -112,7 +112,7 @@ fn row(
         let y = cells.coord(c.y)? * FEET;
         let l = cells.coord(c.length)? * FEET;
         let w = cells.coord(c.width)? * FEET;
-        let class = cells.bytes(c.class)?;
+        let class = cells.str(c.class)?.as_bytes();
         let lane = cells
             .opt_int(c.lane)?
             .map_or(super::NO_LANE, |v| v.clamp(-1_000_000, 1_000_000) as i32);
