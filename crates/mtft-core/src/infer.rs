@@ -212,6 +212,11 @@ struct Fusion {
     w_v: Dense,
 }
 
+/// Vehicles whose encoder runs at once (see `Plan::forward_on_pool`): above the
+/// [`crate::model::PREDICT_CHUNK_ROWS`] of a chunk of scenes, so that only a scene of
+/// hundreds of vehicles is split.
+const TEMPORAL_ROWS: usize = 256;
+
 /// The model's weights, arranged for [`Plan::forward`].
 #[derive(Clone, Debug)]
 pub struct Plan {
@@ -384,6 +389,31 @@ impl Plan {
     }
 
     fn forward_on_pool(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
+        // e_temp is per vehicle and the interaction reads only e_temp ([n, D]), so the
+        // encoder's buffers (~0.5 MB a vehicle) are sized for a piece of at most
+        // TEMPORAL_ROWS vehicles, not for the whole of a scene of thousands.
+        let l = self.l;
+        let n = observed.len() / l;
+        let mut e_temp = Vec::with_capacity(n * self.d);
+        for start in (0..n).step_by(TEMPORAL_ROWS) {
+            let end = (start + TEMPORAL_ROWS).min(n);
+            e_temp.extend(self.temporal(
+                &history[start * l * 2..end * l * 2],
+                &observed[start * l..end * l],
+            ));
+        }
+        let v_tar = self.interaction(&e_temp, scene_sizes);
+        let prediction = self.decoder(&v_tar, scene_sizes.len());
+        Output {
+            prediction,
+            e_temp,
+            v_tar,
+        }
+    }
+
+    /// `e_temp [n, D]` of the vehicles of `history [n, L, 2]`: embedding, the encoder
+    /// passes, CRMF (or the ablations' merge), `enc_l3` and `enc_l4`.
+    fn temporal(&self, history: &[f32], observed: &[u8]) -> Vec<f32> {
         let (l, d, h) = (self.l, self.d, self.h);
         let n = observed.len() / l;
         let steps = n * l;
@@ -439,13 +469,7 @@ impl Plan {
 
         let e_temp = self.temporal_head(&flat, n, threads);
         self.scratch.give_back([qkv, next_qkv, y, hidden, flat]);
-        let v_tar = self.interaction(&e_temp, scene_sizes);
-        let prediction = self.decoder(&v_tar, scene_sizes.len());
-        Output {
-            prediction,
-            e_temp,
-            v_tar,
-        }
+        e_temp
     }
 
     /// Pass 1's Q/K/V straight from the positions, for the steps from `first_step` on.

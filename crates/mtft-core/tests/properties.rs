@@ -203,6 +203,31 @@ fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
     );
 }
 
+/// One scene of more vehicles than the inference plan encodes at once (it runs the
+/// encoder piece by piece, so that memory grows with a piece, not with the scene): the
+/// same prediction as candle's forward pass over the whole scene.
+#[test]
+fn a_scene_of_a_thousand_vehicles_equals_one_forward_pass() {
+    let model = fixture_model(&Config::preset(Preset::Argoverse).with_hidden(16), 7);
+    assert!(model.plan().is_some());
+    let s = random_scenes(&mut SplitMix64::new(7), 20, &[1000, 3], 0.3);
+    let pieces = predict(&model, &s);
+    let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
+    let whole = model
+        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
+        .unwrap()
+        .prediction
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(
+        max_abs_diff(&pieces, &whole) < 1e-5,
+        "{}",
+        max_abs_diff(&pieces, &whole)
+    );
+}
+
 fn rotated(points: &[f32], angle: f64) -> Vec<f32> {
     let (sin, cos) = (angle.sin() as f32, angle.cos() as f32);
     points

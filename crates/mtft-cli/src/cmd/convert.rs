@@ -13,6 +13,7 @@ use super::prepare::CsvArgs;
 /// Convert a track log to our MCAP track schema or to a generic CSV
 /// (`timestamp,track_id,object_type,x,y,...`, seconds and metres).
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 pub struct Args {
     /// The log to read (any format `mtft prepare` reads).
     #[arg(value_name = "INPUT")]

@@ -15,6 +15,7 @@ use mtft_core::{weights, Preset, Storage, Variant};
 /// Example:
 ///   mtft import FMSTF_54.pth --preset highd -o highd.safetensors
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
     /// The .pth file written by torch.save(model.state_dict()).

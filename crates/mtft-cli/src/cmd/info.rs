@@ -11,6 +11,7 @@ use super::WeightArgs;
 
 /// Describe a weight file (its config and tensors) or, with --batch, a batch file.
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 pub struct Args {
     /// A weight file.
     #[command(flatten)]

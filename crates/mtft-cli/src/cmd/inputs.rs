@@ -43,6 +43,11 @@ impl std::fmt::Display for Usage {
 
 impl std::error::Error for Usage {}
 
+/// The exit codes of every command, for their --help.
+pub const EXIT_CODES: &str = "Exit codes: 0 success; 1 an error (named file, line, tensor or \
+value); 2 a usage error (found before anything is read); 3 no scene could be built \
+(predict, eval, prepare).";
+
 /// Exit code of [`Usage`].
 pub const EXIT_USAGE: u8 = 2;
 

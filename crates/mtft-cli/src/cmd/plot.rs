@@ -18,6 +18,7 @@ use super::inputs;
 ///   mtft predict -i fixtures/logs/highd/01_tracks.csv --model cv,kf-ca -o p.json
 ///   mtft plot p.json -o p.svg --targets 1,7
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
     /// Predictions written by `mtft predict -o FILE.json`.

@@ -57,6 +57,7 @@ impl CsvArgs {
 /// Build batch files (train/val/test) from track logs: highD, NGSIM, Argoverse 1,
 /// INTERACTION, generic CSV or MCAP, files or folders.
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 pub struct Args {
     /// Log files or folders (a folder stands for its .csv, .txt and .mcap files).
     #[arg(required = true, value_name = "INPUT")]

@@ -28,6 +28,7 @@ use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 ///     file's config and weights, so the initialisation options do not apply to it)
 ///   mtft train --data prepared/ -o model.safetensors --resume model.state.safetensors --epochs 60
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
     /// Folder written by `mtft prepare` (uses train*.safetensors and val*.safetensors).
