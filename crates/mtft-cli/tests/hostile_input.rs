@@ -125,20 +125,7 @@ fn an_out_of_range_coordinate_is_a_malformed_row_named_by_file_and_line() {
         // Line 300 of 148.csv lies in the AGENT's future window of some scene.
         let folder = folder_with_bad_x(dir.path(), value, 300);
         let out = dir.path().join("p.csv");
-        let args = |extra: &[&str]| {
-            let mut a: Vec<&OsStr> = vec![
-                "predict".as_ref(),
-                "-i".as_ref(),
-                folder.as_os_str(),
-                "-m".as_ref(),
-                "cv".as_ref(),
-                "-o".as_ref(),
-                out.as_os_str(),
-            ];
-            a.extend(extra.iter().map(|s| OsStr::new(*s)));
-            mtft(&a)
-        };
-        let o = args(&[]);
+        let o = predict_cv(&folder, &out, &[]);
         exits(&o, 1);
         assert!(
             stderr(&o).contains("148.csv:300:4 (column `X`)")
@@ -147,7 +134,7 @@ fn an_out_of_range_coordinate_is_a_malformed_row_named_by_file_and_line() {
             stderr(&o)
         );
         assert!(!out.exists());
-        let o = args(&["--skip-bad-rows"]);
+        let o = predict_cv(&folder, &out, &["--skip-bad-rows".as_ref()]);
         exits(&o, 0);
         assert!(stderr(&o).contains("1 malformed rows"), "{}", stderr(&o));
         let csv = std::fs::read_to_string(&out).unwrap();
@@ -179,7 +166,6 @@ fn predict_cv(input: &Path, output: &Path, extra: &[&OsStr]) -> Output {
         "cv".as_ref(),
         "-o".as_ref(),
         output.as_os_str(),
-        "-q".as_ref(),
     ];
     a.extend_from_slice(extra);
     mtft(&a)
@@ -457,16 +443,7 @@ fn extra_fields_and_non_utf8_ids_are_malformed_rows_in_every_reader() {
         let o = predict_cv(&p, &out, &[]);
         exits(&o, 1);
         assert!(stderr(&o).contains(&format!("bad.csv{column}")), "{what}: {}", stderr(&o));
-        let o = mtft(&[
-            OsStr::new("predict"),
-            "-i".as_ref(),
-            p.as_os_str(),
-            "-m".as_ref(),
-            "cv".as_ref(),
-            "-o".as_ref(),
-            out.as_os_str(),
-            "--skip-bad-rows".as_ref(),
-        ]);
+        let o = predict_cv(&p, &out, &["--skip-bad-rows".as_ref()]);
         exits(&o, 0);
         assert!(stderr(&o).contains("1 malformed rows"), "{what}: {}", stderr(&o));
     }

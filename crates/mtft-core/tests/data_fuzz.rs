@@ -247,7 +247,6 @@ fn exercise_batch(bytes: &[u8]) {
     if let Ok(b) = Batch::read(&p) {
         let _ = mtft_core::output::SceneMeta::of(&b, "b");
         for kind in [BaselineKind::Cv, BaselineKind::KfCa] {
-            use mtft_core::baselines::Baseline;
             let _ = kind.build().predict_targets(&b, 10.0, 3);
         }
         if b.num_rows() < 10_000 {

@@ -33,6 +33,19 @@ fn predict(model: &Mtft, s: &Scenes) -> Vec<f32> {
     model.predict(&s.history, &s.observed, &s.sizes).unwrap()
 }
 
+/// Candle's forward pass over the whole batch at once (no chunks, no plan).
+fn whole_forward(model: &Mtft, s: &Scenes) -> Vec<f32> {
+    let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
+    model
+        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
+        .unwrap()
+        .prediction
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
 fn models() -> Vec<Mtft> {
     vec![
         fixture_model(&Config::preset(Preset::Argoverse), 11),
@@ -186,16 +199,7 @@ fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
     assert!(sizes.iter().sum::<usize>() > mtft_core::model::PREDICT_CHUNK_ROWS);
     let s = random_scenes(&mut SplitMix64::new(6), 20, &sizes, 0.3);
     let chunked = predict(&model, &s);
-    let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
-    let whole = model
-        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
-        .unwrap();
-    let whole = whole
-        .prediction
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let whole = whole_forward(&model, &s);
     assert!(
         max_abs_diff(&chunked, &whole) < 1e-6,
         "{}",
@@ -212,15 +216,7 @@ fn a_scene_of_a_thousand_vehicles_equals_one_forward_pass() {
     assert!(model.plan().is_some());
     let s = random_scenes(&mut SplitMix64::new(7), 20, &[1000, 3], 0.3);
     let pieces = predict(&model, &s);
-    let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
-    let whole = model
-        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
-        .unwrap()
-        .prediction
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let whole = whole_forward(&model, &s);
     assert!(
         max_abs_diff(&pieces, &whole) < 1e-5,
         "{}",
