@@ -34,6 +34,7 @@ use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 ///     file's config and weights, so the initialisation options do not apply to it)
 ///   mtft train --data prepared/ -o model.safetensors --resume model.state.safetensors --epochs 60
 #[derive(Debug, clap::Args)]
+#[command(after_help = super::inputs::EXIT_CODES)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
     /// Folder written by `mtft prepare` (uses train*.safetensors and val*.safetensors).
@@ -186,8 +187,6 @@ pub fn run(args: Args) -> Result<()> {
         Some(dir) => (split_files(dir, "train")?, split_files(dir, "val")?),
         None => (args.train.clone(), args.val.clone()),
     };
-    let train = read_all(&train_files)?;
-    let val = read_all(&val_files)?;
     let state_path = args
         .state
         .clone()
@@ -196,6 +195,18 @@ pub fn run(args: Args) -> Result<()> {
         .log
         .clone()
         .unwrap_or_else(|| sibling(&args.output, ".csv"));
+    // The data may not be replaced (a resumed state is read whole before it is rewritten).
+    let data: Vec<&Path> = train_files.iter().chain(&val_files).map(PathBuf::as_path).collect();
+    super::inputs::check_outputs(
+        &data,
+        &[
+            ("--output", &args.output),
+            ("--state", &state_path),
+            ("--log", &log_path),
+        ],
+    )?;
+    let train = read_all(&train_files)?;
+    let val = read_all(&val_files)?;
 
     let mut trainer = match &args.resume {
         Some(path) => Trainer::resume(path, args.epochs)

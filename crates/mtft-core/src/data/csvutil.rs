@@ -6,6 +6,7 @@ use std::path::Path;
 use csv::ByteRecord;
 
 use super::error::{DataError, DataResult, Location};
+use super::MAX_COORD;
 
 /// A reader over in-memory CSV bytes: trims cells, accepts ragged rows (the readers
 /// check the field count themselves, to name the line), skips a UTF-8 BOM.
@@ -59,6 +60,21 @@ impl Header {
             .find_map(|n| self.names.iter().position(|h| h.eq_ignore_ascii_case(n)))
     }
 
+    /// The header for a message: at most 20 names, each cut to 40 characters (a
+    /// "header" may be a 200 MB line without a newline).
+    fn listed(&self) -> String {
+        let mut names: Vec<String> = self
+            .names
+            .iter()
+            .take(20)
+            .map(|n| format!("`{}`", truncate(n)))
+            .collect();
+        if self.names.len() > 20 {
+            names.push(format!("... ({} columns)", self.names.len()));
+        }
+        names.join(", ")
+    }
+
     /// Like [`Header::find`], failing with an error that lists the header.
     pub fn require(&self, path: &Path, what: &str, names: &[&str]) -> DataResult<usize> {
         self.find(names).ok_or_else(|| {
@@ -72,11 +88,7 @@ impl Header {
                         .map(|n| format!("`{n}`"))
                         .collect::<Vec<_>>()
                         .join(" or "),
-                    self.names
-                        .iter()
-                        .map(|n| format!("`{n}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
+                    self.listed()
                 ),
             )
         })
@@ -103,7 +115,7 @@ impl<'a> Cells<'a> {
     }
 
     fn name(&self, i: usize) -> String {
-        self.names.get(i).cloned().unwrap_or_default()
+        self.names.get(i).map(|n| truncate(n)).unwrap_or_default()
     }
 
     pub fn err(&self, i: usize, msg: impl Into<String>) -> DataError {
@@ -114,9 +126,20 @@ impl<'a> Cells<'a> {
         )
     }
 
-    /// Fails unless the row has at least `n` fields.
+    /// Fails unless the row has at least `n` fields (the columns the reader uses) and
+    /// no more than the header names: a longer row is misaligned or two rows run together.
     pub fn expect_len(&self, n: usize) -> DataResult<()> {
         let found = self.rec.len();
+        if !self.names.is_empty() && found > self.names.len() {
+            return Err(DataError::new(
+                self.path,
+                Location::cell(self.line, self.names.len() + 1, ""),
+                format!(
+                    "the row has {found} fields, more than the {} columns of the header",
+                    self.names.len()
+                ),
+            ));
+        }
         if found < n {
             return Err(DataError::new(
                 self.path,
@@ -145,9 +168,9 @@ impl<'a> Cells<'a> {
         std::str::from_utf8(b).map_err(|_| self.err(i, "not valid UTF-8"))
     }
 
-    /// A non-empty identifier.
+    /// A non-empty identifier (valid UTF-8, as every cell a reader uses).
     pub fn id(&self, i: usize) -> DataResult<&'a [u8]> {
-        let b = self.bytes(i)?;
+        let b = self.str(i)?.as_bytes();
         if b.is_empty() {
             return Err(self.err(i, "empty id"));
         }
@@ -167,13 +190,16 @@ impl<'a> Cells<'a> {
         }
     }
 
-    /// A coordinate: NaN, infinities and empty cells are missing (returned as NaN).
+    /// A coordinate: NaN, infinities and empty cells are missing (returned as NaN); a
+    /// finite value beyond [`MAX_COORD`] is an error (a malformed row).
     pub fn coord(&self, i: usize) -> DataResult<f64> {
         let s = self.str(i)?;
         if s.is_empty() {
             return Ok(f64::NAN);
         }
-        parse_f64(s).ok_or_else(|| self.err(i, format!("not a number: `{}`", truncate(s))))
+        let v =
+            parse_f64(s).ok_or_else(|| self.err(i, format!("not a number: `{}`", truncate(s))))?;
+        check_coord(v).map_err(|m| self.err(i, m))
     }
 
     /// An integer (possibly written as `3.0`), or `None` for an empty cell.
@@ -189,6 +215,18 @@ impl<'a> Cells<'a> {
             Some(v) if v.is_finite() && v.fract() == 0.0 && v.abs() < 9.0e15 => Ok(Some(v as i64)),
             _ => Err(self.err(i, format!("expected an integer, found `{}`", truncate(s)))),
         }
+    }
+}
+
+/// `v` unless it is a finite number too large to be a coordinate (NaN and infinities
+/// pass: they mean "missing").
+pub(crate) fn check_coord(v: f64) -> Result<f64, String> {
+    if v.is_finite() && v.abs() > MAX_COORD {
+        Err(format!(
+            "{v:e} is out of range for a coordinate (more than {MAX_COORD:e} from the origin)"
+        ))
+    } else {
+        Ok(v)
     }
 }
 

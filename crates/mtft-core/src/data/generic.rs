@@ -168,7 +168,7 @@ fn columns(path: &Path, h: &Header, layout: &CsvLayout) -> DataResult<Columns> {
             _ => {
                 return Err(DataError::new(
                     path,
-                    Location::cell(1, time + 1, h.names[time].clone()),
+                    Location::cell(1, time + 1, csvutil::truncate(&h.names[time])),
                     "the time column counts frames: give the frame rate (--frame-rate HZ)",
                 ))
             }
@@ -278,7 +278,7 @@ pub(crate) fn read_bytes_as(
             let x = cells.coord(cols.x)? * metres;
             let y = cells.coord(cols.y)? * metres;
             let kind = match cols.kind {
-                Some(k) => cells.bytes(k)?,
+                Some(k) => cells.str(k)?.as_bytes(),
                 None => b"",
             };
             let lane = match cols.lane {
