@@ -401,10 +401,12 @@ fn usage_errors_exit_2_and_no_scene_exits_3_for_every_command() {
         2,
     );
     // No scene: 3 for predict and prepare alike, and prepare leaves no empty folder.
+    // (A short log is still forecast; with a required future it has no scene.)
     let short = dir.path().join("short.csv");
     let text = std::fs::read_to_string(&log).unwrap();
     std::fs::write(&short, text.lines().take(30).collect::<Vec<_>>().join("\n") + "\n").unwrap();
-    exits(&predict_cv(&short, &out, &[]), 3);
+    exits(&predict_cv(&short, &out, &[]), 0);
+    exits(&predict_cv(&short, &out, &["--future".as_ref(), "required".as_ref()]), 3);
     let prep = dir.path().join("prep");
     let o = mtft(&[
         OsStr::new("prepare"),
