@@ -35,41 +35,18 @@ _Path = Union[str, "os.PathLike[str]"]
 
 FEET = 0.3048  # metres per foot, as the readers use it
 
-#: The columns of every row, in order: ``mtft predict``'s CSV, then the log and the error.
-COLUMNS = (
-    "recording",
-    "target_id",
-    "prediction_time",
-    "model",
-    "step",
-    "time",
-    "x",
-    "y",
-    "true_x",
-    "true_y",
-    "path",
-    "error",
-)
-
+#: The schema of every row: ``mtft predict``'s CSV columns, then the log and the error.
 SCHEMA = pa.schema(
-    [
-        ("recording", pa.string()),
-        ("target_id", pa.string()),
-        ("prediction_time", pa.float64()),
-        ("model", pa.string()),
-        ("step", pa.int64()),
-        ("time", pa.float64()),
-        ("x", pa.float64()),
-        ("y", pa.float64()),
-        ("true_x", pa.float64()),
-        ("true_y", pa.float64()),
-        ("path", pa.string()),
-        ("error", pa.string()),
-    ]
+    [("recording", pa.string()), ("target_id", pa.string()), ("prediction_time", pa.float64()),
+     ("model", pa.string()), ("step", pa.int64())]
+    + [(c, pa.float64()) for c in ("time", "x", "y", "true_x", "true_y")]
+    + [("path", pa.string()), ("error", pa.string())]
 )
+#: Its column names, in order.
+COLUMNS = tuple(SCHEMA.names)
 
-# Options of mtft.prepare that predict_logs sets itself (from the model) or names apart.
-_OWN = {"path", "preset", "history_len", "future_len", "at", "future", "targets"}
+# Options of mtft.prepare that the model decides.
+_FROM_MODEL = {"history_len", "future_len"}
 # The scene builder's and readers' options: the keywords of mtft.prepare (the CLI's flags).
 _SCENE_OPTIONS = {
     "format",
@@ -173,12 +150,13 @@ def _read_log(row: Dict[str, Any], *, preset: str, preset_given: bool, units: st
             return {"path": path, "scenes": None, "error": None}
         return {"path": path, "scenes": None, "error": f"{type(e).__name__}: {msg}"}
     formats = s["stats"]["formats"]
-    called = {"highd": "highd", "ngsim": "ngsim"}.get(formats[0]) if len(formats) == 1 else None
-    if not preset_given and called and called != preset:
+    # The CLI takes the preset from highD and NGSIM logs; here it is one for every log.
+    if not preset_given and formats[0] in ("highd", "ngsim") and formats[0] != preset:
         return {
             "path": path,
             "scenes": None,
-            "error": f"ValueError: {path}: a {formats[0]} log calls for the {called} preset: give preset= (and its weights=)",
+            "error": f"ValueError: {path}: a {formats[0]} log calls for the {formats[0]} "
+            "preset: give preset= (and its weights=)",
         }
     if units == "log":
         feet = formats == ["ngsim"] or (formats == ["csv"] and options.get("length_unit") == "ft")
@@ -233,6 +211,13 @@ class _Forecaster:
         }
         return pa.Table.from_pydict(cols, schema=SCHEMA)
 
+    def _one(self, path: str, s: Dict[str, Any]) -> "pa.Table":
+        try:
+            pred = self.model.predict(s["history"], s["observed"], s["scene_sizes"])
+        except Exception as e:  # noqa: BLE001 - reported with its log
+            return _error_table(path, f"{type(e).__name__}: {path}: {e}")
+        return self._rows(path, s, pred)
+
     def __call__(self, batch: "pa.Table") -> "pa.Table":
         tables = []
         logs = []
@@ -245,12 +230,16 @@ class _Forecaster:
         if logs:
             # The logs' scenes in one forward pass (scenes do not see each other).
             cat = lambda k: np.concatenate([s[k] for _, s in logs])  # noqa: E731
-            pred = self.model.predict(cat("history"), cat("observed"), cat("scene_sizes"))
-            start = 0
-            for path, s in logs:
-                b = len(s["scene_sizes"])
-                tables.append(self._rows(path, s, pred[start : start + b]))
-                start += b
+            try:
+                pred = self.model.predict(cat("history"), cat("observed"), cat("scene_sizes"))
+            except Exception:  # noqa: BLE001 - find the log at fault: one pass each
+                tables.extend(self._one(path, s) for path, s in logs)
+            else:
+                start = 0
+                for path, s in logs:
+                    b = len(s["scene_sizes"])
+                    tables.append(self._rows(path, s, pred[start : start + b]))
+                    start += b
         if not tables:
             return SCHEMA.empty_table()
         return pa.concat_tables(tables)
@@ -271,7 +260,8 @@ def predict_logs(
     logs_per_batch: int = 16,
     **scene_options: Any,
 ) -> "ray.data.Dataset":
-    """``mtft predict -i PATHS -o forecast.csv`` as a Ray Dataset, one log per read task.
+    """``mtft predict -i PATHS -o forecast.csv`` as a Ray Dataset: logs read by Ray tasks,
+    forecast by an actor pool (one model loaded per actor).
 
     ``paths``: log files or folders of logs (see :func:`log_files`; they must be
     readable at the same paths on every worker). ``model``: ``"mtft"`` (the weights of
@@ -288,16 +278,15 @@ def predict_logs(
     forecasting actors (default: the cluster's CPUs over ``threads``), and at most as
     many reading tasks at a time (they reserve no CPU: a log is read in milliseconds and
     forecast in seconds). ``threads``: CPUs, and threads of the forward pass, of each
-    actor. The last bits of an f32 forward pass depend on its thread count, so the rows
-    equal those of the CLI run with as many threads (``RAYON_NUM_THREADS=1 mtft predict``
-    for the default); with other counts a position may differ in its last digit
-    (1e-4), where the value lies at a rounding boundary. ``logs_per_batch``: logs per
+    actor. ``logs_per_batch``: logs per
     forward pass.
 
     Returns a lazy ``ray.data.Dataset`` whose rows have the columns :data:`COLUMNS`:
     ``recording, target_id, prediction_time, model, step, time, x, y, true_x, true_y``
     with the CLI CSV's numbers (positions to 1e-4 of the unit, times to 1e-6 s;
-    ``true_x``/``true_y`` null where the log does not hold the future), ``path`` (the
+    ``true_x``/``true_y`` null where the log does not hold the future; a predicted x or
+    y may differ from the CLI's in its last digit, as the last bits of the f32 forward
+    pass depend on the batch it runs in and its threads), ``path`` (the
     log's absolute path) and ``error`` (null). A log that cannot be read, built or
     forecast (malformed, an ``at`` time outside it, ...) gives a single row with only
     ``path`` and ``error`` (the exception's type and message, which names the file,
@@ -323,7 +312,7 @@ def predict_logs(
     unknown = set(scene_options) - _SCENE_OPTIONS
     if unknown:
         raise TypeError(f"predict_logs() got unknown options: {', '.join(sorted(unknown))}"
-                        + (" (set from the model)" if unknown & _OWN else ""))
+                        + (" (the model's L and T)" if unknown & _FROM_MODEL else ""))
     if units not in ("log", "m", "ft"):
         raise ValueError(f"units must be log, m or ft, not {units!r}")
     if threads < 1:
