@@ -13,15 +13,16 @@ Needs ``ray[data]`` (``pip install mtft[ray]``); ``import mtft`` alone never imp
 
 from __future__ import annotations
 
+import functools
 import os
 import pickle
 import re
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 
 try:
-    import pyarrow as pa
+    import pyarrow as pa  # type: ignore[import-untyped]
     import ray
     import ray.data
 except ImportError as e:  # pragma: no cover - exercised only without ray
@@ -32,6 +33,10 @@ except ImportError as e:  # pragma: no cover - exercised only without ray
 from ._mtft import Model, prepare
 
 _Path = Union[str, "os.PathLike[str]"]
+if TYPE_CHECKING:
+    from ._mtft import _Preset
+else:
+    _Preset = str
 
 FEET = 0.3048  # metres per foot, as the readers use it
 
@@ -138,12 +143,12 @@ def _error_table(path: str, message: str) -> "pa.Table":
     return pa.Table.from_pydict(cols, schema=SCHEMA)
 
 
-def _read_log(row: Dict[str, Any], *, preset: str, preset_given: bool, units: str,
+def _read_log(row: Dict[str, Any], *, preset: "_Preset", preset_given: bool, units: str,
               options: Dict[str, Any]) -> Dict[str, Any]:
     """Ray task: one log to its scenes (pickled, as the forecasting actors take them)."""
     path = row["path"]
     try:
-        s = prepare(path, preset, **options)
+        s: Dict[str, Any] = dict(prepare(path, preset, **options))
     except Exception as e:  # noqa: BLE001 - every failure is reported with its log
         msg = str(e)
         if _NO_SCENE in msg:
@@ -172,7 +177,7 @@ def _read_log(row: Dict[str, Any], *, preset: str, preset_given: bool, units: st
 class _Forecaster:
     """Actor: loads the model once, forecasts the scenes of a batch of logs in one call."""
 
-    def __init__(self, weights: Optional[str], preset: str, name: str):
+    def __init__(self, weights: Optional[str], preset: "_Preset", name: str):
         self.model = Model.default(preset) if weights is None else Model.load(weights, preset=preset)
         self.name = name
 
@@ -249,7 +254,7 @@ def predict_logs(
     paths: Union[_Path, Sequence[_Path]],
     *,
     weights: Optional[_Path] = None,
-    preset: Optional[str] = None,
+    preset: Optional["_Preset"] = None,
     model: str = "mtft",
     at: Union[float, str, Sequence[Union[float, str]], None] = None,
     concurrency: Optional[int] = None,
@@ -323,6 +328,7 @@ def predict_logs(
     # every worker; the readers need its preset and lengths.
     weights = None if weights is None else os.path.abspath(os.fspath(weights))
     m = Model.default(preset or "argoverse") if weights is None else Model.load(weights, preset=preset)
+    model_preset = cast("_Preset", m.preset)
     if future is None:
         rule = targets if isinstance(targets, str) else "ids"
         future = "optional" if rule == "all" or rule.startswith("ids") else "required"
@@ -333,11 +339,12 @@ def predict_logs(
         ray.init()
     if concurrency is None:
         concurrency = max(1, int(ray.cluster_resources().get("CPU", 1)) // threads)
-    ds = ray.data.from_items([{"path": f} for f in files])
+    ds: "ray.data.Dataset" = ray.data.from_items([{"path": f} for f in files])
     ds = ds.map(
-        _read_log,
-        fn_kwargs=dict(preset=m.preset, preset_given=preset is not None or weights is not None,
-                       units=units, options=options),
+        functools.partial(
+            _read_log, preset=model_preset, units=units, options=options,
+            preset_given=preset is not None or weights is not None,
+        ),
         # Reading a log takes milliseconds, forecasting it seconds: the reading tasks
         # reserve no CPU (at most `concurrency` of them at a time), so that actors on
         # every CPU leave them room. Their differing CPU request also keeps Ray from
@@ -347,7 +354,7 @@ def predict_logs(
     )
     return ds.map_batches(
         _Forecaster,
-        fn_constructor_kwargs=dict(weights=weights, preset=m.preset, name=name),
+        fn_constructor_kwargs=dict(weights=weights, preset=model_preset, name=name),
         batch_size=logs_per_batch,
         batch_format="pyarrow",
         compute=ray.data.ActorPoolStrategy(size=concurrency),
