@@ -606,40 +606,19 @@ pub fn for_each_log(
 
 /// Why targets were skipped, for the summary line (empty when none were).
 pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
-    let mut parts = Vec::new();
-    if b.without_dataset_target > 0 {
-        parts.push(format!(
-            "{} recordings without a dataset target (try --targets all)",
-            b.without_dataset_target
-        ));
-    }
-    if b.target_unobserved > 0 {
-        parts.push(format!(
-            "{} targets unobserved in the history window",
-            b.target_unobserved
-        ));
-    }
-    if b.future_incomplete > 0 {
-        parts.push(format!(
-            "{} targets whose future runs past the track's end",
-            b.future_incomplete
-        ));
-    }
-    if b.outside_windows > 0 {
-        parts.push(format!(
-            "{} tracks observed in no prediction window",
-            b.outside_windows
-        ));
-    }
-    if b.few_observed > 0 {
-        parts.push(format!(
-            "{} tracks with fewer than --min-history observed steps in every window",
-            b.few_observed
-        ));
-    }
-    if read.bad_rows > 0 {
-        parts.push(format!("{} malformed rows", read.bad_rows));
-    }
+    let reasons = [
+        (b.without_dataset_target, "recordings without a dataset target (try --targets all)"),
+        (b.target_unobserved, "targets unobserved in the history window"),
+        (b.future_incomplete, "targets whose future runs past the track's end"),
+        (b.outside_windows, "tracks observed in no prediction window"),
+        (b.few_observed, "tracks with fewer than --min-history observed steps in every window"),
+        (read.bad_rows, "malformed rows"),
+    ];
+    let parts: Vec<String> = reasons
+        .iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, why)| format!("{n} {why}"))
+        .collect();
     if parts.is_empty() {
         "none".into()
     } else {
