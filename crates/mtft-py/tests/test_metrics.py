@@ -73,6 +73,7 @@ def test_metrics_equal_mtft_eval_on_the_same_predictions(mtft_bin, tiny_model, t
     mtft.write_batch(batch_file, batch)
     run_cli(mtft_bin, "predict", "--weights", TINY_WEIGHTS, "--input", batch_file, "--output", pred_file)
     run_cli(mtft_bin, "eval", "-i", batch_file, "--predictions", pred_file, "-o", table, "-q")
-    (row,) = json.loads(table.read_text())["rows"]
+    rows = json.loads(table.read_text())["rows"]
+    (row,) = [r for r in rows if r["bucket"] == "as observed"]
     pred = tiny_model.predict(batch["history"], batch["observed"], batch["scene_sizes"])
     assert mtft.metrics(pred, batch["future"], preset="highd") == row["metrics"]

@@ -25,10 +25,10 @@ try:
     import pyarrow as pa  # type: ignore[import-untyped]
     import ray
     import ray.data
-except ImportError as e:  # pragma: no cover - exercised only without ray
+except ImportError:  # pragma: no cover - exercised only without ray
     raise ImportError(
         "mtft.ray needs Ray Data: pip install 'mtft[ray]' (or pip install 'ray[data]')"
-    ) from e
+    )
 
 from ._mtft import Model, prepare
 
