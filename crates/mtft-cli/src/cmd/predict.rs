@@ -51,7 +51,7 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 /// 3 no scene could be built from the input (nothing is written).
 ///
 /// Examples:
-///   mtft predict -i fixtures/logs/argoverse1/2645.csv --at end -o forecast.csv --plot f.svg
+///   mtft predict -i fixtures/logs/argoverse1/1.csv --at end -o forecast.csv --plot f.svg
 ///   mtft predict -i tracks.mcap --stride 5 -o forecasts.mcap --weights model.safetensors
 ///   mtft predict -i fixtures/logs/argoverse1 --targets dataset -m mtft,kf-cv -o replay.csv
 ///   mtft predict -i 01_tracks.csv -o p.json --model cv,kf-ca --plot p.svg --plot-targets 1,7
