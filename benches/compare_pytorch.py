@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """mtft against a PyTorch eager implementation of the same model, on the same CPU.
 
-The PyTorch model below is written from MODEL.md the way the released code computes
+The PyTorch model below is written from the authors' released model the way their code computes
 it: all H heads of the interaction with one N x N block mask over the whole batch, and
 a Python loop over the decoder steps. Both load the same safetensors weights (a seeded
 f32 initialisation of the preset, or with --checkpoint a model file such as the shipped

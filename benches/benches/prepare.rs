@@ -1,7 +1,7 @@
 //! Speed of the track-log pipeline (`mtft prepare` as a library call), printed as a table.
 //!
 //! ```text
-//! shared/data/unpack.sh /tmp/mtft-data          # the 2,927 dev Argoverse sequences
+//! (the 2,927 dev Argoverse sequences unpacked to /tmp/mtft-data)
 //! cargo bench -p mtft-benches --bench prepare    # or: cargo bench --workspace --bench prepare
 //! ```
 //!
@@ -149,7 +149,7 @@ fn main() {
         ));
     } else {
         println!(
-            "note: {} not found: run shared/data/unpack.sh /tmp/mtft-data (or set MTFT_ARGOVERSE_DIR)",
+            "note: {} not found: unpack the Argoverse dev sequences there (or set MTFT_ARGOVERSE_DIR)",
             argo.display()
         );
     }
