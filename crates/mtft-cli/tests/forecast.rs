@@ -28,7 +28,12 @@ fn stderr(o: &Output) -> String {
 }
 
 fn ok(o: &Output) {
-    assert!(o.status.success(), "exit {:?}: {}", o.status.code(), stderr(o));
+    assert!(
+        o.status.success(),
+        "exit {:?}: {}",
+        o.status.code(),
+        stderr(o)
+    );
 }
 
 /// The rows of a predictions CSV as maps of column to text.
@@ -37,12 +42,19 @@ fn read_csv(path: &Path) -> Vec<BTreeMap<String, String>> {
     let mut lines = text.lines();
     let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
     lines
-        .map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .map(|l| {
+            head.iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
         .collect()
 }
 
 fn num(row: &BTreeMap<String, String>, key: &str) -> f64 {
-    row[key].parse().unwrap_or_else(|_| panic!("{key} = {:?} in {row:?}", row[key]))
+    row[key]
+        .parse()
+        .unwrap_or_else(|_| panic!("{key} = {:?} in {row:?}", row[key]))
 }
 
 /// The Argoverse fixture cut after its first 20 timestamps (2 s): returns the cut file,
@@ -93,7 +105,10 @@ fn a_log_cut_after_two_seconds_is_forecast_at_its_last_timestamp() {
         let seen = format!("tracks: {} seen, {} predicted", rows.len(), any.len());
         assert!(err.contains(&seen), "{err}");
         if any.len() < rows.len() {
-            assert!(err.contains("tracks observed in no prediction window"), "{err}");
+            assert!(
+                err.contains("tracks observed in no prediction window"),
+                "{err}"
+            );
         } else {
             assert!(err.contains("skipped: none"), "{err}");
         }
@@ -107,7 +122,10 @@ fn a_log_cut_after_two_seconds_is_forecast_at_its_last_timestamp() {
         // Every track with two or more observations is forecast at the end; the others
         // are predicted too or counted as skipped.
         for (id, &n) in &rows {
-            assert!(n < 2 || predicted.contains(id), "track {id} ({n} rows) missing");
+            assert!(
+                n < 2 || predicted.contains(id),
+                "track {id} ({n} rows) missing"
+            );
         }
         // All at the last timestamp, 30 steps of 0.1 s, no truth (the log ends there).
         assert_eq!(csv.len(), predicted.len() * 2 * 30);
@@ -131,7 +149,11 @@ fn occlusion_log(dir: &Path) -> PathBuf {
         let t = 50.0 + f as f64 * 0.1;
         s += &format!("{t:.3},seen,car,{:.3},2\n", 10.0 * (t - 50.0));
         if f < 25 {
-            s += &format!("{t:.3},gone,car,{:.3},{:.3}\n", 5.0 + 8.0 * (t - 50.0), -3.0 + 1.0 * (t - 50.0));
+            s += &format!(
+                "{t:.3},gone,car,{:.3},{:.3}\n",
+                5.0 + 8.0 * (t - 50.0),
+                -3.0 + 1.0 * (t - 50.0)
+            );
         }
     }
     let path = dir.join("occluded.csv");
@@ -144,25 +166,35 @@ fn an_occluded_track_is_forecast_from_its_last_observed_position() {
     let dir = tempfile::tempdir().unwrap();
     let log = occlusion_log(dir.path());
     let out = dir.path().join("f.csv");
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--at", "end", "-o", out]));
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--at", "end", "-o", out
+    ]));
     let csv = read_csv(&out);
     let gone: Vec<_> = csv.iter().filter(|r| r["target_id"] == "gone").collect();
     assert_eq!(gone.len(), 30, "one forecast of 30 steps");
     let t = num(gone[0], "prediction_time");
-    assert!((t - 52.9).abs() < 1e-6, "the log's last timestamp, not the track's: {t}");
+    assert!(
+        (t - 52.9).abs() < 1e-6,
+        "the log's last timestamp, not the track's: {t}"
+    );
     // Step 1 is t + 0.1 s, six steps after the last observation (t = 52.4 s): constant
     // velocity carries the vehicle 0.6 s beyond its last observed position.
     let first = gone[0];
     assert_eq!(num(first, "step"), 1.0);
     assert!((num(first, "time") - 53.0).abs() < 1e-6);
     let (x_last, y_last) = (5.0 + 8.0 * 2.4, -3.0 + 2.4);
-    assert!((num(first, "x") - (x_last + 8.0 * 0.6)).abs() < 1e-3, "{first:?}");
+    assert!(
+        (num(first, "x") - (x_last + 8.0 * 0.6)).abs() < 1e-3,
+        "{first:?}"
+    );
     assert!((num(first, "y") - (y_last + 0.6)).abs() < 1e-3, "{first:?}");
 
     // The scene's frame is that last observed position: the target row is (0, 0) there,
     // and its last 5 history steps are missing.
     let st = dir.path().join("f.safetensors");
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--at", "end", "-o", st]));
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--at", "end", "-o", st
+    ]));
     let text = std::fs::read(&st).unwrap();
     let tensors = safetensors::SafeTensors::deserialize(&text).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&text).unwrap();
@@ -181,10 +213,15 @@ fn a_log_with_futures_keeps_the_truth_where_it_has_it() {
     let log = occlusion_log(dir.path());
     let out = dir.path().join("f.csv");
     // Prediction times every 0.5 s up to 52.9 s: the early ones have part of their future.
-    let o = mtft(&args!["predict", "-i", log, "-m", "cv", "--stride", "5", "-o", out]);
+    let o = mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--stride", "5", "-o", out
+    ]);
     ok(&o);
     let csv = read_csv(&out);
-    let times: BTreeSet<u64> = csv.iter().map(|r| (num(r, "prediction_time") * 10.0).round() as u64).collect();
+    let times: BTreeSet<u64> = csv
+        .iter()
+        .map(|r| (num(r, "prediction_time") * 10.0).round() as u64)
+        .collect();
     assert_eq!(times.iter().max(), Some(&529));
     assert!(times.len() >= 5, "{times:?}");
     let mut with_truth = 0;
@@ -207,16 +244,28 @@ fn times_outside_the_log_are_a_usage_error_naming_its_span() {
     let dir = tempfile::tempdir().unwrap();
     let log = occlusion_log(dir.path());
     let out = dir.path().join("f.csv");
-    let o = mtft(&args!["predict", "-i", log, "-m", "cv", "--at", "60", "-o", out]);
+    let o = mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--at", "60", "-o", out
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let err = stderr(&o);
-    assert!(err.contains("60") && err.contains("50") && err.contains("52.9"), "{err}");
+    assert!(
+        err.contains("60") && err.contains("50") && err.contains("52.9"),
+        "{err}"
+    );
     assert!(!out.exists());
-    let o = mtft(&args!["predict", "-i", log, "-m", "cv", "--at", "soon", "-o", out]);
+    let o = mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--at", "soon", "-o", out
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     // Two given times, one inside: both prediction times.
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--at", "51.5,end", "-o", out]));
-    let times: BTreeSet<String> = read_csv(&out).iter().map(|r| r["prediction_time"].clone()).collect();
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--at", "51.5,end", "-o", out
+    ]));
+    let times: BTreeSet<String> = read_csv(&out)
+        .iter()
+        .map(|r| r["prediction_time"].clone())
+        .collect();
     assert_eq!(times.into_iter().collect::<Vec<_>>(), ["51.5", "52.9"]);
 }
 
@@ -226,17 +275,32 @@ fn the_mcap_of_a_whole_log_has_one_scene_update_per_prediction_time() {
     let log = occlusion_log(dir.path());
     let out = dir.path().join("f.mcap");
     let csv = dir.path().join("f.csv");
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--stride", "5", "-o", out]));
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--stride", "5", "-o", csv]));
-    let times: BTreeSet<String> = read_csv(&csv).iter().map(|r| r["prediction_time"].clone()).collect();
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--stride", "5", "-o", out
+    ]));
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--stride", "5", "-o", csv
+    ]));
+    let times: BTreeSet<String> = read_csv(&csv)
+        .iter()
+        .map(|r| r["prediction_time"].clone())
+        .collect();
     let bytes = std::fs::read(&out).unwrap();
     let mut updates = BTreeMap::<String, usize>::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         *updates.entry(m.channel.topic.clone()).or_default() += 1;
     }
-    assert_eq!(updates.get("/mtft/predictions/scene"), Some(&times.len()), "{updates:?}");
-    assert_eq!(updates.get("/mtft/predictions"), Some(&times.len()), "{updates:?}");
+    assert_eq!(
+        updates.get("/mtft/predictions/scene"),
+        Some(&times.len()),
+        "{updates:?}"
+    );
+    assert_eq!(
+        updates.get("/mtft/predictions"),
+        Some(&times.len()),
+        "{updates:?}"
+    );
 }
 
 #[test]
@@ -245,11 +309,23 @@ fn the_replay_rules_stay_available() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("r.csv");
     let log = fixtures().join("logs/argoverse1/1.csv");
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--targets", "dataset", "-o", out]));
+    ok(&mtft(&args![
+        "predict",
+        "-i",
+        log,
+        "-m",
+        "cv",
+        "--targets",
+        "dataset",
+        "-o",
+        out
+    ]));
     let csv = read_csv(&out);
     assert_eq!(csv.len(), 30);
     assert!(csv.iter().all(|r| !r["true_x"].is_empty()));
     // And a required future with every track: complete windows and futures only.
-    ok(&mtft(&args!["predict", "-i", log, "-m", "cv", "--future", "required", "-o", out]));
+    ok(&mtft(&args![
+        "predict", "-i", log, "-m", "cv", "--future", "required", "-o", out
+    ]));
     assert!(read_csv(&out).iter().all(|r| !r["true_x"].is_empty()));
 }

@@ -195,7 +195,11 @@ fn an_output_that_is_an_input_is_refused_before_anything_is_read() {
     let p = dir.path().join("p.csv");
     let o = predict_cv(&log, &p, &["--plot".as_ref(), p.as_os_str()]);
     exits(&o, 2);
-    assert!(stderr(&o).contains("the same file as the --output output"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("the same file as the --output output"),
+        "{}",
+        stderr(&o)
+    );
     assert!(!p.exists());
     assert_eq!(std::fs::read(&log).unwrap(), before);
 }
@@ -214,7 +218,11 @@ fn devices_and_fifos_are_written_into_symlinks_and_modes_are_kept() {
         .is_char_device());
     // A FIFO: its reader gets the whole CSV, the FIFO stays a FIFO.
     let fifo = dir.path().join("out.csv");
-    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
     let reader = {
         let fifo = fifo.clone();
         std::thread::spawn(move || std::fs::read_to_string(fifo).unwrap())
@@ -295,7 +303,10 @@ fn skip_bad_rows_reads_a_damaged_mcap_in_predict_and_eval() {
     // the strict read's error.
     assert!(!err.contains("panicked"), "{err}");
     assert!(matches!(o.status.code(), Some(0) | Some(3)), "{err}");
-    assert!(err.contains("warning") || o.status.code() == Some(3), "{err}");
+    assert!(
+        err.contains("warning") || o.status.code() == Some(3),
+        "{err}"
+    );
     let o = mtft(&[
         OsStr::new("eval"),
         "-i".as_ref(),
@@ -319,11 +330,7 @@ fn an_mcap_cut_inside_its_summary_is_reported() {
     let cut = dir.path().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() - 20]).unwrap();
     let out = dir.path().join("x.csv");
-    let o = mtft(&[
-        OsStr::new("convert"),
-        cut.as_os_str(),
-        out.as_os_str(),
-    ]);
+    let o = mtft(&[OsStr::new("convert"), cut.as_os_str(), out.as_os_str()]);
     exits(&o, 1);
     assert!(stderr(&o).contains("summary or footer"), "{}", stderr(&o));
     let o = mtft(&[
@@ -334,7 +341,10 @@ fn an_mcap_cut_inside_its_summary_is_reported() {
     ]);
     exits(&o, 0);
     let all = String::from_utf8_lossy(&o.stdout).into_owned() + &stderr(&o);
-    assert!(all.contains("warning") && all.contains("summary or footer"), "{all}");
+    assert!(
+        all.contains("warning") && all.contains("summary or footer"),
+        "{all}"
+    );
 }
 
 #[test]
@@ -377,11 +387,12 @@ fn usage_errors_exit_2_and_no_scene_exits_3_for_every_command() {
         a.extend(extra.iter().map(OsStr::new));
         exits(&mtft(&a), 2);
     }
-    exits(
-        &predict_cv(&log, &dir.path().join("p.txt"), &[]),
-        2,
-    );
-    for extra in [&["--buckets", "abc"][..], &["-o", "t.xlsx"], &["--miss-threshold", "-1"]] {
+    exits(&predict_cv(&log, &dir.path().join("p.txt"), &[]), 2);
+    for extra in [
+        &["--buckets", "abc"][..],
+        &["-o", "t.xlsx"],
+        &["--miss-threshold", "-1"],
+    ] {
         let mut a: Vec<&OsStr> = vec![
             "eval".as_ref(),
             "-i".as_ref(),
@@ -404,9 +415,16 @@ fn usage_errors_exit_2_and_no_scene_exits_3_for_every_command() {
     // (A short log is still forecast; with a required future it has no scene.)
     let short = dir.path().join("short.csv");
     let text = std::fs::read_to_string(&log).unwrap();
-    std::fs::write(&short, text.lines().take(30).collect::<Vec<_>>().join("\n") + "\n").unwrap();
+    std::fs::write(
+        &short,
+        text.lines().take(30).collect::<Vec<_>>().join("\n") + "\n",
+    )
+    .unwrap();
     exits(&predict_cv(&short, &out, &[]), 0);
-    exits(&predict_cv(&short, &out, &["--future".as_ref(), "required".as_ref()]), 3);
+    exits(
+        &predict_cv(&short, &out, &["--future".as_ref(), "required".as_ref()]),
+        3,
+    );
     let prep = dir.path().join("prep");
     let o = mtft(&[
         OsStr::new("prepare"),
@@ -444,9 +462,17 @@ fn extra_fields_and_non_utf8_ids_are_malformed_rows_in_every_reader() {
         let out = dir.path().join("p.csv");
         let o = predict_cv(&p, &out, &[]);
         exits(&o, 1);
-        assert!(stderr(&o).contains(&format!("bad.csv{column}")), "{what}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains(&format!("bad.csv{column}")),
+            "{what}: {}",
+            stderr(&o)
+        );
         let o = predict_cv(&p, &out, &["--skip-bad-rows".as_ref()]);
         exits(&o, 0);
-        assert!(stderr(&o).contains("1 malformed rows"), "{what}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("1 malformed rows"),
+            "{what}: {}",
+            stderr(&o)
+        );
     }
 }

@@ -454,7 +454,15 @@ fn errors_name_the_file_and_write_nothing() {
     )
     .unwrap();
     let o = mtft(&args![
-        "predict", "-i", short, "-o", out, "-m", "cv", "--min-history", "5"
+        "predict",
+        "-i",
+        short,
+        "-o",
+        out,
+        "-m",
+        "cv",
+        "--min-history",
+        "5"
     ]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
     assert!(

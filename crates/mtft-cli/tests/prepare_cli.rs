@@ -200,7 +200,10 @@ fn empty_and_unusable_inputs_say_so() {
     let (_, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(3));
     assert!(stderr.contains("no scene could be built"), "{stderr}");
-    assert!(!dir.path().join("o").exists(), "the folder it created is removed");
+    assert!(
+        !dir.path().join("o").exists(),
+        "the folder it created is removed"
+    );
     // With --skip-bad-rows, the empty file is skipped with a warning and the rest used.
     let o = run(&[
         "prepare",

@@ -207,3 +207,89 @@ fn data_of_another_preset_or_without_future_is_refused() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("prepared for highd"));
 }
+
+#[test]
+fn trains_on_incomplete_futures_with_a_physics_prior() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |name: &str| dir.path().join(name).to_string_lossy().into_owned();
+    let logs = fixtures()
+        .join("logs/argoverse1")
+        .to_string_lossy()
+        .into_owned();
+    // Up to each log's end: the later scenes know only part of their future, the last
+    // ones none of it.
+    ok(mtft(&[
+        "prepare",
+        &logs,
+        "--preset",
+        "argoverse",
+        "--targets",
+        "all",
+        "--min-history",
+        "5",
+        "--future",
+        "optional",
+        "--split",
+        "none",
+        "-o",
+        &d("prep"),
+        "-q",
+    ]));
+    let all = d("prep/all.safetensors");
+    let batch = mtft_core::Batch::read(&all).unwrap();
+    let mask = batch
+        .future_observed
+        .as_ref()
+        .expect("a mask of known steps");
+    assert!(mask.contains(&0) && mask.contains(&1));
+    let o = ok(mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("m.safetensors"),
+        "--hidden",
+        "8",
+        "--batch-size",
+        "4",
+        "--epochs",
+        "1",
+        "--prior",
+        "kf-cv",
+        "--zero-init-output",
+    ]));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("scenes with no known future step left out"),
+        "{err}"
+    );
+    assert!(err.contains("epoch 1/1"), "{err}");
+    let info = ok(mtft(&["info", "--weights", &d("m.safetensors")]));
+    let text = String::from_utf8_lossy(&info.stdout);
+    assert!(text.contains("residual to the kf-cv baseline"), "{text}");
+    // The prior is the model's own: it cannot be put on other weights.
+    let o = mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("f.safetensors"),
+        "--init",
+        &d("m.safetensors"),
+        "--prior",
+        "kf-ca",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // eval needs the whole truth.
+    let o = mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]);
+    assert_ne!(o.status.code(), Some(0));
+}

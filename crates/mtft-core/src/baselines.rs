@@ -46,7 +46,6 @@ pub trait Baseline: fmt::Debug + Send + Sync {
             )));
         }
         let l = batch.history_len;
-        let mut out = vec![0.0f32; batch.num_scenes() * future_len * 2];
         for (scene, range) in batch.scene_ranges().into_iter().enumerate() {
             let row = range.start;
             let history = &batch.history[row * l * 2..(row + 1) * l * 2];
@@ -60,16 +59,44 @@ pub trait Baseline: fmt::Debug + Send + Sync {
                     )));
                 }
             }
-            let t2 = future_len * 2;
-            self.predict_track(
-                history,
-                observed,
-                rate_hz,
-                &mut out[scene * t2..(scene + 1) * t2],
-            );
         }
-        Ok(out)
+        Ok(target_paths(
+            self,
+            &batch.history,
+            &batch.observed,
+            &batch.scene_sizes,
+            l,
+            rate_hz,
+            future_len,
+        ))
     }
+}
+
+/// `baseline`'s path `[B, T, 2]` for the target (first row) of each scene of a batch given
+/// as arrays (`history [N, l, 2]`, `observed [N, l]`, already checked against
+/// `scene_sizes`). It is also a model's physics prior ([`crate::config::Config::prior`]).
+pub fn target_paths<B: Baseline + ?Sized>(
+    baseline: &B,
+    history: &[f32],
+    observed: &[u8],
+    scene_sizes: &[usize],
+    l: usize,
+    rate_hz: f64,
+    future_len: usize,
+) -> Vec<f32> {
+    let t2 = future_len * 2;
+    let mut out = vec![0.0f32; scene_sizes.len() * t2];
+    let mut row = 0;
+    for (path, &size) in out.chunks_exact_mut(t2).zip(scene_sizes) {
+        baseline.predict_track(
+            &history[row * l * 2..(row + 1) * l * 2],
+            &observed[row * l..(row + 1) * l],
+            rate_hz,
+            path,
+        );
+        row += size;
+    }
+    out
 }
 
 fn check_track(history: &[f32], observed: &[u8], rate_hz: f64, out: &[f32]) {
@@ -359,13 +386,16 @@ fn filter_track<const S: usize>(
 }
 
 /// The baselines `mtft eval --model` accepts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum BaselineKind {
     /// `cv`: [`ConstantVelocity`].
+    #[serde(rename = "cv")]
     Cv,
     /// `kf-cv`: [`KalmanFilter::cv`].
+    #[serde(rename = "kf-cv")]
     KfCv,
     /// `kf-ca`: [`KalmanFilter::ca`].
+    #[serde(rename = "kf-ca")]
     KfCa,
 }
 

@@ -186,7 +186,9 @@ impl Batch {
         if let Some(m) = &self.future_observed {
             let (b, t) = (self.num_scenes(), self.future_len);
             if self.future.is_none() {
-                return Err(Error::Input("future_observed is given without future".into()));
+                return Err(Error::Input(
+                    "future_observed is given without future".into(),
+                ));
             }
             if m.len() != b * t {
                 return Err(Error::Input(format!(
@@ -210,7 +212,12 @@ impl Batch {
     /// what the model refuses is neither read from nor written to a batch file.
     pub fn check_positions(&self) -> Result<()> {
         let l = self.history_len;
-        for (i, (&o, xy)) in self.observed.iter().zip(self.history.chunks_exact(2)).enumerate() {
+        for (i, (&o, xy)) in self
+            .observed
+            .iter()
+            .zip(self.history.chunks_exact(2))
+            .enumerate()
+        {
             if let Some(e) = (o == 1).then(|| position_error(i, l, xy)).flatten() {
                 return Err(Error::Input(e));
             }
@@ -400,7 +407,9 @@ pub fn position_error(i: usize, l: usize, xy: &[f32]) -> Option<String> {
 /// The rows N of scenes of these sizes, or `None` when the sum overflows (a forged
 /// `scene_sizes` such as `[2^63-1, 2^63-1, 11]` must not wrap around to a small N).
 pub fn total_rows(scene_sizes: &[usize]) -> Option<usize> {
-    scene_sizes.iter().try_fold(0usize, |a, &s| a.checked_add(s))
+    scene_sizes
+        .iter()
+        .try_fold(0usize, |a, &s| a.checked_add(s))
 }
 
 /// Writes `prediction` f32 `[B, T, 2]` with the given metadata.
@@ -634,13 +643,23 @@ mod tests {
         assert_eq!(back, b);
         assert!(back.future_complete(0) && !back.future_complete(1));
         assert!(back.future_known(1, 0) && !back.future_known(1, 1));
-        let e = back.require_complete_future("evaluation").unwrap_err().to_string();
+        let e = back
+            .require_complete_future("evaluation")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("scene 1") && e.contains("evaluation"), "{e}");
         // Concatenated with a batch that knows all of its future: the mask covers both.
         let all = Batch::concat(vec![sample(), back]).unwrap();
-        assert_eq!(all.future_observed, Some(vec![1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0]));
+        assert_eq!(
+            all.future_observed,
+            Some(vec![1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0])
+        );
         b.future_observed = Some(vec![1, 1, 2, 1, 0, 0]);
-        assert!(b.validate().unwrap_err().to_string().contains("future_observed[0, 2] = 2"));
+        assert!(b
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("future_observed[0, 2] = 2"));
         b.future_observed = Some(vec![1; 5]);
         assert!(b.validate().is_err());
     }

@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
+use crate::baselines::BaselineKind;
 use crate::error::{Error, Result};
 
 /// A named dataset setting of the released model (MODEL.md, table of presets).
@@ -145,6 +146,12 @@ pub struct Config {
     /// for the authors' checkpoints, true for the models this project trains.
     #[serde(default)]
     pub align_heading: bool,
+    /// The network predicts the residual to this baseline's path of the target (its own
+    /// history only, in the frame the network sees), added to the decoder's output.
+    /// Ours, not the release's: a model trained on a CPU budget starts from physics
+    /// instead of from nothing. None for the authors' checkpoints.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior: Option<BaselineKind>,
 }
 
 impl Config {
@@ -165,6 +172,7 @@ impl Config {
             heads: 5,
             dropout,
             align_heading: false,
+            prior: None,
         }
     }
 
@@ -175,6 +183,11 @@ impl Config {
 
     pub fn with_align_heading(mut self, align: bool) -> Self {
         self.align_heading = align;
+        self
+    }
+
+    pub fn with_prior(mut self, prior: Option<BaselineKind>) -> Self {
+        self.prior = prior;
         self
     }
 

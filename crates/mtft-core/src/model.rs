@@ -6,8 +6,9 @@
 //!   -> Interaction (GlobalSocial, head 0, per scene) -> v_tar -> Decoder -> [B, T, 2]
 //! ```
 //! The ablations M-TF and V-TF replace CRMF by `enc_l2` on the last pass (see
-//! [`Variant`]). Training runs [`Mtft::forward`] (a candle graph, differentiable; [`Mode`]
-//! picks training or evaluation). [`Mtft::predict`] runs the same function on plain
+//! [`Variant`]). With a physics prior ([`Config::prior`], ours) the decoder's output is
+//! the residual to a baseline's path of the target. Training runs [`Mtft::forward`] (a
+//! candle graph, differentiable; [`Mode`] picks training or evaluation). [`Mtft::predict`] runs the same function on plain
 //! buffers ([`crate::infer`], several times faster) when the weights are frozen f32;
 //! both are checked against the NumPy reference.
 
@@ -17,6 +18,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::baselines;
 use crate::batch::Batch;
 use crate::config::{Config, Variant};
 use crate::crmf::{MultiScaleFusion, TemporalHead};
@@ -47,6 +49,9 @@ pub struct Inputs {
     pub history: Tensor,
     pub masks: BatchMasks,
     pub scenes: SceneIndex,
+    /// The physics prior's path of each target, `[B, T, 2]`, when the config has one
+    /// ([`Config::prior`]): the decoder's output is added to it.
+    pub prior: Option<Tensor>,
 }
 
 /// The forward pass's outputs.
@@ -147,11 +152,39 @@ impl Mtft {
         let n = filled.len() / (2 * l);
         let mut masks = BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?;
         masks.continuity = masks.continuity.to_dtype(self.dtype)?;
+        let prior = match self.prior_paths(&filled, observed, scene_sizes) {
+            Some(path) => {
+                let shape = (scene_sizes.len(), self.config.future_len, 2);
+                Some(Tensor::from_vec(path, shape, &self.device)?.to_dtype(self.dtype)?)
+            }
+            None => None,
+        };
         Ok(Inputs {
             history: Tensor::from_vec(filled, (n, l, 2), &self.device)?.to_dtype(self.dtype)?,
             masks,
             scenes: SceneIndex::new(scene_sizes, &self.device)?,
+            prior,
         })
+    }
+
+    /// The prior's path `[B, T, 2]` of each scene's target from checked arrays (None
+    /// without a prior).
+    fn prior_paths(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Option<Vec<f32>> {
+        let kind = self.config.prior?;
+        Some(baselines::target_paths(
+            kind.build().as_ref(),
+            history,
+            observed,
+            scene_sizes,
+            self.config.history_len,
+            self.config.preset.rate_hz(),
+            self.config.future_len,
+        ))
     }
 
     /// Checks shapes and values; returns the history with 0 at missing steps.
@@ -225,7 +258,10 @@ impl Mtft {
             self.temporal(history, &masks.observation, &masks.continuity)?
         };
         let v_tar = self.interaction.forward(&e_temp, &inputs.scenes)?;
-        let prediction = self.decoder.forward(&v_tar, mode)?;
+        let mut prediction = self.decoder.forward(&v_tar, mode)?;
+        if let Some(prior) = &inputs.prior {
+            prediction = (prediction + prior)?;
+        }
         Ok(Outputs {
             prediction,
             e_temp,
@@ -289,7 +325,11 @@ impl Mtft {
             let observed = &observed[range.start * l..range.end * l];
             let history = &filled[range.start * l * 2..range.end * l * 2];
             if let Some(plan) = &self.plan {
-                prediction.extend(plan.forward(history, observed, sizes).prediction);
+                let mut out = plan.forward(history, observed, sizes).prediction;
+                if let Some(prior) = self.prior_paths(history, observed, sizes) {
+                    out.iter_mut().zip(prior).for_each(|(p, q)| *p += q);
+                }
+                prediction.extend(out);
             } else {
                 let inputs = self.inputs(history, observed, sizes)?;
                 let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;

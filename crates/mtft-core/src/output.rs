@@ -326,7 +326,9 @@ impl Predictions {
     pub fn at_last_times(&self) -> Predictions {
         let mut last: HashMap<&str, f64> = HashMap::new();
         for sc in &self.scenes {
-            let t = last.entry(sc.recording.as_str()).or_insert(f64::NEG_INFINITY);
+            let t = last
+                .entry(sc.recording.as_str())
+                .or_insert(f64::NEG_INFINITY);
             *t = t.max(sc.prediction_time);
         }
         let scenes = self
@@ -745,7 +747,10 @@ impl Predictions {
             }
             let start = observed.last().copied();
             if let Some(tr) = &sc.truth {
-                let pts: Vec<[f64; 2]> = start.into_iter().chain(tr.iter().flatten().copied()).collect();
+                let pts: Vec<[f64; 2]> = start
+                    .into_iter()
+                    .chain(tr.iter().flatten().copied())
+                    .collect();
                 lines.push(foxglove::line_strip(&pts, 0.2, TRUTH, 3.0));
             }
             for (m, p) in sc.predicted.iter().enumerate() {

@@ -405,8 +405,7 @@ impl Trainer {
         let out = self
             .model
             .forward(&inputs, &mut Mode::Train(&mut self.rng))?;
-        let future = future_tensor(batch)?;
-        let loss = loss(self.options.loss, &out.prediction, &future)?;
+        let loss = batch_loss(self.options.loss, &out.prediction, batch)?;
         let value = f64::from(loss.to_scalar::<f32>()?);
         Ok((value, loss.backward()?))
     }
@@ -450,6 +449,7 @@ impl Trainer {
         let ranges = data.scene_ranges();
         let order: Vec<usize> = (0..data.num_scenes()).collect();
         let (mut loss_sum, mut ade_sum, mut fde_sum) = (0.0, 0.0, 0.0);
+        let (mut ade_count, mut fde_count) = (0usize, 0usize);
         let t = self.config.future_len;
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(data, &ranges, chunk);
@@ -461,27 +461,36 @@ impl Trainer {
                 .model
                 .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
             let out = self.model.forward(&inputs, &mut Mode::Eval)?;
-            let future = future_tensor(&sub)?;
-            loss_sum +=
-                f64::from(loss(self.options.loss, &out.prediction, &future)?.to_scalar::<f32>()?)
-                    * chunk.len() as f64;
+            loss_sum += f64::from(
+                batch_loss(self.options.loss, &out.prediction, &sub)?.to_scalar::<f32>()?,
+            ) * chunk.len() as f64;
             let pred = out.prediction.flatten_all()?.to_vec1::<f32>()?;
             let fut = sub.future.as_deref().unwrap_or_default();
-            for (p, f) in pred.chunks_exact(t * 2).zip(fut.chunks_exact(t * 2)) {
-                let err: Vec<f64> = p
-                    .chunks_exact(2)
-                    .zip(f.chunks_exact(2))
-                    .map(|(a, b)| f64::from(a[0] - b[0]).hypot(f64::from(a[1] - b[1])))
-                    .collect();
-                ade_sum += err.iter().sum::<f64>() / t as f64;
-                fde_sum += err[t - 1];
+            // Over the known steps: ADE per scene with any, FDE where the last is known.
+            for (scene, (p, f)) in pred
+                .chunks_exact(t * 2)
+                .zip(fut.chunks_exact(t * 2))
+                .enumerate()
+            {
+                let err = |k: usize| {
+                    f64::from(p[2 * k] - f[2 * k]).hypot(f64::from(p[2 * k + 1] - f[2 * k + 1]))
+                };
+                let known: Vec<usize> = (0..t).filter(|&k| sub.future_known(scene, k)).collect();
+                if !known.is_empty() {
+                    ade_sum += known.iter().map(|&k| err(k)).sum::<f64>() / known.len() as f64;
+                    ade_count += 1;
+                }
+                if sub.future_known(scene, t - 1) {
+                    fde_sum += err(t - 1);
+                    fde_count += 1;
+                }
             }
         }
         let n = data.num_scenes() as f64;
         Ok(Evaluation {
             loss: loss_sum / n,
-            ade: ade_sum / n,
-            fde: fde_sum / n,
+            ade: ade_sum / ade_count.max(1) as f64,
+            fde: fde_sum / fde_count.max(1) as f64,
         })
     }
 
@@ -612,7 +621,7 @@ impl Trainer {
         if data.num_scenes() == 0 {
             return Err(Error::Input(format!("the {what} data has no scenes")));
         }
-        data.require_complete_future(&format!("training ({what} data)"))
+        Ok(())
     }
 }
 
@@ -645,13 +654,58 @@ pub fn loss(kind: Loss, prediction: &Tensor, future: &Tensor) -> candle_core::Re
     }
 }
 
-fn future_tensor(batch: &Batch) -> candle_core::Result<Tensor> {
-    let future = batch.future.clone().unwrap_or_default();
-    Tensor::from_vec(
-        future,
-        (batch.num_scenes(), batch.future_len, 2),
-        &Device::Cpu,
-    )
+/// [`loss`] over the future steps whose truth the batch holds: with an incomplete
+/// future (`future_observed`), each term is the mean over the known steps only (a
+/// batch with no known last step has no final-step term).
+fn batch_loss(kind: Loss, prediction: &Tensor, batch: &Batch) -> candle_core::Result<Tensor> {
+    let (b, t) = (batch.num_scenes(), batch.future_len);
+    let mut future = batch.future.clone().unwrap_or_default();
+    let complete = (0..b).all(|s| batch.future_complete(s));
+    if complete {
+        let future = Tensor::from_vec(future, (b, t, 2), prediction.device())?;
+        return loss(kind, prediction, &future.to_dtype(prediction.dtype())?);
+    }
+    let mut known = vec![0f32; b * t];
+    for (i, k) in known.iter_mut().enumerate() {
+        if batch.future_known(i / t, i % t) {
+            *k = 1.0;
+        } else {
+            // Whatever an unknown step holds, it must not reach the loss (0 * NaN).
+            future[2 * i] = 0.0;
+            future[2 * i + 1] = 0.0;
+        }
+    }
+    let steps = known.iter().sum::<f32>();
+    let last = (0..b).map(|s| known[s * t + t - 1]).sum::<f32>();
+    let known =
+        Tensor::from_vec(known, (b, t, 1), prediction.device())?.to_dtype(prediction.dtype())?;
+    let future =
+        Tensor::from_vec(future, (b, t, 2), prediction.device())?.to_dtype(prediction.dtype())?;
+    let diff = (prediction - future)?.broadcast_mul(&known)?;
+    // Means over known coordinates: two per known step.
+    let mean = |x: Tensor, count: f32| {
+        x.sum_all()?
+            .affine(1.0 / f64::from(2.0 * count.max(1.0)), 0.0)
+    };
+    match kind {
+        Loss::Mse => mean(diff.sqr()?, steps),
+        Loss::L1Final => mean(diff.abs()?, steps)? + mean(diff.narrow(1, t - 1, 1)?.abs()?, last)?,
+    }
+}
+
+/// `data` without the scenes whose future has no known step (they carry no loss), and
+/// how many were left out. Metadata other than the preset is dropped.
+pub fn with_known_future(data: &Batch) -> (Batch, usize) {
+    let keep: Vec<usize> = (0..data.num_scenes())
+        .filter(|&s| (0..data.future_len).any(|k| data.future_known(s, k)))
+        .collect();
+    let dropped = data.num_scenes() - keep.len();
+    let mut sub = gather(data, &data.scene_ranges(), &keep);
+    if let Some(preset) = data.metadata.get(crate::batch::PRESET_KEY) {
+        sub.metadata
+            .insert(crate::batch::PRESET_KEY.into(), preset.clone());
+    }
+    (sub, dropped)
 }
 
 /// The scenes `chosen` of `data` as a batch of their own.
@@ -663,6 +717,9 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
         future: Some(Vec::with_capacity(chosen.len() * t * 2)),
         ..Batch::default()
     };
+    if data.future_observed.is_some() {
+        sub.future_observed = Some(Vec::with_capacity(chosen.len() * t));
+    }
     let future = data.future.as_deref().unwrap_or_default();
     for &s in chosen {
         let r = &ranges[s];
@@ -673,6 +730,9 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
         sub.scene_sizes.push(r.len());
         if let Some(f) = sub.future.as_mut() {
             f.extend_from_slice(&future[s * t * 2..(s + 1) * t * 2]);
+        }
+        if let (Some(m), Some(all)) = (sub.future_observed.as_mut(), &data.future_observed) {
+            m.extend_from_slice(&all[s * t..(s + 1) * t]);
         }
     }
     sub

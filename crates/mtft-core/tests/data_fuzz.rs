@@ -5,9 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
+use mtft_core::baselines::BaselineKind;
 use mtft_core::data::scene::{build_scenes, BuildOptions, TargetRule};
 use mtft_core::data::{highd, mcap, read_from_bytes, Format, ReadOptions, Recording};
-use mtft_core::baselines::BaselineKind;
 use mtft_core::{Batch, LoadOptions, Mtft, Preset};
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;
@@ -235,8 +235,12 @@ fn every_truncation_of_an_mcap_is_handled() {
 }
 
 fn tiny(name: &str) -> Vec<u8> {
-    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny").join(name))
-        .unwrap()
+    std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../fixtures/tiny")
+            .join(name),
+    )
+    .unwrap()
 }
 
 /// A batch file read back, then used as `predict` and `eval` use it.
@@ -319,9 +323,18 @@ fn forged_batch_headers_are_errors() {
         out
     };
     let cases = [
-        (r#"{"history":{"dtype":"F32","shape":[9,15,2],"data_offsets":[0,1080]},"observed":{"dtype":"U8","shape":[9,15],"data_offsets":[1080,1215]},"scene_sizes":{"dtype":"I64","shape":[3],"data_offsets":[1215,1239]}}"#, 1239),
-        (r#"{"history":{"dtype":"F32","shape":[4294967296,4294967296,2],"data_offsets":[0,0]}}"#, 0),
-        (r#"{"history":{"dtype":"F32","shape":[1,1,2],"data_offsets":[0,18446744073709551615]}}"#, 8),
+        (
+            r#"{"history":{"dtype":"F32","shape":[9,15,2],"data_offsets":[0,1080]},"observed":{"dtype":"U8","shape":[9,15],"data_offsets":[1080,1215]},"scene_sizes":{"dtype":"I64","shape":[3],"data_offsets":[1215,1239]}}"#,
+            1239,
+        ),
+        (
+            r#"{"history":{"dtype":"F32","shape":[4294967296,4294967296,2],"data_offsets":[0,0]}}"#,
+            0,
+        ),
+        (
+            r#"{"history":{"dtype":"F32","shape":[1,1,2],"data_offsets":[0,18446744073709551615]}}"#,
+            8,
+        ),
     ];
     for (h, n) in cases {
         let mut bytes = body(h, n);

@@ -495,21 +495,33 @@ fn forecasts_run_to_the_log_end_and_keep_occluded_tracks() {
     opts.targets = TargetRule::All;
     let (scenes, stats) = build_scenes(&recs[0], &opts).unwrap();
     // Times every second back from the last timestamp, 4.9 s: 0.9, 1.9, 2.9, 3.9, 4.9.
-    let times: BTreeSet<u64> = scenes.iter().map(|s| (s.time * 10.0).round() as u64).collect();
+    let times: BTreeSet<u64> = scenes
+        .iter()
+        .map(|s| (s.time * 10.0).round() as u64)
+        .collect();
     assert_eq!(times.into_iter().collect::<Vec<_>>(), [9, 19, 29, 39, 49]);
     // At 4.9 s every one of the six tracks is a target, none has a future; N5 (from
     // 2.5 s) has 25 steps of history, N2 is observed in each window since its gap.
-    let last: Vec<_> = scenes.iter().filter(|s| (s.time - 4.9).abs() < 1e-9).collect();
+    let last: Vec<_> = scenes
+        .iter()
+        .filter(|s| (s.time - 4.9).abs() < 1e-9)
+        .collect();
     assert_eq!(last.len(), 6);
     assert!(last.iter().all(|s| s.future_known.iter().all(|&k| k == 0)));
     assert_eq!(stats.target_tracks, 6);
     assert_eq!(stats.outside_windows + stats.few_observed, 0);
     // At 1.9 s, T's future is known for the 30 steps up to 4.9 s: all of it.
-    let t19 = scenes.iter().find(|s| s.rows[0] == "T" && (s.time - 1.9).abs() < 1e-9).unwrap();
+    let t19 = scenes
+        .iter()
+        .find(|s| s.rows[0] == "T" && (s.time - 1.9).abs() < 1e-9)
+        .unwrap();
     assert!(t19.future_known.iter().all(|&k| k == 1));
     assert!(close(t19.future[0], 1.0) && close(t19.future[58], 30.0));
     // At 2.9 s only the first 20 of its 30 future steps are in the log.
-    let t29 = scenes.iter().find(|s| s.rows[0] == "T" && (s.time - 2.9).abs() < 1e-9).unwrap();
+    let t29 = scenes
+        .iter()
+        .find(|s| s.rows[0] == "T" && (s.time - 2.9).abs() < 1e-9)
+        .unwrap();
     assert_eq!(t29.future_known.iter().filter(|&&k| k == 1).count(), 20);
     let batch = scene::to_batch(&scenes, &opts, "predict");
     let mask = batch.future_observed.as_ref().unwrap();
@@ -535,6 +547,9 @@ fn forecasts_run_to_the_log_end_and_keep_occluded_tracks() {
     opts.at = vec![PredictionTime::Seconds(2.6)];
     opts.min_history = Some(3);
     let (scenes, stats) = build_scenes(&recs[0], &opts).unwrap();
-    assert!(!scenes.iter().any(|s| s.rows[0] == "N5"), "N5 has 2 steps at 2.6 s");
+    assert!(
+        !scenes.iter().any(|s| s.rows[0] == "N5"),
+        "N5 has 2 steps at 2.6 s"
+    );
     assert_eq!(stats.few_observed, 1);
 }

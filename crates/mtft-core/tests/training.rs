@@ -387,3 +387,77 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
     let worst = common::max_abs_diff(&a, &b);
     assert!(worst < 1e-5, "{worst}");
 }
+
+#[test]
+fn the_loss_counts_only_the_known_future_steps() {
+    // Scene 0 has its whole future, scene 1 only its first two steps: the loss is the
+    // mean over the known steps (and the final-step term over scene 0 alone), whatever
+    // the unknown steps hold.
+    let config = small_config(Variant::Mtft);
+    let t = config.future_len;
+    let mut data = straight_scenes(&config, 2, 3);
+    let mut known = vec![1u8; 2 * t];
+    known[t + 2..].fill(0);
+    data.future_observed = Some(known.clone());
+    let mut opts = options(1);
+    opts.loss = Loss::L1Final;
+    let predicted = Trainer::new(&config, opts.clone())
+        .unwrap()
+        .model()
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    let future = data.future.clone().unwrap();
+    let (mut sum, mut steps) = (0.0f64, 0.0f64);
+    for (i, &k) in known.iter().enumerate() {
+        if k == 1 {
+            sum += f64::from((predicted[2 * i] - future[2 * i]).abs())
+                + f64::from((predicted[2 * i + 1] - future[2 * i + 1]).abs());
+            steps += 1.0;
+        }
+    }
+    let last = 2 * (t - 1);
+    let final_term = f64::from((predicted[last] - future[last]).abs())
+        + f64::from((predicted[last + 1] - future[last + 1]).abs());
+    let want = sum / (2.0 * steps) + final_term / 2.0;
+    let mut got = Vec::new();
+    for garbage in [f32::NAN, 1e6] {
+        let mut d = data.clone();
+        let f = d.future.as_mut().unwrap();
+        for (i, &k) in known.iter().enumerate() {
+            if k == 0 {
+                f[2 * i] = garbage;
+                f[2 * i + 1] = garbage;
+            }
+        }
+        let (value, grads) = Trainer::new(&config, opts.clone())
+            .unwrap()
+            .gradients(&d)
+            .unwrap();
+        assert!(
+            (value - want).abs() < 1e-5 * want,
+            "garbage {garbage}: loss {value}, want {want}"
+        );
+        assert!(grads.values().flatten().all(|g| g.is_finite()));
+        got.push((value, grads));
+    }
+    assert_eq!(got[0], got[1], "unknown steps must not reach the gradients");
+}
+
+#[test]
+fn scenes_with_no_known_future_step_are_left_out_of_training() {
+    let config = small_config(Variant::Mtft);
+    let t = config.future_len;
+    let mut data = straight_scenes(&config, 3, 4);
+    let mut known = vec![1u8; 3 * t];
+    known[t..2 * t].fill(0);
+    known[2 * t + 1] = 0;
+    data.future_observed = Some(known);
+    data.metadata
+        .insert(mtft_core::batch::PRESET_KEY.into(), "argoverse".into());
+    let (kept, dropped) = mtft_core::train::with_known_future(&data);
+    assert_eq!((kept.num_scenes(), dropped), (2, 1));
+    assert_eq!(kept.scene_sizes, [data.scene_sizes[0], data.scene_sizes[2]]);
+    let mask = kept.future_observed.as_ref().unwrap();
+    assert_eq!(mask[t + 1], 0, "scene 2's own mask follows it");
+    assert_eq!(kept.preset().unwrap().unwrap(), Preset::Argoverse);
+}

@@ -106,7 +106,10 @@ pub fn batch_dict<'py>(py: Python<'py>, b: &Batch, source: &str) -> PyResult<Bou
         None => d.set_item("future", py.None())?,
     }
     match &b.future_observed {
-        Some(m) => d.set_item("future_observed", array_out(py, m.clone(), &[s, b.future_len])?)?,
+        Some(m) => d.set_item(
+            "future_observed",
+            array_out(py, m.clone(), &[s, b.future_len])?,
+        )?,
         None => d.set_item("future_observed", py.None())?,
     }
     let m = &b.metadata;

@@ -85,9 +85,9 @@ fn times(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PredictionTime>> {
     if obj.cast::<PyString>().is_ok() || obj.extract::<f64>().is_ok() {
         return Ok(vec![one(obj)?]);
     }
-    let items: Vec<Bound<'_, PyAny>> = obj.extract().map_err(|_| {
-        value_error("at must be \"end\", a number of seconds, or a list of them")
-    })?;
+    let items: Vec<Bound<'_, PyAny>> = obj
+        .extract()
+        .map_err(|_| value_error("at must be \"end\", a number of seconds, or a list of them"))?;
     if items.is_empty() {
         return Err(value_error("at is an empty list of prediction times"));
     }
@@ -116,7 +116,8 @@ fn process(input: &Input, read: &ReadOptions, build: &BuildOptions) -> DataResul
         warnings,
     };
     for rec in &recordings {
-        scene::check_times(rec, build).map_err(|e| DataError::file(&input.path, format!("at: {e}")))?;
+        scene::check_times(rec, build)
+            .map_err(|e| DataError::file(&input.path, format!("at: {e}")))?;
         unit.read.add(&rec.stats);
         let (scenes, stats) = scene::build_scenes(rec, build)?;
         unit.build.add(&stats);

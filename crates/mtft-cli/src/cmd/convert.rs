@@ -49,12 +49,10 @@ pub fn run(args: Args) -> Result<()> {
         {
             Some("mcap") => Format::Mcap,
             Some("csv") => Format::Csv,
-            _ => {
-                return Err(inputs::usage(anyhow::anyhow!(
-                    "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
-                    args.output.display()
-                )))
-            }
+            _ => return Err(inputs::usage(anyhow::anyhow!(
+                "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
+                args.output.display()
+            ))),
         },
     };
     if !matches!(to, Format::Mcap | Format::Csv) {

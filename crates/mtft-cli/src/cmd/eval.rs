@@ -191,7 +191,11 @@ pub fn run(args: Args) -> Result<()> {
     let mut ins: Vec<&Path> = args.input.iter().map(PathBuf::as_path).collect();
     ins.extend(args.weights.weights.as_deref());
     ins.extend(args.predictions.as_deref());
-    let outs: Vec<(&str, &Path)> = args.output.iter().map(|o| ("--output", o.as_path())).collect();
+    let outs: Vec<(&str, &Path)> = args
+        .output
+        .iter()
+        .map(|o| ("--output", o.as_path()))
+        .collect();
     inputs::check_outputs(&ins, &outs)?;
     let read = args.scene.read_options();
 

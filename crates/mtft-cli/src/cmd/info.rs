@@ -74,6 +74,12 @@ pub fn run(args: Args) -> Result<()> {
             "inputs turned to each target's heading before the forward pass (align_heading)"
         )?;
     }
+    if let Some(prior) = config.prior {
+        writeln!(
+            out,
+            "predicts the residual to the {prior} baseline's path of the target (prior)"
+        )?;
+    }
     if let Some(summary) = training_summary(&w.weights) {
         writeln!(out, "{summary}")?;
     }

@@ -607,11 +607,23 @@ pub fn for_each_log(
 /// Why targets were skipped, for the summary line (empty when none were).
 pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
     let reasons = [
-        (b.without_dataset_target, "recordings without a dataset target (try --targets all)"),
-        (b.target_unobserved, "targets unobserved in the history window"),
-        (b.future_incomplete, "targets whose future runs past the track's end"),
+        (
+            b.without_dataset_target,
+            "recordings without a dataset target (try --targets all)",
+        ),
+        (
+            b.target_unobserved,
+            "targets unobserved in the history window",
+        ),
+        (
+            b.future_incomplete,
+            "targets whose future runs past the track's end",
+        ),
         (b.outside_windows, "tracks observed in no prediction window"),
-        (b.few_observed, "tracks with fewer than --min-history observed steps in every window"),
+        (
+            b.few_observed,
+            "tracks with fewer than --min-history observed steps in every window",
+        ),
         (read.bad_rows, "malformed rows"),
     ];
     let parts: Vec<String> = reasons

@@ -385,8 +385,8 @@ pub fn run(args: Args) -> Result<()> {
         } else {
             &predictions
         };
-        let svg = plot::svg(shown, &opts)
-            .with_context(|| format!("plotting {}", svg_path.display()))?;
+        let svg =
+            plot::svg(shown, &opts).with_context(|| format!("plotting {}", svg_path.display()))?;
         inputs::write_output(svg_path, svg.as_bytes())?;
     }
     if !args.quiet {

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mtft_core::data::prepare::{prepare, PrepareOptions, NO_SCENE};
-use mtft_core::data::scene::{BuildOptions, NeighbourRule, TargetRule};
+use mtft_core::data::scene::{BuildOptions, FutureRule, NeighbourRule, TargetRule};
 use mtft_core::data::split::{Fractions, SplitBy};
 use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
 use mtft_core::Preset;
@@ -150,6 +150,12 @@ pub struct Args {
     /// paper's Fig. 4) to this SVG file (`--targets incomplete` / `--preset iargoverse`).
     #[arg(long, value_name = "FILE.svg")]
     pub plot: Option<PathBuf>,
+    /// Whether a target needs its whole future in the log: required (default) or
+    /// optional (scenes up to each log's end, the truth kept where the log holds it, as
+    /// `future_observed`; `mtft train` masks its loss to those steps, `mtft eval` needs
+    /// complete futures).
+    #[arg(long, value_name = "RULE", default_value = "required")]
+    pub future: FutureRule,
     /// Print nothing but errors.
     #[arg(long, short = 'q')]
     pub quiet: bool,
@@ -182,6 +188,7 @@ pub fn run(args: Args) -> Result<()> {
     build.max_gap = args.max_gap;
     build.min_lateral_m = args.min_lateral_m;
     build.min_speed_change_kmh = args.min_speed_change_kmh;
+    build.future = args.future;
     build
         .validate()
         .map_err(|e| super::inputs::Exit::usage(format!("invalid options: {e}")))?;
@@ -190,6 +197,12 @@ pub fn run(args: Args) -> Result<()> {
         TargetRule::Auto => args.preset == Preset::Iargoverse,
         _ => false,
     };
+    if incomplete && build.future == FutureRule::Optional {
+        return Err(super::inputs::Exit::usage(
+            "--future optional: the incomplete (IArgoverse) rule needs complete futures",
+        )
+        .into());
+    }
     if args.plot.is_some() && !incomplete {
         bail!("--plot draws the missing shares of incomplete targets: use it with --preset iargoverse or --targets incomplete");
     }

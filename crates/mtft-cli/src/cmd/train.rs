@@ -5,9 +5,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use mtft_core::baselines::BaselineKind;
 use mtft_core::data::masking::HidePattern;
 use mtft_core::data::origin::Origin;
-use mtft_core::train::{EpochRecord, Loss, TrainOptions, Trainer};
+use mtft_core::train::{self, EpochRecord, Loss, TrainOptions, Trainer};
 use mtft_core::{weights, Batch, Config, Preset, Storage, Variant};
 
 /// Train MTFT (or an ablation) on batch files made by `mtft prepare`.
@@ -113,6 +114,12 @@ pub struct Args {
     /// then predicts the mean future whatever the input.
     #[arg(long)]
     pub zero_init_output: bool,
+    /// The network predicts the residual to this baseline's path of the target (cv,
+    /// kf-cv or kf-ca; recorded in the model's config, so every later prediction adds
+    /// it). Not in the release: with --zero-init-output a model starts as the baseline
+    /// and training only has to learn where physics is wrong.
+    #[arg(long, value_name = "BASELINE", conflicts_with_all = ["init", "resume"])]
+    pub prior: Option<BaselineKind>,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -174,6 +181,18 @@ fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// Scenes prepared with `--future optional` may have no known future step at all.
+fn known_future(data: Batch, what: &str) -> Batch {
+    if data.future_observed.is_none() {
+        return data;
+    }
+    let (kept, dropped) = train::with_known_future(&data);
+    if dropped > 0 {
+        eprintln!("{what} data: {dropped} scenes with no known future step left out");
+    }
+    kept
+}
+
 fn read_all(files: &[PathBuf]) -> Result<Batch> {
     let batches = files
         .iter()
@@ -196,7 +215,11 @@ pub fn run(args: Args) -> Result<()> {
         .clone()
         .unwrap_or_else(|| sibling(&args.output, ".csv"));
     // The data may not be replaced (a resumed state is read whole before it is rewritten).
-    let data: Vec<&Path> = train_files.iter().chain(&val_files).map(PathBuf::as_path).collect();
+    let data: Vec<&Path> = train_files
+        .iter()
+        .chain(&val_files)
+        .map(PathBuf::as_path)
+        .collect();
     super::inputs::check_outputs(
         &data,
         &[
@@ -205,8 +228,8 @@ pub fn run(args: Args) -> Result<()> {
             ("--log", &log_path),
         ],
     )?;
-    let train = read_all(&train_files)?;
-    let val = read_all(&val_files)?;
+    let train = known_future(read_all(&train_files)?, "training");
+    let val = known_future(read_all(&val_files)?, "validation");
 
     let mut trainer = match &args.resume {
         Some(path) => Trainer::resume(path, args.epochs)
@@ -257,7 +280,8 @@ pub fn run(args: Args) -> Result<()> {
                     Config::preset(preset)
                         .with_variant(args.variant)
                         .with_hidden(args.hidden)
-                        .with_align_heading(args.align_heading),
+                        .with_align_heading(args.align_heading)
+                        .with_prior(args.prior),
                     None,
                 ),
             };

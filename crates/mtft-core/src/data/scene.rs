@@ -1208,8 +1208,12 @@ pub fn to_batch(scenes: &[Scene], opts: &BuildOptions, split: &str) -> Batch {
         history_len: l,
         future_len: if any_known { opts.future_len } else { 0 },
         future: any_known.then(|| Vec::with_capacity(scenes.len() * opts.future_len * 2)),
-        future_observed: (any_known && !all_known)
-            .then(|| scenes.iter().flat_map(|s| s.future_known.iter().copied()).collect()),
+        future_observed: (any_known && !all_known).then(|| {
+            scenes
+                .iter()
+                .flat_map(|s| s.future_known.iter().copied())
+                .collect()
+        }),
         ..Batch::default()
     };
     let mut sources: Vec<String> = Vec::new();
