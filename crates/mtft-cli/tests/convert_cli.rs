@@ -34,8 +34,8 @@ fn convert_csv_to_mcap_and_back() {
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(
-        stdout.contains("(argoverse) ->") && stdout.contains("(mcap)"),
-        "{stdout}"
+        stderr.contains("(argoverse) ->") && stderr.contains("(mcap)"),
+        "{stderr}"
     );
     let o = run(&["convert", mcap.to_str().unwrap(), csv.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o).1);
@@ -112,7 +112,7 @@ fn convert_csv_to_mcap_and_back() {
     let (stdout, stderr) = text(&o);
     // One zstd chunk holds everything: nothing comes before the damage, so it still fails.
     if o.status.success() {
-        assert!(stdout.contains("warning:"), "{stdout}");
+        assert!(stderr.contains("warning:"), "{stderr}");
     } else {
         assert!(stderr.contains("byte offset"), "{stderr}");
     }

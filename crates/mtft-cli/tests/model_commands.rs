@@ -79,6 +79,19 @@ fn import_converts_a_pth_checkpoint_that_then_predicts() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("48 tensors"), "{}", stderr(&o));
+    // -q: the same file, nothing printed.
+    let quiet = dir.path().join("quiet.safetensors");
+    let o = mtft(&[
+        arg("import"),
+        s(&fixtures().join("tiny/tiny.pth")),
+        arg("--preset"),
+        arg("highd"),
+        arg("-o"),
+        s(&quiet),
+        arg("-q"),
+    ]);
+    assert!(o.status.success() && o.stderr.is_empty() && o.stdout.is_empty());
+    assert_eq!(std::fs::read(&quiet).unwrap(), std::fs::read(&st).unwrap());
     // The imported file records its preset: no --preset needed any more.
     let o = mtft(&[arg("info"), arg("--weights"), s(&st)]);
     let stdout = String::from_utf8_lossy(&o.stdout);
@@ -160,4 +173,20 @@ fn usage_errors_exit_2_and_missing_files_exit_1_naming_them() {
         "{}",
         stderr(&o)
     );
+}
+
+#[test]
+fn info_usage_shows_both_forms() {
+    let o = mtft(&[arg("info"), arg("--help")]);
+    let help = String::from_utf8_lossy(&o.stdout);
+    assert!(help.contains("mtft info --batch <FILE>"), "{help}");
+    assert!(help.contains("mtft info --weights <FILE>"), "{help}");
+    let o = mtft(&[
+        arg("info"),
+        arg("--batch"),
+        s(&fixtures().join("tiny/tiny_case.safetensors")),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = mtft(&[arg("info")]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 }

@@ -547,6 +547,20 @@ fn plots_draw_the_chosen_targets() {
     ]));
     let s = std::fs::read_to_string(&from_json).unwrap();
     assert_eq!(s.matches("<clipPath").count(), 2);
+    let o = mtft(&args![
+        "plot",
+        json,
+        "-o",
+        from_json,
+        "--targets",
+        "7",
+        "--max",
+        "2",
+        "-q"
+    ]);
+    ok(&o);
+    assert!(o.stderr.is_empty(), "-q prints nothing");
+    assert_eq!(std::fs::read_to_string(&from_json).unwrap(), s);
     let o = mtft(&args!["plot", json, "-o", from_json, "--targets", "99"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(

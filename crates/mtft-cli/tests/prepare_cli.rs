@@ -47,10 +47,12 @@ fn prepare_argoverse_folder_writes_splits_and_manifest() {
     ]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stdout}\n{stderr}");
-    assert!(stdout.contains("4 inputs (argoverse)"), "{stdout}");
+    // The summary goes to stderr, as every command's: stdout is for data.
+    assert!(stdout.is_empty(), "{stdout}");
+    assert!(stderr.contains("4 inputs (argoverse)"), "{stderr}");
     assert!(
-        stdout.contains("split by sequence: train 2, val 0, test 2"),
-        "{stdout}"
+        stderr.contains("split by sequence: train 2, val 0, test 2"),
+        "{stderr}"
     );
     assert_eq!(
         batch_files(out.path()),
@@ -159,10 +161,10 @@ fn bad_row_fails_with_file_line_column_and_leaves_no_output() {
     ]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
-    assert!(stdout.contains("rows: 1 skipped as malformed"), "{stdout}");
+    assert!(stderr.contains("rows: 1 skipped as malformed"), "{stderr}");
     assert!(
-        stdout.contains("skipped: ") && stdout.contains(":10:4"),
-        "{stdout}"
+        stderr.contains("skipped: ") && stderr.contains(":10:4"),
+        "{stderr}"
     );
     assert!(out.join("all.safetensors").exists());
 }
@@ -219,15 +221,15 @@ fn empty_and_unusable_inputs_say_so() {
     ]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
-    assert!(stdout.contains("1 inputs skipped as unusable"), "{stdout}");
+    assert!(stderr.contains("1 inputs skipped as unusable"), "{stderr}");
     assert!(
-        stdout.contains("warning: skipped input: ")
-            && stdout.contains("empty.csv: the file is empty"),
-        "{stdout}"
+        stderr.contains("warning: skipped input: ")
+            && stderr.contains("empty.csv: the file is empty"),
+        "{stderr}"
     );
     assert!(
-        stdout.contains("split by vehicle: all 1") || stdout.contains("all 1"),
-        "{stdout}"
+        stderr.contains("split by vehicle: all 1") || stderr.contains("all 1"),
+        "{stderr}"
     );
     // A usage error is exit code 2.
     let o = run(&[
@@ -286,7 +288,7 @@ fn generic_csv_flags_choose_columns_and_units() {
     ]);
     let (stdout, stderr) = text(&o);
     assert!(o.status.success(), "{stdout}{stderr}");
-    assert!(stdout.contains("split by vehicle: all 2"), "{stdout}");
+    assert!(stderr.contains("split by vehicle: all 2"), "{stderr}");
     let b = mtft_core::Batch::read(out.join("all.safetensors")).unwrap();
     // 3 ft per 0.1 s: the first future step is 0.9144 m ahead.
     assert!((b.future.as_ref().unwrap()[0] - 0.9144).abs() < 1e-5);
@@ -315,8 +317,8 @@ fn iargoverse_plot_draws_the_missing_share_histogram() {
     let drawn = std::fs::read_to_string(&svg).unwrap();
     // The fixture gives one incomplete target, in the 0-10% bin (its text histogram too).
     assert!(
-        stdout.contains("1 selected of 201 tracks examined"),
-        "{stdout}"
+        stderr.contains("1 selected of 201 tracks examined"),
+        "{stderr}"
     );
     assert!(
         drawn.starts_with("<svg") && drawn.contains(">1 (100.0%)<") && drawn.contains(">0-10%<"),

@@ -269,6 +269,26 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
     let info = ok(mtft(&["info", "--weights", &d("m.safetensors")]));
     let text = String::from_utf8_lossy(&info.stdout);
     assert!(text.contains("residual to the kf-cv baseline"), "{text}");
+    let o = ok(mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("q.safetensors"),
+        "--hidden",
+        "8",
+        "--batch-size",
+        "4",
+        "--epochs",
+        "1",
+        "-q",
+    ]));
+    assert!(
+        o.stderr.is_empty() && o.stdout.is_empty(),
+        "-q prints nothing"
+    );
     // The prior is the model's own: it cannot be put on other weights.
     let o = mtft(&[
         "train",

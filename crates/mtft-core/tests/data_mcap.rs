@@ -259,3 +259,50 @@ fn not_mcap_and_no_track_messages() {
         "{e}"
     );
 }
+
+/// An MCAP file of the given `mtft.TrackFrame` JSON messages.
+fn frames_file(msgs: &[&str]) -> Vec<u8> {
+    let mut w = ::mcap::WriteOptions::new()
+        .create(std::io::Cursor::new(Vec::new()))
+        .unwrap();
+    let schema = w
+        .add_schema(
+            mcap::SCHEMA_NAME,
+            "jsonschema",
+            mcap::SCHEMA_JSON.as_bytes(),
+        )
+        .unwrap();
+    let ch = w
+        .add_channel(schema, mcap::TOPIC, "json", &Default::default())
+        .unwrap();
+    for (i, m) in msgs.iter().enumerate() {
+        let header = ::mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: i as u64,
+            publish_time: 0,
+        };
+        w.write_to_known_channel(&header, m.as_bytes()).unwrap();
+    }
+    w.finish().unwrap();
+    w.into_inner().into_inner()
+}
+
+#[test]
+fn frames_without_objects_are_not_called_malformed() {
+    let bytes = frames_file(&[
+        r#"{"timestamp": 1.0, "objects": []}"#,
+        r#"{"timestamp": 1.1, "objects": []}"#,
+    ]);
+    let e = read_from_bytes(
+        Format::Mcap,
+        Path::new("f.mcap"),
+        &bytes,
+        &ReadOptions::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.starts_with("f.mcap: no position to use"), "{e}");
+    assert!(e.contains("0 malformed"), "{e}");
+    assert!(!e.contains("all malformed"), "{e}");
+}

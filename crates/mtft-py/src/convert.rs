@@ -136,8 +136,21 @@ pub fn sizes_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<usize>> {
             dtype_name(&a)
         )));
     }
-    let v = read(&astype::<i64>(&a, "int64")?);
-    v.data
+    // Unsigned arrays are read as such: through int64, 2**64 - 1 would read as -1.
+    let values: Vec<i128> = if a.dtype().kind() == b'u' {
+        read(&astype::<u64>(&a, "uint64")?)
+            .data
+            .into_iter()
+            .map(i128::from)
+            .collect()
+    } else {
+        read(&astype::<i64>(&a, "int64")?)
+            .data
+            .into_iter()
+            .map(i128::from)
+            .collect()
+    };
+    values
         .iter()
         .enumerate()
         .map(|(i, &s)| {

@@ -84,3 +84,15 @@ def test_every_failure_is_an_exception_subclass(tiny_model, tmp_path, call):
         pass
     except BaseException as e:  # a PanicException would land here
         pytest.fail(f"{type(e).__name__} is not an Exception: {e}")
+
+
+def test_unsigned_scene_sizes_are_read_as_unsigned(tiny_model):
+    h = np.zeros((9, 15, 2), np.float32)
+    o = np.ones((9, 15), np.uint8)
+    # 2**64 - 1 is not -1: the message shows the value given.
+    with pytest.raises(ValueError, match=r"scene_sizes\[0\] = 18446744073709551615"):
+        tiny_model.predict(h, o, np.array([2**64 - 1], np.uint64))
+    # Unsigned sizes that fit predict as signed ones do.
+    a = tiny_model.predict(h, o, np.array([4, 5], np.uint64))
+    b = tiny_model.predict(h, o, np.array([4, 5], np.int64))
+    assert np.array_equal(a, b)

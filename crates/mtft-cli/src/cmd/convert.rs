@@ -49,10 +49,12 @@ pub fn run(args: Args) -> Result<()> {
         {
             Some("mcap") => Format::Mcap,
             Some("csv") => Format::Csv,
-            _ => return Err(inputs::usage(anyhow::anyhow!(
+            _ => {
+                return Err(inputs::usage(anyhow::anyhow!(
                 "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
                 args.output.display()
-            ))),
+            )))
+            }
         },
     };
     if !matches!(to, Format::Mcap | Format::Csv) {
@@ -86,8 +88,9 @@ pub fn run(args: Args) -> Result<()> {
         }
         let tracks: usize = recordings.iter().map(|r| r.tracks.len()).sum();
         let samples: usize = recordings.iter().map(|r| r.num_samples()).sum();
-        // A locked stdout, not println!: a closed pipe must not panic.
-        let mut out = std::io::stdout().lock();
+        // The summary goes to stderr, as every command's (stdout is for data); a locked
+        // handle, not eprintln!: a closed pipe must not panic.
+        let mut out = std::io::stderr().lock();
         writeln!(
             out,
             "{} ({}) -> {} ({}): {} recordings, {} tracks, {} samples; {} rows skipped, {} duplicates, {} missing coordinates",

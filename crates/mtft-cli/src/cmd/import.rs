@@ -32,6 +32,9 @@ pub struct Args {
     /// Store the weights as f16 (half the size; loading converts back to f32).
     #[arg(long)]
     pub f16: bool,
+    /// Print nothing but errors.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -52,6 +55,9 @@ pub fn run(args: Args) -> Result<()> {
     );
     let storage = if args.f16 { Storage::F16 } else { Storage::F32 };
     weights::save(&args.output, &tensors, &config, &extra, storage)?;
+    if args.quiet {
+        return Ok(());
+    }
     eprintln!(
         "imported {} tensors ({} parameters, preset {}, D = {}) -> {}",
         tensors.len(),

@@ -11,7 +11,10 @@ use super::WeightArgs;
 
 /// Describe a weight file (its config and tensors) or, with --batch, a batch file.
 #[derive(Debug, clap::Args)]
-#[command(after_help = super::inputs::EXIT_CODES)]
+#[command(
+    after_help = super::inputs::EXIT_CODES,
+    override_usage = "mtft info --weights <FILE> [--preset <PRESET>] [--variant <VARIANT>]\n       mtft info --batch <FILE>"
+)]
 pub struct Args {
     /// A weight file.
     #[command(flatten)]

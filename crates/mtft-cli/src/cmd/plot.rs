@@ -36,6 +36,9 @@ pub struct Args {
     /// Panels per row.
     #[arg(long, value_name = "N", default_value_t = 3)]
     pub columns: usize,
+    /// Print nothing but errors.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -53,6 +56,9 @@ pub fn run(args: Args) -> Result<()> {
     let svg = plot::svg(&predictions, &opts)
         .with_context(|| format!("plotting {}", args.input.display()))?;
     inputs::write_output(&args.output, svg.as_bytes())?;
+    if args.quiet {
+        return Ok(());
+    }
     eprintln!(
         "drew {} of {} scenes -> {}",
         svg.matches("<clipPath").count(),

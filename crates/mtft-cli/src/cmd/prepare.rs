@@ -270,38 +270,38 @@ pub fn run(args: Args) -> Result<()> {
     }
     if !quiet {
         let secs = start.elapsed().as_secs_f64();
-        println!(
+        eprintln!(
             "{} inputs ({}), {} rows in {secs:.2} s",
             report.inputs,
             report.formats.join(", "),
             report.rows
         );
         if report.skipped_inputs > 0 {
-            println!(
+            eprintln!(
                 "{} inputs skipped as unusable (see the warnings below)",
                 report.skipped_inputs
             );
         }
-        println!(
+        eprintln!(
             "rows: {} skipped as malformed, {} duplicates dropped, {} with NaN/inf/empty coordinates (missing)",
             report.bad_rows, report.duplicates, report.non_finite
         );
         for e in &report.read.bad_row_examples {
-            println!("  skipped: {e}");
+            eprintln!("  skipped: {e}");
         }
         let b = &report.build;
-        println!(
+        eprintln!(
             "{} recordings, {} tracks, {} prediction times, {} scenes ({} future steps interpolated)",
             b.recordings, b.tracks, b.prediction_times, b.scenes, b.future_filled
         );
         if b.without_dataset_target + b.target_unobserved + b.future_incomplete > 0 {
-            println!(
+            eprintln!(
                 "dropped: {} recordings without a dataset target, {} targets unobserved in the window, {} futures past the track's end",
                 b.without_dataset_target, b.target_unobserved, b.future_incomplete
             );
         }
         if sel.examined() > 0 {
-            println!(
+            eprintln!(
                 "incomplete targets: {} selected of {} tracks examined ({} with an undefined heading); rejected: {} not OTHERS, {} history empty, {} history complete, {} future incomplete, {} not challenging (lateral <= {} m and speed change <= {} km/h)",
                 sel.selected,
                 sel.examined(),
@@ -316,18 +316,18 @@ pub fn run(args: Args) -> Result<()> {
             );
             let hist = sel.share_histogram(opts.build.history_len);
             let max = hist.iter().copied().max().unwrap_or(0).max(1);
-            println!("missing share of the selected histories:");
+            eprintln!("missing share of the selected histories:");
             for (i, &c) in hist.iter().enumerate() {
                 let pct = 100.0 * c as f64 / sel.selected.max(1) as f64;
                 let bar = "#".repeat((c * 50).div_ceil(max) as usize);
-                println!(
+                eprintln!(
                     "  {:>3}-{:<3}% {c:>7} {pct:5.1}% {bar}",
                     i * 10,
                     i * 10 + 10
                 );
             }
         }
-        println!(
+        eprintln!(
             "split by {}: {}",
             report.split_by,
             report
@@ -338,7 +338,7 @@ pub fn run(args: Args) -> Result<()> {
                 .join(", ")
         );
         for f in &report.files {
-            println!(
+            eprintln!(
                 "  {} ({} scenes, {} rows)",
                 f.path.display(),
                 f.scenes,
@@ -346,7 +346,7 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
         for w in &report.warnings {
-            println!("warning: {w}");
+            eprintln!("warning: {w}");
         }
     }
     Ok(())

@@ -142,6 +142,10 @@ pub struct Args {
     /// Store the best model as f16.
     #[arg(long)]
     pub f16: bool,
+    /// Print nothing but errors (no progress, no epoch lines; the curves still go to
+    /// --log).
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
 }
 
 fn parse_loss(s: &str) -> Result<Loss, String> {
@@ -182,12 +186,12 @@ fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
 }
 
 /// Scenes prepared with `--future optional` may have no known future step at all.
-fn known_future(data: Batch, what: &str) -> Batch {
+fn known_future(data: Batch, what: &str, quiet: bool) -> Batch {
     if data.future_observed.is_none() {
         return data;
     }
     let (kept, dropped) = train::with_known_future(&data);
-    if dropped > 0 {
+    if dropped > 0 && !quiet {
         eprintln!("{what} data: {dropped} scenes with no known future step left out");
     }
     kept
@@ -228,8 +232,8 @@ pub fn run(args: Args) -> Result<()> {
             ("--log", &log_path),
         ],
     )?;
-    let train = known_future(read_all(&train_files)?, "training");
-    let val = known_future(read_all(&val_files)?, "validation");
+    let train = known_future(read_all(&train_files)?, "training", args.quiet);
+    let val = known_future(read_all(&val_files)?, "validation", args.quiet);
 
     let mut trainer = match &args.resume {
         Some(path) => Trainer::resume(path, args.epochs)
@@ -309,7 +313,9 @@ pub fn run(args: Args) -> Result<()> {
         }
     };
     let epochs = trainer.options.epochs;
-    eprintln!(
+    let quiet = args.quiet;
+    if !quiet {
+        eprintln!(
         "training {} ({}, D = {}, {} parameters) on {} scenes ({} vehicles), validating on {}; epochs {}..{}; hiding {}, origin {}",
         trainer.config.preset,
         trainer.config.variant,
@@ -323,6 +329,7 @@ pub fn run(args: Args) -> Result<()> {
         trainer.options.hide_pattern,
         trainer.options.origin
     );
+    }
     if trainer.epoch == 0 || !log_path.exists() {
         std::fs::write(
             &log_path,
@@ -336,7 +343,11 @@ pub fn run(args: Args) -> Result<()> {
         .epoch_scenes
         .unwrap_or(train.num_scenes())
         .min(train.num_scenes());
-    let bar = ProgressBar::new(per_epoch as u64);
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(per_epoch as u64)
+    };
     bar.set_style(
         ProgressStyle::with_template(
             "epoch {prefix} [{bar:30}] {pos}/{len} scenes, loss {msg}, {per_sec}, ETA {eta}",
@@ -355,7 +366,7 @@ pub fn run(args: Args) -> Result<()> {
         let train_loss = trainer.train_epoch(&train, &mut |done, total, loss| {
             bar.set_position(done as u64);
             bar.set_message(format!("{loss:.4}"));
-            if hidden && (done >= next_line || done == total) {
+            if hidden && !quiet && (done >= next_line || done == total) {
                 eprintln!(
                     "  epoch {}: {done}/{total} scenes, loss {loss:.4}, {:.0} s",
                     epoch + 1,
@@ -394,6 +405,9 @@ pub fn run(args: Args) -> Result<()> {
             record.seconds
         )?;
         bar.suspend(|| {
+            if quiet {
+                return;
+            }
             eprintln!(
                 "epoch {}/{epochs}: train loss {train_loss:.4}, val loss {:.4}, ADE {:.3} m, FDE {:.3} m, {:.0} s ({:.1} scenes/s){}",
                 record.epoch,
@@ -407,6 +421,9 @@ pub fn run(args: Args) -> Result<()> {
         });
     }
     bar.finish_and_clear();
+    if quiet {
+        return Ok(());
+    }
     eprintln!(
         "best model -> {} (state {}, curves {})",
         args.output.display(),

@@ -332,13 +332,22 @@ impl RecordingBuilder {
         if self.rows.is_empty() {
             return Err(DataError::file(
                 path,
-                if self.stats.rows == 0 {
-                    "no data rows (the file is empty or has only a header)".to_string()
-                } else {
-                    format!(
-                        "no usable row ({} rows, all malformed and skipped)",
-                        self.stats.rows
-                    )
+                match self.stats {
+                    ReadStats { rows: 0, .. } => {
+                        "no data rows (the file is empty or has only a header)".to_string()
+                    }
+                    ReadStats { rows, bad_rows, .. } if bad_rows == rows => {
+                        format!("no usable row ({rows} rows, all malformed and skipped)")
+                    }
+                    ReadStats {
+                        rows,
+                        bad_rows,
+                        non_finite,
+                        ..
+                    } => format!(
+                        "no position to use ({rows} rows or messages: {bad_rows} malformed and \
+                         skipped, {non_finite} with missing coordinates, the rest empty)"
+                    ),
                 },
             ));
         }
