@@ -1,4 +1,4 @@
-//! Multi-scale attention (the paper's MAH; MODEL.md layer 2).
+//! Multi-scale attention (the paper's MAH; layer 2 of `docs/model.md`).
 //!
 //! H heads of width D each (the projections are D -> H*D, not D -> D split H ways);
 //! scores at blocked places are replaced by -1e9; the output is `LN(ctx + Q)`, the

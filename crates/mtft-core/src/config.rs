@@ -1,4 +1,5 @@
-//! Model configuration: the presets of MODEL.md and the paper's ablation variants.
+//! Model configuration: the release's presets (`docs/model.md`) and the paper's ablation
+//! variants.
 
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -7,7 +8,7 @@ use std::str::FromStr;
 use crate::baselines::BaselineKind;
 use crate::error::{Error, Result};
 
-/// A named dataset setting of the released model (MODEL.md, table of presets).
+/// A named dataset setting of the released model (the presets' table in `docs/model.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {

@@ -1,4 +1,4 @@
-//! CRMF, the continuity-representation-guided multi-scale fusion (MODEL.md layers 4-5),
+//! CRMF, the continuity-representation-guided multi-scale fusion (layers 4-5 of `docs/model.md`),
 //! and the temporal feature `e_temp` built from it. The ablations (M-TF, V-TF) skip
 //! the fusion and flatten the merged last pass instead (see [`crate::config::Variant`]).
 

@@ -1,4 +1,4 @@
-//! The decoder (MODEL.md layer 7): an LSTM cell unrolled T steps from `h = c = v_tar`,
+//! The decoder (layer 7 of `docs/model.md`): an LSTM cell unrolled T steps from `h = c = v_tar`,
 //! its own output fed back as input, then a per-step MLP to (x, y).
 
 use candle_core::{Module, Result, Tensor};

@@ -1,4 +1,4 @@
-//! The temporal encoder (MODEL.md layer 3): one `TempEL` layer, MHA then FFN, applied
+//! The temporal encoder (layer 3 of `docs/model.md`): one `TempEL` layer, MHA then FFN, applied
 //! four times with the same weights. Passes 1-3 merge the heads per step with `enc_l2`;
 //! pass 4 keeps them apart as the multi-scale motion representation `R_m [N, H, L, D]`.
 

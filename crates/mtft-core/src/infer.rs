@@ -1,4 +1,4 @@
-//! The inference path: the forward pass of MODEL.md on plain f32 buffers, with the
+//! The inference path: the forward pass (`docs/model.md`) on plain f32 buffers, with the
 //! weights rearranged once at load. [`crate::Mtft::predict`] uses it; training, and the
 //! f64 gradient checks, use the candle graph in [`crate::model`]. Both compute the same
 //! function, and both are checked against the NumPy reference (tests/parity.rs).

@@ -1,4 +1,4 @@
-//! The interaction layer (`GlobalSocial`, MODEL.md layer 6): multi-head attention over
+//! The interaction layer (`GlobalSocial`, layer 6 of `docs/model.md`): multi-head attention over
 //! the vehicles of each scene, of which only head 0 at the target's row is used.
 //!
 //! The released code attends over the whole batch with an N x N block mask and

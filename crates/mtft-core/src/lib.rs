@@ -1,12 +1,13 @@
 //! # mtft-core
 //!
-//! MTFT, the Multi-scale Temporal Fusion Transformer (paper in `shared/paper`), predicts a
-//! vehicle's future positions from its past track even when steps of that track are
-//! missing, without imputing them first. This crate holds the model on candle tensors
-//! (loading the authors' released checkpoints by tensor name), the batch file format,
-//! and (in later modules) training, metrics, baselines and the track-log readers.
+//! MTFT, the Multi-scale Temporal Fusion Transformer (the paper "Multi-scale Temporal
+//! Fusion Transformer for Incomplete Vehicle Trajectory Prediction"), predicts a vehicle's
+//! future positions from its past track even when steps of that track are missing,
+//! without imputing them first. This crate holds the model on candle tensors (loading the
+//! authors' released checkpoints by tensor name), the batch file format, and (in later
+//! modules) training, metrics, baselines and the track-log readers.
 //!
-//! The forward pass follows `MODEL.md` (the released `FMSTF` class) exactly:
+//! The forward pass follows the released `FMSTF` class exactly (`docs/model.md`):
 //! [`masks`] (scale and observation masks), [`attention`] (scale-masked multi-head
 //! attention, MAH), [`encoder`], [`crmf`] (continuity-representation-guided multi-scale
 //! fusion), [`interaction`], [`decoder`], assembled in [`model`]; [`infer`] is the same

@@ -1,5 +1,5 @@
 //! Scale masks, observation masks and the information increment (paper: MAH and CRMF;
-//! MODEL.md "Masks"). All masks use the released model's convention: 1 = blocked.
+//! `docs/model.md`, masks). All masks use the released model's convention: 1 = blocked.
 //!
 //! They are plain data computed once per batch (the scale mask once per L) and turned
 //! into tensors once, then shared by the four encoder passes and CRMF.

@@ -1,4 +1,4 @@
-//! Evaluation metrics of the paper and of the field (MODEL.md, "Evaluation conventions").
+//! Evaluation metrics of the paper and of the field.
 //!
 //! Predictions and ground truth are plain row-major `[B, T, 2]` arrays in metres; step
 //! `t = 1..T` of the future lies `t / rate` seconds after the last history step, so "at

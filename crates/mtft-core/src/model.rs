@@ -1,4 +1,4 @@
-//! The assembled MTFT model (MODEL.md, released class `FMSTF`).
+//! The assembled MTFT model (the released class `FMSTF`; see `docs/model.md`).
 //!
 //! ```text
 //! history -> enc_l1 + PE -> TemporalEncoder (4 passes, observation mask) -> R_m

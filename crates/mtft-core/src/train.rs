@@ -1,4 +1,4 @@
-//! Training (MODEL.md "Training recipe of the release"): Adam without weight decay,
+//! Training (the release's recipe, `docs/model.md`): Adam without weight decay,
 //! the learning rate halved every 25 epochs, batches of 256 scenes, random hiding of
 //! target steps, MSE for the highway presets and, for the urban ones, the mean absolute
 //! error plus the same at the last step with every scene rotated by a random angle.
@@ -27,7 +27,7 @@ use crate::nn::Mode;
 use crate::rng::SplitMix64;
 use crate::weights::{self, Storage};
 
-/// The loss of MODEL.md's preset table.
+/// The loss of each preset (the presets' table in `docs/model.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Loss {

@@ -1,6 +1,7 @@
 //! Parity with the independent NumPy reference (fixtures/reference/mtft_reference.py,
 //! run as `python3 fixtures/reference/make_fixtures.py`): fixed weights (the rule in
-//! fixtures/README.md) and inputs, expected outputs computed in float64 from MODEL.md.
+//! fixtures/README.md) and inputs, expected outputs computed in float64 from the model's
+//! description (`docs/model.md`).
 //!
 //! Tolerances: 1e-5 on predictions (random-weight predictions are ~0.1 m; the smallest
 //! plausible bug tried moves them by 1e-4), 1e-4 on e_temp and v_tar.

@@ -1,4 +1,4 @@
-"""mtft.metrics against the definitions (MODEL.md, evaluation conventions) in NumPy."""
+"""mtft.metrics against their definitions (the paper's and the field's), written in NumPy."""
 
 import json
 

@@ -42,7 +42,7 @@ use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
 ///   current       the origin stays at the true position at the prediction time, even
 ///                 when that step is hidden: the released protocol (with --rule released
 ///                 --hide-pattern uniform, the release's numbers)
-/// Metrics (MODEL.md): paper RMSE at 1..N s (cumulative over steps and both coordinates),
+/// Metrics: paper RMSE at 1..N s (cumulative over steps and both coordinates),
 /// per-step RMSE at 1..N s (CS-LSTM: Euclidean error at that step), ADE, FDE and MR
 /// (FDE > 2 m) over the whole future. 5 Hz presets: 1 s = 5 steps, up to 5 s;
 /// 10 Hz: 1 s = 10 steps, up to 3 s.

@@ -1,4 +1,5 @@
-//! The missing-data protocol of MODEL.md: hiding steps of the targets' histories.
+//! The release's missing-data protocol (`docs/model.md`): hiding steps of the targets'
+//! histories.
 //!
 //! Only target rows (row 0 of each scene) are touched; neighbours keep their real gaps.
 //! Every function is seeded through [`SplitMix64`], so a seed fixes the masks on every

@@ -4,7 +4,7 @@
 //! positions in metres, in the log's own frame. The [`scene`] builder resamples them to a
 //! preset's rate, cuts history/future windows around prediction times, chooses targets
 //! and neighbours, and produces [`crate::Batch`]es; [`split`] assigns vehicles (or
-//! sequences) to train/val/test; [`masking`] is the missing-data protocol of MODEL.md
+//! sequences) to train/val/test; [`masking`] is the release's missing-data protocol
 //! (which steps are hidden) and [`origin`] the scene's frame once they are.
 //!
 //! | module | format | rate, units |
