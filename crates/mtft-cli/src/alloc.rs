@@ -1,9 +1,8 @@
 //! The allocator, and how soon it gives freed memory back.
 
 /// mimalloc keeps freed memory for reuse: with the system allocator the buffers allocated
-/// on every call (gemm's packing buffers, most likely) came from fresh pages, and a
-/// 1,000-scene `mtft predict` took 6.9-7.7 s instead of 5.2-6.1 s in the same hour, though at
-/// 146 MB (issue 7).
+/// on every call (gemm's packing buffers, most likely) came from fresh pages, and
+/// `mtft predict` was markedly slower, though it used less memory (issue 7).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -13,12 +12,11 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const PURGE_DELAY: libmimalloc_sys::mi_option_t = libmimalloc_sys::mi_option_use_numa_nodes - 1;
 
 /// mimalloc returns freed memory to the OS only after a delay (1 s, 10 s for its arenas),
-/// so the model's load-time copies and each chunk's buffers stayed resident: a 1,000-scene
-/// `mtft predict` peaked at 198-229 MB. Returned at once, it peaks at 155-161 MB; the price
-/// is re-faulting the pages of buffers freed and allocated again (65k page faults instead of
-/// 4k, 0.58 s of system time instead of 0.12 s in a 5 s run; a 10 ms delay: 176-186 MB,
-/// 33k faults). For `predict` and `eval`; `MIMALLOC_PURGE_DELAY` in the environment, if
-/// set, is left to rule (issue 7).
+/// so the model's load-time copies and each chunk's buffers stayed resident and raised
+/// `mtft predict`'s peak memory. Returned at once, the peak is lower; the price is
+/// re-faulting the pages of buffers freed and allocated again (more page faults and system
+/// time; a short delay lies in between on both counts). For `predict` and `eval`;
+/// `MIMALLOC_PURGE_DELAY` in the environment, if set, is left to rule (issue 7).
 pub fn release_freed_memory_promptly() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         set_option(PURGE_DELAY, 0);

@@ -202,7 +202,7 @@ impl KalmanParams {
     ///
     /// Chosen on a small grid (measurement 0.1-1 m, q 0.1-10) on 294 Argoverse 1.1
     /// sequences and smoothed NGSIM I-80 car-following tracks; every setting near these
-    /// gave similar errors, and KF-CV's ADE on Argoverse was about 40 % below CV's.
+    /// gave similar errors, and KF-CV's ADE on Argoverse was well below CV's.
     pub fn default_for(motion: MotionModel) -> Self {
         let (process_noise, initial_acceleration_std) = match motion {
             MotionModel::ConstantVelocity => (5.0, 0.0),

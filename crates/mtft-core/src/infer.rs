@@ -10,8 +10,8 @@
 //!   the steps evenly (attention included: Q/K/V are double-buffered, so a pass is one
 //!   parallel region), CRMF the vehicles, and `enc_l3`/`enc_l4` split `enc_l3`'s output
 //!   columns; the pass runs on a pool worker, so each split is cheap;
-//! - `enc_l3` (20 MB of weights, a few rows at a few scenes) is packed for streaming
-//!   ([`crate::panels`]; as f16 when every weight is an f16 value, on AVX-512);
+//! - `enc_l3` (by far the largest weights, for a few rows at a few scenes) is packed for
+//!   streaming ([`crate::panels`]; as f16 when every weight is an f16 value, on AVX-512);
 //! - no bias is written into an output before its product: QKV's is a last input row
 //!   (`enc_l2`'s output ends in a column of ones), FFN1's is added with the ReLU, FFN2's
 //!   with its layer norm;
@@ -19,7 +19,7 @@
 //!   buffers are laid out `[n, L, H, D]`, so `enc_l2` needs no transpose;
 //! - attention is written out (20 x 20 products are too small for gemm) over only the keys
 //!   a query sees, in the CPU's SIMD width (pulp's run-time dispatch);
-//! - exact rewrites of linear algebra (they change rounding only, ~1e-7 relative):
+//! - exact rewrites of linear algebra (they change rounding only, at f32 precision):
 //!   pass 1's Q/K/V fold `enc_l1` and PE into a `2 -> 3HD` map plus a per-step bias; CRMF
 //!   applies `W_K` to the query instead of to the H x L keys (`<q, W k + b> = <W^T q, k> +
 //!   <q, b>`), and `W_V` after the mix over scales (the weights `alpha` sum to 1); the

@@ -8,8 +8,9 @@
 //! The ablations M-TF and V-TF replace CRMF by `enc_l2` on the last pass (see
 //! [`Variant`]). With a physics prior ([`Config::prior`], ours) the decoder's output is
 //! the residual to a baseline's path of the target. Training runs [`Mtft::forward`] (a
-//! candle graph, differentiable; [`Mode`] picks training or evaluation). [`Mtft::predict`] runs the same function on plain
-//! buffers ([`crate::infer`], several times faster) when the weights are frozen f32;
+//! candle graph, differentiable; [`Mode`] picks training or evaluation).
+//! [`Mtft::predict`] runs the same function on plain buffers ([`crate::infer`], without
+//! candle's per-op costs) when the weights are frozen f32;
 //! both are checked against the NumPy reference.
 
 use std::path::Path;

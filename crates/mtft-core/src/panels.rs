@@ -1,20 +1,22 @@
 //! `enc_l3`'s product: a few rows by a large weight matrix.
 //!
-//! At one scene `enc_l3` multiplies 9 rows by a 3200 x 1600 matrix: 20 MB of weights for
-//! 92 MFLOP, so its time is the time to stream the weights in. gemm repacks its right-hand
-//! side on every call and, at 9 rows, ran at ~4 GB/s (4.7 ms of a 13 ms pass on one thread,
-//! issue 7). Here the weights are packed once, at load, into column panels one SIMD vector
-//! wide, stored panel after panel, so a product reads them front to back, prefetched
-//! [`AHEAD`] vectors ahead, while up to [`GROUP`] rows accumulate in registers (a last
-//! group of fewer rows runs a kernel of its size). Weights that are all f16 values (the
-//! shipped checkpoints are stored in f16) are held as f16 where AVX-512 converts them,
-//! which halves the bytes to stream: 9 rows 1.2 ms instead of 2.1 (one thread, cold).
+//! At one scene `enc_l3` multiplies 9 rows by a 3200 x 1600 matrix: 20 MB of f32 weights
+//! for 92 MFLOP, so its time is the time to stream the weights in. gemm repacks its
+//! right-hand side on every call, which at so few rows streams the weights far below the
+//! memory's speed and made `enc_l3` a large share of a one-scene pass (issue 7). Here the
+//! weights are packed once, at load, into column panels one SIMD vector wide, stored panel
+//! after panel, so a product reads them front to back, prefetched [`AHEAD`] vectors ahead,
+//! while up to [`GROUP`] rows accumulate in registers (a last group of fewer rows runs a
+//! kernel of its size). Weights that are all f16 values (the shipped checkpoints are
+//! stored in f16) are held as f16 where AVX-512 converts them, which halves the bytes to
+//! stream and so shortens the product.
 //!
-//! With more rows the product becomes compute-bound, and this kernel (~80 GFLOP/s on one
-//! AVX-512 core) falls behind gemm on the plain layout (~110): at 96 rows, the largest chunk
-//! `predict` sends, 10.8-12 ms against 9.0-9.3 ms on one thread, at 48 rows it is still
-//! ahead (5.8-6.0 against 8.1-8.2 ms), and gemm on these panels is slower than either
-//! (11.8-12.3 ms at 96 rows). Keeping both layouts would cost another 20 MB.
+//! With more rows the product becomes compute-bound, and this kernel's arithmetic rate is
+//! below gemm's on the plain layout: at the largest chunk `predict` sends
+//! ([`crate::model::PREDICT_CHUNK_ROWS`] rows) gemm is ahead, at half that this kernel
+//! still is, and gemm on these panels is slower than either. Keeping both layouts would
+//! cost another copy of the weights. `benches/examples/enc_l3.rs` times the three side by
+//! side.
 
 use std::ops::Range;
 
@@ -26,13 +28,13 @@ use pulp::{Arch, Simd, WithSimd};
 const GROUP: usize = 12;
 
 /// How far ahead of the product (in panel rows, one cache line each on AVX-512) the weights
-/// are prefetched. Without it a product of 9 rows took 3.1 ms, with it 1.8-2.2 ms (one
-/// thread, cold caches): each weight line feeds 12 FMAs that wait for it, and they fill the
-/// scheduler before enough loads are in flight. Best of 16, 32, 64 and 128
+/// are prefetched. Without it a product of 9 rows is much slower (one thread, cold
+/// caches): each weight line feeds 12 FMAs that wait for it, and they fill the scheduler
+/// before enough loads are in flight. Best of 16, 32, 64 and 128
 /// (`benches/examples/enc_l3.rs`); a second prefetch into L2 further ahead gained nothing
-/// measurable; a 4-vector x 6-row tile made LLVM spill the accumulators (3.7 ms), and a
-/// 2-vector x 6-row one (two row groups at 9 rows, the second reading the panel from L2)
-/// took 3.0 ms against this layout's 2.1-2.4 ms, alternated in one run.
+/// measurable; a 4-vector x 6-row tile made LLVM spill the accumulators, and a 2-vector x
+/// 6-row one (two row groups at 9 rows, the second reading the panel from L2) was slower
+/// than this layout, alternated in one run.
 const AHEAD: usize = 64;
 
 /// `W^T [inputs, outputs]` rearranged as `[panels][inputs][width]`, `width` the SIMD width
