@@ -381,8 +381,16 @@ pub fn default_weights(preset: Preset) -> Result<PathBuf> {
         .map(|d| tidy(d).display().to_string())
         .collect::<Vec<_>>()
         .join(", ");
-    // No trained default ships yet (issue 5): the files are looked up where one would go.
-    let shipped = format!("No trained {preset} model ships with mtft yet.");
+    // The repository's models/ holds trained argoverse and iargoverse defaults (keep this
+    // in step with it); the other presets need weights of one's own.
+    let shipped = match preset {
+        Preset::Argoverse | Preset::Iargoverse => format!(
+            "A trained {preset} model ships with mtft as models/{name} in the repository, but it is in none of those places."
+        ),
+        _ => format!(
+            "No trained {preset} model ships with mtft (trained ones ship for argoverse and iargoverse)."
+        ),
+    };
     bail!(
         "no weights for the {preset} preset: give --weights FILE, or put {name} in one of: {searched} (or set MTFT_MODELS). \
          {shipped} Train one (`mtft prepare LOGS --preset {preset} -o prepared/` then `mtft train --data prepared/ -o models/{name}`), \
