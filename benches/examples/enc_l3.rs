@@ -1,12 +1,12 @@
 //! `enc_l3`'s product (argoverse: 3200 -> 1600) at several row counts, one thread:
-//! the panel kernel (`mtft_core::panels`, what `predict` uses) with f32 panels and with
+//! the panel kernel (`mtft_core::infer::panels`, what `predict` uses) with f32 panels and with
 //! f16 panels (weights that are all f16 values, as in the shipped checkpoints), against
 //! one gemm call on the plain `[in, out]` weights, with the caches flushed by a 64 MB sweep
 //! before each call (in a forward pass the encoder runs in between):
 //! `cargo run --release -p mtft-benches --example enc_l3`
 
+use mtft_core::infer::panels::Panels;
 use mtft_core::matmul::{matmul, Mat, MatMut};
-use mtft_core::panels::Panels;
 
 fn main() {
     let (inputs, outputs) = (3200, 1600);

@@ -7,7 +7,7 @@
 
 use candle_core::Device;
 use mtft_benches::{scenes, seeded_model};
-use mtft_core::nn::Mode;
+use mtft_core::model::nn::Mode;
 use mtft_core::{Config, LoadOptions, Mtft, Preset};
 
 /// As the `mtft` binary and the Python module.

@@ -1,7 +1,7 @@
 //! Diagnostic (not a benchmark): how much the model's intermediate features vary across
 //! the scenes of a batch file. `cargo run --release --example probe -- W.safetensors B.safetensors`
 use candle_core::{Device, Tensor};
-use mtft_core::nn::Mode;
+use mtft_core::model::nn::Mode;
 use mtft_core::{Batch, LoadOptions, Mtft};
 
 fn spread(name: &str, t: &Tensor) {
@@ -31,7 +31,7 @@ fn main() {
     let model = Mtft::load(&args[0], &LoadOptions::default()).unwrap();
     let mut b = Batch::read(&args[1]).unwrap();
     if model.config().align_heading {
-        mtft_core::heading::align(
+        mtft_core::model::heading::align(
             &mut b.history,
             &b.observed,
             &b.scene_sizes,

@@ -31,7 +31,7 @@ fn convert_csv_to_mcap_and_back() {
         logs().join("argoverse1/148.csv").to_str().unwrap(),
         mcap.to_str().unwrap(),
     ]);
-    let (stdout, stderr) = text(&o);
+    let (_, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(
         stderr.contains("(argoverse) ->") && stderr.contains("(mcap)"),
@@ -109,7 +109,7 @@ fn convert_csv_to_mcap_and_back() {
         dir.path().join("c.csv").to_str().unwrap(),
         "--skip-bad-rows",
     ]);
-    let (stdout, stderr) = text(&o);
+    let (_, stderr) = text(&o);
     // One zstd chunk holds everything: nothing comes before the damage, so it still fails.
     if o.status.success() {
         assert!(stderr.contains("warning:"), "{stderr}");

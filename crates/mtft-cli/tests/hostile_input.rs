@@ -271,7 +271,7 @@ fn mcap_and_cut(dir: &Path, keep: f64) -> (PathBuf, PathBuf) {
         format: Format::Argoverse,
     };
     let recs = data::read_input(&input, &ReadOptions::default()).unwrap();
-    let bytes = data::mcap::to_bytes_with(&recs, None, Some(4096)).unwrap();
+    let bytes = data::readers::mcap::to_bytes_with(&recs, None, Some(4096)).unwrap();
     let whole = dir.join("whole.mcap");
     std::fs::write(&whole, &bytes).unwrap();
     let cut = dir.join("cut.mcap");

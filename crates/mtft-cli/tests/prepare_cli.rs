@@ -159,7 +159,7 @@ fn bad_row_fails_with_file_line_column_and_leaves_no_output() {
         "none",
         "--skip-bad-rows",
     ]);
-    let (stdout, stderr) = text(&o);
+    let (_, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("rows: 1 skipped as malformed"), "{stderr}");
     assert!(
@@ -219,7 +219,7 @@ fn empty_and_unusable_inputs_say_so() {
         "-o",
         dir.path().join("o2").to_str().unwrap(),
     ]);
-    let (stdout, stderr) = text(&o);
+    let (_, stderr) = text(&o);
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("1 inputs skipped as unusable"), "{stderr}");
     assert!(

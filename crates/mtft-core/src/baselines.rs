@@ -16,7 +16,6 @@
 
 use nalgebra::{SMatrix, SVector};
 use std::fmt;
-use std::str::FromStr;
 
 use crate::batch::Batch;
 use crate::error::{Error, Result};
@@ -385,31 +384,9 @@ fn filter_track<const S: usize>(
     }
 }
 
-/// The baselines `mtft eval --model` accepts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-pub enum BaselineKind {
-    /// `cv`: [`ConstantVelocity`].
-    #[serde(rename = "cv")]
-    Cv,
-    /// `kf-cv`: [`KalmanFilter::cv`].
-    #[serde(rename = "kf-cv")]
-    KfCv,
-    /// `kf-ca`: [`KalmanFilter::ca`].
-    #[serde(rename = "kf-ca")]
-    KfCa,
-}
+pub use crate::config::BaselineKind;
 
 impl BaselineKind {
-    pub const ALL: [BaselineKind; 3] = [BaselineKind::Cv, BaselineKind::KfCv, BaselineKind::KfCa];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            BaselineKind::Cv => "cv",
-            BaselineKind::KfCv => "kf-cv",
-            BaselineKind::KfCa => "kf-ca",
-        }
-    }
-
     /// The baseline with its default parameters.
     pub fn build(self) -> Box<dyn Baseline> {
         match self {
@@ -417,26 +394,6 @@ impl BaselineKind {
             BaselineKind::KfCv => Box::new(KalmanFilter::cv()),
             BaselineKind::KfCa => Box::new(KalmanFilter::ca()),
         }
-    }
-}
-
-impl fmt::Display for BaselineKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for BaselineKind {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        BaselineKind::ALL
-            .into_iter()
-            .find(|k| k.name().eq_ignore_ascii_case(s))
-            .ok_or_else(|| {
-                Error::Config(format!(
-                    "unknown baseline `{s}` (expected one of cv, kf-cv, kf-ca)"
-                ))
-            })
     }
 }
 

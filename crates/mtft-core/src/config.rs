@@ -5,7 +5,6 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-use crate::baselines::BaselineKind;
 use crate::error::{Error, Result};
 
 /// A named dataset setting of the released model (the presets' table in `docs/model.md`).
@@ -143,7 +142,7 @@ pub struct Config {
     /// Dropout probability of the decoder MLP (training only).
     pub dropout: f64,
     /// Rotate each scene to its target's heading before the forward pass and the
-    /// prediction back after it ([`crate::heading`]). Ours, not the release's: false
+    /// prediction back after it ([`crate::model::heading`]). Ours, not the release's: false
     /// for the authors' checkpoints, true for the models this project trains.
     #[serde(default)]
     pub align_heading: bool,
@@ -289,6 +288,53 @@ impl Config {
             .iter()
             .map(|(_, s)| s.iter().product::<usize>())
             .sum()
+    }
+}
+
+/// The physics baselines by name: `mtft eval --model`, and a model's prior
+/// ([`Config::prior`]). They are implemented in [`crate::baselines`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum BaselineKind {
+    /// `cv`: [`crate::baselines::ConstantVelocity`].
+    #[serde(rename = "cv")]
+    Cv,
+    /// `kf-cv`: [`crate::baselines::KalmanFilter::cv`].
+    #[serde(rename = "kf-cv")]
+    KfCv,
+    /// `kf-ca`: [`crate::baselines::KalmanFilter::ca`].
+    #[serde(rename = "kf-ca")]
+    KfCa,
+}
+
+impl BaselineKind {
+    pub const ALL: [BaselineKind; 3] = [BaselineKind::Cv, BaselineKind::KfCv, BaselineKind::KfCa];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BaselineKind::Cv => "cv",
+            BaselineKind::KfCv => "kf-cv",
+            BaselineKind::KfCa => "kf-ca",
+        }
+    }
+}
+
+impl fmt::Display for BaselineKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for BaselineKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        BaselineKind::ALL
+            .into_iter()
+            .find(|k| k.name().eq_ignore_ascii_case(s))
+            .ok_or_else(|| {
+                Error::Config(format!(
+                    "unknown baseline `{s}` (expected one of cv, kf-cv, kf-ca)"
+                ))
+            })
     }
 }
 

@@ -3,7 +3,7 @@
 //! They go to the same gemm crate (and AVX-512 kernels) that candle uses, called directly:
 //! strided views let one call read a head's rows inside a packed Q/K/V buffer, or write
 //! them into a head-interleaved output, with no copies, and the bias (or a residual) is
-//! accumulated in place. Besides a prefetch hint in [`crate::panels`], this is the crate's
+//! accumulated in place. Besides a prefetch hint in [`crate::infer::panels`], this is the crate's
 //! only `unsafe`: every view is bounds-checked here before the pointers go to gemm.
 #![allow(unsafe_code)]
 

@@ -21,11 +21,11 @@ use crate::config::Config;
 use crate::data::masking::{self, HidePattern};
 use crate::data::origin::Origin;
 use crate::error::{Error, Result};
-use crate::heading;
-use crate::model::Mtft;
-use crate::nn::Mode;
+use crate::model::heading;
+use crate::model::nn::Mode;
 use crate::rng::SplitMix64;
 use crate::weights::{self, Storage};
+use crate::Mtft;
 
 /// The loss of each preset (the presets' table in `docs/model.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

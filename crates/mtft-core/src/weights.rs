@@ -18,7 +18,7 @@ use safetensors::{Dtype, SafeTensors};
 use crate::batch::write_tensors;
 use crate::config::{Config, Preset, Variant};
 use crate::error::{Error, Result};
-use crate::nn::to_f32;
+use crate::model::nn::to_f32;
 
 pub const CONFIG_KEY: &str = "mtft.config";
 pub const VARIANT_KEY: &str = "mtft.variant";

@@ -6,8 +6,9 @@
 use std::path::{Path, PathBuf};
 
 use mtft_core::baselines::BaselineKind;
+use mtft_core::data::readers::{highd, mcap};
 use mtft_core::data::scene::{build_scenes, BuildOptions, TargetRule};
-use mtft_core::data::{highd, mcap, read_from_bytes, Format, ReadOptions, Recording};
+use mtft_core::data::{read_from_bytes, Format, ReadOptions, Recording};
 use mtft_core::{Batch, LoadOptions, Mtft, Preset};
 use proptest::prelude::*;
 use proptest::test_runner::RngSeed;

@@ -3,9 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use mtft_core::data::{
-    self, discover, generic, mcap, read_from_bytes, Format, ReadOptions, Recording,
-};
+use mtft_core::data::readers::{generic, mcap};
+use mtft_core::data::{self, discover, read_from_bytes, Format, ReadOptions, Recording};
 
 fn logs() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/logs")

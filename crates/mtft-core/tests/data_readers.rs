@@ -3,9 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use mtft_core::data::{
-    self, argoverse, detect_format, discover, highd, read_from_bytes, Format, ReadOptions, FEET,
-};
+use mtft_core::data::readers::{argoverse, highd};
+use mtft_core::data::{self, detect_format, discover, read_from_bytes, Format, ReadOptions, FEET};
 
 fn logs() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/logs")

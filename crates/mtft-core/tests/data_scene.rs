@@ -165,7 +165,7 @@ fn highd_lanes_rule_direction_and_flipped_axes() {
     // 4 (lane 7, 60 m) is out of range.
     let s = find(&scenes, "1", t0);
     assert_eq!(s.rows, ["1", "3", "2", "9", "7"]);
-    assert_eq!(s.axes, data::highd::AXES_TOWARDS_PLUS_X);
+    assert_eq!(s.axes, data::readers::highd::AXES_TOWARDS_PLUS_X);
     assert!((s.origin[0] - 134.0).abs() < 1e-9 && (s.origin[1] - 24.5).abs() < 1e-9);
     let l = 15;
     let last = |row: usize| {
@@ -187,7 +187,7 @@ fn highd_lanes_rule_direction_and_flipped_axes() {
     // Vehicle 8 (towards -x): axes flipped, so its own motion is +longitudinal too, and
     // vehicle 6, 10 m behind it (larger x) in lane 3 (y 7.0 vs 3.5), is at (-3.5, -10).
     let s = find(&scenes, "8", t0);
-    assert_eq!(s.axes, data::highd::AXES_TOWARDS_MINUS_X);
+    assert_eq!(s.axes, data::readers::highd::AXES_TOWARDS_MINUS_X);
     assert_eq!(s.rows, ["8", "6"]);
     let last6 = (s.history[(l + l - 1) * 2], s.history[(l + l - 1) * 2 + 1]);
     assert!(close(last6.0, -3.5) && close(last6.1, -10.0), "{last6:?}");

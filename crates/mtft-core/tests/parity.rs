@@ -9,7 +9,7 @@
 mod common;
 
 use common::*;
-use mtft_core::nn::Mode;
+use mtft_core::model::nn::Mode;
 
 fn check_case(path: &std::path::Path) {
     let case = read_case(path);

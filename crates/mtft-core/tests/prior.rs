@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use mtft_core::baselines::BaselineKind;
-use mtft_core::nn::Mode;
+use mtft_core::model::nn::Mode;
 use mtft_core::rng::SplitMix64;
 use mtft_core::{Batch, Config, Preset};
 

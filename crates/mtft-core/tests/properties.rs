@@ -37,7 +37,7 @@ fn predict(model: &Mtft, s: &Scenes) -> Vec<f32> {
 fn whole_forward(model: &Mtft, s: &Scenes) -> Vec<f32> {
     let inputs = model.inputs(&s.history, &s.observed, &s.sizes).unwrap();
     model
-        .forward(&inputs, &mut mtft_core::nn::Mode::Eval)
+        .forward(&inputs, &mut mtft_core::model::nn::Mode::Eval)
         .unwrap()
         .prediction
         .flatten_all()
@@ -196,7 +196,7 @@ fn observed_non_finite_values_are_an_error_naming_the_place() {
 fn predict_in_chunks_equals_one_forward_pass_over_the_batch() {
     let model = fixture_model(&Config::preset(Preset::Argoverse).with_hidden(16), 6);
     let sizes: Vec<usize> = (0..90).map(|i| 1 + i % 12).collect(); // 585 rows, several chunks
-    assert!(sizes.iter().sum::<usize>() > mtft_core::model::PREDICT_CHUNK_ROWS);
+    assert!(sizes.iter().sum::<usize>() > mtft_core::PREDICT_CHUNK_ROWS);
     let s = random_scenes(&mut SplitMix64::new(6), 20, &sizes, 0.3);
     let chunked = predict(&model, &s);
     let whole = whole_forward(&model, &s);

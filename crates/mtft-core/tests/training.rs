@@ -7,7 +7,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
-use mtft_core::nn::Mode;
+use mtft_core::model::nn::Mode;
 use mtft_core::rng::SplitMix64;
 use mtft_core::train::{loss, Loss, TrainOptions, Trainer};
 use mtft_core::{weights, Batch, Config, Mtft, Preset, Variant};

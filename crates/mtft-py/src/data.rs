@@ -8,12 +8,13 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+use mtft_core::data::readers::mcap;
 use mtft_core::data::scene::{
     self, BuildOptions, BuildStats, FutureRule, NeighbourRule, PredictionTime, TargetRule,
 };
 use mtft_core::data::{
-    discover, mcap, read_input, CsvLayout, DataError, DataResult, Format, Input, LengthUnit,
-    ReadOptions, ReadStats, TimeUnit,
+    discover, read_input, CsvLayout, DataError, DataResult, Format, Input, LengthUnit, ReadOptions,
+    ReadStats, TimeUnit,
 };
 use mtft_core::Preset;
 use pyo3::prelude::*;

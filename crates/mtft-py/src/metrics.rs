@@ -1,6 +1,6 @@
 //! The paper's metrics (core `metrics`): `mtft.metrics`.
 
-use mtft_core::metrics::MetricsAccumulator;
+use mtft_core::eval::metrics::MetricsAccumulator;
 use mtft_core::Preset;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;

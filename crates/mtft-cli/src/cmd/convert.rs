@@ -78,8 +78,8 @@ pub fn run(args: Args) -> Result<()> {
     let input = &inputs[0];
     let (recordings, warning) = data::read_input_lenient(input, &opts)?;
     match to {
-        Format::Mcap => data::mcap::write(&recordings, &args.output)?,
-        _ => data::generic::write(&recordings, &args.output)?,
+        Format::Mcap => data::readers::mcap::write(&recordings, &args.output)?,
+        _ => data::readers::generic::write(&recordings, &args.output)?,
     }
     if !args.quiet {
         let mut stats = data::ReadStats::default();

@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 use mtft_core::data::masking::{HidePattern, BUCKETS};
 use mtft_core::data::origin::Origin;
 use mtft_core::data::scene::{self, TargetRule};
+use mtft_core::eval::metrics::DEFAULT_MISS_THRESHOLD_M;
 use mtft_core::eval::{self, EvalOptions, Evaluator, MaskRule};
-use mtft_core::metrics::DEFAULT_MISS_THRESHOLD_M;
 use mtft_core::output::SceneMeta;
 use mtft_core::Batch;
 
@@ -240,7 +240,8 @@ pub fn run(args: Args) -> Result<()> {
         ..EvalOptions::paper(t, rate)
     };
     for &h in &opts.horizons_s {
-        mtft_core::metrics::horizon_steps(h, rate).with_context(|| format!("--horizons {h}"))?;
+        mtft_core::eval::metrics::horizon_steps(h, rate)
+            .with_context(|| format!("--horizons {h}"))?;
     }
     let n_models = resolved.predictors.len();
     let mut evaluator = Evaluator::new(opts, resolved.predictors, l, t, rate)?;

@@ -746,7 +746,7 @@ pub fn check_outputs(inputs: &[&Path], outputs: &[(&str, &Path)]) -> Result<()> 
             let input = input.as_path();
             let inside = meta.as_ref().is_some_and(|m| m.is_file())
                 && std::fs::metadata(input).is_ok_and(|m| m.is_dir())
-                && data::detect::is_log_name(out)
+                && data::readers::detect::is_log_name(out)
                 && canonical(out).starts_with(canonical(input));
             if same(out, input) || inside {
                 return Err(Exit::usage(format!(

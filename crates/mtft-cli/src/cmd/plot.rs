@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use mtft_core::output::plot::{self, PlotOptions};
 use mtft_core::output::Predictions;
-use mtft_core::plot::{self, PlotOptions};
 
 use super::inputs;
 

@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use mtft_core::data::scene::{self, FutureRule, PredictionTime, TargetRule};
 use mtft_core::data::Recording;
+use mtft_core::output::plot::{self, PlotOptions};
 use mtft_core::output::{Predictions, Unit};
-use mtft_core::plot::{self, PlotOptions};
 use mtft_core::{batch, eval, Batch};
 
 use super::inputs::{self, Inputs, ModelArgs, SceneArgs};

@@ -10,7 +10,7 @@ use mtft_core::data::split::{Fractions, SplitBy};
 use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
 use mtft_core::Preset;
 
-/// Column names and units of generic CSV logs (defaults in `mtft_core::data::generic`).
+/// Column names and units of generic CSV logs (defaults in `mtft_core::data::readers::generic`).
 #[derive(Debug, clap::Args)]
 pub struct CsvArgs {
     /// Time column of a generic CSV (default: timestamp, time, t, timestamp_ms, frame, ...).
@@ -260,7 +260,7 @@ pub fn run(args: Args) -> Result<()> {
             "Missing share of the selected incomplete targets ({} tracks examined)",
             sel.examined()
         );
-        let svg = mtft_core::plot::histogram_svg(
+        let svg = mtft_core::output::plot::histogram_svg(
             &title,
             &labels,
             &sel.share_histogram(opts.build.history_len),

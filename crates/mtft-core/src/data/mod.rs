@@ -41,25 +41,18 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-pub mod argoverse;
-pub(crate) mod csvutil;
-pub mod detect;
-pub mod error;
-pub mod generic;
-pub mod highd;
-pub mod interaction;
 pub mod masking;
-pub mod mcap;
-pub mod ngsim;
 pub mod origin;
 pub mod prepare;
+pub mod readers;
 pub mod resample;
 pub mod scene;
 pub mod split;
 
-pub use detect::{detect_format, discover, Input};
-pub use error::{DataError, DataResult, Location};
-pub use generic::{CsvLayout, LengthUnit, TimeUnit};
+pub use crate::error::data::{DataError, DataResult, Location};
+pub use readers::detect::{detect_format, discover, Input};
+pub use readers::generic::{CsvLayout, LengthUnit, TimeUnit};
+use readers::{argoverse, generic, highd, interaction, mcap, ngsim};
 
 /// Feet to metres (exact, by definition of the international foot).
 pub const FEET: f64 = 0.3048;

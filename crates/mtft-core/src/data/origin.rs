@@ -184,7 +184,7 @@ pub fn last_step_missing(batch: &Batch) -> Vec<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::heading;
+    use crate::model::heading;
 
     /// One scene, L = 6, T = 2: the target moves 1 m per step along x and its last 3 steps
     /// are hidden; a neighbour 4 m to the side.

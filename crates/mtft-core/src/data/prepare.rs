@@ -101,7 +101,7 @@ struct Unit {
 
 fn process(input: &Input, seq_split: Option<u8>, opts: &PrepareOptions) -> DataResult<Unit> {
     let recordings = if input.format == Format::Mcap && opts.read.skip_bad_rows {
-        let r = super::mcap::read_lenient(&input.path, &opts.read)?;
+        let r = super::readers::mcap::read_lenient(&input.path, &opts.read)?;
         let mut w = Vec::new();
         if let Some(e) = r.error {
             if r.recordings.is_empty() {

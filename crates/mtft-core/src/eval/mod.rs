@@ -1,5 +1,5 @@
 //! The evaluation protocol of the paper (`mtft eval`): missing-rate buckets, several
-//! models on the same masked scenes, and the metrics of [`crate::metrics`].
+//! models on the same masked scenes, and the metrics of [`crate::eval::metrics`].
 //!
 //! For every row of the table, the scenes are copied, target steps are hidden by the
 //! chosen [`MaskRule`] (seeded), every model predicts the same masked copy, and the
@@ -35,6 +35,8 @@
 //! bucket and `c`. Sums are f64 in a fixed order. So the same inputs,
 //! options and seed give the same table, byte for byte, on every run and thread count.
 
+pub mod metrics;
+
 use std::fmt::Write as _;
 use std::ops::Range;
 use std::str::FromStr;
@@ -46,9 +48,9 @@ use crate::batch::{Batch, PRESET_KEY};
 use crate::data::masking::{self, HidePattern};
 use crate::data::origin::{self, Origin};
 use crate::error::{Error, Result};
-use crate::metrics::{MetricsAccumulator, MetricsReport, DEFAULT_MISS_THRESHOLD_M};
-use crate::model::Mtft;
 use crate::rng::SplitMix64;
+use crate::Mtft;
+use metrics::{MetricsAccumulator, MetricsReport, DEFAULT_MISS_THRESHOLD_M};
 
 /// Scenes per forward pass of the model (bounds memory on large inputs).
 pub const PREDICT_CHUNK: usize = 256;
@@ -836,7 +838,7 @@ impl EvalTable {
             );
         };
         let cols: Vec<String> = self.horizons_s.iter().map(|&h| secs(h)).collect();
-        type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
+        type Pick = fn(&crate::eval::metrics::HorizonMetrics) -> f64;
         let tables: [(&str, Pick); 5] = [
             ("Paper RMSE (m): cumulative over the first k seconds, per coordinate", |m| m.paper_rmse),
             ("Per-step RMSE (m): Euclidean error at k seconds (CS-LSTM convention)", |m| m.per_step_rmse),
@@ -942,7 +944,7 @@ impl EvalTable {
                 r.missing_share_min,
                 r.missing_share_max
             );
-            type Pick = fn(&crate::metrics::HorizonMetrics) -> f64;
+            type Pick = fn(&crate::eval::metrics::HorizonMetrics) -> f64;
             let picks: [Pick; 5] = [
                 |m| m.paper_rmse,
                 |m| m.per_step_rmse,

@@ -12,7 +12,8 @@
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use super::{argoverse, csvutil, highd, interaction, ngsim, DataError, DataResult, Format};
+use super::{argoverse, csvutil, highd, interaction, ngsim};
+use crate::data::{DataError, DataResult, Format};
 
 /// One file to read and the reader for it.
 #[derive(Clone, Debug, PartialEq, Eq)]

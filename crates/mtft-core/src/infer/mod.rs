@@ -11,7 +11,7 @@
 //!   parallel region), CRMF the vehicles, and `enc_l3`/`enc_l4` split `enc_l3`'s output
 //!   columns; the pass runs on a pool worker, so each split is cheap;
 //! - `enc_l3` (by far the largest weights, for a few rows at a few scenes) is packed for
-//!   streaming ([`crate::panels`]; as f16 when every weight is an f16 value, on AVX-512);
+//!   streaming ([`crate::infer::panels`]; as f16 when every weight is an f16 value, on AVX-512);
 //! - no bias is written into an output before its product: QKV's is a last input row
 //!   (`enc_l2`'s output ends in a column of ones), FFN1's is added with the ReLU, FFN2's
 //!   with its layer norm;
@@ -25,20 +25,24 @@
 //!   <q, b>`), and `W_V` after the mix over scales (the weights `alpha` sum to 1); the
 //!   decoder's cell input is its state, so `W_ih + W_hh` is one matrix.
 
+pub mod panels;
+
 use std::sync::Mutex;
 
-use candle_core::{DType, Device, Storage};
+use candle_core::{DType, Storage};
 use candle_nn::VarBuilder;
 use pulp::{Arch, Scalar, Simd, WithSimd};
 use rayon::prelude::*;
 
 use crate::config::Config;
-use crate::encoder::PASSES;
-use crate::masks::{continuity_weights, information_increment, observation_mask, scale_mask};
 use crate::matmul::{matmul, Mat, MatMut};
+use crate::model::encoder::PASSES;
+use crate::model::masks::{
+    continuity_weights, information_increment, observation_mask, scale_mask,
+};
+use crate::model::nn::LayerNorm;
 use crate::model::positional_encoding;
-use crate::nn::LayerNorm;
-use crate::panels::Panels;
+use panels::Panels;
 
 /// The forward pass's outputs, row-major.
 #[derive(Clone, Debug)]
@@ -213,7 +217,7 @@ struct Fusion {
 }
 
 /// Vehicles whose encoder runs at once (see `Plan::forward_on_pool`): above the
-/// [`crate::model::PREDICT_CHUNK_ROWS`] of a chunk of scenes, so that only a scene of
+/// [`crate::PREDICT_CHUNK_ROWS`] of a chunk of scenes, so that only a scene of
 /// hundreds of vehicles is split.
 const TEMPORAL_ROWS: usize = 256;
 
@@ -257,7 +261,7 @@ pub struct Plan {
 /// The large buffers of a forward pass (this and the next pass's Q/K/V, the encoder's
 /// output, the FFN's hidden layer, the flattened rows), kept between calls: allocating them
 /// afresh each time costs page faults and zeroing (~45 MB at
-/// [`crate::model::PREDICT_CHUNK_ROWS`] vehicles).
+/// [`crate::PREDICT_CHUNK_ROWS`] vehicles).
 #[derive(Debug, Default)]
 struct Scratch(Mutex<Vec<[Vec<f32>; 5]>>);
 
@@ -308,9 +312,7 @@ impl Plan {
         let enc_l1 = Dense::load(vb, "enc_l1", 2, d)?;
         let mut embed_qkv = vec![0.0; 2 * qkv.outputs];
         qkv.accumulate(&enc_l1.w_t, 2, &mut embed_qkv);
-        let mut pe = positional_encoding(l, d, &Device::Cpu)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let mut pe = positional_encoding(l, d);
         for row in pe.chunks_exact_mut(d) {
             row.iter_mut().zip(&enc_l1.bias).for_each(|(v, b)| *v += b);
         }

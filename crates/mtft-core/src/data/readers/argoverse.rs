@@ -1,9 +1,9 @@
 //! Argoverse 1.1 motion-forecasting sequences: one CSV per 5 s sequence,
 //! `TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y,CITY_NAME`, seconds and metres (city frame).
 //!
-//! * The AGENT track is the dataset's target ([`super::Track::target`]).
+//! * The AGENT track is the dataset's target ([`crate::data::Track::target`]).
 //! * The prediction time is the sequence's 20th distinct timestamp (2 s observed, then
-//!   30 future frames), kept in [`super::Recording::prediction_time`]. A sequence with
+//!   30 future frames), kept in [`crate::data::Recording::prediction_time`]. A sequence with
 //!   fewer than 20 timestamps has none (the builder then falls back to its grid).
 //! * Timestamps are irregular (not exactly 0.1 s apart, and a few sequences are sampled
 //!   far slower): the scene builder resamples by time, not by row index.
@@ -13,7 +13,7 @@
 use std::path::Path;
 
 use super::csvutil::{self, Cells, Header};
-use super::{
+use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
     NO_LANE,
 };

@@ -1,6 +1,8 @@
 //! The typed error of the data and config boundary: it says which file, tensor or
 //! value is wrong. Tensor code inside the model returns `candle_core::Result`.
 
+pub mod data;
+
 use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
@@ -59,7 +61,7 @@ pub enum Error {
     Input(String),
     /// A track log could not be read (names the file, line and column or offset).
     #[error(transparent)]
-    Data(#[from] crate::data::DataError),
+    Data(#[from] data::DataError),
     #[error("{}", candle_text(.0))]
     Candle(#[from] candle_core::Error),
 }

@@ -9,7 +9,7 @@
 //!   log's clock, metres in the log's frame. `id` is a string or an integer; `x` and `y`
 //!   may be `null` (a missing observation); `type`, `length`, `width`, `lane`, `target`
 //!   (the dataset's own prediction target), `direction` (highD driving direction) and
-//!   `axes` (the scene axes, row-major 2x2, see [`super::Track::axes`]) are optional.
+//!   `axes` (the scene axes, row-major 2x2, see [`crate::data::Track::axes`]) are optional.
 //! * The message's `log_time` is the timestamp in nanoseconds (clamped to 0..2^64); the
 //!   JSON `timestamp` is authoritative.
 //! * Each channel is one recording. Channel metadata: `recording` (its name),
@@ -30,7 +30,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::csvutil::check_coord;
-use super::{
+use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
     RecordingBuilder, IDENTITY, NO_LANE,
 };
@@ -557,7 +557,7 @@ fn check_end(path: &Path, bytes: &[u8], from: u64) -> DataResult<()> {
 pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
     let bytes = to_bytes(recordings)
         .map_err(|e| DataError::file(path, format!("cannot write MCAP: {e}")))?;
-    super::write_file(path, &bytes)
+    crate::data::write_file(path, &bytes)
 }
 
 /// The bytes [`write`] writes.

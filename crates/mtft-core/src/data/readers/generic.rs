@@ -24,7 +24,7 @@ use std::path::Path;
 use std::str::FromStr;
 
 use super::csvutil::{self, Cells, Header};
-use super::{
+use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
     RecordingBuilder, NO_LANE,
 };
@@ -70,7 +70,7 @@ impl LengthUnit {
     pub fn to_metres(self) -> f64 {
         match self {
             LengthUnit::Metres => 1.0,
-            LengthUnit::Feet => super::FEET,
+            LengthUnit::Feet => crate::data::FEET,
         }
     }
 }
@@ -374,7 +374,7 @@ pub(crate) fn read_bytes_as(
 /// The file is written whole or not at all.
 pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
     let text = to_csv_string(recordings);
-    super::write_file(path, text.as_bytes())
+    crate::data::write_file(path, text.as_bytes())
 }
 
 /// The CSV text [`write`] writes.

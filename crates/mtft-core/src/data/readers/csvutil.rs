@@ -5,8 +5,8 @@ use std::path::Path;
 
 use csv::ByteRecord;
 
-use super::error::{DataError, DataResult, Location};
-use super::MAX_COORD;
+use crate::data::MAX_COORD;
+use crate::error::data::{DataError, DataResult, Location};
 
 /// A reader over in-memory CSV bytes: trims cells, accepts ragged rows (the readers
 /// check the field count themselves, to name the line), skips a UTF-8 BOM.

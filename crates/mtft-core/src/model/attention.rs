@@ -7,8 +7,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::fused;
-use crate::nn::{masked_softmax, LayerNorm, Linear};
+use crate::model::fused;
+use crate::model::nn::{masked_softmax, LayerNorm, Linear};
 
 #[derive(Clone, Debug)]
 pub struct MultiScaleAttention {

@@ -22,7 +22,7 @@ use std::path::Path;
 use csv::{ByteRecord, Position};
 
 use super::csvutil::{self, Cells, Header};
-use super::{
+use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, FEET,
 };
 
@@ -113,9 +113,9 @@ fn row(
         let l = cells.coord(c.length)? * FEET;
         let w = cells.coord(c.width)? * FEET;
         let class = cells.str(c.class)?.as_bytes();
-        let lane = cells
-            .opt_int(c.lane)?
-            .map_or(super::NO_LANE, |v| v.clamp(-1_000_000, 1_000_000) as i32);
+        let lane = cells.opt_int(c.lane)?.map_or(crate::data::NO_LANE, |v| {
+            v.clamp(-1_000_000, 1_000_000) as i32
+        });
         Ok((id, t, x, y, [l, w], class, lane))
     })();
     match parsed {

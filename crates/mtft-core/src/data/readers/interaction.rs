@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use super::csvutil::{self, Cells, Header};
-use super::{
+use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
     NO_LANE,
 };

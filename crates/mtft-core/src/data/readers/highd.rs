@@ -5,7 +5,7 @@
 //! * Position: the box centre `(x + width/2, y + height/2)` in metres (highD's `x, y` is
 //!   the upper-left corner; `width` is the length along the road).
 //! * Lanes: `laneId` per sample; driving direction from the tracks meta.
-//! * Scene axes ([`super::Track::axes`]): (lateral, longitudinal) = (y, x) for
+//! * Scene axes ([`crate::data::Track::axes`]): (lateral, longitudinal) = (y, x) for
 //!   drivingDirection 2 (towards +x) and (-y, -x) for drivingDirection 1, so that motion is
 //!   always towards +longitudinal, as in the CS-LSTM family. `log = origin + A * scene`
 //!   with `A = [[0, 1], [1, 0]]` or `[[0, -1], [-1, 0]]`.
@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::csvutil::{self, Cells, Header};
-use super::{
+use crate::data::{
     read_bytes, DataError, DataResult, Format, Location, ReadOptions, Recording, RecordingBuilder,
 };
 
@@ -67,7 +67,7 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let cc = h.find(&["class"]);
     let names = h.names.clone();
     let mut out = HashMap::new();
-    let mut skipped = super::ReadStats::default();
+    let mut skipped = crate::data::ReadStats::default();
     while rdr
         .read_byte_record(&mut rec)
         .map_err(|e| csvutil::csv_error(path, e))?
@@ -192,9 +192,9 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
             let id = cells.id(ci)?;
             let (x, y) = (cells.coord(cx)?, cells.coord(cy)?);
             let (w, hh) = (cells.coord(cw)?, cells.coord(ch)?);
-            let lane = cells
-                .opt_int(cl)?
-                .map_or(super::NO_LANE, |v| v.clamp(-1_000_000, 1_000_000) as i32);
+            let lane = cells.opt_int(cl)?.map_or(crate::data::NO_LANE, |v| {
+                v.clamp(-1_000_000, 1_000_000) as i32
+            });
             let Some(m) = meta.get(id) else {
                 return Err(cells.err(
                     ci,
@@ -235,7 +235,7 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
             Err(e) => b.stats.skip(opts, e)?,
         }
     }
-    let name = recording_id(tracks).unwrap_or_else(|| super::stem(tracks));
+    let name = recording_id(tracks).unwrap_or_else(|| crate::data::stem(tracks));
     let mut r = b.finish(
         path,
         name,

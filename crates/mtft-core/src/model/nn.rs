@@ -1,5 +1,5 @@
 //! Small building blocks shared by the layers: a Linear that flattens leading axes,
-//! layer norm and the masked softmax ([`crate::fused`], one op each with its own backward
+//! layer norm and the masked softmax ([`crate::model::fused`], one op each with its own backward
 //! pass), and the seeded dropout.
 //!
 //! candle's fused `softmax_last_dim` and `layer_norm` have no backward pass: a gradient
@@ -8,7 +8,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::fused;
+use crate::model::fused;
 use crate::rng::SplitMix64;
 
 /// Inference, or training with dropout drawn from a seeded stream.

@@ -13,7 +13,7 @@
 //!
 //! With more rows the product becomes compute-bound, and this kernel's arithmetic rate is
 //! below gemm's on the plain layout: at the largest chunk `predict` sends
-//! ([`crate::model::PREDICT_CHUNK_ROWS`] rows) gemm is ahead, at half that this kernel
+//! ([`crate::PREDICT_CHUNK_ROWS`] rows) gemm is ahead, at half that this kernel
 //! still is, and gemm on these panels is slower than either. Keeping both layouts would
 //! cost another copy of the weights. `benches/examples/enc_l3.rs` times the three side by
 //! side.

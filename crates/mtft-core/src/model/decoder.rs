@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{dropout, leaky_relu, Linear, Mode};
+use crate::model::nn::{dropout, leaky_relu, Linear, Mode};
 
 /// `torch.nn.LSTMCell` (gate order i, f, g, o) under the name `dec_LT`.
 #[derive(Clone, Debug)]

@@ -5,8 +5,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::attention::MultiScaleAttention;
-use crate::nn::{LayerNorm, Linear};
+use crate::model::attention::MultiScaleAttention;
+use crate::model::nn::{LayerNorm, Linear};
 
 /// Passes of the shared encoder layer.
 pub const PASSES: usize = 4;

@@ -11,7 +11,7 @@
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::attention::MultiScaleAttention;
+use crate::model::attention::MultiScaleAttention;
 
 /// Where each scene's rows are in the batch, as index tensors built once per batch.
 #[derive(Clone, Debug)]

@@ -28,13 +28,16 @@
 //! ## MCAP ([`Predictions::to_mcap`])
 //! | topic | schema | messages |
 //! | --- | --- | --- |
-//! | `/mtft/tracks` | `mtft.TrackFrame` ([`crate::data::mcap`]) | the input tracks, one channel per recording, one message per frame (log inputs only) |
+//! | `/mtft/tracks` | `mtft.TrackFrame` ([`crate::data::readers::mcap`]) | the input tracks, one channel per recording, one message per frame (log inputs only) |
 //! | `/mtft/tracks/scene` | `foxglove.SceneUpdate` | the same frames as boxes with id labels |
 //! | `/mtft/predictions` | `mtft.PredictionFrame` ([`PREDICTION_SCHEMA_JSON`]) | one message per recording and prediction time, every target and model |
 //! | `/mtft/predictions/scene` | `foxglove.SceneUpdate` | one message per recording and prediction time: each target's history (grey), truth (green) and one line per model |
 //!
 //! Messages are written in time order; the file reads back with `mtft predict --input`
 //! (the track channels) and with any MCAP reader.
+
+pub mod foxglove;
+pub mod plot;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
@@ -48,7 +51,7 @@ use crate::data::scene::{keys, scene_to_log};
 use crate::data::{Recording, FEET, IDENTITY};
 use crate::error::{Error, Result};
 use crate::eval::csv_field;
-use crate::foxglove::{self, Color, Entity};
+use foxglove::{Color, Entity};
 
 /// Unit of written positions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -531,7 +534,7 @@ impl Predictions {
         &self,
         recordings: &[Recording],
     ) -> std::result::Result<Vec<u8>, ::mcap::McapError> {
-        use crate::data::mcap::{SCHEMA_JSON, SCHEMA_NAME, TOPIC};
+        use crate::data::readers::mcap::{SCHEMA_JSON, SCHEMA_NAME, TOPIC};
         let mut w = ::mcap::WriteOptions::new()
             .compression(Some(::mcap::Compression::Zstd))
             .profile("")

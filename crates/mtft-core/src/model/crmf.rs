@@ -5,7 +5,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::{leaky_relu, Linear};
+use crate::model::nn::{leaky_relu, Linear};
 
 /// `MultiScaleFus`: fuses the H scales of each step, guided by the continuity
 /// representation `R_c`.

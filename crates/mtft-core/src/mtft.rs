@@ -1,0 +1,255 @@
+//! The model as its users see it: [`Mtft`] checks a batch, runs one of the two engines
+//! on it and adds the physics prior when the config has one.
+//!
+//! * [`Engine::Graph`]: the candle reference ([`crate::model::Graph`]), differentiable,
+//!   the one training runs ([`Mtft::forward`]).
+//! * [`Engine::Fast`]: the same function on plain f32 buffers ([`crate::infer::Plan`]),
+//!   without candle's per-op costs, for frozen f32 weights (a loaded model).
+//!
+//! [`Mtft::predict`] runs the fast engine when the model has one; both engines are
+//! checked against the NumPy reference.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+
+use crate::baselines;
+use crate::batch::Batch;
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::infer::Plan;
+use crate::model::heading;
+use crate::model::nn::Mode;
+use crate::model::{Graph, Inputs, Outputs};
+use crate::weights::{self, LoadOptions};
+
+/// Vehicles per forward pass in [`Mtft::predict`] (batches are cut into chunks of about
+/// equal size, at most this plus one scene): large enough that the fixed cost of a pass
+/// (reading `enc_l3`, by far the largest weights) is spread over many vehicles, small
+/// enough that a pass's buffers stay near 45 MB.
+pub const PREDICT_CHUNK_ROWS: usize = 96;
+
+/// Which engine [`Mtft::predict`] runs.
+#[derive(Clone, Debug)]
+pub enum Engine {
+    /// The candle graph: weights being trained (a copy would not follow training's
+    /// in-place updates), or f64 for gradient checks.
+    Graph,
+    /// The fast engine's copy of frozen f32 weights.
+    Fast(Arc<Plan>),
+}
+
+#[derive(Clone, Debug)]
+pub struct Mtft {
+    config: Config,
+    graph: Graph,
+    engine: Engine,
+}
+
+impl Mtft {
+    /// Builds the model from a VarBuilder whose names are the checkpoint keys; frozen f32
+    /// weights also get the fast engine.
+    pub fn new(vb: VarBuilder, config: &Config) -> Result<Self> {
+        let graph = Graph::new(vb.clone(), config)?;
+        let engine = if graph.dtype() == DType::F32 && graph.is_frozen() {
+            Engine::Fast(Arc::new(Plan::new(&vb, config)?))
+        } else {
+            Engine::Graph
+        };
+        Ok(Mtft {
+            config: config.clone(),
+            graph,
+            engine,
+        })
+    }
+
+    /// Loads a safetensors file or a PyTorch `.pth` checkpoint (strict: every tensor
+    /// present with its shape, nothing unexpected but `enc_l5`).
+    pub fn load(path: impl AsRef<Path>, options: &LoadOptions) -> Result<Self> {
+        let (config, tensors) = weights::load(path.as_ref(), options)?;
+        let vb = VarBuilder::from_tensors(tensors, candle_core::DType::F32, &Device::Cpu);
+        Mtft::new(vb, &config)
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    /// The fast engine [`Mtft::predict`] runs on, when the model is frozen f32.
+    pub fn plan(&self) -> Option<&Plan> {
+        match &self.engine {
+            Engine::Fast(plan) => Some(plan),
+            Engine::Graph => None,
+        }
+    }
+
+    /// Checks a batch's arrays and turns them into the graph's [`Inputs`].
+    pub fn inputs(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Inputs> {
+        let filled = self.inputs_check(history, observed, scene_sizes)?;
+        let prior = self.prior_paths(&filled, observed, scene_sizes);
+        self.graph.inputs(filled, observed, scene_sizes, prior)
+    }
+
+    /// The candle graph's forward pass ([`Graph::forward`]).
+    pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
+        self.graph.forward(inputs, mode)
+    }
+
+    /// The prior's path `[B, T, 2]` of each scene's target from checked arrays (None
+    /// without a prior).
+    fn prior_paths(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Option<Vec<f32>> {
+        let kind = self.config.prior?;
+        Some(baselines::target_paths(
+            kind.build().as_ref(),
+            history,
+            observed,
+            scene_sizes,
+            self.config.history_len,
+            self.config.preset.rate_hz(),
+            self.config.future_len,
+        ))
+    }
+
+    /// Checks shapes and values; returns the history with 0 at missing steps.
+    fn inputs_check(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
+        let l = self.config.history_len;
+        let Some(n) = crate::batch::total_rows(scene_sizes) else {
+            return Err(Error::Input(
+                "scene_sizes sum to more than 2^64 rows".into(),
+            ));
+        };
+        if scene_sizes.is_empty() {
+            return Err(Error::Input("the batch has no scenes".into()));
+        }
+        if let Some(i) = scene_sizes.iter().position(|&s| s == 0) {
+            return Err(Error::Input(format!("scene {i} has no rows")));
+        }
+        if n.checked_mul(l * 2) != Some(history.len()) || n.checked_mul(l) != Some(observed.len()) {
+            return Err(Error::Input(format!(
+                "the model expects history [N, {l}, 2] and observed [N, {l}] with N = {n} \
+                 (the sum of scene_sizes); got {} and {} values",
+                history.len(),
+                observed.len()
+            )));
+        }
+        let mut filled = Vec::with_capacity(history.len());
+        for (i, (&obs, xy)) in observed.iter().zip(history.chunks_exact(2)).enumerate() {
+            match obs {
+                0 => filled.extend([0.0, 0.0]),
+                1 => match crate::batch::position_error(i, l, xy) {
+                    None => filled.extend_from_slice(xy),
+                    Some(e) => return Err(Error::Input(e)),
+                },
+                v => {
+                    return Err(Error::Input(format!(
+                        "observed[{}, {}] = {v}, expected 0 or 1",
+                        i / l,
+                        i % l
+                    )))
+                }
+            }
+        }
+        Ok(filled)
+    }
+
+    /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.
+    ///
+    /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
+    /// bounded whatever the batch size (scenes are independent: the result is the same).
+    pub fn predict(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
+        // Check the whole batch first, so that errors name rows of the caller's batch;
+        // both paths then read this copy, with 0 at missing steps.
+        let mut filled = self.inputs_check(history, observed, scene_sizes)?;
+        let (l, t) = (self.config.history_len, self.config.future_len);
+        // A heading-aligned model sees each scene turned to its target's heading (which
+        // reads observed steps only).
+        let headings = self
+            .config
+            .align_heading
+            .then(|| heading::align(&mut filled, observed, scene_sizes, l, None));
+        let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
+        // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
+        let total: usize = scene_sizes.iter().sum();
+        let chunk_rows = total.div_ceil(total.div_ceil(PREDICT_CHUNK_ROWS));
+        let (mut first_scene, mut first_row) = (0, 0);
+        while first_scene < scene_sizes.len() {
+            let (mut end, mut rows) = (first_scene, 0);
+            while end < scene_sizes.len() && rows < chunk_rows {
+                rows += scene_sizes[end];
+                end += 1;
+            }
+            let range = first_row..first_row + rows;
+            let sizes = &scene_sizes[first_scene..end];
+            let observed = &observed[range.start * l..range.end * l];
+            let history = &filled[range.start * l * 2..range.end * l * 2];
+            if let Engine::Fast(plan) = &self.engine {
+                let mut out = plan.forward(history, observed, sizes).prediction;
+                if let Some(prior) = self.prior_paths(history, observed, sizes) {
+                    out.iter_mut().zip(prior).for_each(|(p, q)| *p += q);
+                }
+                prediction.extend(out);
+            } else {
+                let inputs = self.inputs(history, observed, sizes)?;
+                let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
+                prediction.extend(
+                    out.prediction
+                        .to_dtype(DType::F32)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                );
+            }
+            (first_scene, first_row) = (end, range.end);
+        }
+        if let Some(headings) = &headings {
+            heading::restore(&mut prediction, headings);
+        }
+        // The last guard: no caller (Python included) gets a NaN back as a prediction.
+        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "the model predicted a non-finite value for scene {} at step {} \
+                 (an input or weight out of range)",
+                i / (2 * t),
+                i % (2 * t) / 2 + 1
+            )));
+        }
+        Ok(prediction)
+    }
+
+    /// Predictions for a batch file's scenes; its L (and preset, when recorded) must
+    /// match the model's.
+    pub fn predict_batch(&self, batch: &Batch) -> Result<Vec<f32>> {
+        if batch.history_len != self.config.history_len {
+            return Err(Error::Input(format!(
+                "the batch has {} history steps, the {} model expects {}",
+                batch.history_len, self.config.preset, self.config.history_len
+            )));
+        }
+        self.predict(&batch.history, &batch.observed, &batch.scene_sizes)
+    }
+}
