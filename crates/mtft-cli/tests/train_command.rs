@@ -309,6 +309,56 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    let o = mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("f.safetensors"),
+        "--init",
+        &d("m.safetensors"),
+        "--prior",
+        "kf-ca",
+        "--zero-init-output",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already predicts the residual to kf-cv"));
+    // A model without one learns the residual from its own features: it starts as the prior.
+    ok(mtft(&[
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-o",
+        &d("r.safetensors"),
+        "--init",
+        &d("q.safetensors"),
+        "--prior",
+        "kf-cv",
+        "--zero-init-output",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "4",
+        "--lr",
+        "1e-9",
+    ]));
+    let info = ok(mtft(&["info", "--weights", &d("r.safetensors")]));
+    assert!(String::from_utf8_lossy(&info.stdout).contains("residual to the kf-cv baseline"));
+    let started = mtft_core::Mtft::load(d("r.safetensors"), &Default::default()).unwrap();
+    let kf = mtft_core::baselines::BaselineKind::KfCv.build();
+    let scenes = mtft_core::train::with_known_future(&batch).0;
+    let want = kf.predict_targets(&scenes, 10.0, 30).unwrap();
+    let got = started.predict_batch(&scenes).unwrap();
+    let worst = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-3, "off the prior by {worst} m");
     // eval needs the whole truth.
     let o = mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]);
     assert_ne!(o.status.code(), Some(0));

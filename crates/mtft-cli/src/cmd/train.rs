@@ -118,7 +118,9 @@ pub struct Args {
     /// kf-cv or kf-ca; recorded in the model's config, so every later prediction adds
     /// it). Not in the release: with --zero-init-output a model starts as the baseline
     /// and training only has to learn where physics is wrong.
-    #[arg(long, value_name = "BASELINE", conflicts_with_all = ["init", "resume"])]
+    /// With --init (and --zero-init-output, so that the weights' own output is not
+    /// counted twice) the file's network is kept and learns the residual from there.
+    #[arg(long, value_name = "BASELINE", conflicts_with = "resume")]
     pub prior: Option<BaselineKind>,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
@@ -277,6 +279,30 @@ pub fn run(args: Args) -> Result<()> {
                         }
                         config.preset = preset;
                         config.dropout = wanted.dropout;
+                    }
+                    let mut tensors = tensors;
+                    if let Some(prior) = args.prior {
+                        if !args.zero_init_output {
+                            return Err(super::inputs::Exit::usage(
+                                "--prior with --init needs --zero-init-output: the weights' \
+                                 own prediction would be added to the prior's path",
+                            )
+                            .into());
+                        }
+                        if config.prior.is_some_and(|p| p != prior) {
+                            bail!(
+                                "--init {} already predicts the residual to {}",
+                                path.display(),
+                                config.prior.map_or("", |p| p.name())
+                            );
+                        }
+                        config.prior = Some(prior);
+                        // The readout starts at zero: the model starts as the prior, with
+                        // the file's features.
+                        for name in ["dec_l3.weight", "dec_l3.bias"] {
+                            let zeros = tensors[name].zeros_like()?;
+                            tensors.insert(name.to_string(), zeros);
+                        }
                     }
                     (config, Some(tensors))
                 }
