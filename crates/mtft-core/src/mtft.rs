@@ -153,7 +153,7 @@ impl Mtft {
                 observed.len()
             )));
         }
-        let mut filled = Vec::with_capacity(history.len());
+        let mut filled = crate::error::reserve(history.len(), "the history's copy")?;
         for (i, (&obs, xy)) in observed.iter().zip(history.chunks_exact(2)).enumerate() {
             match obs {
                 0 => filled.extend([0.0, 0.0]),
@@ -193,7 +193,8 @@ impl Mtft {
             .config
             .align_heading
             .then(|| heading::align(&mut filled, observed, scene_sizes, l, None));
-        let mut prediction = Vec::with_capacity(scene_sizes.len() * t * 2);
+        let mut prediction =
+            crate::error::reserve(scene_sizes.len().saturating_mul(t * 2), "the predictions")?;
         // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
         let total: usize = scene_sizes.iter().sum();
         let chunk_rows = total.div_ceil(total.div_ceil(PREDICT_CHUNK_ROWS));

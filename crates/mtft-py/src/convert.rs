@@ -14,7 +14,7 @@ use numpy::{
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyList, PyString};
 
-use crate::error::value_error;
+use crate::error::{to_py, value_error};
 
 /// An argument copied into row-major memory, with its shape.
 #[derive(Debug)]
@@ -49,16 +49,18 @@ fn astype<'py, T: Element>(
         .cast_into::<PyArrayDyn<T>>()?)
 }
 
-/// Copies a typed array in logical (C) order.
-fn read<T: Element + Copy>(a: &Bound<'_, PyArrayDyn<T>>) -> Array<T> {
+/// Copies a typed array in logical (C) order (`MemoryError` when the copy does not fit).
+fn read<T: Element + Copy>(a: &Bound<'_, PyArrayDyn<T>>) -> PyResult<Array<T>> {
     let ro = a.readonly();
     let shape = ro.shape().to_vec();
-    let data = match ro.as_slice() {
+    let mut data =
+        mtft_core::error::reserve(ro.len(), "a copy of an input array").map_err(to_py)?;
+    match ro.as_slice() {
         // `as_slice` also accepts Fortran order (raw memory): only C order is read so.
-        Ok(s) if ro.is_c_contiguous() => s.to_vec(),
-        _ => ro.as_array().iter().copied().collect(),
-    };
-    Array { data, shape }
+        Ok(s) if ro.is_c_contiguous() => data.extend_from_slice(s),
+        _ => data.extend(ro.as_array().iter().copied()),
+    }
+    Ok(Array { data, shape })
 }
 
 /// A numeric array (float, int) as float32.
@@ -74,7 +76,7 @@ pub fn f32_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Array<f32>> {
         Ok(t) => t.clone(),
         Err(_) => astype::<f32>(&a, "float32")?,
     };
-    Ok(read(&typed))
+    read(&typed)
 }
 
 /// A 0/1 mask (bool, or any integer or float array holding only 0 and 1) as u8. Other
@@ -82,11 +84,11 @@ pub fn f32_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Array<f32>> {
 pub fn mask_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Array<u8>> {
     let a = ndarray(obj, name)?;
     let out = match a.dtype().kind() {
-        b'b' => read(&astype::<u8>(&a, "uint8")?),
+        b'b' => read(&astype::<u8>(&a, "uint8")?)?,
         b'u' | b'i' | b'f' => match a.cast::<PyArrayDyn<u8>>() {
-            Ok(t) => read(t),
+            Ok(t) => read(t)?,
             Err(_) => {
-                let f = read(&astype::<f64>(&a, "float64")?);
+                let f = read(&astype::<f64>(&a, "float64")?)?;
                 if let Some(i) = f.data.iter().position(|&v| v != 0.0 && v != 1.0) {
                     return Err(not_01(name, i, &f.shape, f.data[i]));
                 }
@@ -138,13 +140,13 @@ pub fn sizes_array(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<usize>> {
     }
     // Unsigned arrays are read as such: through int64, 2**64 - 1 would read as -1.
     let values: Vec<i128> = if a.dtype().kind() == b'u' {
-        read(&astype::<u64>(&a, "uint64")?)
+        read(&astype::<u64>(&a, "uint64")?)?
             .data
             .into_iter()
             .map(i128::from)
             .collect()
     } else {
-        read(&astype::<i64>(&a, "int64")?)
+        read(&astype::<i64>(&a, "int64")?)?
             .data
             .into_iter()
             .map(i128::from)

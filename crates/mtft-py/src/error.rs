@@ -6,13 +6,14 @@
 //! * everything else about the input (bad arrays or shapes, a file that is not a batch
 //!   or weight file, a tensor of the wrong shape, a malformed log row, an unknown preset):
 //!   `ValueError`;
+//! * an input too large for the memory available: `MemoryError`;
 //! * a failure inside the tensor library: `RuntimeError`.
 
 use mtft_core::data::DataError;
 use mtft_core::Error;
 use pyo3::exceptions::{
-    PyFileExistsError, PyFileNotFoundError, PyIsADirectoryError, PyNotADirectoryError, PyOSError,
-    PyPermissionError, PyRuntimeError, PyValueError,
+    PyFileExistsError, PyFileNotFoundError, PyIsADirectoryError, PyMemoryError,
+    PyNotADirectoryError, PyOSError, PyPermissionError, PyRuntimeError, PyValueError,
 };
 use pyo3::PyErr;
 
@@ -22,6 +23,7 @@ pub fn to_py(e: Error) -> PyErr {
         Error::Io { ref source, .. } => io_error(source, e.to_string()),
         Error::Data(d) => data_to_py(d),
         Error::Candle(_) => PyRuntimeError::new_err(e.to_string()),
+        Error::Memory { .. } => PyMemoryError::new_err(e.to_string()),
         _ => PyValueError::new_err(e.to_string()),
     }
 }

@@ -3,6 +3,8 @@ PanicException, never an abort), and no call returns a non-finite number."""
 
 import json
 import struct
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -90,9 +92,35 @@ def test_unsigned_scene_sizes_are_read_as_unsigned(tiny_model):
     h = np.zeros((9, 15, 2), np.float32)
     o = np.ones((9, 15), np.uint8)
     # 2**64 - 1 is not -1: the message shows the value given.
-    with pytest.raises(ValueError, match=r"scene_sizes\[0\] = 18446744073709551615"):
+    with pytest.raises(ValueError, match=r"scene_sizes sum to 18446744073709551615, but"):
         tiny_model.predict(h, o, np.array([2**64 - 1], np.uint64))
     # Unsigned sizes that fit predict as signed ones do.
     a = tiny_model.predict(h, o, np.array([4, 5], np.uint64))
     b = tiny_model.predict(h, o, np.array([4, 5], np.int64))
     assert np.array_equal(a, b)
+
+
+def test_an_input_too_large_for_memory_raises_memory_error():
+    # In a child process whose address space is capped just above its arrays: the
+    # model's copy of the history cannot be allocated, and that is a MemoryError, not an
+    # abort of the interpreter.
+    code = f"""
+import resource
+import numpy as np
+import mtft
+
+m = mtft.Model.load({str(TINY_WEIGHTS)!r})
+n = 8_000_000  # 960 MB of history
+h = np.zeros((n, 15, 2), np.float32)
+o = np.ones((n, 15), np.uint8)
+with open("/proc/self/statm") as f:
+    vm = int(f.read().split()[0]) * resource.getpagesize()
+resource.setrlimit(resource.RLIMIT_AS, (vm + 1_500_000_000, resource.RLIM_INFINITY))
+try:
+    m.predict(h, o, np.array([n]))
+except MemoryError as e:
+    print("MemoryError:", e)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "MemoryError: out of memory: could not allocate" in out.stdout, out.stdout

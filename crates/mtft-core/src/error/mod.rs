@@ -59,6 +59,10 @@ pub enum Error {
     Config(String),
     #[error("invalid input: {0}")]
     Input(String),
+    /// An allocation an input asks for failed: the input is too large for the memory
+    /// available (Python raises `MemoryError`).
+    #[error("out of memory: could not allocate {bytes} bytes for {what}")]
+    Memory { bytes: usize, what: String },
     /// A track log could not be read (names the file, line and column or offset).
     #[error(transparent)]
     Data(#[from] data::DataError),
@@ -79,6 +83,18 @@ pub fn candle_text(e: &candle_core::Error) -> String {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// An empty vector with room for `len` elements, or [`Error::Memory`] naming `what`: for
+/// the buffers whose size an input decides, so that a huge input is an error, not an
+/// abort of the process.
+pub fn reserve<T>(len: usize, what: &str) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(len).map_err(|_| Error::Memory {
+        bytes: len.saturating_mul(std::mem::size_of::<T>()),
+        what: what.into(),
+    })?;
+    Ok(v)
+}
 
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
