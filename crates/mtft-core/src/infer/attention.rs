@@ -1,0 +1,159 @@
+//! The fast attention kernels: pass 1's Q/K/V straight from the positions, one encoder
+//! pass (the scale-masked multi-head attention written out over only the keys each query
+//! sees, then FFN and the next pass's Q/K/V) and CRMF's attention over the scales.
+
+use pulp::{Scalar, Simd};
+
+use crate::matmul::{matmul, Mat, MatMut};
+use crate::model::masks::{continuity_weights, information_increment};
+
+use super::simd::{axpy, dot, masked_softmax, softmax};
+use super::{Fusion, Plan};
+
+impl Plan {
+    /// Pass 1's Q/K/V straight from the positions, for the steps from `first_step` on.
+    pub(super) fn embed(&self, first_step: usize, history: &[f32], qkv: &mut [f32]) {
+        let width = self.qkv_biased.outputs;
+        let (wx, wy) = self.embed_qkv.split_at(width);
+        for (s, (row, xy)) in qkv
+            .chunks_exact_mut(width)
+            .zip(history.chunks_exact(2))
+            .enumerate()
+        {
+            let base = &self.embed_qkv_bias[((first_step + s) % self.l) * width..][..width];
+            for (((v, b), a), c) in row.iter_mut().zip(base).zip(wx).zip(wy) {
+                *v = b + xy[0] * a + xy[1] * c;
+            }
+        }
+    }
+
+    /// One encoder pass for the steps from `first_step` on (rows of `y [steps, H, D]`):
+    /// multi-scale attention `LN(softmax(masked(Q K^T / sqrt(D))) V + Q)` over the K/V of
+    /// every step of each step's vehicle in `qkv`, then `FFN(Y) = LN(Linear2(relu(Linear1(Y)))
+    /// + Y)` in place, then (passes 1-3) `enc_l2` and the next pass's Q/K/V into `next_qkv`.
+    ///
+    /// The attention is written out rather than as products of 20 x 20 matrices (too small
+    /// for gemm's kernels), over only the keys a query sees: a head at scale h sees every
+    /// (h+1)-th step, so most scores are never needed.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    pub(super) fn pass<S: Simd>(
+        &self,
+        simd: S,
+        first_step: usize,
+        qkv: &[f32],
+        blocked: &[u8],
+        y: &mut [f32],
+        hidden: &mut [f32],
+        next_qkv: Option<&mut [f32]>,
+    ) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let width = self.qkv_biased.outputs;
+        let scale = (d as f32).sqrt();
+        let rows = y.len() / d;
+        let mut weights = vec![0.0; l];
+        for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
+            let (vehicle, a) = (s / l, s % l);
+            let steps = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
+            for (head, o) in heads.chunks_exact_mut(d).enumerate() {
+                let at =
+                    |step: usize, part: usize| &steps[step * width + (part * h + head) * d..][..d];
+                let keys = &blocked[((vehicle * h + head) * l + a) * l..][..l];
+                let q = at(a, 0);
+                for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
+                    *w = if k == 0 {
+                        dot(simd, q, at(b, 1)) / scale
+                    } else {
+                        f32::NEG_INFINITY
+                    };
+                }
+                masked_softmax(&mut weights);
+                // The residual is the projected query of the head.
+                o.copy_from_slice(q);
+                for (b, &w) in weights.iter().enumerate() {
+                    if w != 0.0 {
+                        axpy(simd, w, at(b, 2), o);
+                    }
+                }
+            }
+        }
+        self.attn_norm.apply(simd, y);
+        self.ffn1.product(y, rows, hidden);
+        for row in hidden.chunks_exact_mut(self.ffn1.outputs) {
+            row.iter_mut()
+                .zip(&self.ffn1.bias)
+                .for_each(|(v, b)| *v = (*v + b).max(0.0));
+        }
+        self.ffn2.accumulate(hidden, rows, y);
+        self.ffn_norm.apply_shifted(simd, y, &self.ffn2.bias);
+        if let Some(qkv) = next_qkv {
+            let steps = rows / h;
+            // enc_l2's output with a column of ones for `qkv_biased`.
+            let mut x = vec![1.0; steps * (d + 1)];
+            self.enc_l2.apply_strided(y, steps, &mut x, d + 1);
+            self.qkv_biased.product(&x, steps, qkv);
+        }
+    }
+
+    /// CRMF: `[F; R_c]` of a group of vehicles into `out [n, (L + H) D]`, from `R_m` in `y`.
+    pub(super) fn crmf(&self, fusion: &Fusion, y: &[f32], blocked: &[u8], out: &mut [f32]) {
+        let (l, d, h) = (self.l, self.d, self.h);
+        let n = blocked.len() / (h * l * l);
+        let weights = continuity_weights(&information_increment(blocked, l), l); // [n, H, L]
+        let scale = (d as f32).sqrt();
+        // R_c[i, h] = sum_a w[i, h, a] R_m[i, a, h].
+        let mut r_c = vec![0.0; n * h * d];
+        for i in 0..n {
+            for head in 0..h {
+                let acc = &mut r_c[(i * h + head) * d..][..d];
+                for a in 0..l {
+                    let w = weights[(i * h + head) * l + a];
+                    let r = &y[((i * l + a) * h + head) * d..][..d];
+                    acc.iter_mut().zip(r).for_each(|(c, v)| *c += w * v);
+                }
+            }
+        }
+        let mut q = vec![0.0; n * h * d];
+        fusion.w_q.apply(&r_c, n * h, &mut q);
+        // score[a, h] = <q, W_K r + b_K> = <W_K^T q, r> + <q, b_K>.
+        let mut q_k = vec![0.0; n * h * d];
+        matmul(
+            MatMut::new(&mut q_k, n * h, d, d),
+            Mat::new(&q, n * h, d, d),
+            Mat::new(&fusion.w_k, d, d, d),
+            false,
+        );
+        let q_b: Vec<f32> = q
+            .chunks_exact(d)
+            .map(|q| dot(Scalar, q, &fusion.b_k))
+            .collect();
+        // Mix the scales of each step by alpha, then W_V once (alpha sums to 1).
+        let mut mixed = vec![0.0; n * l * d];
+        let mut alpha = vec![0.0; h];
+        for i in 0..n {
+            for a in 0..l {
+                let r = &y[(i * l + a) * h * d..][..h * d];
+                for (head, s) in alpha.iter_mut().enumerate() {
+                    let k = (i * h + head) * d;
+                    *s = (dot(Scalar, &q_k[k..k + d], &r[head * d..][..d]) + q_b[i * h + head])
+                        / scale;
+                }
+                softmax(&mut alpha);
+                let m = &mut mixed[(i * l + a) * d..][..d];
+                for (head, w) in alpha.iter().enumerate() {
+                    m.iter_mut()
+                        .zip(&r[head * d..][..d])
+                        .for_each(|(c, v)| *c += w * v);
+                }
+            }
+        }
+        let mut fused = vec![0.0; n * l * d];
+        fusion.w_v.apply(&mixed, n * l, &mut fused);
+        let width = (l + h) * d;
+        for i in 0..n {
+            let row = &mut out[i * width..(i + 1) * width];
+            row[..l * d].copy_from_slice(&fused[i * l * d..(i + 1) * l * d]);
+            row[l * d..].copy_from_slice(&r_c[i * h * d..(i + 1) * h * d]);
+        }
+    }
+}
