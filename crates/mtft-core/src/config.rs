@@ -46,6 +46,12 @@ impl Preset {
     pub fn is_highway(self) -> bool {
         matches!(self, Preset::Highd | Preset::Ngsim)
     }
+
+    /// Whether a model of one preset may run on scenes of the other: same rate, same
+    /// kind of road.
+    pub fn compatible(self, other: Preset) -> bool {
+        self.rate_hz() == other.rate_hz() && self.is_highway() == other.is_highway()
+    }
 }
 
 impl fmt::Display for Preset {

@@ -18,13 +18,15 @@
 //! * [`eval`]: the evaluation protocol and [`eval::metrics`]; [`baselines`]: the physics
 //!   baselines (also the models' optional prior).
 //! * [`output`]: CSV, JSON and MCAP (with Foxglove scenes) writers and the SVG plot.
-//! * [`train`], [`weights`] (checkpoints), [`config`], [`matmul`] (gemm on strided views,
-//!   shared by the fast engine and training's fused ops).
+//! * [`train`], [`weights`] (checkpoints), [`default_weights`] (where a preset's are
+//!   found), [`sniff`] (what an input path holds), [`config`], [`matmul`] (gemm on
+//!   strided views, shared by the fast engine and training's fused ops).
 
 pub mod baselines;
 pub mod batch;
 pub mod config;
 pub mod data;
+pub mod default_weights;
 pub mod error;
 pub mod eval;
 pub mod infer;
@@ -33,6 +35,7 @@ pub mod model;
 mod mtft;
 pub mod output;
 pub mod rng;
+pub mod sniff;
 pub mod train;
 pub mod weights;
 

@@ -6,20 +6,16 @@
 //! order, scenes in builder order), with the same metadata.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use mtft_core::data::readers::mcap;
+use mtft_core::data::load::{self, LoadError, Pace};
 use mtft_core::data::scene::{
-    self, BuildOptions, BuildStats, FutureRule, NeighbourRule, PredictionTime, TargetRule,
+    self, BuildOptions, FutureRule, NeighbourRule, PredictionTime, TargetRule,
 };
-use mtft_core::data::{
-    discover, read_input, CsvLayout, DataError, DataResult, Format, Input, LengthUnit, ReadOptions,
-    ReadStats, TimeUnit,
-};
+use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
 use mtft_core::Preset;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
-use rayon::prelude::*;
 
 use crate::batch::{batch_dict, str_list};
 use crate::error::{data_to_py, to_py, value_error};
@@ -63,13 +59,6 @@ fn targets(obj: &Bound<'_, PyAny>) -> PyResult<TargetRule> {
     Ok(TargetRule::Ids(ids))
 }
 
-struct Unit {
-    scenes: Vec<scene::Scene>,
-    read: ReadStats,
-    build: BuildStats,
-    warnings: Vec<String>,
-}
-
 /// `at` as `"end"`, seconds, or a list of them.
 fn times(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PredictionTime>> {
     let one = |o: &Bound<'_, PyAny>| -> PyResult<PredictionTime> {
@@ -93,61 +82,6 @@ fn times(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PredictionTime>> {
         return Err(value_error("at is an empty list of prediction times"));
     }
     items.iter().map(one).collect()
-}
-
-/// Reads one input and builds its scenes (as `mtft prepare` does for each input).
-fn process(input: &Input, read: &ReadOptions, build: &BuildOptions) -> DataResult<Unit> {
-    let mut warnings = Vec::new();
-    let recordings = if input.format == Format::Mcap && read.skip_bad_rows {
-        let r = mcap::read_lenient(&input.path, read)?;
-        if let Some(e) = r.error {
-            if r.recordings.is_empty() {
-                return Err(e);
-            }
-            warnings.push(format!("{e} (kept the {} messages before it)", r.messages));
-        }
-        r.recordings
-    } else {
-        read_input(input, read)?
-    };
-    let mut unit = Unit {
-        scenes: Vec::new(),
-        read: ReadStats::default(),
-        build: BuildStats::default(),
-        warnings,
-    };
-    for rec in &recordings {
-        scene::check_times(rec, build)
-            .map_err(|e| DataError::file(&input.path, format!("at: {e}")))?;
-        unit.read.add(&rec.stats);
-        let (scenes, stats) = scene::build_scenes(rec, build)?;
-        unit.build.add(&stats);
-        unit.scenes.extend(scenes);
-    }
-    Ok(unit)
-}
-
-/// The error of `mtft prepare` when no scene could be built.
-fn no_scene(inputs: &[Input], build: &BuildStats, opts: &BuildOptions) -> DataError {
-    let why = if build.without_dataset_target > 0 {
-        format!(
-            "{} recordings have no dataset target (use --targets all)",
-            build.without_dataset_target
-        )
-    } else {
-        format!(
-            "{} recordings, {} prediction times: no track is long enough for {} history + {} future steps at {} Hz, or none meets the target rule",
-            build.recordings,
-            build.prediction_times,
-            opts.history_len,
-            opts.future_len,
-            opts.preset.rate_hz()
-        )
-    };
-    DataError::file(
-        inputs.first().map_or(Path::new(""), |i| i.path.as_path()),
-        format!("no scene could be built: {why}"),
-    )
 }
 
 /// Reads track logs and builds the scenes ``mtft prepare`` would, in memory.
@@ -254,45 +188,41 @@ pub fn prepare<'py>(
     };
     let format = parse::<Format>(format)?;
 
-    let result = py.detach(|| -> DataResult<_> {
-        let mut inputs = Vec::new();
-        for p in &inputs_given {
-            inputs.extend(discover(p, format)?);
-        }
-        let units: Vec<DataResult<Unit>> = inputs
-            .par_iter()
-            .map(|i| process(i, &read, &build))
+    let result = py.detach(|| -> Result<_, LoadError> {
+        let inputs = load::discover_all(&inputs_given, format)?;
+        // All inputs at once, in parallel (scenes in input order).
+        let pace = Pace {
+            group: inputs.len(),
+            skip_unusable: false,
+        };
+        let mut scenes = Vec::new();
+        let stats = load::for_each(
+            &inputs,
+            &read,
+            &build,
+            pace,
+            &mut |_, _| {},
+            |_, _, loaded| -> Result<(), LoadError> {
+                scenes.extend(loaded.into_scenes());
+                Ok(())
+            },
+        )?;
+        let formats: Vec<String> = load::formats(&inputs)
+            .into_iter()
+            .map(String::from)
             .collect();
-        let (mut scenes, mut read_stats, mut build_stats, mut warnings) = (
-            Vec::new(),
-            ReadStats::default(),
-            BuildStats::default(),
-            Vec::new(),
-        );
-        for u in units {
-            let u = u?;
-            read_stats.add(&u.read);
-            build_stats.add(&u.build);
-            warnings.extend(u.warnings);
-            scenes.extend(u.scenes);
-        }
-        if build_stats.scenes == 0 {
-            return Err(no_scene(&inputs, &build_stats, &build));
-        }
-        let mut formats: Vec<String> = inputs.iter().map(|i| i.format.name().to_string()).collect();
-        formats.sort();
-        formats.dedup();
         let batch = scene::to_batch(&scenes, &build, "all");
         Ok((
             batch,
             inputs.len(),
             formats,
-            read_stats,
-            build_stats,
-            warnings,
+            stats.read,
+            stats.build,
+            stats.warnings,
         ))
     });
-    let (batch, inputs, formats, read_stats, build_stats, warnings) = result.map_err(data_to_py)?;
+    let (batch, inputs, formats, read_stats, build_stats, warnings) =
+        result.map_err(|e| data_to_py(e.into()))?;
     let out = batch_dict(py, &batch, "prepare")?;
     let stats = PyDict::new(py);
     stats.set_item("inputs", inputs)?;

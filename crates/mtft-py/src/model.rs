@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use mtft_core::{LoadOptions, Mtft, Preset, Variant};
+use mtft_core::{default_weights, LoadOptions, Mtft, Preset, Variant};
 use numpy::{PyArray1, PyArray3, PyArrayMethods};
 use pyo3::exceptions::PyFileNotFoundError;
 use pyo3::prelude::*;
@@ -94,17 +94,11 @@ impl Model {
     #[staticmethod]
     fn default(py: Python<'_>, preset: &str) -> PyResult<Self> {
         let preset = preset.parse::<Preset>().map_err(to_py)?;
-        let file = format!("{preset}.safetensors");
-        let mut dirs = Vec::new();
-        if let Some(dir) = std::env::var_os("MTFT_MODELS").filter(|d| !d.is_empty()) {
-            dirs.push(PathBuf::from(dir));
-        }
-        dirs.push(PathBuf::from("models"));
+        let file = default_weights::file_name(preset);
+        // The core's folders, then the weights shipped inside the package.
         let package: PathBuf = py.import("mtft")?.getattr("__file__")?.extract()?;
-        if let Some(dir) = package.parent() {
-            dirs.push(dir.join("models"));
-        }
-        if let Some(found) = dirs.iter().map(|d| d.join(&file)).find(|p| p.is_file()) {
+        let dirs = default_weights::search_dirs(package.parent().map(|d| d.join("models")));
+        if let Some(found) = default_weights::find(preset, &dirs) {
             let options = LoadOptions {
                 preset: Some(preset),
                 variant: None,

@@ -11,9 +11,10 @@ use mtft_core::data::scene::{self, TargetRule};
 use mtft_core::eval::metrics::DEFAULT_MISS_THRESHOLD_M;
 use mtft_core::eval::{self, EvalOptions, Evaluator, MaskRule};
 use mtft_core::output::SceneMeta;
+use mtft_core::sniff::{self, Inputs};
 use mtft_core::Batch;
 
-use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
+use super::inputs::{self, ModelArgs, SceneArgs};
 
 /// Evaluate models under the paper's missing-data protocol and print its tables.
 ///
@@ -206,7 +207,7 @@ pub fn run(args: Args) -> Result<()> {
     let specs = inputs::parse_models(&args.models)?;
     let mut classified: Option<Inputs> = None;
     let resolved = inputs::resolve(&specs, &args.weights, || {
-        let i = inputs::classify(&args.input, args.scene.format)?;
+        let i = sniff::classify(&args.input, args.scene.format)?;
         let p = match &i {
             Inputs::Logs(logs) => inputs::default_preset(logs, &read)?,
             Inputs::Batches(files) => match inputs::batch_preset(&files[0])? {
@@ -219,7 +220,7 @@ pub fn run(args: Args) -> Result<()> {
     })?;
     let classified = match classified {
         Some(c) => c,
-        None => inputs::classify(&args.input, args.scene.format)?,
+        None => sniff::classify(&args.input, args.scene.format)?,
     };
     let preset = resolved.preset;
     let rate = preset.rate_hz();
@@ -250,7 +251,8 @@ pub fn run(args: Args) -> Result<()> {
         Inputs::Logs(logs) => {
             let build = args.scene.build_options(preset, l, t, TargetRule::Auto)?;
             let bar = inputs::progress(logs.len() as u64, "evaluating", args.quiet);
-            let stats = inputs::for_each_log(&logs, &build, &read, &bar, |input, _, scenes| {
+            let stats = inputs::for_each_log(&logs, &build, &read, &bar, |input, loaded| {
+                let scenes = loaded.into_scenes();
                 if scenes.is_empty() {
                     return Ok(());
                 }
@@ -262,9 +264,6 @@ pub fn run(args: Args) -> Result<()> {
                     .with_context(|| format!("evaluating {}", input.path.display()))
             })?;
             bar.finish_and_clear();
-            if evaluator.scenes() == 0 {
-                return Err(inputs::no_scenes(&stats.build, &build).into());
-            }
             if !args.quiet {
                 for w in &stats.warnings {
                     eprintln!("warning: {w}");
@@ -341,7 +340,7 @@ fn check_batch(
 ) -> Result<()> {
     if let Some(p) = b.preset() {
         let p = p.with_context(|| format!("reading {}", path.display()))?;
-        if !inputs::compatible(p, preset) {
+        if !p.compatible(preset) {
             bail!(
                 "{} was prepared for the {p} preset, but the models are {preset} models",
                 path.display()
@@ -385,7 +384,7 @@ fn run_fixed(
     format: Option<TableFormat>,
     start: Instant,
 ) -> Result<()> {
-    let files = match inputs::classify(&args.input, None)? {
+    let files = match sniff::classify(&args.input, None)? {
         Inputs::Batches(f) if f.len() == 1 => f,
         _ => bail!("--predictions takes exactly one input batch file (with `future`)"),
     };

@@ -7,13 +7,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mtft_core::baselines::BaselineKind;
-use mtft_core::data::scene::{
-    self, BuildOptions, BuildStats, FutureRule, NeighbourRule, Scene, TargetRule,
-};
-use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats, Recording};
+use mtft_core::data::load::{self, LoadError, LoadStats, Loaded, Pace, NO_SCENE};
+use mtft_core::data::scene::{BuildOptions, BuildStats, NeighbourRule, TargetRule};
+use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats};
 use mtft_core::eval::Predictor;
 use mtft_core::output::Unit;
-use mtft_core::{Batch, Config, LoadOptions, Mtft, Preset, Variant};
+use mtft_core::{default_weights, sniff, Batch, Config, LoadOptions, Mtft, Preset, Variant};
 
 use super::prepare::CsvArgs;
 
@@ -217,81 +216,6 @@ fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
     Ok(out)
 }
 
-/// The inputs of a run.
-#[derive(Debug)]
-pub enum Inputs {
-    /// Batch files (prepared scenes).
-    Batches(Vec<PathBuf>),
-    /// Track logs.
-    Logs(Vec<Input>),
-}
-
-fn is_safetensors(path: &Path) -> bool {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("safetensors"))
-    {
-        return true;
-    }
-    // 8-byte little-endian header length, then `{"`.
-    let mut head = [0u8; 10];
-    std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok_and(|_| {
-            head[8] == b'{'
-                && head[9] == b'"'
-                && u64::from_le_bytes(head[..8].try_into().unwrap_or_default()) < 100_000_000
-        })
-}
-
-/// Sorts inputs into batch files (files, or a folder written by `mtft prepare`: its test
-/// split, or `all`) and logs (files or folders). Mixing the two is refused.
-pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs> {
-    let mut batches = Vec::new();
-    let mut logs = Vec::new();
-    for p in paths {
-        let meta = std::fs::metadata(p).with_context(|| format!("{}: cannot read", p.display()))?;
-        if meta.is_dir() && p.join("manifest.json").is_file() {
-            let mut files: Vec<PathBuf> = Vec::new();
-            for split in ["test", "all"] {
-                let mut f: Vec<PathBuf> = std::fs::read_dir(p)
-                    .with_context(|| format!("{}: cannot list", p.display()))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|q| {
-                        let n = q
-                            .file_name()
-                            .map(|n| n.to_string_lossy().into_owned())
-                            .unwrap_or_default();
-                        n == format!("{split}.safetensors")
-                            || (n.starts_with(&format!("{split}-")) && n.ends_with(".safetensors"))
-                    })
-                    .collect();
-                f.sort();
-                if !f.is_empty() {
-                    files = f;
-                    break;
-                }
-            }
-            if files.is_empty() {
-                bail!(
-                    "{}: a folder of `mtft prepare` without test*.safetensors or all*.safetensors",
-                    p.display()
-                );
-            }
-            batches.extend(files);
-        } else if meta.is_file() && format.is_none() && is_safetensors(p) {
-            batches.push(p.clone());
-        } else {
-            logs.extend(data::discover(p, format)?);
-        }
-    }
-    match (batches.is_empty(), logs.is_empty()) {
-        (false, false) => bail!("give either batch files or track logs, not both"),
-        (false, true) => Ok(Inputs::Batches(batches)),
-        _ => Ok(Inputs::Logs(logs)),
-    }
-}
-
 /// The preset logs of these formats call for (see [`ModelArgs::preset`]).
 pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
     let mut found: Option<(Preset, &Path)> = None;
@@ -348,33 +272,21 @@ pub fn log_unit(inputs: &[Input], read: &ReadOptions) -> (Unit, Option<String>) 
     }
 }
 
-/// Folders searched for `PRESET.safetensors`, in order.
+/// Folders searched for `PRESET.safetensors`, in order (core `default_weights`, with the
+/// folders beside this program).
 pub fn model_dirs() -> Vec<PathBuf> {
-    let mut dirs = Vec::new();
-    if let Some(d) = std::env::var_os("MTFT_MODELS").filter(|d| !d.is_empty()) {
-        dirs.push(PathBuf::from(d));
-    }
-    dirs.push(PathBuf::from("models"));
-    if let Some(exe_dir) = std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(Path::to_path_buf))
-    {
-        // target/release/mtft -> the repository's models/; bin/mtft -> share/mtft/models.
-        dirs.push(exe_dir.join("../../models"));
-        dirs.push(exe_dir.join("../share/mtft/models"));
-    }
-    dirs
+    let installed = std::env::current_exe()
+        .map(|exe| default_weights::beside_program(&exe))
+        .unwrap_or_default();
+    default_weights::search_dirs(installed)
 }
 
 /// The default weights of a preset, or an error saying which are needed and how to get them.
 pub fn default_weights(preset: Preset) -> Result<PathBuf> {
-    let name = format!("{preset}.safetensors");
+    let name = default_weights::file_name(preset);
     let dirs = model_dirs();
-    for d in &dirs {
-        let p = d.join(&name);
-        if p.is_file() {
-            return Ok(p);
-        }
+    if let Some(p) = default_weights::find(preset, &dirs) {
+        return Ok(p);
     }
     let searched = dirs
         .iter()
@@ -439,19 +351,6 @@ fn load_as(path: &Path, args: &ModelArgs, preset: Option<Preset>) -> Result<Mtft
     .with_context(|| format!("loading weights {}", path.display()))
 }
 
-/// A PyTorch checkpoint (a zip archive): it records no preset.
-fn is_pth(path: &Path) -> bool {
-    let mut head = [0u8; 2];
-    std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok_and(|_| &head == b"PK")
-}
-
-/// Two presets a model can be used across: same rate, same kind of road.
-pub fn compatible(a: Preset, b: Preset) -> bool {
-    a.rate_hz() == b.rate_hz() && a.is_highway() == b.is_highway()
-}
-
 /// The models of a run, the preset scenes are built with, and their L and T.
 #[derive(Debug)]
 pub struct Resolved {
@@ -488,7 +387,7 @@ pub fn resolve(
         if let Some(path) = path {
             // A .pth checkpoint without --preset takes the input's.
             let preset = match args.preset {
-                None if is_pth(path) && std::fs::metadata(path).is_ok() => Some(input()?),
+                None if sniff::is_pth(path) && std::fs::metadata(path).is_ok() => Some(input()?),
                 p => p,
             };
             loaded.push((i, load_as(path, args, preset)?));
@@ -517,7 +416,7 @@ pub fn resolve(
     };
     for (i, m) in &loaded {
         let c = m.config();
-        if !compatible(c.preset, preset) {
+        if !c.preset.compatible(preset) {
             bail!(
                 "model `{}` is a {} model ({} Hz), but the scenes are built for the {preset} preset ({} Hz)",
                 specs[*i].name(),
@@ -575,41 +474,35 @@ pub fn batch_preset(path: &Path) -> Result<Option<Preset>> {
     }
 }
 
-/// Counts of a run over logs.
-#[derive(Debug, Default)]
-pub struct LogStats {
-    pub inputs: usize,
-    pub read: ReadStats,
-    pub build: BuildStats,
-    pub warnings: Vec<String>,
-}
-
-/// Reads each log, builds its scenes and hands them to `each` (input order).
+/// Reads each log and builds its scenes (core `data::load`), one by one, handing them to
+/// `each` in input order. No scene at all exits with 3, an `--at` time outside a log is
+/// a usage error.
 pub fn for_each_log(
     inputs: &[Input],
     build: &BuildOptions,
     read: &ReadOptions,
     bar: &ProgressBar,
-    mut each: impl FnMut(&Input, Vec<Recording>, Vec<Scene>) -> Result<()>,
-) -> Result<LogStats> {
-    let mut stats = LogStats::default();
-    for input in inputs {
-        let (recordings, warning) = data::read_input_lenient(input, read)?;
-        stats.warnings.extend(warning);
-        let mut scenes = Vec::new();
-        for rec in &recordings {
-            scene::check_times(rec, build)
-                .map_err(|e| Exit::usage(format!("--at: {}: {e}", input.path.display())))?;
-            stats.read.add(&rec.stats);
-            let (s, b) = scene::build_scenes(rec, build)?;
-            stats.build.add(&b);
-            scenes.extend(s);
+    mut each: impl FnMut(&Input, Loaded) -> Result<()>,
+) -> Result<LoadStats> {
+    load::for_each(
+        inputs,
+        read,
+        build,
+        Pace::SEQUENTIAL,
+        &mut |done, _| bar.set_position(done as u64),
+        |_, input, loaded| each(input, loaded),
+    )
+    .map_err(|e| match e.downcast::<LoadError>() {
+        Ok(LoadError::NoScene(n)) => {
+            bar.finish_and_clear();
+            Exit::no_scenes(format!("{NO_SCENE}: {}", n.detailed_reason())).into()
         }
-        stats.inputs += 1;
-        each(input, recordings, scenes)?;
-        bar.inc(1);
-    }
-    Ok(stats)
+        Ok(LoadError::Time { path, message }) => {
+            Exit::usage(format!("--at: {}: {message}", path.display())).into()
+        }
+        Ok(LoadError::Data(d)) => d.into(),
+        Err(e) => e,
+    })
 }
 
 /// Why targets were skipped, for the summary line (empty when none were).
@@ -644,37 +537,6 @@ pub fn skipped(b: &BuildStats, read: &ReadStats) -> String {
     } else {
         parts.join(", ")
     }
-}
-
-/// Why no scene came out of the logs.
-pub fn no_scenes(b: &BuildStats, build: &BuildOptions) -> Exit {
-    let why = if b.without_dataset_target > 0 && b.without_dataset_target == b.recordings {
-        format!(
-            "{} recordings have no dataset target (use --targets all)",
-            b.without_dataset_target
-        )
-    } else if build.future == FutureRule::Optional {
-        format!(
-            "{} recordings, {} tracks, {} prediction times: no track has {} observed steps in a {}-step window",
-            b.recordings,
-            b.tracks,
-            b.prediction_times,
-            build.min_history_steps(),
-            build.history_len
-        )
-    } else {
-        format!(
-            "{} recordings, {} prediction times: no track has {} history + {} future steps at {} Hz observed, \
-             or none meets the target rule `{}` (see --targets, --min-history)",
-            b.recordings,
-            b.prediction_times,
-            build.history_len,
-            build.future_len,
-            build.preset.rate_hz(),
-            build.targets
-        )
-    };
-    Exit::no_scenes(format!("no scene could be built: {why}"))
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal or with --quiet.

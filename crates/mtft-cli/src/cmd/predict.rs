@@ -6,12 +6,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use mtft_core::data::scene::{self, FutureRule, PredictionTime, TargetRule};
-use mtft_core::data::Recording;
+use mtft_core::data::{load, Recording};
 use mtft_core::output::plot::{self, PlotOptions};
 use mtft_core::output::{Predictions, Unit};
+use mtft_core::sniff::{self, Inputs};
 use mtft_core::{batch, eval, Batch};
 
-use super::inputs::{self, Inputs, ModelArgs, SceneArgs};
+use super::inputs::{self, ModelArgs, SceneArgs};
 
 /// Forecast where vehicles drive next, from track logs or batch files.
 ///
@@ -154,7 +155,7 @@ pub fn run(args: Args) -> Result<()> {
     let read = args.scene.read_options();
     let mut classified: Option<Inputs> = None;
     let resolved = inputs::resolve(&specs, &args.weights, || {
-        let i = inputs::classify(&args.input, args.scene.format)?;
+        let i = sniff::classify(&args.input, args.scene.format)?;
         let p = match &i {
             Inputs::Logs(logs) => inputs::default_preset(logs, &read)?,
             Inputs::Batches(files) => match inputs::batch_preset(&files[0])? {
@@ -173,7 +174,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let classified = match classified {
         Some(c) => c,
-        None => inputs::classify(&args.input, args.scene.format)?,
+        None => sniff::classify(&args.input, args.scene.format)?,
     };
     let preset = resolved.preset;
     let (l, t) = (resolved.history_len, resolved.future_len);
@@ -196,7 +197,7 @@ pub fn run(args: Args) -> Result<()> {
                         .find_map(|m| m.model())
                         .map(|m| m.config().preset)
                         .unwrap_or(preset);
-                    if !inputs::compatible(p, expected) {
+                    if !p.compatible(expected) {
                         bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
                     }
                 }
@@ -252,20 +253,15 @@ pub fn run(args: Args) -> Result<()> {
             let keep = kind == OutputKind::Mcap;
             let mut scenes = Vec::new();
             let mut recordings = Vec::new();
-            let stats = inputs::for_each_log(&logs, &build, &read, &bar, |_, recs, s| {
-                scenes.extend(s);
+            let stats = inputs::for_each_log(&logs, &build, &read, &bar, |_, loaded| {
                 if keep {
-                    recordings.extend(recs);
+                    recordings.extend(loaded.recordings);
                 }
+                scenes.extend(loaded.scenes.into_iter().flatten());
                 Ok(())
             })?;
             bar.finish_and_clear();
-            if scenes.is_empty() {
-                return Err(inputs::no_scenes(&stats.build, &build).into());
-            }
-            let mut formats: Vec<&str> = logs.iter().map(|i| i.format.name()).collect();
-            formats.sort_unstable();
-            formats.dedup();
+            let formats = load::formats(&logs);
             let batch = scene::to_batch(&scenes, &build, "predict");
             let mut warnings = stats.warnings;
             warnings.extend(unit_warning);

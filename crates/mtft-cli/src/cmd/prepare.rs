@@ -4,10 +4,11 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use mtft_core::data::prepare::{prepare, PrepareOptions, NO_SCENE};
+use mtft_core::data::load::LoadError;
+use mtft_core::data::prepare::{prepare, PrepareOptions};
 use mtft_core::data::scene::{BuildOptions, FutureRule, NeighbourRule, TargetRule};
 use mtft_core::data::split::{Fractions, SplitBy};
-use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
+use mtft_core::data::{CsvLayout, DataError, Format, LengthUnit, ReadOptions, TimeUnit};
 use mtft_core::Preset;
 
 /// Column names and units of generic CSV logs (defaults in `mtft_core::data::readers::generic`).
@@ -243,10 +244,10 @@ pub fn run(args: Args) -> Result<()> {
     };
     let report = match prepare(&opts, &progress) {
         Ok(r) => r,
-        Err(e) if e.message.starts_with(NO_SCENE) => {
-            return Err(super::inputs::Exit::no_scenes(e.to_string()).into())
+        Err(LoadError::NoScene(n)) => {
+            return Err(super::inputs::Exit::no_scenes(n.to_string()).into())
         }
-        Err(e) => return Err(e.into()),
+        Err(e) => return Err(DataError::from(e).into()),
     };
     if let Some(b) = bar {
         b.finish_and_clear();

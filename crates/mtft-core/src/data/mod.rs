@@ -5,7 +5,9 @@
 //! preset's rate, cuts history/future windows around prediction times, chooses targets
 //! and neighbours, and produces [`crate::Batch`]es; [`split`] assigns vehicles (or
 //! sequences) to train/val/test; [`masking`] is the release's missing-data protocol
-//! (which steps are hidden) and [`origin`] the scene's frame once they are.
+//! (which steps are hidden) and [`origin`] the scene's frame once they are. [`load`] is
+//! the one path from log files to scenes (read, build, count, the "no scene" rule) that
+//! every command and the Python binding take; [`prepare`] writes its scenes to files.
 //!
 //! | module | format | rate, units |
 //! | --- | --- | --- |
@@ -41,6 +43,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
+pub mod load;
 pub mod masking;
 pub mod origin;
 pub mod prepare;

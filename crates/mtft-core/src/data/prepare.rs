@@ -1,9 +1,9 @@
 //! `mtft prepare` as a library call: logs in, batch files out.
 //!
-//! Inputs are discovered ([`super::discover`]), read and built in parallel (rayon, in
-//! groups of a few files, so memory holds a few recordings and the scenes waiting to be
-//! written, never the whole dataset), and their scenes appended, in input order, to one
-//! buffer per split. A buffer that reaches `shard_scenes` is written as
+//! Inputs are discovered ([`super::discover`]), read and built by [`super::load`] in
+//! parallel (in groups of a few files, so memory holds a few recordings and the scenes
+//! waiting to be written, never the whole dataset), and their scenes appended, in input
+//! order, to one buffer per split. A buffer that reaches `shard_scenes` is written as
 //! `SPLIT-NNNNN.safetensors`; a split that fits in one file is `SPLIT.safetensors`.
 //! Split names are `train`, `val`, `test`, or `all` without a split. Every file is
 //! written whole or not at all; on an error, the files this run wrote are removed.
@@ -18,12 +18,12 @@
 
 use std::path::{Path, PathBuf};
 
-use rayon::prelude::*;
 use serde::Serialize;
 
+use super::load::{self, LoadError, LoadStats, Pace};
 use super::scene::{self, BuildOptions, BuildStats, Scene};
 use super::split::{self, Fractions, SplitBy};
-use super::{discover, read_input, DataError, DataResult, Format, Input, ReadOptions, ReadStats};
+use super::{DataError, DataResult, Format, ReadOptions, ReadStats, Recording};
 
 /// Everything `prepare` needs.
 #[derive(Clone, Debug)]
@@ -92,75 +92,22 @@ pub struct PrepareReport {
     pub read: ReadStats,
 }
 
-struct Unit {
-    scenes: Vec<(u8, Scene)>,
-    read: ReadStats,
-    build: BuildStats,
-    warnings: Vec<String>,
-}
-
-fn process(input: &Input, seq_split: Option<u8>, opts: &PrepareOptions) -> DataResult<Unit> {
-    let recordings = if input.format == Format::Mcap && opts.read.skip_bad_rows {
-        let r = super::readers::mcap::read_lenient(&input.path, &opts.read)?;
-        let mut w = Vec::new();
-        if let Some(e) = r.error {
-            if r.recordings.is_empty() {
-                return Err(e);
-            }
-            w.push(format!("{e} (kept the {} messages before it)", r.messages));
-        }
-        (r.recordings, w)
-    } else {
-        (read_input(input, &opts.read)?, Vec::new())
-    };
-    let (recordings, warnings) = recordings;
-    let mut unit = Unit {
-        scenes: Vec::new(),
-        read: ReadStats::default(),
-        build: BuildStats::default(),
-        warnings,
-    };
-    for rec in &recordings {
-        unit.read.add(&rec.stats);
-        let (scenes, stats) = scene::build_scenes(rec, &opts.build)?;
-        unit.build.add(&stats);
-        let vehicle_split = match (opts.split, seq_split) {
-            (Some(f), None) => {
-                let mut ids: Vec<(&str, usize)> = rec
-                    .tracks
-                    .iter()
-                    .enumerate()
-                    .map(|(i, t)| (t.id.as_str(), i))
-                    .collect();
-                ids.sort();
-                let a = split::assign(
-                    ids.len(),
-                    f,
-                    opts.seed,
-                    &format!("split/vehicle/{}", rec.name),
-                );
-                let mut by_track = vec![0u8; rec.tracks.len()];
-                for (rank, &(_, i)) in ids.iter().enumerate() {
-                    by_track[i] = a[rank];
-                }
-                Some(by_track)
-            }
-            _ => None,
-        };
-        for s in scenes {
-            let sp = match (&vehicle_split, seq_split) {
-                (Some(v), _) => v[s.target_index],
-                (None, Some(q)) => q,
-                (None, None) => 0,
-            };
-            unit.scenes.push((sp, s));
-        }
+/// Each track's split (by vehicle), indexed like `rec.tracks`.
+fn vehicle_splits(rec: &Recording, f: Fractions, seed: u64) -> Vec<u8> {
+    let mut ids: Vec<(&str, usize)> = rec
+        .tracks
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.id.as_str(), i))
+        .collect();
+    ids.sort();
+    let a = split::assign(ids.len(), f, seed, &format!("split/vehicle/{}", rec.name));
+    let mut by_track = vec![0u8; rec.tracks.len()];
+    for (rank, &(_, i)) in ids.iter().enumerate() {
+        by_track[i] = a[rank];
     }
-    Ok(unit)
+    by_track
 }
-
-/// The start of the error when no scene came out of the inputs (the CLI's exit code 3).
-pub const NO_SCENE: &str = "no scene could be built";
 
 struct Writer<'a> {
     opts: &'a PrepareOptions,
@@ -218,17 +165,14 @@ fn is_batch_name(name: &str) -> bool {
 pub fn prepare(
     opts: &PrepareOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
-) -> DataResult<PrepareReport> {
+) -> Result<PrepareReport, LoadError> {
     opts.build
         .validate()
         .map_err(|e| DataError::file(Path::new("options"), e))?;
-    let mut inputs = Vec::new();
-    for p in &opts.inputs {
-        inputs.extend(discover(p, opts.format)?);
-    }
+    let inputs = load::discover_all(&opts.inputs, opts.format)?;
     // A folder this run creates is removed again when the run fails (if still empty).
     let created = std::fs::metadata(&opts.out_dir).is_err();
-    let forget = |e: DataError| {
+    let forget = |e: LoadError| {
         if created {
             let _ = std::fs::remove_dir(&opts.out_dir);
         }
@@ -260,78 +204,64 @@ pub fn prepare(
         names,
         files: Vec::new(),
     };
-    let mut read = ReadStats::default();
-    let mut build = BuildStats::default();
-    let mut warnings = Vec::new();
-    let mut skipped_inputs = 0usize;
     let group = (rayon::current_num_threads() * 8).max(8);
     let shard = opts.shard_scenes.max(1);
-    let result = (|| -> DataResult<()> {
-        let mut done = 0;
-        for (chunk, splits) in inputs.chunks(group).zip(seq_splits.chunks(group)) {
-            let units: Vec<DataResult<Unit>> = chunk
-                .par_iter()
-                .zip(splits.par_iter())
-                .map(|(input, &sp)| process(input, sp, opts))
-                .collect();
-            for u in units {
-                let u = match u {
-                    Ok(u) => u,
-                    // With --skip-bad-rows, an input that gives nothing usable (empty, no
-                    // usable track, unreadable) is skipped and reported, not fatal.
-                    Err(e) if opts.read.skip_bad_rows => {
-                        skipped_inputs += 1;
-                        warnings.push(format!("skipped input: {e}"));
-                        continue;
-                    }
-                    Err(e) => return Err(e),
-                };
-                read.add(&u.read);
-                build.add(&u.build);
-                warnings.extend(u.warnings);
-                for (sp, s) in u.scenes {
-                    let sp = sp as usize;
-                    w.buffers[sp].push(s);
-                    if w.buffers[sp].len() >= shard {
-                        w.flush(sp, false)?;
+    let pace = Pace {
+        group,
+        // With --skip-bad-rows, an input that gives nothing usable (empty, no usable
+        // track, unreadable) is skipped and reported, not fatal.
+        skip_unusable: opts.read.skip_bad_rows,
+    };
+    let result = (|| -> Result<LoadStats, LoadError> {
+        let stats = load::for_each(
+            &inputs,
+            &opts.read,
+            &opts.build,
+            pace,
+            &mut |done, total| progress(done, total),
+            |i, _, loaded| -> Result<(), LoadError> {
+                let seq_split = seq_splits[i];
+                for (rec, scenes) in loaded.recordings.iter().zip(loaded.scenes) {
+                    let vehicle_split = match (opts.split, seq_split) {
+                        (Some(f), None) => Some(vehicle_splits(rec, f, opts.seed)),
+                        _ => None,
+                    };
+                    for s in scenes {
+                        let sp = match (&vehicle_split, seq_split) {
+                            (Some(v), _) => v[s.target_index],
+                            (None, Some(q)) => q,
+                            (None, None) => 0,
+                        } as usize;
+                        w.buffers[sp].push(s);
+                        if w.buffers[sp].len() >= shard {
+                            w.flush(sp, false)?;
+                        }
                     }
                 }
-            }
-            done += chunk.len();
-            progress(done, inputs.len());
-        }
+                Ok(())
+            },
+        )?;
         for sp in 0..w.names.len() {
             w.flush(sp, true)?;
         }
-        Ok(())
+        Ok(stats)
     })();
-    if let Err(e) = result {
-        for f in &w.files {
-            let _ = std::fs::remove_file(&f.path);
+    let stats = match result {
+        Ok(s) => s,
+        Err(e) => {
+            for f in &w.files {
+                let _ = std::fs::remove_file(&f.path);
+            }
+            return Err(forget(e));
         }
-        return Err(forget(e));
-    }
-    if build.scenes == 0 {
-        let why = if build.without_dataset_target > 0 {
-            format!(
-                "{} recordings have no dataset target (use --targets all)",
-                build.without_dataset_target
-            )
-        } else {
-            format!(
-                "{} recordings, {} prediction times: no track is long enough for {} history + {} future steps at {} Hz, or none meets the target rule",
-                build.recordings,
-                build.prediction_times,
-                opts.build.history_len,
-                opts.build.future_len,
-                opts.build.preset.rate_hz()
-            )
-        };
-        return Err(forget(DataError::file(
-            inputs.first().map_or(Path::new(""), |i| i.path.as_path()),
-            format!("{NO_SCENE}: {why}"),
-        )));
-    }
+    };
+    let LoadStats {
+        skipped_inputs,
+        read,
+        build,
+        warnings,
+        ..
+    } = stats;
     // Remove batch files of earlier runs that this run did not write.
     let written: Vec<&Path> = w.files.iter().map(|f| f.path.as_path()).collect();
     if let Ok(entries) = std::fs::read_dir(&opts.out_dir) {
@@ -343,9 +273,10 @@ pub fn prepare(
             }
         }
     }
-    let mut formats: Vec<String> = inputs.iter().map(|i| i.format.name().to_string()).collect();
-    formats.sort();
-    formats.dedup();
+    let formats = load::formats(&inputs)
+        .into_iter()
+        .map(String::from)
+        .collect();
     let scenes = w
         .names
         .iter()
