@@ -63,6 +63,23 @@ fn io(path: &Path, what: &str, e: std::io::Error) -> DataError {
     }
 }
 
+/// The batch files of one split in a folder written by `mtft prepare`:
+/// `SPLIT.safetensors` or its shards `SPLIT-*.safetensors`, sorted (none: empty).
+pub fn split_files(dir: &Path, split: &str) -> std::io::Result<Vec<PathBuf>> {
+    let mut files = Vec::new();
+    for e in std::fs::read_dir(dir)? {
+        let Ok(e) = e else { continue };
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name == format!("{split}.safetensors")
+            || (name.starts_with(&format!("{split}-")) && name.ends_with(".safetensors"))
+        {
+            files.push(e.path());
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
 /// Sorts inputs into batch files (files, or a folder written by `mtft prepare`: its test
 /// split, or `all`) and logs (files or folders; `format` forces the reader, and with it
 /// a file is never taken for a batch). Mixing the two is refused.
@@ -74,19 +91,7 @@ pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs, Inp
         if meta.is_dir() && p.join("manifest.json").is_file() {
             let mut files: Vec<PathBuf> = Vec::new();
             for split in ["test", "all"] {
-                let mut f: Vec<PathBuf> = std::fs::read_dir(p)
-                    .map_err(|e| io(p, "cannot list", e))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|q| {
-                        let n = q
-                            .file_name()
-                            .map(|n| n.to_string_lossy().into_owned())
-                            .unwrap_or_default();
-                        n == format!("{split}.safetensors")
-                            || (n.starts_with(&format!("{split}-")) && n.ends_with(".safetensors"))
-                    })
-                    .collect();
-                f.sort();
+                let f = split_files(p, split).map_err(|e| io(p, "cannot list", e))?;
                 if !f.is_empty() {
                     files = f;
                     break;

@@ -166,19 +166,8 @@ fn sibling(path: &Path, suffix: &str) -> PathBuf {
 
 /// The split's batch files in a prepared folder: `SPLIT.safetensors` or its shards.
 fn split_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            let name = p
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            name == format!("{split}.safetensors")
-                || (name.starts_with(&format!("{split}-")) && name.ends_with(".safetensors"))
-        })
-        .collect();
-    files.sort();
+    let files = mtft_core::sniff::split_files(dir, split)
+        .with_context(|| format!("reading {}", dir.display()))?;
     if files.is_empty() {
         bail!("{} has no {split}.safetensors (is it a folder written by `mtft prepare` with a split?)", dir.display());
     }
