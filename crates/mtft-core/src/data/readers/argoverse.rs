@@ -12,10 +12,9 @@
 
 use std::path::Path;
 
-use super::csvutil::{self, Cells, Header};
+use super::csvutil::{self, Cells};
 use crate::data::{
-    read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
-    NO_LANE,
+    read_bytes, stem, DataResult, Format, ReadOptions, Recording, RecordingBuilder, NO_LANE,
 };
 
 /// Number of observed frames of an Argoverse 1 sequence.
@@ -38,13 +37,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
     let mut rdr = csvutil::reader(bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let h = Header::new(&rec);
+    let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let ct = h.require(path, "TIMESTAMP", &["timestamp"])?;
     let ci = h.require(path, "TRACK_ID", &["track_id"])?;
     let ck = h.require(path, "OBJECT_TYPE", &["object_type"])?;
@@ -54,15 +47,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
     let names: Vec<String> = h.names.iter().map(|n| n.to_ascii_uppercase()).collect();
     let mut b = RecordingBuilder::default();
     let mut times: Vec<f64> = Vec::with_capacity(64);
-    loop {
-        match rdr.read_byte_record(&mut rec) {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => return Err(csvutil::csv_error(path, e)),
-        }
-        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-            continue;
-        }
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         b.stats.rows += 1;
         let cells = Cells::new(path, &rec, &names);
         let row = (|| -> DataResult<_> {
@@ -87,7 +72,8 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             }
             Err(e) => b.stats.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     let mut r = b.finish(
         path,
         stem(path),

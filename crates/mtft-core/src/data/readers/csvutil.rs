@@ -1,5 +1,6 @@
-//! Shared pieces of the CSV readers: a header index, and typed cell access whose errors
-//! name the file, line and column.
+//! Shared pieces of the CSV readers: the header and the loop over data rows that every
+//! reader goes through, a header index, and typed cell access whose errors name the
+//! file, line and column.
 
 use std::path::Path;
 
@@ -18,6 +19,40 @@ pub(crate) fn reader(bytes: &[u8], delimiter: u8, has_headers: bool) -> csv::Rea
         .flexible(true)
         .trim(csv::Trim::All)
         .from_reader(bytes)
+}
+
+/// Reads the header row; an empty file is an error that says so.
+pub(crate) fn header<R: std::io::Read>(
+    path: &Path,
+    rdr: &mut csv::Reader<R>,
+    rec: &mut ByteRecord,
+) -> DataResult<Header> {
+    if !rdr.read_byte_record(rec).map_err(|e| csv_error(path, e))? {
+        return Err(DataError::file(path, "the file is empty"));
+    }
+    Ok(Header::new(rec))
+}
+
+/// Hands every data row after the header to `each`, blank lines skipped. Only I/O can
+/// fail in the reading itself (byte records, ragged rows allowed): that error names the
+/// file and line and ends the loop.
+pub(crate) fn for_each_record<R: std::io::Read>(
+    path: &Path,
+    rdr: &mut csv::Reader<R>,
+    rec: &mut ByteRecord,
+    mut each: impl FnMut(&ByteRecord) -> DataResult<()>,
+) -> DataResult<()> {
+    loop {
+        match rdr.read_byte_record(rec) {
+            Ok(true) => {}
+            Ok(false) => return Ok(()),
+            Err(e) => return Err(csv_error(path, e)),
+        }
+        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
+            continue;
+        }
+        each(rec)?;
+    }
 }
 
 /// Turns a csv crate error into ours (its position, when it has one).

@@ -220,13 +220,7 @@ pub(crate) fn read_bytes_as(
     let delim = sniff_delimiter(csvutil::first_line(bytes));
     let mut rdr = csvutil::reader(bytes, delim, false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let header = Header::new(&rec);
+    let header = csvutil::header(path, &mut rdr, &mut rec)?;
     let cols = columns(path, &header, &opts.layout)?;
     let metres = opts.layout.length_unit.to_metres();
     let mut needed = cols.time.max(cols.id).max(cols.x).max(cols.y);
@@ -246,18 +240,7 @@ pub(crate) fn read_bytes_as(
     }
     let mut builders: BTreeMap<Vec<u8>, (usize, RecordingBuilder)> = BTreeMap::new();
     let mut order = 0usize;
-    loop {
-        match rdr.read_byte_record(&mut rec) {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => {
-                // Only I/O can fail here (byte records, flexible): report and stop.
-                return Err(csvutil::csv_error(path, e));
-            }
-        }
-        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-            continue; // blank line
-        }
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         let key = cols
             .recording
             .and_then(|i| rec.get(i))
@@ -343,7 +326,8 @@ pub(crate) fn read_bytes_as(
             }
             Err(e) => b.stats.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     if builders.is_empty() {
         return Err(DataError::file(
             path,

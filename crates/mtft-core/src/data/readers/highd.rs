@@ -13,7 +13,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use super::csvutil::{self, Cells, Header};
+use super::csvutil::{self, Cells};
 use crate::data::{
     read_bytes, DataError, DataResult, Format, Location, ReadOptions, Recording, RecordingBuilder,
 };
@@ -55,13 +55,7 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let bytes = read_bytes(path)?;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let h = Header::new(&rec);
+    let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let ci = h.require(path, "id", &["id"])?;
     let cd = h.require(path, "drivingDirection", &["drivingdirection"])?;
     let cc = h.find(&["class"]);
@@ -109,13 +103,7 @@ fn read_frame_rate(path: &Path) -> DataResult<f64> {
     let bytes = read_bytes(path)?;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let h = Header::new(&rec);
+    let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let cf = h.require(path, "frameRate", &["framerate"])?;
     if !rdr
         .read_byte_record(&mut rec)
@@ -155,13 +143,7 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
     let path = tracks;
     let mut rdr = csvutil::reader(&bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let h = Header::new(&rec);
+    let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let cf = h.require(path, "frame", &["frame"])?;
     let ci = h.require(path, "id", &["id"])?;
     let cx = h.require(path, "x", &["x"])?;
@@ -175,15 +157,7 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
         has_lanes: true,
         ..RecordingBuilder::default()
     };
-    loop {
-        match rdr.read_byte_record(&mut rec) {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => return Err(csvutil::csv_error(path, e)),
-        }
-        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-            continue;
-        }
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         b.stats.rows += 1;
         let cells = Cells::new(path, &rec, &names);
         let row = (|| -> DataResult<_> {
@@ -234,7 +208,8 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
             }
             Err(e) => b.stats.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     let name = recording_id(tracks).unwrap_or_else(|| crate::data::stem(tracks));
     let mut r = b.finish(
         path,

@@ -5,10 +5,9 @@
 
 use std::path::Path;
 
-use super::csvutil::{self, Cells, Header};
+use super::csvutil::{self, Cells};
 use crate::data::{
-    read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder,
-    NO_LANE,
+    read_bytes, stem, DataResult, Format, ReadOptions, Recording, RecordingBuilder, NO_LANE,
 };
 
 /// True when the header is an INTERACTION track file's.
@@ -35,13 +34,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
     let mut rdr = csvutil::reader(bytes, b',', false);
     let mut rec = csv::ByteRecord::new();
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        return Err(DataError::file(path, "the file is empty"));
-    }
-    let h = Header::new(&rec);
+    let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let ci = h.require(path, "track_id", &["track_id"])?;
     let ct = h.require(path, "timestamp_ms", &["timestamp_ms"])?;
     let ck = h.require(path, "agent_type", &["agent_type"])?;
@@ -52,15 +45,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
     let needed = [ci, ct, ck, cx, cy].into_iter().max().unwrap_or(0) + 1;
     let names = h.names.clone();
     let mut b = RecordingBuilder::default();
-    loop {
-        match rdr.read_byte_record(&mut rec) {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => return Err(csvutil::csv_error(path, e)),
-        }
-        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-            continue;
-        }
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         b.stats.rows += 1;
         let cells = Cells::new(path, &rec, &names);
         let row = (|| -> DataResult<_> {
@@ -89,7 +74,8 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
             }
             Err(e) => b.stats.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     let mut r = b.finish(
         path,
         stem(path),

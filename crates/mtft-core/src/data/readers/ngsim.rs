@@ -190,15 +190,7 @@ pub(crate) fn read_from(
                     .map_or_else(|| n.clone(), |c| c.to_string())
             })
             .collect();
-        loop {
-            match rdr.read_byte_record(&mut rec) {
-                Ok(true) => {}
-                Ok(false) => break,
-                Err(e) => return Err(csvutil::csv_error(path, e)),
-            }
-            if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-                continue;
-            }
+        csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
             let key = loc.and_then(|i| rec.get(i)).unwrap_or_default().to_vec();
             let entry = builders.entry(key).or_insert_with(|| {
                 order += 1;
@@ -211,7 +203,8 @@ pub(crate) fn read_from(
                 needed,
                 opts,
             )?;
-        }
+            Ok(())
+        })?;
     } else {
         let names: Vec<String> = COLUMNS.iter().map(|c| c.to_string()).collect();
         let mut b = lanes();
