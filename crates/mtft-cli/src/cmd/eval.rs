@@ -207,16 +207,7 @@ pub fn run(args: Args) -> Result<()> {
     let specs = inputs::parse_models(&args.models)?;
     let mut classified: Option<Inputs> = None;
     let resolved = inputs::resolve(&specs, &args.weights, || {
-        let i = sniff::classify(&args.input, args.scene.format)?;
-        let p = match &i {
-            Inputs::Logs(logs) => inputs::default_preset(logs, &read)?,
-            Inputs::Batches(files) => match inputs::batch_preset(&files[0])? {
-                Some(p) => p,
-                None => bail!("{} records no preset: give --preset", files[0].display()),
-            },
-        };
-        classified = Some(i);
-        Ok(p)
+        inputs::input_preset(&args.input, args.scene.format, &read, &mut classified)
     })?;
     let classified = match classified {
         Some(c) => c,

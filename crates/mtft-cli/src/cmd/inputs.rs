@@ -12,7 +12,8 @@ use mtft_core::data::scene::{BuildOptions, BuildStats, NeighbourRule, TargetRule
 use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats};
 use mtft_core::eval::Predictor;
 use mtft_core::output::Unit;
-use mtft_core::{default_weights, sniff, Batch, Config, LoadOptions, Mtft, Preset, Variant};
+use mtft_core::sniff::{self, Inputs};
+use mtft_core::{default_weights, Batch, Config, LoadOptions, Mtft, Preset, Variant};
 
 use super::prepare::CsvArgs;
 
@@ -248,6 +249,26 @@ pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
         }
     }
     found.map(|f| f.0).context("no input")
+}
+
+/// Sorts the inputs (kept in `classified`) and the preset they call for: the logs'
+/// ([`default_preset`]), or the one the first batch file records.
+pub fn input_preset(
+    paths: &[PathBuf],
+    format: Option<Format>,
+    read: &ReadOptions,
+    classified: &mut Option<Inputs>,
+) -> Result<Preset> {
+    let i = sniff::classify(paths, format)?;
+    let p = match &i {
+        Inputs::Logs(logs) => default_preset(logs, read)?,
+        Inputs::Batches(files) => match batch_preset(&files[0])? {
+            Some(p) => p,
+            None => bail!("{} records no preset: give --preset", files[0].display()),
+        },
+    };
+    *classified = Some(i);
+    Ok(p)
 }
 
 /// Unit of the logs' positions: feet when every input is NGSIM (or a generic CSV read
