@@ -89,10 +89,22 @@ pub struct TrainOptions {
     /// the features that do predict the future.
     #[serde(default)]
     pub zero_init_output: bool,
+    /// Train the decoder only (`dec_*`: the LSTM and its MLP); every other weight stays
+    /// as given (not in the release). With weights from an earlier run, a step then
+    /// costs the encoder's forward pass but not its backward, about a third of a full
+    /// step, so a new readout (for example the residual to a physics prior) gets more
+    /// steps in the same time.
+    #[serde(default)]
+    pub freeze_encoder: bool,
 }
 
 fn one() -> f64 {
     1.0
+}
+
+/// The decoder's weights: those [`TrainOptions::freeze_encoder`] trains.
+pub fn is_decoder(name: &str) -> bool {
+    name.starts_with("dec_")
 }
 
 impl TrainOptions {
@@ -115,6 +127,7 @@ impl TrainOptions {
             embed_init_scale: 1.0,
             lr_fan_in: false,
             zero_init_output: false,
+            freeze_encoder: false,
         }
     }
 
@@ -302,9 +315,15 @@ impl Trainer {
             .into_iter()
             .map(|(k, t)| Ok((k, Var::from_tensor(&t.to_dtype(DType::F32)?)?)))
             .collect::<Result<_>>()?;
+        // A frozen weight enters the graph detached: no gradient is kept for it, and the
+        // backward pass stops at the decoder.
         let as_tensors = vars
             .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .map(|(k, v)| {
+                let t = v.as_tensor();
+                let frozen = options.freeze_encoder && !is_decoder(k);
+                (k.clone(), if frozen { t.detach() } else { t.clone() })
+            })
             .collect();
         let model = Mtft::new(
             VarBuilder::from_tensors(as_tensors, DType::F32, &Device::Cpu),

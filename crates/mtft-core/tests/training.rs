@@ -82,7 +82,45 @@ fn options(seed: u64) -> TrainOptions {
         embed_init_scale: 1.0,
         lr_fan_in: false,
         zero_init_output: false,
+        freeze_encoder: false,
     }
+}
+
+#[test]
+fn a_frozen_encoder_keeps_its_weights_while_the_decoder_learns() {
+    let config = small_config(Variant::Mtft).with_hidden(16);
+    let data = straight_scenes(&config, 16, 1);
+    let mut opts = options(5);
+    opts.batch_size = 16;
+    opts.learning_rate = 1e-2;
+    opts.freeze_encoder = true;
+    let start = Trainer::new(&config, options(5)).unwrap().tensors();
+    let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // Copied out: the trainer's weights share storage with the tensors it was given.
+    let start_values: HashMap<String, Vec<f32>> =
+        start.iter().map(|(k, t)| (k.clone(), values(t))).collect();
+    let mut trainer = Trainer::from_tensors(&config, opts, start).unwrap();
+    let before = trainer.evaluate(&data, 0).unwrap();
+    for _ in 0..10 {
+        trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
+    }
+    let after = trainer.evaluate(&data, 0).unwrap();
+    assert!(after.loss < before.loss, "{before:?} -> {after:?}");
+    let end = trainer.tensors();
+    let mut moved = 0;
+    for (name, v) in &start_values {
+        let same = *v == values(&end[name]);
+        if mtft_core::train::is_decoder(name) {
+            moved += usize::from(!same);
+        } else {
+            assert!(same, "{name} changed with the encoder frozen");
+        }
+    }
+    // dec_LT (four tensors) and dec_l1..3 (two each).
+    assert_eq!(moved, 10);
+    // The gradients say the same: none for a frozen weight.
+    let (_, grads) = trainer.gradients(&data).unwrap();
+    assert!(!grads.is_empty() && grads.keys().all(|k| mtft_core::train::is_decoder(k)));
 }
 
 #[test]

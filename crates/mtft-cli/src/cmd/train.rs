@@ -122,6 +122,12 @@ pub struct Args {
     /// counted twice) the file's network is kept and learns the residual from there.
     #[arg(long, value_name = "BASELINE", conflicts_with = "resume")]
     pub prior: Option<BaselineKind>,
+    /// Train the decoder only (dec_*: its LSTM and MLP), keeping every other weight as
+    /// --init gives it. Not in the release: a step then skips the encoder's backward
+    /// pass, so a new readout, such as the residual to --prior, gets about three times
+    /// the steps.
+    #[arg(long, requires = "init", conflicts_with = "resume")]
+    pub freeze_encoder: bool,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -321,6 +327,7 @@ pub fn run(args: Args) -> Result<()> {
             options.embed_init_scale = args.embed_init_scale;
             options.lr_fan_in = args.lr_fan_in;
             options.zero_init_output = args.zero_init_output;
+            options.freeze_encoder = args.freeze_encoder;
             match init {
                 Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
                 None => Trainer::new(&config, options)?,
