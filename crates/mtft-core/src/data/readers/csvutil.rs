@@ -1,10 +1,11 @@
 //! Shared pieces of the CSV readers: the header and the loop over data rows that every
-//! reader goes through, a header index, and typed cell access whose errors name the
-//! file, line and column.
+//! reader goes through (from a CSV reader, or from the lines of a header-less text table
+//! whose fields a reader splits itself), a header index, and typed cell access whose
+//! errors name the file, line and column.
 
 use std::path::Path;
 
-use csv::ByteRecord;
+use csv::{ByteRecord, Position};
 
 use crate::data::MAX_COORD;
 use crate::error::data::{DataError, DataResult, Location};
@@ -21,38 +22,105 @@ pub(crate) fn reader(bytes: &[u8], delimiter: u8, has_headers: bool) -> csv::Rea
         .from_reader(bytes)
 }
 
+/// Where records come from: a CSV reader, or [`Lines`].
+pub(crate) trait Records {
+    /// Reads the next record into `rec` (with its position); false at the end. An error
+    /// names the file and line.
+    fn read(&mut self, path: &Path, rec: &mut ByteRecord) -> DataResult<bool>;
+}
+
+impl<R: std::io::Read> Records for csv::Reader<R> {
+    fn read(&mut self, path: &Path, rec: &mut ByteRecord) -> DataResult<bool> {
+        self.read_byte_record(rec).map_err(|e| csv_error(path, e))
+    }
+}
+
+/// The lines of a header-less text table (UTF-8 BOM skipped, `\n` or `\r\n` endings),
+/// each split into fields by `split`: for layouts the csv crate cannot read, such as
+/// columns separated by runs of spaces.
+pub(crate) struct Lines<'a> {
+    rest: Option<&'a [u8]>,
+    line: u64,
+    byte: u64,
+    split: fn(&[u8]) -> Vec<&[u8]>,
+}
+
+impl<'a> Lines<'a> {
+    pub fn new(bytes: &'a [u8], split: fn(&[u8]) -> Vec<&[u8]>) -> Self {
+        Lines {
+            rest: Some(bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes)),
+            line: 0,
+            byte: 0,
+            split,
+        }
+    }
+}
+
+impl Records for Lines<'_> {
+    fn read(&mut self, _path: &Path, rec: &mut ByteRecord) -> DataResult<bool> {
+        let Some(rest) = self.rest else {
+            return Ok(false);
+        };
+        let (line, next) = match rest.iter().position(|&c| c == b'\n') {
+            Some(i) => (&rest[..i], Some(&rest[i + 1..])),
+            None => (rest, None),
+        };
+        self.rest = next;
+        self.line += 1;
+        let mut pos = Position::new();
+        pos.set_line(self.line).set_byte(self.byte);
+        self.byte += line.len() as u64 + 1;
+        let line = line.strip_suffix(b"\r").unwrap_or(line);
+        rec.clear();
+        for f in (self.split)(line) {
+            rec.push_field(f);
+        }
+        rec.set_position(Some(pos));
+        Ok(true)
+    }
+}
+
 /// Reads the header row; an empty file is an error that says so.
-pub(crate) fn header<R: std::io::Read>(
+pub(crate) fn header(
     path: &Path,
-    rdr: &mut csv::Reader<R>,
+    rdr: &mut impl Records,
     rec: &mut ByteRecord,
 ) -> DataResult<Header> {
-    if !rdr.read_byte_record(rec).map_err(|e| csv_error(path, e))? {
+    if !rdr.read(path, rec)? {
         return Err(DataError::file(path, "the file is empty"));
     }
     Ok(Header::new(rec))
 }
 
-/// Hands every data row after the header to `each`, blank lines skipped. Only I/O can
-/// fail in the reading itself (byte records, ragged rows allowed): that error names the
-/// file and line and ends the loop.
-pub(crate) fn for_each_record<R: std::io::Read>(
+/// Reads the next data row into `rec`, blank lines skipped; false at the end. Only I/O
+/// can fail in the reading itself (byte records, ragged rows allowed): that error names
+/// the file and line.
+pub(crate) fn next_record(
     path: &Path,
-    rdr: &mut csv::Reader<R>,
+    rdr: &mut impl Records,
+    rec: &mut ByteRecord,
+) -> DataResult<bool> {
+    while rdr.read(path, rec)? {
+        let blank = rec.is_empty() || (rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()));
+        if !blank {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// Hands every data row after the header to `each` ([`next_record`]); the first error
+/// ends the loop.
+pub(crate) fn for_each_record(
+    path: &Path,
+    rdr: &mut impl Records,
     rec: &mut ByteRecord,
     mut each: impl FnMut(&ByteRecord) -> DataResult<()>,
 ) -> DataResult<()> {
-    loop {
-        match rdr.read_byte_record(rec) {
-            Ok(true) => {}
-            Ok(false) => return Ok(()),
-            Err(e) => return Err(csv_error(path, e)),
-        }
-        if rec.len() == 1 && rec.get(0).is_some_and(|c| c.is_empty()) {
-            continue;
-        }
+    while next_record(path, rdr, rec)? {
         each(rec)?;
     }
+    Ok(())
 }
 
 /// Turns a csv crate error into ours (its position, when it has one).

@@ -19,9 +19,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use csv::{ByteRecord, Position};
+use csv::ByteRecord;
 
-use super::csvutil::{self, Cells, Header};
+use super::csvutil::{self, Cells};
 use crate::data::{
     read_bytes, stem, DataError, DataResult, Format, ReadOptions, Recording, RecordingBuilder, FEET,
 };
@@ -63,6 +63,8 @@ pub fn is_headerless_row(line: &[u8]) -> bool {
             .all(|f| std::str::from_utf8(f).is_ok_and(|s| s.parse::<f64>().is_ok()))
 }
 
+/// The fields of a header-less line: comma-separated when it has a comma, else
+/// separated by runs of whitespace (the original text files).
 fn split_fields(line: &[u8]) -> Vec<&[u8]> {
     if line.contains(&b',') {
         line.split(|&c| c == b',').map(|f| f.trim_ascii()).collect()
@@ -150,9 +152,7 @@ pub(crate) fn read_from(
     if is_header(first) {
         let mut rdr = csvutil::reader(bytes, b',', false);
         let mut rec = ByteRecord::new();
-        rdr.read_byte_record(&mut rec)
-            .map_err(|e| csvutil::csv_error(path, e))?;
-        let h = Header::new(&rec);
+        let h = csvutil::header(path, &mut rdr, &mut rec)?;
         let c = Cols {
             id: h.require(path, "Vehicle_ID", &["vehicle_id"])?,
             time: h.require(path, "Global_Time", &["global_time"])?,
@@ -209,24 +209,10 @@ pub(crate) fn read_from(
         let names: Vec<String> = COLUMNS.iter().map(|c| c.to_string()).collect();
         let mut b = lanes();
         let mut rec = ByteRecord::new();
-        let mut offset = 0u64;
-        let text = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
-        for (i, line) in text.split(|&c| c == b'\n').enumerate() {
-            let start = offset;
-            offset += line.len() as u64 + 1;
-            let line = line.strip_suffix(b"\r").unwrap_or(line);
-            if line.iter().all(u8::is_ascii_whitespace) {
-                continue;
-            }
-            rec.clear();
-            for f in split_fields(line) {
-                rec.push_field(f);
-            }
-            let mut pos = Position::new();
-            pos.set_line(i as u64 + 1).set_byte(start);
-            rec.set_position(Some(pos));
-            row(&mut b, &Cells::new(path, &rec, &names), FIXED, 18, opts)?;
-        }
+        let mut lines = csvutil::Lines::new(bytes, split_fields);
+        csvutil::for_each_record(path, &mut lines, &mut rec, |rec| {
+            row(&mut b, &Cells::new(path, rec, &names), FIXED, 18, opts)
+        })?;
         builders.insert(Vec::new(), (1, b));
     }
     if builders.values().all(|(_, b)| b.stats.rows == 0) {
