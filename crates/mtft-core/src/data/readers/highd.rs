@@ -62,11 +62,8 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let names = h.names.clone();
     let mut out = HashMap::new();
     let mut skipped = crate::data::ReadStats::default();
-    while rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        let cells = Cells::new(path, &rec, &names);
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
+        let cells = Cells::new(path, rec, &names);
         let row = (|| -> DataResult<_> {
             cells.expect_len(ci.max(cd).max(cc.unwrap_or(0)) + 1)?;
             let id = cells.id(ci)?.to_vec();
@@ -95,7 +92,8 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
             }
             Err(e) => skipped.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -105,10 +103,7 @@ fn read_frame_rate(path: &Path) -> DataResult<f64> {
     let mut rec = csv::ByteRecord::new();
     let h = csvutil::header(path, &mut rdr, &mut rec)?;
     let cf = h.require(path, "frameRate", &["framerate"])?;
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
+    if !csvutil::next_record(path, &mut rdr, &mut rec)? {
         return Err(DataError::new(
             path,
             Location::line(2),
