@@ -22,11 +22,7 @@ pub const OBSERVED_FRAMES: usize = 20;
 
 /// True when the header is Argoverse 1's.
 pub fn is_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_uppercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    ["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"]
-        .iter()
-        .all(|c| cols.contains(c))
+    csvutil::header_has(line, &["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"])
 }
 
 pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {

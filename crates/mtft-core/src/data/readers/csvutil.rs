@@ -123,6 +123,15 @@ pub(crate) fn for_each_record(
     Ok(())
 }
 
+/// True when the header line (comma-separated) has every one of `names`, in any case.
+pub(crate) fn header_has(line: &[u8], names: &[&str]) -> bool {
+    let l = String::from_utf8_lossy(line);
+    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
+    names
+        .iter()
+        .all(|n| cols.iter().any(|c| c.eq_ignore_ascii_case(n)))
+}
+
 /// Turns a csv crate error into ours (its position, when it has one).
 pub(crate) fn csv_error(path: &Path, e: csv::Error) -> DataError {
     let line = e.position().map(|p| p.line());

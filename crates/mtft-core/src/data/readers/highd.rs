@@ -39,11 +39,10 @@ pub fn meta_paths(tracks: &Path) -> (PathBuf, PathBuf) {
 
 /// True when the header is a highD tracks file's.
 pub fn is_tracks_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_lowercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    ["frame", "id", "x", "y", "width", "height", "laneid"]
-        .iter()
-        .all(|c| cols.contains(c))
+    csvutil::header_has(
+        line,
+        &["frame", "id", "x", "y", "width", "height", "laneId"],
+    )
 }
 
 struct Meta {

@@ -12,18 +12,17 @@ use crate::data::{
 
 /// True when the header is an INTERACTION track file's.
 pub fn is_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_lowercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    [
-        "track_id",
-        "frame_id",
-        "timestamp_ms",
-        "agent_type",
-        "x",
-        "y",
-    ]
-    .iter()
-    .all(|c| cols.contains(c))
+    csvutil::header_has(
+        line,
+        &[
+            "track_id",
+            "frame_id",
+            "timestamp_ms",
+            "agent_type",
+            "x",
+            "y",
+        ],
+    )
 }
 
 pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
