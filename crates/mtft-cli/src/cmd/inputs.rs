@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mtft_core::baselines::BaselineKind;
-use mtft_core::data::load::{self, LoadError, LoadStats, Loaded, Pace, NO_SCENE};
+use mtft_core::data::load::{self, LoadError, LoadStats, Loaded, Pace};
 use mtft_core::data::scene::{BuildOptions, BuildStats, NeighbourRule, TargetRule};
 use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats};
 use mtft_core::eval::Predictor;
@@ -516,7 +516,7 @@ pub fn for_each_log(
     .map_err(|e| match e.downcast::<LoadError>() {
         Ok(LoadError::NoScene(n)) => {
             bar.finish_and_clear();
-            Exit::no_scenes(format!("{NO_SCENE}: {}", n.detailed_reason())).into()
+            Exit::no_scenes(n.to_string()).into()
         }
         Ok(LoadError::Time { path, message }) => {
             Exit::usage(format!("--at: {}: {message}", path.display())).into()

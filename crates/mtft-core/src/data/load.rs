@@ -65,30 +65,10 @@ pub struct NoScene {
 }
 
 impl NoScene {
-    /// The reason as `mtft prepare` and the Python binding word it (also [`fmt::Display`],
-    /// after the first input's path).
+    /// Why no scene came out: with an optional future (forecasts), the observed steps a
+    /// target lacked; with a required one, the steps needed and the target rule with the
+    /// flags that change it.
     pub fn reason(&self) -> String {
-        let (b, o) = (&self.stats, &self.build);
-        if b.without_dataset_target > 0 {
-            format!(
-                "{} recordings have no dataset target (use --targets all)",
-                b.without_dataset_target
-            )
-        } else {
-            format!(
-                "{} recordings, {} prediction times: no track is long enough for {} history + {} future steps at {} Hz, or none meets the target rule",
-                b.recordings,
-                b.prediction_times,
-                o.history_len,
-                o.future_len,
-                o.preset.rate_hz()
-            )
-        }
-    }
-
-    /// The reason as `mtft predict` and `mtft eval` word it: forecasts name the
-    /// observed steps a target lacked, replays the target rule and its flags.
-    pub fn detailed_reason(&self) -> String {
         let (b, o) = (&self.stats, &self.build);
         if b.without_dataset_target > 0 && b.without_dataset_target == b.recordings {
             format!(
@@ -117,11 +97,19 @@ impl NoScene {
             )
         }
     }
+
+    /// The message after the first input's path: [`NO_SCENE`] and the reason.
+    fn message(&self) -> String {
+        format!("{NO_SCENE}: {}", self.reason())
+    }
 }
 
+/// The one text of "no scene could be built", whoever reports it (the CLI's commands,
+/// the Python binding through [`DataError`]): the first input's path, [`NO_SCENE`], the
+/// reason.
 impl fmt::Display for NoScene {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {NO_SCENE}: {}", self.path.display(), self.reason())
+        write!(f, "{}: {}", self.path.display(), self.message())
     }
 }
 
@@ -143,9 +131,7 @@ impl From<LoadError> for DataError {
         match e {
             LoadError::Data(d) => d,
             LoadError::Time { path, message } => DataError::file(&path, format!("at: {message}")),
-            LoadError::NoScene(n) => {
-                DataError::file(&n.path, format!("{NO_SCENE}: {}", n.reason()))
-            }
+            LoadError::NoScene(n) => DataError::file(&n.path, n.message()),
         }
     }
 }
