@@ -31,9 +31,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 }
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
-    let mut rdr = csvutil::reader(bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, bytes, b',')?;
     let ct = h.require(path, "TIMESTAMP", &["timestamp"])?;
     let ci = h.require(path, "TRACK_ID", &["track_id"])?;
     let ck = h.require(path, "OBJECT_TYPE", &["object_type"])?;

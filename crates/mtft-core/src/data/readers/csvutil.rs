@@ -10,16 +10,24 @@ use csv::{ByteRecord, Position};
 use crate::data::MAX_COORD;
 use crate::error::data::{DataError, DataResult, Location};
 
-/// A reader over in-memory CSV bytes: trims cells, accepts ragged rows (the readers
-/// check the field count themselves, to name the line), skips a UTF-8 BOM.
-pub(crate) fn reader(bytes: &[u8], delimiter: u8, has_headers: bool) -> csv::Reader<&[u8]> {
+/// A reader over in-memory CSV bytes with its header row read: the start of every CSV
+/// reader. Trims cells, accepts ragged rows (the readers check the field count
+/// themselves, to name the line), skips a UTF-8 BOM.
+pub(crate) fn open<'b>(
+    path: &Path,
+    bytes: &'b [u8],
+    delimiter: u8,
+) -> DataResult<(csv::Reader<&'b [u8]>, ByteRecord, Header)> {
     let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
-    csv::ReaderBuilder::new()
+    let mut rdr = csv::ReaderBuilder::new()
         .delimiter(delimiter)
-        .has_headers(has_headers)
+        .has_headers(false)
         .flexible(true)
         .trim(csv::Trim::All)
-        .from_reader(bytes)
+        .from_reader(bytes);
+    let mut rec = ByteRecord::new();
+    let h = header(path, &mut rdr, &mut rec)?;
+    Ok((rdr, rec, h))
 }
 
 /// Where records come from: a CSV reader, or [`Lines`].

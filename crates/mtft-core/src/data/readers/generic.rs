@@ -218,9 +218,7 @@ pub(crate) fn read_bytes_as(
     opts: &ReadOptions,
 ) -> DataResult<Vec<Recording>> {
     let delim = sniff_delimiter(csvutil::first_line(bytes));
-    let mut rdr = csvutil::reader(bytes, delim, false);
-    let mut rec = csv::ByteRecord::new();
-    let header = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, header) = csvutil::open(path, bytes, delim)?;
     let cols = columns(path, &header, &opts.layout)?;
     let metres = opts.layout.length_unit.to_metres();
     let mut needed = cols.time.max(cols.id).max(cols.x).max(cols.y);

@@ -52,9 +52,7 @@ struct Meta {
 
 fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u8>, Meta>> {
     let bytes = read_bytes(path)?;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let ci = h.require(path, "id", &["id"])?;
     let cd = h.require(path, "drivingDirection", &["drivingdirection"])?;
     let cc = h.find(&["class"]);
@@ -98,9 +96,7 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
 
 fn read_frame_rate(path: &Path) -> DataResult<f64> {
     let bytes = read_bytes(path)?;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let cf = h.require(path, "frameRate", &["framerate"])?;
     if !csvutil::next_record(path, &mut rdr, &mut rec)? {
         return Err(DataError::new(
@@ -135,9 +131,7 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
     let rate = read_frame_rate(&rec_path)?;
     let bytes = read_bytes(tracks)?;
     let path = tracks;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let cf = h.require(path, "frame", &["frame"])?;
     let ci = h.require(path, "id", &["id"])?;
     let cx = h.require(path, "x", &["x"])?;

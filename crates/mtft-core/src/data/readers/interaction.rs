@@ -31,9 +31,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 }
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
-    let mut rdr = csvutil::reader(bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, bytes, b',')?;
     let ci = h.require(path, "track_id", &["track_id"])?;
     let ct = h.require(path, "timestamp_ms", &["timestamp_ms"])?;
     let ck = h.require(path, "agent_type", &["agent_type"])?;

@@ -150,9 +150,7 @@ pub(crate) fn read_from(
     let mut order = 0usize;
     let mut has_location = false;
     if is_header(first) {
-        let mut rdr = csvutil::reader(bytes, b',', false);
-        let mut rec = ByteRecord::new();
-        let h = csvutil::header(path, &mut rdr, &mut rec)?;
+        let (mut rdr, mut rec, h) = csvutil::open(path, bytes, b',')?;
         let c = Cols {
             id: h.require(path, "Vehicle_ID", &["vehicle_id"])?,
             time: h.require(path, "Global_Time", &["global_time"])?,
