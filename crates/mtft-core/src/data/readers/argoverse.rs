@@ -22,11 +22,7 @@ pub const OBSERVED_FRAMES: usize = 20;
 
 /// True when the header is Argoverse 1's.
 pub fn is_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_uppercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    ["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"]
-        .iter()
-        .all(|c| cols.contains(c))
+    csvutil::header_has(line, &["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"])
 }
 
 pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
@@ -35,9 +31,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 }
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
-    let mut rdr = csvutil::reader(bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, bytes, b',')?;
     let ct = h.require(path, "TIMESTAMP", &["timestamp"])?;
     let ci = h.require(path, "TRACK_ID", &["track_id"])?;
     let ck = h.require(path, "OBJECT_TYPE", &["object_type"])?;

@@ -39,11 +39,10 @@ pub fn meta_paths(tracks: &Path) -> (PathBuf, PathBuf) {
 
 /// True when the header is a highD tracks file's.
 pub fn is_tracks_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_lowercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    ["frame", "id", "x", "y", "width", "height", "laneid"]
-        .iter()
-        .all(|c| cols.contains(c))
+    csvutil::header_has(
+        line,
+        &["frame", "id", "x", "y", "width", "height", "laneId"],
+    )
 }
 
 struct Meta {
@@ -53,20 +52,15 @@ struct Meta {
 
 fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u8>, Meta>> {
     let bytes = read_bytes(path)?;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let ci = h.require(path, "id", &["id"])?;
     let cd = h.require(path, "drivingDirection", &["drivingdirection"])?;
     let cc = h.find(&["class"]);
     let names = h.names.clone();
     let mut out = HashMap::new();
     let mut skipped = crate::data::ReadStats::default();
-    while rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
-        let cells = Cells::new(path, &rec, &names);
+    csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
+        let cells = Cells::new(path, rec, &names);
         let row = (|| -> DataResult<_> {
             cells.expect_len(ci.max(cd).max(cc.unwrap_or(0)) + 1)?;
             let id = cells.id(ci)?.to_vec();
@@ -95,20 +89,16 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
             }
             Err(e) => skipped.skip(opts, e)?,
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
 fn read_frame_rate(path: &Path) -> DataResult<f64> {
     let bytes = read_bytes(path)?;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let cf = h.require(path, "frameRate", &["framerate"])?;
-    if !rdr
-        .read_byte_record(&mut rec)
-        .map_err(|e| csvutil::csv_error(path, e))?
-    {
+    if !csvutil::next_record(path, &mut rdr, &mut rec)? {
         return Err(DataError::new(
             path,
             Location::line(2),
@@ -141,9 +131,7 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
     let rate = read_frame_rate(&rec_path)?;
     let bytes = read_bytes(tracks)?;
     let path = tracks;
-    let mut rdr = csvutil::reader(&bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let cf = h.require(path, "frame", &["frame"])?;
     let ci = h.require(path, "id", &["id"])?;
     let cx = h.require(path, "x", &["x"])?;

@@ -12,18 +12,17 @@ use crate::data::{
 
 /// True when the header is an INTERACTION track file's.
 pub fn is_header(line: &[u8]) -> bool {
-    let l = String::from_utf8_lossy(line).to_ascii_lowercase();
-    let cols: Vec<&str> = l.split(',').map(str::trim).collect();
-    [
-        "track_id",
-        "frame_id",
-        "timestamp_ms",
-        "agent_type",
-        "x",
-        "y",
-    ]
-    .iter()
-    .all(|c| cols.contains(c))
+    csvutil::header_has(
+        line,
+        &[
+            "track_id",
+            "frame_id",
+            "timestamp_ms",
+            "agent_type",
+            "x",
+            "y",
+        ],
+    )
 }
 
 pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
@@ -32,9 +31,7 @@ pub fn read(path: &Path, opts: &ReadOptions) -> DataResult<Recording> {
 }
 
 pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataResult<Recording> {
-    let mut rdr = csvutil::reader(bytes, b',', false);
-    let mut rec = csv::ByteRecord::new();
-    let h = csvutil::header(path, &mut rdr, &mut rec)?;
+    let (mut rdr, mut rec, h) = csvutil::open(path, bytes, b',')?;
     let ci = h.require(path, "track_id", &["track_id"])?;
     let ct = h.require(path, "timestamp_ms", &["timestamp_ms"])?;
     let ck = h.require(path, "agent_type", &["agent_type"])?;
