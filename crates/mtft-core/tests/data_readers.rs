@@ -127,6 +127,32 @@ fn highd_centres_lanes_and_directions() {
 }
 
 #[test]
+fn a_skipped_highd_meta_row_is_counted_with_the_tracks_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    for f in ["01_tracks.csv", "01_recordingMeta.csv"] {
+        std::fs::copy(logs().join("highd").join(f), dir.path().join(f)).unwrap();
+    }
+    // Vehicle 2's driving direction is damaged.
+    let meta = std::fs::read_to_string(logs().join("highd/01_tracksMeta.csv")).unwrap();
+    let damaged = meta.replacen("\n2,4.5,2.0,1,300,300,Car,2,", "\n2,4.5,2.0,1,300,300,Car,9,", 1);
+    assert_ne!(damaged, meta);
+    std::fs::write(dir.path().join("01_tracksMeta.csv"), damaged).unwrap();
+    let tracks = dir.path().join("01_tracks.csv");
+    let e = highd::read(&tracks, &opts()).unwrap_err().to_string();
+    assert!(e.contains("01_tracksMeta.csv:3"), "{e}");
+    let rec = highd::read(&tracks, &skipping()).unwrap();
+    assert!(rec.track("2").is_none());
+    let vehicle_2_rows = std::fs::read_to_string(&tracks)
+        .unwrap()
+        .lines()
+        .filter(|l| l.split(',').nth(1) == Some("2"))
+        .count() as u64;
+    // The meta row, then each of vehicle 2's rows in the tracks file.
+    assert_eq!(rec.stats.bad_rows, 1 + vehicle_2_rows, "{:?}", rec.stats);
+    assert!(rec.stats.bad_row_examples[0].contains("01_tracksMeta.csv:3"));
+}
+
+#[test]
 fn highd_without_its_meta_file_says_which() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::copy(

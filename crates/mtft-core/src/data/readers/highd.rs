@@ -50,7 +50,13 @@ struct Meta {
     class: String,
 }
 
-fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u8>, Meta>> {
+/// The meta file's rows by track id; malformed rows skipped (with `skip_bad_rows`) are
+/// counted in `skipped`, with the tracks file's.
+fn read_tracks_meta(
+    path: &Path,
+    opts: &ReadOptions,
+    skipped: &mut crate::data::ReadStats,
+) -> DataResult<HashMap<Vec<u8>, Meta>> {
     let bytes = read_bytes(path)?;
     let (mut rdr, mut rec, h) = csvutil::open(path, &bytes, b',')?;
     let ci = h.require(path, "id", &["id"])?;
@@ -58,7 +64,6 @@ fn read_tracks_meta(path: &Path, opts: &ReadOptions) -> DataResult<HashMap<Vec<u
     let cc = h.find(&["class"]);
     let names = h.names.clone();
     let mut out = HashMap::new();
-    let mut skipped = crate::data::ReadStats::default();
     csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         let cells = Cells::new(path, rec, &names);
         let row = (|| -> DataResult<_> {
@@ -127,7 +132,8 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
             ));
         }
     }
-    let meta = read_tracks_meta(&meta_path, opts)?;
+    let mut meta_skipped = crate::data::ReadStats::default();
+    let meta = read_tracks_meta(&meta_path, opts, &mut meta_skipped)?;
     let rate = read_frame_rate(&rec_path)?;
     let bytes = read_bytes(tracks)?;
     let path = tracks;
@@ -145,6 +151,9 @@ pub fn read(tracks: &Path, opts: &ReadOptions) -> DataResult<Recording> {
         has_lanes: true,
         ..RecordingBuilder::default()
     };
+    // The meta file's skipped rows are reported with the tracks file's.
+    b.stats.bad_rows = meta_skipped.bad_rows;
+    b.stats.bad_row_examples = meta_skipped.bad_row_examples;
     csvutil::for_each_record(path, &mut rdr, &mut rec, |rec| {
         b.stats.rows += 1;
         let cells = Cells::new(path, &rec, &names);
