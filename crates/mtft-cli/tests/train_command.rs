@@ -359,6 +359,41 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     assert!(worst < 1e-3, "off the prior by {worst} m");
+    // With the encoder frozen only the decoder's weights move; it needs weights to keep.
+    let frozen = [
+        "--prior",
+        "kf-cv",
+        "--zero-init-output",
+        "--freeze-encoder",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "4",
+        "--lr",
+        "1e-2",
+    ];
+    let mut args = vec!["train", "--train", &all, "--val", &all, "-q"];
+    args.extend(frozen);
+    let o = mtft(&args);
+    assert_eq!(o.status.code(), Some(2), "--freeze-encoder without --init");
+    let (init, out) = (d("q.safetensors"), d("z.safetensors"));
+    args.extend(["--init", init.as_str(), "-o", out.as_str()]);
+    ok(mtft(&args));
+    assert_eq!(training_options(&out)["freeze_encoder"], true);
+    let (a, b) = (std::fs::read(&init).unwrap(), std::fs::read(&out).unwrap());
+    let (a, b) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    let mut moved = Vec::new();
+    for (name, t) in a.tensors() {
+        if t.data() != b.tensor(&name).unwrap().data() {
+            moved.push(name);
+        }
+    }
+    moved.sort();
+    assert!(!moved.is_empty(), "the decoder learnt nothing");
+    assert!(moved.iter().all(|n| n.starts_with("dec_")), "{moved:?}");
     // eval needs the whole truth.
     let o = mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]);
     assert_ne!(o.status.code(), Some(0));
