@@ -14,7 +14,8 @@ use mtft_core::output::SceneMeta;
 use mtft_core::sniff::{self, Inputs};
 use mtft_core::Batch;
 
-use super::inputs::{self, ModelArgs, SceneArgs};
+use super::inputs::{self, SceneArgs};
+use super::ModelArgs;
 
 /// Evaluate models under the paper's missing-data protocol and print its tables.
 ///

@@ -7,20 +7,21 @@ use std::io::Write;
 use anyhow::Result;
 use mtft_core::{weights, Batch};
 
-use super::WeightArgs;
+use super::ModelArgs;
 
 /// Describe a weight file (its config and tensors) or, with --batch, a batch file.
 #[derive(Debug, clap::Args)]
 #[command(
     after_help = super::inputs::EXIT_CODES,
+    group = clap::ArgGroup::new("what").required(true).args(["weights", "batch"]),
     override_usage = "mtft info --weights <FILE> [--preset <PRESET>] [--variant <VARIANT>]\n       mtft info --batch <FILE>"
 )]
 pub struct Args {
-    /// A weight file.
+    // No default weights here: the group above makes --weights or --batch required.
     #[command(flatten)]
-    pub weights: Option<WeightArgs>,
+    pub weights: ModelArgs,
     /// A batch file instead of weights.
-    #[arg(long, value_name = "FILE", conflicts_with = "weights")]
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["weights", "preset", "variant"])]
     pub batch: Option<PathBuf>,
 }
 
@@ -50,14 +51,15 @@ pub fn run(args: Args) -> Result<()> {
         }
         return Ok(());
     }
-    let Some(w) = args.weights else {
+    let w = &args.weights;
+    let Some(path) = &w.weights else {
         anyhow::bail!("give --weights FILE or --batch FILE");
     };
-    let (config, tensors) = weights::load(&w.weights, &w.options())?;
+    let (config, tensors) = weights::load(path, &w.options())?;
     writeln!(
         out,
         "{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}",
-        w.weights.display(),
+        path.display(),
         config.variant,
         config.preset,
         config.history_len,
@@ -83,7 +85,7 @@ pub fn run(args: Args) -> Result<()> {
             "predicts the residual to the {prior} baseline's path of the target (prior)"
         )?;
     }
-    if let Some(summary) = training_summary(&w.weights) {
+    if let Some(summary) = training_summary(path) {
         writeln!(out, "{summary}")?;
     }
     for (name, shape) in config.tensor_shapes() {

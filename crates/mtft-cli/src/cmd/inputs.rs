@@ -13,9 +13,10 @@ use mtft_core::data::{self, Format, Input, LengthUnit, ReadOptions, ReadStats};
 use mtft_core::eval::Predictor;
 use mtft_core::output::Unit;
 use mtft_core::sniff::{self, Inputs};
-use mtft_core::{default_weights, Batch, Config, LoadOptions, Mtft, Preset, Variant};
+use mtft_core::{default_weights, Batch, Config, Mtft, Preset};
 
 use super::prepare::CsvArgs;
+use super::ModelArgs;
 
 /// An error that ends the run with an exit code of its own (printed like any other).
 #[derive(Debug)]
@@ -59,24 +60,6 @@ value); 2 a usage error (found before anything is read); 3 no scene could be bui
 /// Marks an error as a usage error (its whole message kept).
 pub fn usage(e: anyhow::Error) -> anyhow::Error {
     Exit::usage(format!("{e:#}")).into()
-}
-
-/// Which weights to use for MTFT.
-#[derive(Debug, clap::Args)]
-pub struct ModelArgs {
-    /// Weights for the `mtft` model: a safetensors file written by mtft, or the authors'
-    /// PyTorch checkpoint (.pth). Default: models/PRESET.safetensors, looked up in
-    /// $MTFT_MODELS, ./models and the models folder of the installation.
-    #[arg(long, short = 'w', value_name = "FILE")]
-    pub weights: Option<PathBuf>,
-    /// Preset: highd, ngsim, argoverse or iargoverse. Default: the one the weights record,
-    /// else the input's (highD logs: highd; NGSIM: ngsim; Argoverse, INTERACTION, CSV and
-    /// MCAP: argoverse, or highd for MCAP tracks with a driving direction).
-    #[arg(long, value_name = "PRESET")]
-    pub preset: Option<Preset>,
-    /// Variant of weights whose file does not record it: mtft, m-tf or v-tf.
-    #[arg(long, value_name = "VARIANT")]
-    pub variant: Option<Variant>,
 }
 
 /// How scenes are cut from logs (the options of `mtft prepare`).
@@ -217,7 +200,7 @@ fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
     Ok(out)
 }
 
-/// The preset logs of these formats call for (see [`ModelArgs::preset`]).
+/// The preset logs of these formats call for (see [`super::ModelArgs::preset`]).
 pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
     let mut found: Option<(Preset, &Path)> = None;
     for input in inputs {
@@ -362,14 +345,8 @@ pub fn load(path: &Path, args: &ModelArgs) -> Result<Mtft> {
 }
 
 fn load_as(path: &Path, args: &ModelArgs, preset: Option<Preset>) -> Result<Mtft> {
-    Mtft::load(
-        path,
-        &LoadOptions {
-            preset,
-            variant: args.variant,
-        },
-    )
-    .with_context(|| format!("loading weights {}", path.display()))
+    Mtft::load(path, &args.options_with(preset))
+        .with_context(|| format!("loading weights {}", path.display()))
 }
 
 /// The models of a run, the preset scenes are built with, and their L and T.

@@ -8,17 +8,23 @@ pub mod predict;
 pub mod prepare;
 pub mod train;
 
+use std::path::PathBuf;
+
 use mtft_core::{LoadOptions, Preset, Variant};
 
-/// Flags shared by every command that loads weights.
+/// The weight flags of every command that loads a model (predict, eval, info).
 #[derive(Debug, clap::Args)]
-pub struct WeightArgs {
+pub struct ModelArgs {
     /// Weights: a safetensors file written by mtft, or the authors' PyTorch checkpoint
-    /// (.pth, e.g. FMSTF_54.pth).
+    /// (.pth, e.g. FMSTF_54.pth). predict and eval default to models/PRESET.safetensors,
+    /// looked up in $MTFT_MODELS, ./models and the models folder of the installation.
     #[arg(long, short = 'w', value_name = "FILE")]
-    pub weights: std::path::PathBuf,
-    /// Preset of weights whose file does not record it (imported .pth files):
-    /// highd, ngsim, argoverse or iargoverse.
+    pub weights: Option<PathBuf>,
+    /// Preset: highd, ngsim, argoverse or iargoverse; needed for weights whose file does
+    /// not record it (imported .pth files). Default: the one the weights record; predict
+    /// and eval then take the input's (highD logs: highd; NGSIM: ngsim; Argoverse,
+    /// INTERACTION, CSV and MCAP: argoverse, or highd for MCAP tracks with a driving
+    /// direction).
     #[arg(long, value_name = "PRESET")]
     pub preset: Option<Preset>,
     /// Variant of weights whose file does not record it: mtft, m-tf or v-tf.
@@ -26,11 +32,16 @@ pub struct WeightArgs {
     pub variant: Option<Variant>,
 }
 
-impl WeightArgs {
-    pub fn options(&self) -> LoadOptions {
+impl ModelArgs {
+    /// The load options of these flags, with `preset` in place of --preset.
+    pub fn options_with(&self, preset: Option<Preset>) -> LoadOptions {
         LoadOptions {
-            preset: self.preset,
+            preset,
             variant: self.variant,
         }
+    }
+
+    pub fn options(&self) -> LoadOptions {
+        self.options_with(self.preset)
     }
 }

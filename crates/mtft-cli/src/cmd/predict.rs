@@ -12,7 +12,8 @@ use mtft_core::output::{Predictions, Unit};
 use mtft_core::sniff::{self, Inputs};
 use mtft_core::{batch, eval, Batch};
 
-use super::inputs::{self, ModelArgs, SceneArgs};
+use super::inputs::{self, SceneArgs};
+use super::ModelArgs;
 
 /// Forecast where vehicles drive next, from track logs or batch files.
 ///
