@@ -200,42 +200,8 @@ fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
     Ok(out)
 }
 
-/// The preset logs of these formats call for (see [`super::ModelArgs::preset`]).
-pub fn default_preset(inputs: &[Input], read: &ReadOptions) -> Result<Preset> {
-    let mut found: Option<(Preset, &Path)> = None;
-    for input in inputs {
-        let p = match input.format {
-            Format::Highd => Preset::Highd,
-            Format::Ngsim => Preset::Ngsim,
-            Format::Mcap => {
-                let (recs, _) = data::read_input_lenient(input, read)?;
-                if recs
-                    .iter()
-                    .flat_map(|r| &r.tracks)
-                    .any(|t| t.direction != 0)
-                {
-                    Preset::Highd
-                } else {
-                    Preset::Argoverse
-                }
-            }
-            Format::Argoverse | Format::Interaction | Format::Csv => Preset::Argoverse,
-        };
-        match found {
-            Some((q, first)) if q != p => bail!(
-                "{} calls for the {q} preset and {} for {p}: give --preset, or run them separately",
-                first.display(),
-                input.path.display()
-            ),
-            None => found = Some((p, &input.path)),
-            _ => {}
-        }
-    }
-    found.map(|f| f.0).context("no input")
-}
-
 /// Sorts the inputs (kept in `classified`) and the preset they call for: the logs'
-/// ([`default_preset`]), or the one the first batch file records.
+/// (core `data::preset`), or the one the first batch file records.
 pub fn input_preset(
     paths: &[PathBuf],
     format: Option<Format>,
@@ -244,7 +210,7 @@ pub fn input_preset(
 ) -> Result<Preset> {
     let i = sniff::classify(paths, format)?;
     let p = match &i {
-        Inputs::Logs(logs) => default_preset(logs, read)?,
+        Inputs::Logs(logs) => data::preset::of_inputs(logs, read)?,
         Inputs::Batches(files) => match batch_preset(&files[0])? {
             Some(p) => p,
             None => bail!("{} records no preset: give --preset", files[0].display()),

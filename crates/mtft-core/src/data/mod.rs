@@ -47,6 +47,7 @@ pub mod load;
 pub mod masking;
 pub mod origin;
 pub mod prepare;
+pub mod preset;
 pub mod readers;
 pub mod resample;
 pub mod scene;
