@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use mtft_core::data::scene::{self, FutureRule, PredictionTime, TargetRule};
 use mtft_core::data::{load, Recording};
 use mtft_core::output::plot::{self, PlotOptions};
-use mtft_core::output::{Predictions, Unit};
+use mtft_core::output::{self, Predictions, SceneMeta, Unit};
 use mtft_core::sniff::{self, Inputs};
 use mtft_core::{batch, eval, Batch};
 
@@ -209,7 +209,15 @@ pub fn run(args: Args) -> Result<()> {
             let batch = if batches.len() == 1 {
                 batches.pop().context("one batch")?
             } else {
-                concat_with_metadata(batches, &files)?
+                let mut metas = Vec::new();
+                for (b, f) in batches.iter().zip(&files) {
+                    metas.push(
+                        SceneMeta::of(b, &inputs::stem(f))
+                            .with_context(|| format!("reading {}", f.display()))?,
+                    );
+                }
+                output::concat_with_metadata(batches, &metas)
+                    .context("concatenating the batch files")?
             };
             Loaded {
                 summary: format!(
@@ -429,47 +437,4 @@ fn check_paths(args: &Args, specs: &[inputs::ModelSpec]) -> Result<()> {
     let mut outs = vec![("--output", args.output.as_path())];
     outs.extend(args.plot.as_deref().map(|p| ("--plot", p)));
     inputs::check_outputs(&ins, &outs)
-}
-
-/// Concatenates batch files, keeping the per-scene metadata of each (which
-/// `Batch::concat` drops), so predictions map back to every file's frames.
-fn concat_with_metadata(batches: Vec<Batch>, files: &[PathBuf]) -> Result<Batch> {
-    use mtft_core::data::scene::keys;
-    use mtft_core::output::SceneMeta;
-    let mut metas = Vec::new();
-    for (b, f) in batches.iter().zip(files) {
-        metas.push(
-            SceneMeta::of(b, &inputs::stem(f))
-                .with_context(|| format!("reading {}", f.display()))?,
-        );
-    }
-    let mut out = Batch::concat(batches).context("concatenating the batch files")?;
-    let json = |v: serde_json::Value| v.to_string();
-    let cat = |f: &dyn Fn(&SceneMeta) -> serde_json::Value| {
-        json(serde_json::Value::Array(
-            metas
-                .iter()
-                .flat_map(|m| f(m).as_array().cloned().unwrap_or_default())
-                .collect(),
-        ))
-    };
-    out.metadata.insert(
-        keys::TARGET_IDS.into(),
-        cat(&|m| serde_json::json!(m.target_ids)),
-    );
-    out.metadata.insert(
-        keys::RECORDINGS.into(),
-        cat(&|m| serde_json::json!(m.recordings)),
-    );
-    out.metadata
-        .insert(keys::ROW_IDS.into(), cat(&|m| serde_json::json!(m.row_ids)));
-    out.metadata.insert(
-        keys::PREDICTION_TIMES.into(),
-        cat(&|m| serde_json::json!(m.prediction_times)),
-    );
-    out.metadata.insert(
-        keys::SCENE_FRAMES.into(),
-        cat(&|m| serde_json::json!(m.frames)),
-    );
-    Ok(out)
 }

@@ -203,6 +203,42 @@ impl SceneMeta {
     }
 }
 
+/// Concatenates batches, keeping the per-scene metadata of each (which
+/// [`Batch::concat`] drops), so that predictions map back to every batch's frames.
+/// `metas[i]` is that of `batches[i]` ([`SceneMeta::of`]).
+pub fn concat_with_metadata(batches: Vec<Batch>, metas: &[SceneMeta]) -> Result<Batch> {
+    if metas.len() != batches.len() {
+        return Err(Error::Input(format!(
+            "{} scene metadata for {} batches",
+            metas.len(),
+            batches.len()
+        )));
+    }
+    let mut out = Batch::concat(batches)?;
+    let cat = |f: &dyn Fn(&SceneMeta) -> Value| {
+        Value::Array(
+            metas
+                .iter()
+                .flat_map(|m| f(m).as_array().cloned().unwrap_or_default())
+                .collect(),
+        )
+        .to_string()
+    };
+    out.metadata
+        .insert(keys::TARGET_IDS.into(), cat(&|m| json!(m.target_ids)));
+    out.metadata
+        .insert(keys::RECORDINGS.into(), cat(&|m| json!(m.recordings)));
+    out.metadata
+        .insert(keys::ROW_IDS.into(), cat(&|m| json!(m.row_ids)));
+    out.metadata.insert(
+        keys::PREDICTION_TIMES.into(),
+        cat(&|m| json!(m.prediction_times)),
+    );
+    out.metadata
+        .insert(keys::SCENE_FRAMES.into(), cat(&|m| json!(m.frames)));
+    Ok(out)
+}
+
 fn row_history(batch: &Batch, row: usize, frame: &[f64; 6]) -> Vec<Option<[f64; 2]>> {
     let l = batch.history_len;
     (0..l)
@@ -401,6 +437,28 @@ mod tests {
             "[[0,0,1,0,0,1],[100,5,0,1,1,0]]".into(),
         );
         b
+    }
+
+    #[test]
+    fn concatenated_batches_keep_every_scene_s_metadata() {
+        // One batch with the builder's metadata, one without (its recording is its name).
+        let with = batch();
+        let mut without = batch();
+        without.metadata.clear();
+        let metas = [
+            SceneMeta::of(&with, "first").unwrap(),
+            SceneMeta::of(&without, "second").unwrap(),
+        ];
+        let out = concat_with_metadata(vec![with, without], &metas).unwrap();
+        assert_eq!(out.num_scenes(), 4);
+        let m = SceneMeta::of(&out, "unused").unwrap();
+        assert_eq!(m.recordings, ["r", "r", "second", "second"]);
+        assert_eq!(m.target_ids, ["a", "b", "0", "1"]);
+        assert_eq!(m.prediction_times, [10.0, 11.0, 0.0, 0.0]);
+        assert_eq!(m.frames[1], [100.0, 5.0, 0.0, 1.0, 1.0, 0.0]);
+        assert_eq!(m.frames[3], metas[1].frames[1]);
+        assert_eq!(m.row_ids[2], ["0"]);
+        assert!(concat_with_metadata(vec![batch()], &[]).is_err());
     }
 
     #[test]
