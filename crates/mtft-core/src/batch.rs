@@ -74,6 +74,19 @@ impl Batch {
         self.metadata.get(PRESET_KEY).map(|p| p.parse())
     }
 
+    /// The preset the batch records when its scenes do not go with `preset` (another
+    /// rate or kind of road, [`Preset::compatible`]); `None` when it records none or a
+    /// compatible one. Models run only on batches of a compatible preset.
+    pub fn incompatible_preset(&self, preset: Preset) -> Result<Option<Preset>> {
+        match self.preset() {
+            Some(p) => {
+                let p = p?;
+                Ok((!p.compatible(preset)).then_some(p))
+            }
+            None => Ok(None),
+        }
+    }
+
     /// Whether step `k` of scene `i`'s future is known.
     pub fn future_known(&self, scene: usize, k: usize) -> bool {
         self.future.is_some()
@@ -629,6 +642,21 @@ mod tests {
             future_len: 3,
             metadata: [(PRESET_KEY.to_string(), "argoverse".to_string())].into(),
         }
+    }
+
+    #[test]
+    fn a_batch_of_another_rate_or_road_names_its_preset() {
+        let mut b = sample();
+        assert_eq!(b.incompatible_preset(Preset::Argoverse).unwrap(), None);
+        assert_eq!(b.incompatible_preset(Preset::Iargoverse).unwrap(), None);
+        assert_eq!(
+            b.incompatible_preset(Preset::Highd).unwrap(),
+            Some(Preset::Argoverse)
+        );
+        b.metadata.insert(PRESET_KEY.into(), "nonsense".into());
+        assert!(b.incompatible_preset(Preset::Highd).is_err());
+        b.metadata.clear();
+        assert_eq!(b.incompatible_preset(Preset::Highd).unwrap(), None);
     }
 
     #[test]

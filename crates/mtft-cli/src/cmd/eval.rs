@@ -330,14 +330,14 @@ fn check_batch(
     l: usize,
     t: usize,
 ) -> Result<()> {
-    if let Some(p) = b.preset() {
-        let p = p.with_context(|| format!("reading {}", path.display()))?;
-        if !p.compatible(preset) {
-            bail!(
-                "{} was prepared for the {p} preset, but the models are {preset} models",
-                path.display()
-            );
-        }
+    let other = b
+        .incompatible_preset(preset)
+        .with_context(|| format!("reading {}", path.display()))?;
+    if let Some(p) = other {
+        bail!(
+            "{} was prepared for the {p} preset, but the models are {preset} models",
+            path.display()
+        );
     }
     if b.future.is_none() {
         bail!(

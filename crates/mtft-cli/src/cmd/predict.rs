@@ -181,17 +181,17 @@ pub fn run(args: Args) -> Result<()> {
             let mut batches = Vec::new();
             for f in &files {
                 let b = Batch::read(f)?;
-                if let Some(p) = b.preset() {
-                    let p = p.with_context(|| format!("reading {}", f.display()))?;
-                    let expected = resolved
-                        .predictors
-                        .iter()
-                        .find_map(|m| m.model())
-                        .map(|m| m.config().preset)
-                        .unwrap_or(preset);
-                    if !p.compatible(expected) {
-                        bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
-                    }
+                let expected = resolved
+                    .predictors
+                    .iter()
+                    .find_map(|m| m.model())
+                    .map(|m| m.config().preset)
+                    .unwrap_or(preset);
+                let other = b
+                    .incompatible_preset(expected)
+                    .with_context(|| format!("reading {}", f.display()))?;
+                if let Some(p) = other {
+                    bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
                 }
                 if b.history_len != l {
                     bail!(
