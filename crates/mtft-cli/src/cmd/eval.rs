@@ -252,7 +252,7 @@ pub fn run(args: Args) -> Result<()> {
                     targets.insert((s.recording.clone(), s.rows[0].clone()));
                 }
                 let batch = scene::to_batch(&scenes, &build, "eval");
-                add_with_progress(&mut evaluator, &batch, &bar)
+                add(&mut evaluator, &batch, &bar)
                     .with_context(|| format!("evaluating {}", input.path.display()))
             })?;
             bar.finish_and_clear();
@@ -270,7 +270,7 @@ pub fn run(args: Args) -> Result<()> {
                 check_batch(&b, f, preset, l, t)?;
                 let meta = SceneMeta::of(&b, &inputs::stem(f))?;
                 targets.extend(meta.recordings.into_iter().zip(meta.target_ids));
-                add_with_progress(&mut evaluator, &b, &bar)
+                add(&mut evaluator, &b, &bar)
                     .with_context(|| format!("evaluating {}", f.display()))?;
                 bar.inc(1);
             }
@@ -305,21 +305,9 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Adds scenes a piece at a time, so the bar's message counts them (the evaluator cuts
-/// its chunks by scenes, whatever the pieces: the numbers do not change).
-fn add_with_progress(
-    evaluator: &mut Evaluator,
-    batch: &Batch,
-    bar: &indicatif::ProgressBar,
-) -> Result<()> {
-    let n = batch.num_scenes();
-    let mut start = 0;
-    while start < n {
-        let end = (start + eval::PREDICT_CHUNK).min(n);
-        evaluator.add(&eval::slice_scenes(batch, start..end))?;
-        bar.set_message(format!("{} scenes", evaluator.scenes()));
-        start = end;
-    }
+/// Adds scenes to the evaluator, the bar's message counting those evaluated.
+fn add(evaluator: &mut Evaluator, batch: &Batch, bar: &indicatif::ProgressBar) -> Result<()> {
+    evaluator.add_with_progress(batch, &mut |done| bar.set_message(format!("{done} scenes")))?;
     Ok(())
 }
 

@@ -10,7 +10,7 @@ use mtft_core::data::{load, Recording};
 use mtft_core::output::plot::{self, PlotOptions};
 use mtft_core::output::{self, Predictions, SceneMeta, Unit};
 use mtft_core::sniff::{self, Inputs};
-use mtft_core::{batch, eval, Batch};
+use mtft_core::{batch, Batch};
 
 use super::inputs::{self, SceneArgs};
 use super::ModelArgs;
@@ -305,21 +305,13 @@ pub fn run(args: Args) -> Result<()> {
         args.quiet,
     );
     let mut outputs = Vec::with_capacity(resolved.predictors.len());
-    for p in &resolved.predictors {
+    for (i, p) in resolved.predictors.iter().enumerate() {
         bar.set_message(p.name().to_string());
-        let mut pred = Vec::with_capacity(b * future_len * 2);
-        let mut start = 0;
-        while start < b {
-            // Pieces of scenes, for the progress bar (a whole small batch in one go).
-            let end = (start + eval::PREDICT_CHUNK).min(b);
-            let piece = (end - start < b).then(|| eval::slice_scenes(&loaded.batch, start..end));
-            let out = p
-                .predict(piece.as_ref().unwrap_or(&loaded.batch), future_len)
-                .with_context(|| format!("predicting with `{}`", p.name()))?;
-            pred.extend(out);
-            bar.inc((end - start) as u64);
-            start = end;
-        }
+        let pred = p
+            .predict_with_progress(&loaded.batch, future_len, &mut |done, _| {
+                bar.set_position((i * b + done) as u64)
+            })
+            .with_context(|| format!("predicting with `{}`", p.name()))?;
         outputs.push((p.name().to_string(), pred));
     }
     bar.finish_and_clear();

@@ -52,7 +52,10 @@ use crate::rng::SplitMix64;
 use crate::Mtft;
 use metrics::{MetricsAccumulator, MetricsReport, DEFAULT_MISS_THRESHOLD_M};
 
-/// Scenes per forward pass of the model (bounds memory on large inputs).
+/// Scenes per piece of [`Predictor::predict`]: a large batch is predicted a piece at a
+/// time, which bounds the copies made of it and is the step of its progress. (The model
+/// cuts each piece again into forward passes of about [`crate::PREDICT_CHUNK_ROWS`]
+/// vehicles, which bounds a pass's buffers.)
 pub const PREDICT_CHUNK: usize = 256;
 
 /// How target steps are hidden for a bucket (see the module doc).
@@ -136,39 +139,59 @@ impl Predictor {
     /// Predictions `[B, T, 2]` in each scene's frame. A model predicts its own T, which
     /// must equal `future_len`; a baseline predicts `future_len` steps.
     pub fn predict(&self, batch: &Batch, future_len: usize) -> Result<Vec<f32>> {
-        let out = match self {
-            Predictor::Model { name, model } => {
-                let t = model.config().future_len;
-                if t != future_len {
-                    return Err(Error::Input(format!(
-                        "model `{name}` predicts {t} steps, the scenes have {future_len}"
-                    )));
-                }
-                let mut out = Vec::with_capacity(batch.num_scenes() * t * 2);
-                let b = batch.num_scenes();
-                let mut start = 0;
-                while start < b {
-                    let end = (start + PREDICT_CHUNK).min(b);
-                    let part = slice_scenes(batch, start..end);
-                    out.extend(model.predict_batch(&part)?);
-                    start = end;
-                }
-                out
+        self.predict_with_progress(batch, future_len, &mut |_, _| {})
+    }
+
+    /// [`Predictor::predict`], a piece of [`PREDICT_CHUNK`] scenes at a time, calling
+    /// `progress(done, total)` (scenes) after each piece.
+    pub fn predict_with_progress(
+        &self,
+        batch: &Batch,
+        future_len: usize,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Vec<f32>> {
+        if let Predictor::Model { name, model } = self {
+            let t = model.config().future_len;
+            if t != future_len {
+                return Err(Error::Input(format!(
+                    "model `{name}` predicts {t} steps, the scenes have {future_len}"
+                )));
             }
-            Predictor::Baseline { kind, rate_hz } => {
-                kind.build().predict_targets(batch, *rate_hz, future_len)?
-            }
-        };
+        }
+        let b = batch.num_scenes();
+        let mut out = Vec::with_capacity(b * future_len * 2);
+        let mut start = 0;
+        while start < b {
+            let end = (start + PREDICT_CHUNK).min(b);
+            // A batch of one piece is not copied.
+            let piece = (end - start < b).then(|| slice_scenes(batch, start..end));
+            let piece = piece.as_ref().unwrap_or(batch);
+            let pred = match self {
+                Predictor::Model { model, .. } => model.predict_batch(piece)?,
+                Predictor::Baseline { kind, rate_hz } => {
+                    kind.build().predict_targets(piece, *rate_hz, future_len)?
+                }
+            };
+            self.check_finite(&pred, future_len)?;
+            out.extend(pred);
+            progress(end, b);
+            start = end;
+        }
+        Ok(out)
+    }
+
+    /// No prediction of a piece may be NaN or infinite (`scene` counts within the piece).
+    fn check_finite(&self, pred: &[f32], future_len: usize) -> Result<()> {
         let t2 = future_len * 2;
-        if let Some(i) = out.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
+        match pred.iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(Error::Input(format!(
                 "model `{}` predicted a non-finite value for scene {} at step {}",
                 self.name(),
                 i / t2,
                 (i % t2) / 2 + 1
-            )));
+            ))),
+            None => Ok(()),
         }
-        Ok(out)
     }
 }
 
@@ -396,6 +419,8 @@ pub struct Evaluator {
     pending: Option<Batch>,
     chunks: u64,
     scenes: u64,
+    /// Scenes of the chunks evaluated so far (`scenes` less the pending ones).
+    evaluated: u64,
 }
 
 impl std::fmt::Debug for RowState {
@@ -484,6 +509,7 @@ impl Evaluator {
             pending: None,
             chunks: 0,
             scenes: 0,
+            evaluated: 0,
         })
     }
 
@@ -498,6 +524,16 @@ impl Evaluator {
 
     /// Adds scenes (with their `future`); full chunks are evaluated at once.
     pub fn add(&mut self, batch: &Batch) -> Result<()> {
+        self.add_with_progress(batch, &mut |_| {})
+    }
+
+    /// [`Evaluator::add`], calling `progress(evaluated)` (the scenes evaluated so far)
+    /// after each chunk it evaluates.
+    pub fn add_with_progress(
+        &mut self,
+        batch: &Batch,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<()> {
         batch.validate()?;
         if batch.history_len != self.history_len
             || batch.future_len != self.future_len
@@ -533,9 +569,11 @@ impl Evaluator {
                 return Ok(());
             }
             self.run_chunk(&merged)?;
+            progress(self.evaluated);
         }
         while n - start >= c {
             self.run_chunk(&slice_scenes(batch, start..start + c))?;
+            progress(self.evaluated);
             start += c;
         }
         if start < n {
@@ -607,6 +645,7 @@ impl Evaluator {
             }
         }
         self.chunks += 1;
+        self.evaluated += chunk.num_scenes() as u64;
         Ok(())
     }
 
@@ -1024,6 +1063,44 @@ mod tests {
             kind: BaselineKind::Cv,
             rate_hz: rate,
         }
+    }
+
+    #[test]
+    fn a_large_batch_is_predicted_a_piece_at_a_time_with_progress() {
+        let b = straight(2 * PREDICT_CHUNK + 10, 8, 5);
+        let mut calls = Vec::new();
+        let pred = cv(5.0)
+            .predict_with_progress(&b, 5, &mut |done, total| calls.push((done, total)))
+            .unwrap();
+        let n = b.num_scenes();
+        assert_eq!(
+            calls,
+            [(PREDICT_CHUNK, n), (2 * PREDICT_CHUNK, n), (n, n)],
+            "one call per piece"
+        );
+        // CV is exact on straight lines: every piece landed in its place.
+        assert_eq!(pred.len(), n * 5 * 2);
+        for (p, f) in pred.iter().zip(b.future.as_ref().unwrap()) {
+            assert!((p - f).abs() < 1e-4, "{p} vs {f}");
+        }
+    }
+
+    #[test]
+    fn the_evaluator_reports_each_chunk_it_evaluates() {
+        let opts = EvalOptions {
+            chunk_scenes: 4,
+            ..EvalOptions::paper(5, 5.0)
+        };
+        let mut e = Evaluator::new(opts, vec![cv(5.0)], 8, 5, 5.0).unwrap();
+        let mut seen = Vec::new();
+        e.add_with_progress(&straight(6, 8, 5), &mut |done| seen.push(done))
+            .unwrap();
+        e.add_with_progress(&straight(7, 8, 5), &mut |done| seen.push(done))
+            .unwrap();
+        // 13 scenes: chunks end at 4, 8 (2 pending + 2 new) and 12; one is pending.
+        assert_eq!(seen, [4, 8, 12]);
+        assert_eq!(e.scenes(), 13);
+        assert_eq!(e.finish().unwrap().scenes, 13);
     }
 
     #[test]
