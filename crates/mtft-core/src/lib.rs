@@ -13,8 +13,9 @@
 //!   `docs/model.md` describes each).
 //! * [`infer`]: the fast engine, the same forward pass on plain f32 buffers.
 //! * [`Mtft`]: the model users load; it checks inputs and picks the engine ([`Engine`]).
-//! * [`data`]: the log readers ([`data::readers`]), resampling, the scene builder, splits
-//!   and the missing-data protocol; [`batch`] the batch file.
+//! * [`data`]: the log readers ([`data::readers`]), resampling, the scene builder, splits,
+//!   the missing-data protocol and the preset logs call for ([`data::preset`]); [`batch`]
+//!   the batch file.
 //! * [`eval`]: the evaluation protocol and [`eval::metrics`]; [`baselines`]: the physics
 //!   baselines (also the models' optional prior).
 //! * [`output`]: CSV, JSON and MCAP (with Foxglove scenes) writers and the SVG plot.

@@ -28,7 +28,9 @@ use crate::weights::{self, LoadOptions};
 /// Vehicles per forward pass in [`Mtft::predict`] (batches are cut into chunks of about
 /// equal size, at most this plus one scene): large enough that the fixed cost of a pass
 /// (reading `enc_l3`, by far the largest weights) is spread over many vehicles, small
-/// enough that a pass's buffers stay near 45 MB.
+/// enough that a pass's buffers stay near 45 MB. (Callers with large inputs go through
+/// [`crate::eval::Predictor::predict`], which hands over pieces of
+/// [`crate::eval::PREDICT_CHUNK`] scenes and reports progress between them.)
 pub const PREDICT_CHUNK_ROWS: usize = 96;
 
 /// Which engine [`Mtft::predict`] runs.
