@@ -8,11 +8,12 @@ use anyhow::{bail, Context, Result};
 use mtft_core::data::scene::{self, FutureRule, PredictionTime, TargetRule};
 use mtft_core::data::{load, Recording};
 use mtft_core::output::plot::{self, PlotOptions};
-use mtft_core::output::{Predictions, Unit};
+use mtft_core::output::{self, Predictions, SceneMeta, Unit};
 use mtft_core::sniff::{self, Inputs};
-use mtft_core::{batch, eval, Batch};
+use mtft_core::{batch, Batch};
 
-use super::inputs::{self, ModelArgs, SceneArgs};
+use super::inputs::{self, SceneArgs};
+use super::ModelArgs;
 
 /// Forecast where vehicles drive next, from track logs or batch files.
 ///
@@ -180,17 +181,17 @@ pub fn run(args: Args) -> Result<()> {
             let mut batches = Vec::new();
             for f in &files {
                 let b = Batch::read(f)?;
-                if let Some(p) = b.preset() {
-                    let p = p.with_context(|| format!("reading {}", f.display()))?;
-                    let expected = resolved
-                        .predictors
-                        .iter()
-                        .find_map(|m| m.model())
-                        .map(|m| m.config().preset)
-                        .unwrap_or(preset);
-                    if !p.compatible(expected) {
-                        bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
-                    }
+                let expected = resolved
+                    .predictors
+                    .iter()
+                    .find_map(|m| m.model())
+                    .map(|m| m.config().preset)
+                    .unwrap_or(preset);
+                let other = b
+                    .incompatible_preset(expected)
+                    .with_context(|| format!("reading {}", f.display()))?;
+                if let Some(p) = other {
+                    bail!("{} was prepared for the {p} preset, but the weights are a {expected} model", f.display());
                 }
                 if b.history_len != l {
                     bail!(
@@ -208,7 +209,15 @@ pub fn run(args: Args) -> Result<()> {
             let batch = if batches.len() == 1 {
                 batches.pop().context("one batch")?
             } else {
-                concat_with_metadata(batches, &files)?
+                let mut metas = Vec::new();
+                for (b, f) in batches.iter().zip(&files) {
+                    metas.push(
+                        SceneMeta::of(b, &inputs::stem(f))
+                            .with_context(|| format!("reading {}", f.display()))?,
+                    );
+                }
+                output::concat_with_metadata(batches, &metas)
+                    .context("concatenating the batch files")?
             };
             Loaded {
                 summary: format!(
@@ -296,21 +305,13 @@ pub fn run(args: Args) -> Result<()> {
         args.quiet,
     );
     let mut outputs = Vec::with_capacity(resolved.predictors.len());
-    for p in &resolved.predictors {
+    for (i, p) in resolved.predictors.iter().enumerate() {
         bar.set_message(p.name().to_string());
-        let mut pred = Vec::with_capacity(b * future_len * 2);
-        let mut start = 0;
-        while start < b {
-            // Pieces of scenes, for the progress bar (a whole small batch in one go).
-            let end = (start + eval::PREDICT_CHUNK).min(b);
-            let piece = (end - start < b).then(|| eval::slice_scenes(&loaded.batch, start..end));
-            let out = p
-                .predict(piece.as_ref().unwrap_or(&loaded.batch), future_len)
-                .with_context(|| format!("predicting with `{}`", p.name()))?;
-            pred.extend(out);
-            bar.inc((end - start) as u64);
-            start = end;
-        }
+        let pred = p
+            .predict_with_progress(&loaded.batch, future_len, &mut |done, _| {
+                bar.set_position((i * b + done) as u64)
+            })
+            .with_context(|| format!("predicting with `{}`", p.name()))?;
         outputs.push((p.name().to_string(), pred));
     }
     bar.finish_and_clear();
@@ -428,47 +429,4 @@ fn check_paths(args: &Args, specs: &[inputs::ModelSpec]) -> Result<()> {
     let mut outs = vec![("--output", args.output.as_path())];
     outs.extend(args.plot.as_deref().map(|p| ("--plot", p)));
     inputs::check_outputs(&ins, &outs)
-}
-
-/// Concatenates batch files, keeping the per-scene metadata of each (which
-/// `Batch::concat` drops), so predictions map back to every file's frames.
-fn concat_with_metadata(batches: Vec<Batch>, files: &[PathBuf]) -> Result<Batch> {
-    use mtft_core::data::scene::keys;
-    use mtft_core::output::SceneMeta;
-    let mut metas = Vec::new();
-    for (b, f) in batches.iter().zip(files) {
-        metas.push(
-            SceneMeta::of(b, &inputs::stem(f))
-                .with_context(|| format!("reading {}", f.display()))?,
-        );
-    }
-    let mut out = Batch::concat(batches).context("concatenating the batch files")?;
-    let json = |v: serde_json::Value| v.to_string();
-    let cat = |f: &dyn Fn(&SceneMeta) -> serde_json::Value| {
-        json(serde_json::Value::Array(
-            metas
-                .iter()
-                .flat_map(|m| f(m).as_array().cloned().unwrap_or_default())
-                .collect(),
-        ))
-    };
-    out.metadata.insert(
-        keys::TARGET_IDS.into(),
-        cat(&|m| serde_json::json!(m.target_ids)),
-    );
-    out.metadata.insert(
-        keys::RECORDINGS.into(),
-        cat(&|m| serde_json::json!(m.recordings)),
-    );
-    out.metadata
-        .insert(keys::ROW_IDS.into(), cat(&|m| serde_json::json!(m.row_ids)));
-    out.metadata.insert(
-        keys::PREDICTION_TIMES.into(),
-        cat(&|m| serde_json::json!(m.prediction_times)),
-    );
-    out.metadata.insert(
-        keys::SCENE_FRAMES.into(),
-        cat(&|m| serde_json::json!(m.frames)),
-    );
-    Ok(out)
 }
