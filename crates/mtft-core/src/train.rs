@@ -96,6 +96,12 @@ pub struct TrainOptions {
     /// steps in the same time.
     #[serde(default)]
     pub freeze_encoder: bool,
+    /// The learning rate of the readout (`dec_l3`) is this multiple of the others' (1: as
+    /// in the release). Adam moves each weight by about the learning rate per step, and
+    /// the readout's inputs are of order 0.1, so from zero it takes on the order of a
+    /// thousand steps at 1e-3 before its output reaches the metres of a residual.
+    #[serde(default = "one")]
+    pub readout_lr_scale: f64,
 }
 
 fn one() -> f64 {
@@ -128,6 +134,7 @@ impl TrainOptions {
             lr_fan_in: false,
             zero_init_output: false,
             freeze_encoder: false,
+            readout_lr_scale: 1.0,
         }
     }
 
@@ -136,6 +143,12 @@ impl TrainOptions {
             return Err(Error::Config(
                 "batch size and --halve-every must be positive".into(),
             ));
+        }
+        if !(self.readout_lr_scale > 0.0 && self.readout_lr_scale.is_finite()) {
+            return Err(Error::Config(format!(
+                "--readout-lr-scale {} must be positive",
+                self.readout_lr_scale
+            )));
         }
         if !(self.embed_init_scale > 0.0 && self.embed_init_scale.is_finite())
             || !self.forget_bias.is_finite()
@@ -158,6 +171,21 @@ impl TrainOptions {
             )));
         }
         Ok(())
+    }
+
+    /// The multiple of the learning rate a weight of shape `dims` takes
+    /// ([`TrainOptions::lr_fan_in`], [`TrainOptions::readout_lr_scale`]).
+    pub fn lr_scale(&self, hidden: usize, name: &str, dims: &[usize]) -> f64 {
+        let fan_in = match dims {
+            &[_, inputs] if self.lr_fan_in && inputs > hidden => hidden as f64 / inputs as f64,
+            _ => 1.0,
+        };
+        let readout = if name.starts_with("dec_l3.") {
+            self.readout_lr_scale
+        } else {
+            1.0
+        };
+        fan_in * readout
     }
 
     /// Learning rate of a (0-based) epoch.
@@ -215,15 +243,14 @@ impl Adam {
     }
 
     /// One step with the gradient `grad(name)` of each weight (None: the weight gets
-    /// none, as the unused `enc_l5`, and stays as it is). With `fan_in_base = Some(D)` a
-    /// weight matrix with more than D inputs takes the learning rate times D / inputs
-    /// ([`TrainOptions::lr_fan_in`]).
+    /// none, as the unused `enc_l5`, and stays as it is), each at the learning rate times
+    /// `scale(name, dims)` ([`TrainOptions::lr_scale`]).
     fn update(
         &mut self,
         vars: &BTreeMap<String, Var>,
         grad: &mut dyn FnMut(&str, &Var) -> Result<Option<Vec<f32>>>,
         lr: f64,
-        fan_in_base: Option<usize>,
+        scale: &dyn Fn(&str, &[usize]) -> f64,
     ) -> Result<()> {
         self.step += 1;
         // torch's order of operations: m and v updated in place, then
@@ -235,11 +262,7 @@ impl Adam {
             let Some(g) = grad(name, var)? else {
                 continue;
             };
-            let scale = match (fan_in_base, var.dims()) {
-                (Some(base), &[_, inputs]) if inputs > base => base as f64 / inputs as f64,
-                _ => 1.0,
-            };
-            let step_size = (lr * scale / c1) as f32;
+            let step_size = (lr * scale(name, var.dims()) / c1) as f32;
             let c2_sqrt = c2_sqrt as f32;
             let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             let m = self.m.get_mut(name).expect("moments of every weight");
@@ -387,21 +410,21 @@ impl Trainer {
                 self.epoch + 1
             )));
         }
-        let base = self.options.lr_fan_in.then_some(self.config.hidden);
         let mut grad = |_: &str, var: &Var| -> Result<Option<Vec<f32>>> {
             Ok(match grads.get(var.as_tensor()) {
                 Some(g) => Some(g.flatten_all()?.to_vec1::<f32>()?),
                 None => None,
             })
         };
-        self.adam.update(&self.vars, &mut grad, lr, base)?;
+        let (options, hidden) = (&self.options, self.config.hidden);
+        let scale = |name: &str, dims: &[usize]| options.lr_scale(hidden, name, dims);
+        self.adam.update(&self.vars, &mut grad, lr, &scale)?;
         Ok(value)
     }
 
     /// One Adam step with given gradients by tensor name (a weight not named stays as it
     /// is), for checks against other implementations of the optimiser.
     pub fn apply_gradients(&mut self, grads: &HashMap<String, Vec<f32>>, lr: f64) -> Result<()> {
-        let base = self.options.lr_fan_in.then_some(self.config.hidden);
         let mut grad = |name: &str, var: &Var| -> Result<Option<Vec<f32>>> {
             match grads.get(name) {
                 Some(g) if g.len() != var.elem_count() => Err(Error::Input(format!(
@@ -412,7 +435,9 @@ impl Trainer {
                 g => Ok(g.cloned()),
             }
         };
-        self.adam.update(&self.vars, &mut grad, lr, base)
+        let (options, hidden) = (&self.options, self.config.hidden);
+        let scale = |name: &str, dims: &[usize]| options.lr_scale(hidden, name, dims);
+        self.adam.update(&self.vars, &mut grad, lr, &scale)
     }
 
     /// The training loss of a batch as given and its gradient with respect to every

@@ -83,6 +83,7 @@ fn options(seed: u64) -> TrainOptions {
         lr_fan_in: false,
         zero_init_output: false,
         freeze_encoder: false,
+        readout_lr_scale: 1.0,
     }
 }
 
@@ -319,8 +320,10 @@ fn the_cpu_budget_options_change_the_start_and_the_steps_as_documented() {
     // Adam's first step moves every weight with a gradient by exactly the learning rate;
     // with lr_fan_in a matrix of more than D inputs moves by lr * D / inputs. (Not
     // combined with zero_init_output here: its first step moves dec_l3 alone.)
+    // The readout's own multiple comes on top.
     let mut opts = options(8);
     opts.lr_fan_in = true;
+    opts.readout_lr_scale = 20.0;
     opts.batch_size = 8;
     let mut trainer = Trainer::new(&config, opts).unwrap();
     // Copies: the trainer's tensors are its variables, which a step updates in place.
@@ -349,6 +352,10 @@ fn the_cpu_budget_options_change_the_start_and_the_steps_as_documented() {
         moved("enc_l3.weight")
     );
     assert!((moved("TempEL.enc_self_attn.W_Q.weight") - lr).abs() < 1e-3 * lr);
+    for readout in ["dec_l3.weight", "dec_l3.bias"] {
+        assert!((moved(readout) - 20.0 * lr).abs() < 2e-2 * lr, "{readout}: {}", moved(readout));
+    }
+    assert!((moved("dec_l2.weight") - lr).abs() < 1e-3 * lr);
 }
 
 #[test]

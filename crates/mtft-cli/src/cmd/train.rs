@@ -128,6 +128,11 @@ pub struct Args {
     /// the steps.
     #[arg(long, requires = "init", conflicts_with = "resume")]
     pub freeze_encoder: bool,
+    /// Learning rate of the readout (dec_l3) as a multiple of --lr. Not in the release:
+    /// from --zero-init-output, Adam takes about a thousand steps at 1e-3 before the
+    /// readout's output reaches the metres of a residual; 10-30 shortens that.
+    #[arg(long, value_name = "X", default_value_t = 1.0)]
+    pub readout_lr_scale: f64,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -328,6 +333,7 @@ pub fn run(args: Args) -> Result<()> {
             options.lr_fan_in = args.lr_fan_in;
             options.zero_init_output = args.zero_init_output;
             options.freeze_encoder = args.freeze_encoder;
+            options.readout_lr_scale = args.readout_lr_scale;
             match init {
                 Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
                 None => Trainer::new(&config, options)?,
