@@ -1,0 +1,130 @@
+"""How much of the Kalman filter's error can the target's own history explain?
+
+A probe, not a model that ships: a one-hidden-layer MLP (PyTorch) that sees only the
+target's history (heading-aligned, masked) and kf-ca's path, trained to predict the
+residual truth - kf-ca. If it beats kf-ca on the validation scenes, the signal is in the
+data, and a network that does not is limited by its training (steps, architecture), not
+by the data. kf-ca is the independent NumPy filter of fixtures/reference/.
+
+    mtft prepare DEST/argoverse1 --preset argoverse -o av/
+    python3 scripts/target_mlp_probe.py av/train.safetensors av/val.safetensors
+
+Each training scene is used as built, with a random share of its steps hidden, and with
+its last 1-10 steps hidden; validation as built and with its last 5 steps hidden. A hidden
+copy is re-centred on its target's last observed position (the truth moves with it), as
+`mtft eval --origin last-observed` does. Prints ADE/FDE (m) over the 3 s future.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "reference"))
+from make_baseline_case import kalman  # noqa: E402
+
+T = 30
+
+
+def targets(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    d = load_file(path)
+    starts = np.concatenate([[0], np.cumsum(d["scene_sizes"])[:-1]])
+    return d["history"][starts].astype(np.float64), d["observed"][starts].copy(), d["future"].astype(np.float64)
+
+
+def hidden_copy(h, o, f, keep):
+    """The copy with `keep` as its mask, re-centred on its last observed position."""
+    seen = np.flatnonzero(keep)
+    origin = h[seen[-1]].copy()
+    return h - origin, keep, f - origin
+
+
+def heading(h, o):
+    seen = np.flatnonzero(o)
+    last = h[seen[-1]]
+    for i in seen[:-1][::-1]:
+        if np.hypot(*(last - h[i])) >= 1.0:
+            d = last - h[i]
+            return d / np.hypot(*d)
+    return np.array([1.0, 0.0])
+
+
+def features(copies):
+    X, Y, K = [], [], []
+    for h, o, f in copies:
+        c, s = heading(h, o)
+        rot = np.array([[c, s], [-s, c]])  # turns the heading onto +x
+        ha, fa = h @ rot.T, f @ rot.T
+        k = kalman(ha, o, T, 3)
+        X.append(np.concatenate([(ha * o[:, None]).ravel(), o, k.ravel()]))
+        Y.append((fa - k).ravel())
+        K.append(k)
+    return np.array(X, np.float32), np.array(Y, np.float32)
+
+
+def augment(h, o, f, rng):
+    L = len(o)
+    out = [(h, o, f)]
+    keep = o.copy()
+    keep[rng.random(L) < rng.uniform(0, 0.9)] = 0
+    if keep.any():
+        out.append(hidden_copy(h, o, f, keep))
+    keep = o.copy()
+    keep[L - rng.integers(1, 11):] = 0
+    if keep.sum() >= 1:
+        out.append(hidden_copy(h, o, f, keep))
+    return out
+
+
+def scores(residual):
+    r = residual.reshape(len(residual), T, 2)
+    return np.linalg.norm(r, axis=2).mean(), np.linalg.norm(r[:, -1], axis=1).mean()
+
+
+def main() -> None:
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    th, to, tf = targets(sys.argv[1])
+    train = [c for h, o, f in zip(th, to, tf) for c in augment(h, o, f, rng)]
+    vh, vo, vf = targets(sys.argv[2])
+    val = {"as observed": list(zip(vh, vo, vf)), "last 5 steps missing": []}
+    for h, o, f in zip(vh, vo, vf):
+        keep = o.copy()
+        keep[-5:] = 0
+        if keep.any():
+            val["last 5 steps missing"].append(hidden_copy(h, o, f, keep))
+    Xt, Yt = features(train)
+    mu, sd = Xt.mean(0), Xt.std(0) + 1e-3
+    Xt, Yt = torch.tensor((Xt - mu) / sd), torch.tensor(Yt)
+    net = torch.nn.Sequential(torch.nn.Linear(Xt.shape[1], 128), torch.nn.ReLU(),
+                              torch.nn.Dropout(0.3), torch.nn.Linear(128, 2 * T))
+    torch.nn.init.zeros_(net[-1].weight)
+    torch.nn.init.zeros_(net[-1].bias)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    for _ in range(150):
+        net.train()
+        perm = torch.randperm(len(Xt))
+        for i in range(0, len(Xt), 64):
+            b = perm[i:i + 64]
+            loss = (Yt[b] - net(Xt[b])).view(-1, T, 2).norm(dim=2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    net.eval()
+    print(f"training copies: {len(Xt)} from {len(th)} scenes")
+    for name, copies in val.items():
+        Xv, Yv = features(copies)
+        with torch.no_grad():
+            fit = net(torch.tensor((Xv - mu) / sd)).numpy()
+        (ka, kf), (ma, mf) = scores(Yv), scores(Yv - fit)
+        print(f"{name} ({len(copies)}): kf-ca ADE {ka:.3f} FDE {kf:.3f}; "
+              f"probe ADE {ma:.3f} FDE {mf:.3f} ({100 * (ma / ka - 1):+.1f} %, {100 * (mf / kf - 1):+.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
