@@ -158,6 +158,13 @@ pub struct Config {
     /// instead of from nothing. None for the authors' checkpoints.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior: Option<BaselineKind>,
+    /// The target's own history (positions, mask) and the prior's path reach the
+    /// decoder directly: a linear layer on them, standardised by fixed statistics of the
+    /// training data, is added to `v_tar` ([`crate::model::skip`]). Ours, not the
+    /// release's: a small network learns from exactly these inputs in a few thousand
+    /// steps what the full encoder has not yet learnt on a CPU budget.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub history_skip: bool,
 }
 
 impl Config {
@@ -179,6 +186,7 @@ impl Config {
             dropout,
             align_heading: false,
             prior: None,
+            history_skip: false,
         }
     }
 
@@ -195,6 +203,17 @@ impl Config {
     pub fn with_prior(mut self, prior: Option<BaselineKind>) -> Self {
         self.prior = prior;
         self
+    }
+
+    pub fn with_history_skip(mut self, skip: bool) -> Self {
+        self.history_skip = skip;
+        self
+    }
+
+    /// Inputs of the history skip: the target's L positions (x, y) and L mask values,
+    /// then the prior's T positions when the config has a prior.
+    pub fn skip_inputs(&self) -> usize {
+        3 * self.history_len + if self.prior.is_some() { 2 * self.future_len } else { 0 }
     }
 
     /// A reduced hidden size, for small test fixtures (the released model uses 128).
@@ -286,6 +305,15 @@ impl Config {
                 ("dec_LT.bias_hh".to_string(), vec![4 * d]),
             ],
         );
+        if self.history_skip {
+            let f = self.skip_inputs();
+            out.extend([
+                ("dec_skip.weight".to_string(), vec![d, f]),
+                ("dec_skip.bias".to_string(), vec![d]),
+                ("dec_skip.input_mean".to_string(), vec![f]),
+                ("dec_skip.input_std".to_string(), vec![f]),
+            ]);
+        }
         out
     }
 

@@ -55,7 +55,9 @@ impl Mtft {
     /// weights also get the fast engine.
     pub fn new(vb: VarBuilder, config: &Config) -> Result<Self> {
         let graph = Graph::new(vb.clone(), config)?;
-        let engine = if graph.dtype() == DType::F32 && graph.is_frozen() {
+        // The fast engine has no history skip yet: such a model runs on the graph.
+        let fast = graph.dtype() == DType::F32 && graph.is_frozen() && !config.history_skip;
+        let engine = if fast {
             Engine::Fast(Arc::new(Plan::new(&vb, config)?))
         } else {
             Engine::Graph

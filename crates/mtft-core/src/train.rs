@@ -108,6 +108,13 @@ fn one() -> f64 {
     1.0
 }
 
+/// Scenes [`Trainer::set_skip_statistics`] reads (the first of the data).
+const SKIP_STATISTICS_SCENES: usize = 8192;
+
+/// The smallest standard deviation of a skip input: 1 cm, or a mask value seen 1 in 10,000
+/// times.
+const SKIP_STD_FLOOR: f32 = 0.01;
+
 /// The decoder's weights: those [`TrainOptions::freeze_encoder`] trains.
 pub fn is_decoder(name: &str) -> bool {
     name.starts_with("dec_")
@@ -365,6 +372,39 @@ impl Trainer {
             history: Vec::new(),
             best_val_loss: None,
         })
+    }
+
+    /// Sets the history skip's fixed statistics (`dec_skip.input_mean`, `input_std`;
+    /// [`Config::history_skip`]) from `data` as training sees it: the scenes hidden with
+    /// the training's rule (from their own seed), re-centred and aligned. Without the
+    /// skip, nothing to do.
+    pub fn set_skip_statistics(&mut self, data: &Batch) -> Result<()> {
+        if !self.config.history_skip {
+            return Ok(());
+        }
+        self.check_data(data, "training")?;
+        let mut rng = SplitMix64::named(self.options.seed, "skip statistics");
+        let ranges = data.scene_ranges();
+        let scenes: Vec<usize> = (0..data.num_scenes().min(SKIP_STATISTICS_SCENES)).collect();
+        let mut sub = gather(data, &ranges, &scenes);
+        hide_target_steps(&mut sub, &self.options, &mut rng)?;
+        if self.config.align_heading {
+            align_scenes(&mut sub);
+        }
+        let inputs = self
+            .model
+            .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+        let features = inputs
+            .skip
+            .expect("a model with the history skip has its inputs")
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let f = self.config.skip_inputs();
+        let (mean, std) = crate::model::skip::statistics(&features, f, SKIP_STD_FLOOR);
+        for (name, values) in [("dec_skip.input_mean", mean), ("dec_skip.input_std", std)] {
+            self.vars[name].set(&Tensor::from_vec(values, f, &Device::Cpu)?)?;
+        }
+        Ok(())
     }
 
     pub fn model(&self) -> &Mtft {

@@ -341,6 +341,9 @@ pub fn init(config: &Config, seed: u64) -> Result<HashMap<String, Tensor>> {
         let count: usize = shape.iter().product();
         let values: Vec<f32> = if name.contains("layer_norm") {
             vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; count]
+        } else if let Some(stat) = name.strip_prefix("dec_skip.input_") {
+            // Until the training data's statistics are set: inputs as they are.
+            vec![if stat == "std" { 1.0 } else { 0.0 }; count]
         } else {
             let fan_in = if name.starts_with("dec_LT.") {
                 config.hidden

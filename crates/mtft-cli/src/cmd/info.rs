@@ -85,6 +85,12 @@ pub fn run(args: Args) -> Result<()> {
             "predicts the residual to the {prior} baseline's path of the target (prior)"
         )?;
     }
+    if config.history_skip {
+        writeln!(
+            out,
+            "the target's own history reaches the decoder through dec_skip (history_skip)"
+        )?;
+    }
     if let Some(summary) = training_summary(path) {
         writeln!(out, "{summary}")?;
     }

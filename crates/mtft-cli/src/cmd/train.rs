@@ -133,6 +133,12 @@ pub struct Args {
     /// readout's output reaches the metres of a residual; 10-30 shortens that.
     #[arg(long, value_name = "X", default_value_t = 1.0)]
     pub readout_lr_scale: f64,
+    /// The target's own history and the prior's path reach the decoder directly: a
+    /// linear layer on them (standardised by statistics of the training data) is added
+    /// to v_tar. Not in the release; recorded in the model's config. With --init the
+    /// file's network is kept and the new layer added.
+    #[arg(long, conflicts_with = "resume")]
+    pub history_skip: bool,
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -304,6 +310,11 @@ pub fn run(args: Args) -> Result<()> {
                             tensors.insert(name.to_string(), zeros);
                         }
                     }
+                    if args.history_skip && !config.history_skip {
+                        config.history_skip = true;
+                        let fresh = mtft_core::weights::init(&config, args.seed)?;
+                        tensors.extend(fresh.into_iter().filter(|(k, _)| k.starts_with("dec_skip")));
+                    }
                     (config, Some(tensors))
                 }
                 None => (
@@ -311,7 +322,8 @@ pub fn run(args: Args) -> Result<()> {
                         .with_variant(args.variant)
                         .with_hidden(args.hidden)
                         .with_align_heading(args.align_heading)
-                        .with_prior(args.prior),
+                        .with_prior(args.prior)
+                        .with_history_skip(args.history_skip),
                     None,
                 ),
             };
@@ -334,10 +346,14 @@ pub fn run(args: Args) -> Result<()> {
             options.zero_init_output = args.zero_init_output;
             options.freeze_encoder = args.freeze_encoder;
             options.readout_lr_scale = args.readout_lr_scale;
-            match init {
+            let mut trainer = match init {
                 Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
                 None => Trainer::new(&config, options)?,
+            };
+            if args.history_skip {
+                trainer.set_skip_statistics(&train)?;
             }
+            trainer
         }
     };
     let epochs = trainer.options.epochs;

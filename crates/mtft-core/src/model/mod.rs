@@ -20,6 +20,7 @@ pub mod heading;
 pub mod interaction;
 pub mod masks;
 pub mod nn;
+pub mod skip;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
@@ -47,6 +48,8 @@ pub struct Inputs {
     /// The physics prior's path of each target, `[B, T, 2]`, when the config has one
     /// ([`Config::prior`]): the decoder's output is added to it.
     pub prior: Option<Tensor>,
+    /// The history skip's inputs `[B, F]` when the config has it ([`skip::features`]).
+    pub skip: Option<Tensor>,
 }
 
 /// The forward pass's outputs.
@@ -77,6 +80,7 @@ pub struct Graph {
     temporal_head: TemporalHead,
     interaction: Interaction,
     decoder: Decoder,
+    skip: Option<skip::HistorySkip>,
 }
 
 impl Graph {
@@ -103,6 +107,10 @@ impl Graph {
             },
             temporal_head: TemporalHead::new(vb.clone(), config.temporal_rows(), d)?,
             interaction: Interaction::new(vb.clone(), d, h)?,
+            skip: match config.history_skip {
+                true => Some(skip::HistorySkip::new(vb.clone(), config.skip_inputs(), d)?),
+                false => None,
+            },
             decoder: Decoder::new(vb, d, t, config.dropout)?,
             config: config.clone(),
             device,
@@ -132,6 +140,14 @@ impl Graph {
         let n = filled.len() / (2 * l);
         let mut masks = BatchMasks::new(&self.scale_mask, observed, h, l, &self.device)?;
         masks.continuity = masks.continuity.to_dtype(self.dtype)?;
+        let skip = match self.config.history_skip {
+            true => {
+                let f = skip::features(&filled, observed, scene_sizes, l, prior.as_deref());
+                let shape = (scene_sizes.len(), self.config.skip_inputs());
+                Some(Tensor::from_vec(f, shape, &self.device)?.to_dtype(self.dtype)?)
+            }
+            false => None,
+        };
         let prior = match prior {
             Some(path) => {
                 let shape = (scene_sizes.len(), self.config.future_len, 2);
@@ -144,6 +160,7 @@ impl Graph {
             masks,
             scenes: SceneIndex::new(scene_sizes, &self.device)?,
             prior,
+            skip,
         })
     }
 
@@ -170,7 +187,10 @@ impl Graph {
         } else {
             self.temporal(history, &masks.observation, &masks.continuity)?
         };
-        let v_tar = self.interaction.forward(&e_temp, &inputs.scenes)?;
+        let mut v_tar = self.interaction.forward(&e_temp, &inputs.scenes)?;
+        if let (Some(layer), Some(features)) = (&self.skip, &inputs.skip) {
+            v_tar = layer.forward(&v_tar, features)?;
+        }
         let mut prediction = self.decoder.forward(&v_tar, mode)?;
         if let Some(prior) = &inputs.prior {
             prediction = (prediction + prior)?;
