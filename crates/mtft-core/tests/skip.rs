@@ -50,6 +50,19 @@ fn values(t: &Tensor) -> Vec<f32> {
 }
 
 #[test]
+fn the_skip_is_absent_from_the_releases_config_and_tensors() {
+    let released = Config::preset(Preset::Argoverse);
+    let json = serde_json::to_value(&released).unwrap();
+    assert!(json.get("history_skip").is_none(), "{json}");
+    assert!(released.tensor_shapes().iter().all(|(n, _)| !n.starts_with("dec_skip")));
+    let ours = released.clone().with_history_skip(true);
+    let back: Config = serde_json::from_str(&serde_json::to_string(&ours).unwrap()).unwrap();
+    assert!(back.history_skip);
+    let skip_tensors = ours.tensor_shapes().len() - released.tensor_shapes().len();
+    assert_eq!(skip_tensors, 4);
+}
+
+#[test]
 fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
     let base = Config::preset(Preset::Argoverse).with_prior(Some(BaselineKind::KfCa));
     let config = base.clone().with_history_skip(true);
