@@ -25,7 +25,7 @@ use crate::model::heading;
 use crate::model::nn::Mode;
 use crate::rng::SplitMix64;
 use crate::weights::{self, Storage};
-use crate::Mtft;
+use crate::{Inputs, Mtft};
 
 /// The loss of each preset (the presets' table in `docs/model.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -386,14 +386,7 @@ impl Trainer {
         let mut rng = SplitMix64::named(self.options.seed, "skip statistics");
         let ranges = data.scene_ranges();
         let scenes: Vec<usize> = (0..data.num_scenes().min(SKIP_STATISTICS_SCENES)).collect();
-        let mut sub = gather(data, &ranges, &scenes);
-        hide_target_steps(&mut sub, &self.options, &mut rng)?;
-        if self.config.align_heading {
-            align_scenes(&mut sub);
-        }
-        let inputs = self
-            .model
-            .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+        let (_, inputs) = self.as_seen(data, &ranges, &scenes, &mut rng)?;
         let features = inputs
             .skip
             .expect("a model with the history skip has its inputs")
@@ -405,6 +398,27 @@ impl Trainer {
             self.vars[name].set(&Tensor::from_vec(values, f, &Device::Cpu)?)?;
         }
         Ok(())
+    }
+
+    /// The `chosen` scenes of `data` as training sees them, without rotation: hidden by
+    /// the training's rule (drawing from `rng`), re-centred, aligned; and the model's
+    /// inputs for them.
+    fn as_seen(
+        &self,
+        data: &Batch,
+        ranges: &[std::ops::Range<usize>],
+        chosen: &[usize],
+        rng: &mut SplitMix64,
+    ) -> Result<(Batch, Inputs)> {
+        let mut sub = gather(data, ranges, chosen);
+        hide_target_steps(&mut sub, &self.options, rng)?;
+        if self.config.align_heading {
+            align_scenes(&mut sub);
+        }
+        let inputs = self
+            .model
+            .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+        Ok((sub, inputs))
     }
 
     pub fn model(&self) -> &Mtft {
@@ -536,14 +550,7 @@ impl Trainer {
         let (mut ade_count, mut fde_count) = (0usize, 0usize);
         let t = self.config.future_len;
         for chunk in order.chunks(self.options.batch_size) {
-            let mut sub = gather(data, &ranges, chunk);
-            hide_target_steps(&mut sub, &self.options, &mut rng)?;
-            if self.config.align_heading {
-                align_scenes(&mut sub);
-            }
-            let inputs = self
-                .model
-                .inputs(&sub.history, &sub.observed, &sub.scene_sizes)?;
+            let (sub, inputs) = self.as_seen(data, &ranges, chunk, &mut rng)?;
             let out = self.model.forward(&inputs, &mut Mode::Eval)?;
             loss_sum += f64::from(
                 batch_loss(self.options.loss, &out.prediction, &sub)?.to_scalar::<f32>()?,
