@@ -396,15 +396,28 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
     assert!(moved.iter().all(|n| n.starts_with("dec_")), "{moved:?}");
     // The history skip: added to a file's network, recorded, and predicting.
     let skip = d("s.safetensors");
-    let mut args = vec!["train", "--train", &all, "--val", &all, "-q", "--history-skip"];
+    let mut args = vec![
+        "train",
+        "--train",
+        &all,
+        "--val",
+        &all,
+        "-q",
+        "--history-skip",
+    ];
     args.extend(["--init", init.as_str(), "-o", skip.as_str()]);
     args.extend(frozen);
     ok(mtft(&args));
     let info = ok(mtft(&["info", "--weights", &skip]));
     let text = String::from_utf8_lossy(&info.stdout);
-    assert!(text.contains("(history_skip)") && text.contains("dec_skip.input_std"), "{text}");
+    assert!(
+        text.contains("(history_skip)") && text.contains("dec_skip.input_std"),
+        "{text}"
+    );
     let csv = d("s.csv");
-    ok(mtft(&["predict", "-i", &all, "-w", &skip, "-o", &csv, "-q"]));
+    ok(mtft(&[
+        "predict", "-i", &all, "-w", &skip, "-o", &csv, "-q",
+    ]));
     assert!(std::fs::read_to_string(&csv).unwrap().lines().count() > 30);
     // eval needs the whole truth.
     let o = mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]);

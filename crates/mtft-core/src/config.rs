@@ -213,7 +213,12 @@ impl Config {
     /// Inputs of the history skip: the target's L positions (x, y) and L mask values,
     /// then the prior's T positions when the config has a prior.
     pub fn skip_inputs(&self) -> usize {
-        3 * self.history_len + if self.prior.is_some() { 2 * self.future_len } else { 0 }
+        3 * self.history_len
+            + if self.prior.is_some() {
+                2 * self.future_len
+            } else {
+                0
+            }
     }
 
     /// A reduced hidden size, for small test fixtures (the released model uses 128).

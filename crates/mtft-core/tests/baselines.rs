@@ -23,13 +23,24 @@ fn the_baselines_predict_as_the_numpy_reference() {
         (BaselineKind::KfCv, "expected_kf_cv"),
         (BaselineKind::KfCa, "expected_kf_ca"),
     ] {
-        let expected = tensors[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let expected = tensors[name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let got = kind.build().predict_targets(&case, 10.0, 30).unwrap();
         let d = max_abs_diff(&got, &expected);
-        println!("{name}: max |diff| {d:.2e} m over {} targets", case.num_scenes());
+        println!(
+            "{name}: max |diff| {d:.2e} m over {} targets",
+            case.num_scenes()
+        );
         assert!(d < 1e-4, "{name}: {d}");
         // The filters differ from each other by metres somewhere: the case tells them apart.
-        let cv = tensors["expected_cv"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let cv = tensors["expected_cv"]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         if kind != BaselineKind::Cv {
             assert!(max_abs_diff(&got, &cv) > 1.0);
         }

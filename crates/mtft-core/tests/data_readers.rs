@@ -134,7 +134,11 @@ fn a_skipped_highd_meta_row_is_counted_with_the_tracks_rows() {
     }
     // Vehicle 2's driving direction is damaged.
     let meta = std::fs::read_to_string(logs().join("highd/01_tracksMeta.csv")).unwrap();
-    let damaged = meta.replacen("\n2,4.5,2.0,1,300,300,Car,2,", "\n2,4.5,2.0,1,300,300,Car,9,", 1);
+    let damaged = meta.replacen(
+        "\n2,4.5,2.0,1,300,300,Car,2,",
+        "\n2,4.5,2.0,1,300,300,Car,9,",
+        1,
+    );
     assert_ne!(damaged, meta);
     std::fs::write(dir.path().join("01_tracksMeta.csv"), damaged).unwrap();
     let tracks = dir.path().join("01_tracks.csv");

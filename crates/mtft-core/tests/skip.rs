@@ -37,7 +37,10 @@ fn scenes(l: usize, t: usize, sizes: &[usize], seed: u64) -> Batch {
             }
             if row == 0 {
                 for j in 1..=t {
-                    b.future.as_mut().unwrap().extend([(vx * j as f64) as f32, (vy * j as f64) as f32]);
+                    b.future
+                        .as_mut()
+                        .unwrap()
+                        .extend([(vx * j as f64) as f32, (vy * j as f64) as f32]);
                 }
             }
         }
@@ -54,7 +57,10 @@ fn the_skip_is_absent_from_the_releases_config_and_tensors() {
     let released = Config::preset(Preset::Argoverse);
     let json = serde_json::to_value(&released).unwrap();
     assert!(json.get("history_skip").is_none(), "{json}");
-    assert!(released.tensor_shapes().iter().all(|(n, _)| !n.starts_with("dec_skip")));
+    assert!(released
+        .tensor_shapes()
+        .iter()
+        .all(|(n, _)| !n.starts_with("dec_skip")));
     let ours = released.clone().with_history_skip(true);
     let back: Config = serde_json::from_str(&serde_json::to_string(&ours).unwrap()).unwrap();
     assert!(back.history_skip);
@@ -66,7 +72,12 @@ fn the_skip_is_absent_from_the_releases_config_and_tensors() {
 fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
     let base = Config::preset(Preset::Argoverse).with_prior(Some(BaselineKind::KfCa));
     let config = base.clone().with_history_skip(true);
-    let (l, t, d, f) = (base.history_len, base.future_len, base.hidden, config.skip_inputs());
+    let (l, t, d, f) = (
+        base.history_len,
+        base.future_len,
+        base.hidden,
+        config.skip_inputs(),
+    );
     assert_eq!(f, 3 * l + 2 * t);
     // The fixture's weights of the network, the skip's own from the trainer's init.
     let mut weights = fixture_weights(&base, 3);
@@ -77,18 +88,36 @@ fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
     }
     let mean: Vec<f32> = (0..f).map(|j| (j as f32 * 0.7).sin()).collect();
     let std: Vec<f32> = (0..f).map(|j| 1.0 + (j % 3) as f32).collect();
-    weights.insert("dec_skip.input_mean".into(), Tensor::new(mean.as_slice(), &Device::Cpu).unwrap());
-    weights.insert("dec_skip.input_std".into(), Tensor::new(std.as_slice(), &Device::Cpu).unwrap());
-    let (w, bias) = (values(&weights["dec_skip.weight"]), values(&weights["dec_skip.bias"]));
+    weights.insert(
+        "dec_skip.input_mean".into(),
+        Tensor::new(mean.as_slice(), &Device::Cpu).unwrap(),
+    );
+    weights.insert(
+        "dec_skip.input_std".into(),
+        Tensor::new(std.as_slice(), &Device::Cpu).unwrap(),
+    );
+    let (w, bias) = (
+        values(&weights["dec_skip.weight"]),
+        values(&weights["dec_skip.bias"]),
+    );
     let build = |c: &Config| {
-        Mtft::new(VarBuilder::from_tensors(weights.clone(), DType::F32, &Device::Cpu), c).unwrap()
+        Mtft::new(
+            VarBuilder::from_tensors(weights.clone(), DType::F32, &Device::Cpu),
+            c,
+        )
+        .unwrap()
     };
     let (plain, skipped) = (build(&base), build(&config));
     assert!(plain.plan().is_some());
-    assert!(skipped.plan().is_none(), "the fast engine has no skip: the graph runs");
+    assert!(
+        skipped.plan().is_none(),
+        "the fast engine has no skip: the graph runs"
+    );
     let data = scenes(l, t, &[3, 2, 4], 5);
     let v_tar = |m: &Mtft| {
-        let inputs = m.inputs(&data.history, &data.observed, &data.scene_sizes).unwrap();
+        let inputs = m
+            .inputs(&data.history, &data.observed, &data.scene_sizes)
+            .unwrap();
         values(&m.forward(&inputs, &mut Mode::Eval).unwrap().v_tar)
     };
     let (v0, v1) = (v_tar(&plain), v_tar(&skipped));
@@ -112,17 +141,27 @@ fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
     let mut row = 0;
     for (s, &size) in data.scene_sizes.iter().enumerate() {
         let mut x: Vec<f32> = filled[row * l * 2..(row + 1) * l * 2].to_vec();
-        x.extend(data.observed[row * l..(row + 1) * l].iter().map(|&o| f32::from(o)));
+        x.extend(
+            data.observed[row * l..(row + 1) * l]
+                .iter()
+                .map(|&o| f32::from(o)),
+        );
         x.extend_from_slice(&kf[s * t * 2..(s + 1) * t * 2]);
         for k in 0..d {
             let added: f32 = bias[k]
-                + (0..f).map(|j| w[k * f + j] * (x[j] - mean[j]) / std[j]).sum::<f32>();
+                + (0..f)
+                    .map(|j| w[k * f + j] * (x[j] - mean[j]) / std[j])
+                    .sum::<f32>();
             worst = worst.max((v1[s * d + k] - v0[s * d + k] - added).abs());
         }
         row += size;
     }
     assert!(worst < 1e-3, "{worst}");
-    let moved = v0.iter().zip(&v1).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let moved = v0
+        .iter()
+        .zip(&v1)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
     assert!(moved > 0.1, "the skip changes v_tar: {moved}");
 }
 
@@ -163,7 +202,13 @@ fn the_statistics_are_the_training_datas_and_the_model_saves_and_loads() {
         .collect();
     let x0: Vec<f64> = starts
         .iter()
-        .map(|&r| if data.observed[r * l] != 0 { f64::from(data.history[r * l * 2]) } else { 0.0 })
+        .map(|&r| {
+            if data.observed[r * l] != 0 {
+                f64::from(data.history[r * l * 2])
+            } else {
+                0.0
+            }
+        })
         .collect();
     let m = x0.iter().sum::<f64>() / 6.0;
     let s = (x0.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / 6.0).sqrt();

@@ -101,6 +101,8 @@ fn a_frozen_encoder_keeps_its_weights_while_the_decoder_learns() {
     let start_values: HashMap<String, Vec<f32>> =
         start.iter().map(|(k, t)| (k.clone(), values(t))).collect();
     let mut trainer = Trainer::from_tensors(&config, opts, start).unwrap();
+    // The decoder is trained: predictions follow it on the graph, not a frozen copy.
+    assert!(trainer.model().plan().is_none());
     let before = trainer.evaluate(&data, 0).unwrap();
     for _ in 0..10 {
         trainer.train_epoch(&data, &mut |_, _, _| {}).unwrap();
@@ -353,7 +355,11 @@ fn the_cpu_budget_options_change_the_start_and_the_steps_as_documented() {
     );
     assert!((moved("TempEL.enc_self_attn.W_Q.weight") - lr).abs() < 1e-3 * lr);
     for readout in ["dec_l3.weight", "dec_l3.bias"] {
-        assert!((moved(readout) - 20.0 * lr).abs() < 2e-2 * lr, "{readout}: {}", moved(readout));
+        assert!(
+            (moved(readout) - 20.0 * lr).abs() < 2e-2 * lr,
+            "{readout}: {}",
+            moved(readout)
+        );
     }
     assert!((moved("dec_l2.weight") - lr).abs() < 1e-3 * lr);
 }

@@ -122,8 +122,8 @@ pub struct Args {
     /// counted twice) the file's network is kept and learns the residual from there.
     #[arg(long, value_name = "BASELINE", conflicts_with = "resume")]
     pub prior: Option<BaselineKind>,
-    /// Train the decoder only (dec_*: its LSTM and MLP), keeping every other weight as
-    /// --init gives it. Not in the release: a step then skips the encoder's backward
+    /// Train the decoder only (dec_*: its LSTM, its MLP and the history skip), keeping
+    /// every other weight as --init gives it. Not in the release: a step then skips the encoder's backward
     /// pass, so a new readout, such as the residual to --prior, gets about three times
     /// the steps.
     #[arg(long, requires = "init", conflicts_with = "resume")]
@@ -313,7 +313,8 @@ pub fn run(args: Args) -> Result<()> {
                     if args.history_skip && !config.history_skip {
                         config.history_skip = true;
                         let fresh = mtft_core::weights::init(&config, args.seed)?;
-                        tensors.extend(fresh.into_iter().filter(|(k, _)| k.starts_with("dec_skip")));
+                        tensors
+                            .extend(fresh.into_iter().filter(|(k, _)| k.starts_with("dec_skip")));
                     }
                     (config, Some(tensors))
                 }

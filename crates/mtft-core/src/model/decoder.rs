@@ -66,6 +66,11 @@ impl Decoder {
         })
     }
 
+    /// Whether the weights are constants (the readout stands for all of them).
+    pub fn is_frozen(&self) -> bool {
+        self.dec_l3.is_frozen()
+    }
+
     /// `v_tar [B, D]` -> positions `[B, T, 2]`.
     pub fn forward(&self, v_tar: &Tensor, mode: &mut Mode) -> Result<Tensor> {
         let (mut h, mut c) = (v_tar.clone(), v_tar.clone());

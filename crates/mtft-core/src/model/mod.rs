@@ -120,7 +120,8 @@ impl Graph {
 
     /// Whether the weights are constants (loaded), not variables being trained.
     pub fn is_frozen(&self) -> bool {
-        self.enc_l1.is_frozen()
+        // Both ends: training with a frozen encoder still trains the decoder.
+        self.enc_l1.is_frozen() && self.decoder.is_frozen()
     }
 
     pub fn dtype(&self) -> DType {

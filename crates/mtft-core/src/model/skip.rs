@@ -32,7 +32,9 @@ impl HistorySkip {
 
     /// `v_tar [B, D]` plus the layer on the skip inputs `[B, F]` ([`features`]).
     pub fn forward(&self, v_tar: &Tensor, features: &Tensor) -> Result<Tensor> {
-        let standard = features.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let standard = features
+            .broadcast_sub(&self.mean)?
+            .broadcast_div(&self.std)?;
         v_tar + self.linear.forward(&standard)?
     }
 }
@@ -53,7 +55,11 @@ pub fn features(
     let mut row = 0;
     for (s, &size) in scene_sizes.iter().enumerate() {
         out.extend_from_slice(&filled[row * l * 2..(row + 1) * l * 2]);
-        out.extend(observed[row * l..(row + 1) * l].iter().map(|&o| f32::from(o != 0)));
+        out.extend(
+            observed[row * l..(row + 1) * l]
+                .iter()
+                .map(|&o| f32::from(o != 0)),
+        );
         if let Some(p) = prior {
             out.extend_from_slice(&p[s * t2..(s + 1) * t2]);
         }
