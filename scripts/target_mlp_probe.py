@@ -7,7 +7,12 @@ data, and a network that does not is limited by its training (steps, architectur
 by the data. kf-ca is the independent NumPy filter of fixtures/reference/.
 
     mtft prepare DEST/argoverse1 --preset argoverse -o av/
-    python3 scripts/target_mlp_probe.py av/train.safetensors av/val.safetensors
+    python3 scripts/target_mlp_probe.py av/train.safetensors av/val.safetensors [decoder]
+
+With `decoder` the network is instead MTFT's decoder fed by the history skip alone (a
+linear layer from the same standardised inputs to D = 128, then the LSTM cell unrolled 30
+steps from h = c = that, dec_l1..3 with leaky ReLU, the readout from zero; L1 plus
+final-step L1, batches of 16, 24 epochs): what `--history-skip` gives the decoder.
 
 Each training scene is used as built, with a random share of its steps hidden, and with
 its last 1-10 steps hidden; validation as built and with its last 5 steps hidden. A hidden
@@ -80,6 +85,29 @@ def augment(h, o, f, rng):
     return out
 
 
+class SkipDecoder(torch.nn.Module):
+    def __init__(self, inputs: int, d: int = 128):
+        super().__init__()
+        self.skip = torch.nn.Linear(inputs, d)
+        self.cell = torch.nn.LSTMCell(d, d)
+        self.l1, self.l2, self.l3 = torch.nn.Linear(d, d // 2), torch.nn.Linear(d // 2, d // 4), torch.nn.Linear(d // 4, 2)
+        torch.nn.init.zeros_(self.l3.weight)
+        torch.nn.init.zeros_(self.l3.bias)
+        with torch.no_grad():
+            self.cell.bias_ih[d:2 * d] += 2.0  # --forget-bias 2
+
+    def forward(self, x):
+        h = c = self.skip(x)
+        states = []
+        for _ in range(T):
+            h, c = self.cell(h, (h, c))
+            states.append(h)
+        z = torch.nn.functional.leaky_relu(self.l1(torch.stack(states, 1)), 0.1)
+        z = torch.nn.functional.dropout(z, 0.1, self.training)
+        z = torch.nn.functional.leaky_relu(self.l2(z), 0.1)
+        return self.l3(z).reshape(len(x), -1)
+
+
 def scores(residual):
     r = residual.reshape(len(residual), T, 2)
     return np.linalg.norm(r, axis=2).mean(), np.linalg.norm(r[:, -1], axis=1).mean()
@@ -101,22 +129,30 @@ def main() -> None:
     Xt, Yt = features(train)
     mu, sd = Xt.mean(0), Xt.std(0) + 1e-3
     Xt, Yt = torch.tensor((Xt - mu) / sd), torch.tensor(Yt)
-    net = torch.nn.Sequential(torch.nn.Linear(Xt.shape[1], 128), torch.nn.ReLU(),
-                              torch.nn.Dropout(0.3), torch.nn.Linear(128, 2 * T))
-    torch.nn.init.zeros_(net[-1].weight)
-    torch.nn.init.zeros_(net[-1].bias)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    for _ in range(150):
+    decoder = sys.argv[3:] == ["decoder"]
+    if decoder:
+        net = SkipDecoder(Xt.shape[1])
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+        epochs, batch = 24, 16
+    else:
+        net = torch.nn.Sequential(torch.nn.Linear(Xt.shape[1], 128), torch.nn.ReLU(),
+                                  torch.nn.Dropout(0.3), torch.nn.Linear(128, 2 * T))
+        torch.nn.init.zeros_(net[-1].weight)
+        torch.nn.init.zeros_(net[-1].bias)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
+        epochs, batch = 150, 64
+    for _ in range(epochs):
         net.train()
         perm = torch.randperm(len(Xt))
-        for i in range(0, len(Xt), 64):
-            b = perm[i:i + 64]
-            loss = (Yt[b] - net(Xt[b])).view(-1, T, 2).norm(dim=2).mean()
+        for i in range(0, len(Xt), batch):
+            b = perm[i:i + batch]
+            r = (Yt[b] - net(Xt[b])).view(-1, T, 2)
+            loss = r.abs().mean() + r[:, -1].abs().mean() if decoder else r.norm(dim=2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
     net.eval()
-    print(f"training copies: {len(Xt)} from {len(th)} scenes")
+    print(f"{'skip decoder' if decoder else 'MLP'}: {len(Xt)} training copies from {len(th)} scenes")
     for name, copies in val.items():
         Xv, Yv = features(copies)
         with torch.no_grad():
