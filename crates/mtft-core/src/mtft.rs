@@ -20,8 +20,8 @@ use crate::batch::Batch;
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::infer::Plan;
-use crate::model::heading;
 use crate::model::nn::Mode;
+use crate::model::{heading, skip};
 use crate::model::{Graph, Inputs, Outputs};
 use crate::weights::{self, LoadOptions};
 
@@ -55,9 +55,7 @@ impl Mtft {
     /// weights also get the fast engine.
     pub fn new(vb: VarBuilder, config: &Config) -> Result<Self> {
         let graph = Graph::new(vb.clone(), config)?;
-        // The fast engine has no history skip yet: such a model runs on the graph.
-        let fast = graph.dtype() == DType::F32 && graph.is_frozen() && !config.history_skip;
-        let engine = if fast {
+        let engine = if graph.dtype() == DType::F32 && graph.is_frozen() {
             Engine::Fast(Arc::new(Plan::new(&vb, config)?))
         } else {
             Engine::Graph
@@ -214,8 +212,15 @@ impl Mtft {
             let observed = &observed[range.start * l..range.end * l];
             let history = &filled[range.start * l * 2..range.end * l * 2];
             if let Engine::Fast(plan) = &self.engine {
-                let mut out = plan.forward(history, observed, sizes).prediction;
-                if let Some(prior) = self.prior_paths(history, observed, sizes) {
+                let prior = self.prior_paths(history, observed, sizes);
+                let skip = self
+                    .config
+                    .history_skip
+                    .then(|| skip::features(history, observed, sizes, l, prior.as_deref()));
+                let mut out = plan
+                    .forward(history, observed, sizes, skip.as_deref())
+                    .prediction;
+                if let Some(prior) = prior {
                     out.iter_mut().zip(prior).for_each(|(p, q)| *p += q);
                 }
                 prediction.extend(out);

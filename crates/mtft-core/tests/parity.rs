@@ -46,7 +46,7 @@ fn check_case(path: &std::path::Path) {
             .num_threads(threads)
             .build()
             .unwrap()
-            .install(|| plan.forward(&history, &case.observed, &case.scene_sizes));
+            .install(|| plan.forward(&history, &case.observed, &case.scene_sizes, None));
         let de = max_abs_diff(&out.e_temp, &case.e_temp);
         let dv = max_abs_diff(&out.v_tar, &case.v_tar);
         let dp = max_abs_diff(&out.prediction, &case.prediction);

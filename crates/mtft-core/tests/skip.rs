@@ -108,11 +108,7 @@ fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
         .unwrap()
     };
     let (plain, skipped) = (build(&base), build(&config));
-    assert!(plain.plan().is_some());
-    assert!(
-        skipped.plan().is_none(),
-        "the fast engine has no skip: the graph runs"
-    );
+    assert!(plain.plan().is_some() && skipped.plan().is_some());
     let data = scenes(l, t, &[3, 2, 4], 5);
     let v_tar = |m: &Mtft| {
         let inputs = m
@@ -163,6 +159,28 @@ fn the_skip_adds_a_standardised_linear_layer_to_v_tar() {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     assert!(moved > 0.1, "the skip changes v_tar: {moved}");
+    // The fast engine (standardisation folded into its weights) predicts as the graph.
+    let inputs = skipped
+        .inputs(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    let graph = values(
+        &skipped
+            .forward(&inputs, &mut Mode::Eval)
+            .unwrap()
+            .prediction,
+    );
+    let fast = skipped
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    let d = max_abs_diff(&fast, &graph);
+    assert!(d < 1e-3, "fast engine against the graph: {d} m");
+    let without = plain
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    assert!(
+        max_abs_diff(&fast, &without) > 1e-3,
+        "the fast engine applies the skip"
+    );
 }
 
 #[test]

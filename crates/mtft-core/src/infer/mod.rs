@@ -109,6 +109,9 @@ pub struct Plan {
     dec_l1: Dense,
     dec_l2: Dense,
     dec_l3: Dense,
+    /// The history skip (`Config::history_skip`), its standardisation folded into the
+    /// weights: `W_s ((x - mu) / sigma) + b_s = (W_s / sigma) x + (b_s - W_s mu / sigma)`.
+    skip: Option<Dense>,
     scratch: Scratch,
 }
 
@@ -232,19 +235,45 @@ impl Plan {
             dec_l1: Dense::load(vb, "dec_l1", d, d / 2)?,
             dec_l2: Dense::load(vb, "dec_l2", d / 2, d / 4)?,
             dec_l3: Dense::load(vb, "dec_l3", d / 4, 2)?,
+            skip: match config.history_skip {
+                true => Some(skip_layer(vb, config.skip_inputs(), d)?),
+                false => None,
+            },
             scratch: Scratch::default(),
         })
     }
 
     /// One batch: zero-filled `history [N, L, 2]`, `observed [N, L]` (0/1), and the scene
     /// sizes (already checked by the caller). Uses the current rayon pool's threads.
-    pub fn forward(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
+    /// `skip`: the history skip's inputs `[B, F]` ([`crate::model::skip::features`]), for a
+    /// model with the skip (and only then).
+    ///
+    /// # Panics
+    /// If `skip` is given for a model without the skip, or missing for one with it.
+    pub fn forward(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+        skip: Option<&[f32]>,
+    ) -> Output {
+        assert_eq!(
+            self.skip.is_some(),
+            skip.is_some(),
+            "the history skip's inputs go with a model that has the skip"
+        );
         // On a pool thread, so the parallel parts below fork from a worker (cheap), not
         // from the caller's thread (a wake-up and a sleep each).
-        rayon::scope(|_| self.forward_on_pool(history, observed, scene_sizes))
+        rayon::scope(|_| self.forward_on_pool(history, observed, scene_sizes, skip))
     }
 
-    fn forward_on_pool(&self, history: &[f32], observed: &[u8], scene_sizes: &[usize]) -> Output {
+    fn forward_on_pool(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+        skip: Option<&[f32]>,
+    ) -> Output {
         // e_temp is per vehicle and the interaction reads only e_temp ([n, D]), so the
         // encoder's buffers (~0.5 MB a vehicle) are sized for a piece of at most
         // TEMPORAL_ROWS vehicles, not for the whole of a scene of thousands.
@@ -258,7 +287,13 @@ impl Plan {
                 &observed[start * l..end * l],
             ));
         }
-        let v_tar = self.interaction(&e_temp, scene_sizes);
+        let mut v_tar = self.interaction(&e_temp, scene_sizes);
+        if let (Some(layer), Some(x)) = (&self.skip, skip) {
+            for row in v_tar.chunks_exact_mut(self.d) {
+                row.iter_mut().zip(&layer.bias).for_each(|(v, b)| *v += b);
+            }
+            layer.accumulate(x, scene_sizes.len(), &mut v_tar);
+        }
         let prediction = self.decoder(&v_tar, scene_sizes.len());
         Output {
             prediction,
@@ -512,4 +547,18 @@ impl WithSimd for NormJob<'_> {
     fn with_simd<S: Simd>(self, simd: S) {
         self.norm.apply(simd, self.x);
     }
+}
+
+/// `dec_skip` with its fixed standardisation folded in ([`Plan`]'s `skip`).
+fn skip_layer(vb: &VarBuilder, inputs: usize, d: usize) -> candle_core::Result<Dense> {
+    let mut layer = Dense::load(vb, "dec_skip", inputs, d)?;
+    let mean = values(vb, inputs, "dec_skip.input_mean")?;
+    let std = values(vb, inputs, "dec_skip.input_std")?;
+    for (j, row) in layer.w_t.chunks_exact_mut(d).enumerate() {
+        for (k, w) in row.iter_mut().enumerate() {
+            *w /= std[j];
+            layer.bias[k] -= *w * mean[j];
+        }
+    }
+    Ok(layer)
 }
