@@ -61,15 +61,7 @@ impl Predictions {
             Some(w.add_channel(scene_schema, TRACKS_SCENE_TOPIC, "json", &units)?)
         };
         for (ri, rec) in recordings.iter().enumerate() {
-            let mut meta = BTreeMap::new();
-            meta.insert("recording".to_string(), rec.name.clone());
-            meta.insert("source_format".to_string(), rec.format.name().to_string());
-            if let Some(t) = rec.prediction_time {
-                meta.insert("prediction_time".to_string(), format!("{t:?}"));
-            }
-            if let Some(p) = rec.frame_period {
-                meta.insert("frame_period".to_string(), format!("{p:?}"));
-            }
+            let meta = crate::data::readers::mcap::channel_metadata(rec);
             let channel = w.add_channel(track_schema, TOPIC, "json", &meta)?;
             let f = frames(rec);
             for (fi, frame) in f.iter().enumerate() {
@@ -402,15 +394,9 @@ type Frame = (f64, f64, Vec<(usize, usize)>);
 
 /// The frames of a recording, in time order.
 fn frames(rec: &Recording) -> Vec<Frame> {
-    let mut all: Vec<(f64, usize, usize)> = rec
-        .tracks
-        .iter()
-        .enumerate()
-        .flat_map(|(ti, t)| t.t.iter().enumerate().map(move |(i, &time)| (time, ti, i)))
-        .collect();
-    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut out: Vec<Frame> = Vec::new();
-    for (t, ti, si) in all {
+    for (ti, si) in crate::data::readers::generic::frame_order(rec) {
+        let t = rec.tracks[ti].t[si];
         match out.last_mut() {
             Some(last) if last.0 == t => last.2.push((ti, si)),
             _ => out.push((t, 0.0, vec![(ti, si)])),

@@ -552,6 +552,21 @@ fn check_end(path: &Path, bytes: &[u8], from: u64) -> DataResult<()> {
     ))
 }
 
+/// The metadata of a recording's tracks channel: its name, source format, and prediction
+/// time and frame period when known (shared by the track and prediction writers).
+pub(crate) fn channel_metadata(rec: &Recording) -> BTreeMap<String, String> {
+    let mut meta = BTreeMap::new();
+    meta.insert("recording".to_string(), rec.name.clone());
+    meta.insert("source_format".to_string(), rec.format.name().to_string());
+    if let Some(t) = rec.prediction_time {
+        meta.insert("prediction_time".to_string(), format!("{t:?}"));
+    }
+    if let Some(p) = rec.frame_period {
+        meta.insert("frame_period".to_string(), format!("{p:?}"));
+    }
+    meta
+}
+
 /// Writes recordings to an MCAP file of this schema (zstd chunks), one channel per
 /// recording, one message per distinct timestamp. Written whole or not at all.
 pub fn write(recordings: &[Recording], path: &Path) -> DataResult<()> {
@@ -582,16 +597,7 @@ pub fn to_bytes_with(
         .create(Cursor::new(Vec::new()))?;
     let schema = w.add_schema(SCHEMA_NAME, "jsonschema", SCHEMA_JSON.as_bytes())?;
     for rec in recordings {
-        let mut meta = BTreeMap::new();
-        meta.insert("recording".to_string(), rec.name.clone());
-        meta.insert("source_format".to_string(), rec.format.name().to_string());
-        if let Some(t) = rec.prediction_time {
-            meta.insert("prediction_time".to_string(), format!("{t:?}"));
-        }
-        if let Some(p) = rec.frame_period {
-            meta.insert("frame_period".to_string(), format!("{p:?}"));
-        }
-        let channel = w.add_channel(schema, TOPIC, "json", &meta)?;
+        let channel = w.add_channel(schema, TOPIC, "json", &channel_metadata(rec))?;
         let order = super::generic::frame_order(rec);
         let mut seq = 0u32;
         let mut i = 0;
