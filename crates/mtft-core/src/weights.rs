@@ -42,7 +42,8 @@ pub struct LoadOptions {
 pub enum Storage {
     #[default]
     F32,
-    /// Half the size; loading converts back to f32.
+    /// Half the size; loading converts back to f32. The history skip's statistics
+    /// (`dec_skip.input_mean`, `input_std`) stay f32.
     F16,
 }
 
@@ -299,17 +300,11 @@ pub fn save(
         let Some(t) = tensors.get(&name) else {
             continue;
         };
-        let (dtype, data) = match storage {
-            Storage::F32 => (
-                Dtype::F32,
-                to_f32(t)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?
-                    .iter()
-                    .flat_map(|v| v.to_le_bytes())
-                    .collect(),
-            ),
-            Storage::F16 => (
+        // The history skip's standardisation is data statistics, not weights: f16 would
+        // move each standardised input by up to 1e-3 of its mean over its deviation.
+        let statistic = name.starts_with("dec_skip.input_");
+        let (dtype, data) = if storage == Storage::F16 && !statistic {
+            (
                 Dtype::F16,
                 t.to_dtype(DType::F16)?
                     .flatten_all()?
@@ -317,7 +312,17 @@ pub fn save(
                     .iter()
                     .flat_map(|v| v.to_le_bytes())
                     .collect(),
-            ),
+            )
+        } else {
+            (
+                Dtype::F32,
+                to_f32(t)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+            )
         };
         raw.push((name, dtype, shape, data));
     }

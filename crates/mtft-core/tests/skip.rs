@@ -244,6 +244,26 @@ fn the_statistics_are_the_training_datas_and_the_model_saves_and_loads() {
     let want = trainer.model().predict_batch(&data).unwrap();
     let got = loaded.predict_batch(&data).unwrap();
     assert!(max_abs_diff(&got, &want) < 1e-5);
+    // Stored as f16, the weights are f16 and the statistics stay f32, unrounded.
+    let half = dir.path().join("half.safetensors");
+    trainer.save_model(&half, Storage::F16).unwrap();
+    let bytes = std::fs::read(&half).unwrap();
+    let stored = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    for (name, dtype) in [
+        ("dec_skip.weight", safetensors::Dtype::F16),
+        ("dec_l3.weight", safetensors::Dtype::F16),
+        ("dec_skip.input_mean", safetensors::Dtype::F32),
+        ("dec_skip.input_std", safetensors::Dtype::F32),
+    ] {
+        assert_eq!(stored.tensor(name).unwrap().dtype(), dtype, "{name}");
+    }
+    let (_, halved) = mtft_core::weights::load(&half, &Default::default()).unwrap();
+    assert_eq!(
+        values(&halved["dec_skip.input_mean"]),
+        mean,
+        "the mean is not rounded to f16"
+    );
+    assert!(mean.iter().any(|&m| f32::from(half::f16::from_f32(m)) != m));
     // A file without the skip's tensors does not load as a skip model.
     let mut tensors: HashMap<String, Tensor> = trainer.tensors();
     tensors.remove("dec_skip.input_std");
