@@ -545,7 +545,9 @@ fn ablations_named_on_the_command_line_share_one_table() {
 /// The tables of the main binary before the origin and the hiding patterns existed
 /// (`tests/expected/*.csv`, each written by that binary with the command in its name's
 /// comment below): `--origin current` with the default pattern must give every one of
-/// their cells, byte for byte.
+/// their cells, byte for byte. The Argoverse table's mtft rows were of an earlier default
+/// model and are left out; its Kalman rows still pin the protocol (the same hidden steps
+/// and origin), and the shipped model is checked against NumPy in `shipped_model.rs`.
 #[test]
 fn origin_current_reproduces_the_released_tables_bit_for_bit() {
     let expected = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/expected");
@@ -567,7 +569,7 @@ fn origin_current_reproduces_the_released_tables_bit_for_bit() {
             .to_vec(),
         ),
         // mtft eval -i fixtures/logs/argoverse1 -m mtft,kf-cv,kf-ca --rule exact
-        //   -o eval-argoverse-exact.csv (the shipped models/argoverse.safetensors)
+        //   -o eval-argoverse-exact.csv (its mtft rows since removed)
         (
             "eval-argoverse-exact.csv",
             args![
@@ -575,7 +577,7 @@ fn origin_current_reproduces_the_released_tables_bit_for_bit() {
                 "-i",
                 logs("argoverse1"),
                 "-m",
-                "mtft,kf-cv,kf-ca",
+                "kf-cv,kf-ca",
                 "--rule",
                 "exact"
             ]
