@@ -414,6 +414,12 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
         text.contains("(history_skip)") && text.contains("dec_skip.input_std"),
         "{text}"
     );
+    // The recipe of the run that wrote it.
+    assert!(
+        text.contains("recipe: 4 scenes a step, lr 0.01 halved every 25 epochs")
+            && text.contains("origin last-observed, seed 0, encoder frozen, readout from zero"),
+        "{text}"
+    );
     let csv = d("s.csv");
     ok(mtft(&[
         "predict", "-i", &all, "-w", &skip, "-o", &csv, "-q",

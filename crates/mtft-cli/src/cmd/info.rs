@@ -110,12 +110,13 @@ fn truncate(s: &str) -> String {
     }
 }
 
-/// One line on how a model file written by `mtft train` was trained, from its metadata.
+/// How a model file written by `mtft train` was trained, from its metadata: the epochs and
+/// the kept one, then the recipe of its last `mtft train` run.
 fn training_summary(path: &std::path::Path) -> Option<String> {
     let bytes = std::fs::read(path).ok()?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-    let record: serde_json::Value =
-        serde_json::from_str(meta.metadata().as_ref()?.get("mtft.training.record")?).ok()?;
+    let meta = meta.metadata().as_ref()?;
+    let record: serde_json::Value = serde_json::from_str(meta.get("mtft.training.record")?).ok()?;
     let epochs = record.as_array()?;
     let best = epochs
         .iter()
@@ -127,11 +128,59 @@ fn training_summary(path: &std::path::Path) -> Option<String> {
             ))
         })
         .min_by(|a, b| a.1.total_cmp(&b.1))?;
-    Some(format!(
+    let mut summary = format!(
         "trained {} epochs (mtft train); kept epoch {}: validation loss {:.3}, ADE {:.3} m",
         epochs.len(),
         best.0,
         best.1,
         best.2
-    ))
+    );
+    if let Some(recipe) = meta
+        .get("mtft.training.options")
+        .and_then(|o| serde_json::from_str(o).ok())
+        .and_then(|o| recipe(&o))
+    {
+        summary.push_str("\nrecipe: ");
+        summary.push_str(&recipe);
+    }
+    Some(summary)
+}
+
+/// The `mtft train` options that shaped a run, in words (`mtft.training.options`).
+fn recipe(o: &serde_json::Value) -> Option<String> {
+    let epoch_scenes = match o["epoch_scenes"].as_u64() {
+        Some(n) => format!("{n} scenes an epoch"),
+        None => "the whole training set an epoch".into(),
+    };
+    let mut parts = vec![
+        format!("{} scenes a step", o["batch_size"].as_u64()?),
+        format!(
+            "lr {} halved every {} epochs",
+            o["learning_rate"].as_f64()?,
+            o["halve_every"].as_u64()?
+        ),
+        epoch_scenes,
+        format!("loss {}", o["loss"].as_str()?),
+        format!(
+            "hiding {} {}-{} %",
+            o["hide_pattern"].as_str()?,
+            o["hide_lo"].as_f64()? * 100.0,
+            o["hide_hi"].as_f64()? * 100.0
+        ),
+        format!("origin {}", o["origin"].as_str()?),
+        format!("seed {}", o["seed"].as_u64()?),
+    ];
+    for (key, words) in [
+        ("freeze_encoder", "encoder frozen"),
+        ("lr_fan_in", "lr fan-in"),
+        ("zero_init_output", "readout from zero"),
+    ] {
+        if o[key].as_bool() == Some(true) {
+            parts.push(words.into());
+        }
+    }
+    if let Some(x) = o["readout_lr_scale"].as_f64().filter(|&x| x != 1.0) {
+        parts.push(format!("readout lr x{x}"));
+    }
+    Some(parts.join(", "))
 }
