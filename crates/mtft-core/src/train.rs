@@ -102,6 +102,12 @@ pub struct TrainOptions {
     /// thousand steps at 1e-3 before its output reaches the metres of a residual.
     #[serde(default = "one")]
     pub readout_lr_scale: f64,
+    /// A run from given weights starts with the decoder's drawn afresh
+    /// ([`Trainer::redraw_decoder`]; not in the release): the given features under a
+    /// decoder that has not learnt to read them one way. Recorded; a resumed run keeps
+    /// its own weights.
+    #[serde(default)]
+    pub fresh_decoder: bool,
 }
 
 fn one() -> f64 {
@@ -141,6 +147,7 @@ impl TrainOptions {
             lr_fan_in: false,
             zero_init_output: false,
             freeze_encoder: false,
+            fresh_decoder: false,
             readout_lr_scale: 1.0,
         }
     }
@@ -307,6 +314,29 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh model initialised from `options.seed`.
     pub fn new(config: &Config, options: TrainOptions) -> Result<Self> {
+        let init = Trainer::initial_weights(config, &options)?;
+        Trainer::from_tensors(config, options, init)
+    }
+
+    /// The decoder's weights of `tensors` (`dec_*`, but not the history skip's
+    /// statistics, which are the data's) replaced by those a new model gets under
+    /// `options` ([`Trainer::new`]: the seed, the forget bias, the readout from zero).
+    pub fn redraw_decoder(
+        config: &Config,
+        options: &TrainOptions,
+        tensors: &mut HashMap<String, Tensor>,
+    ) -> Result<()> {
+        let fresh = Trainer::initial_weights(config, options)?;
+        tensors.extend(
+            fresh
+                .into_iter()
+                .filter(|(k, _)| is_decoder(k) && !k.starts_with("dec_skip.input_")),
+        );
+        Ok(())
+    }
+
+    /// PyTorch's initialisation from `options.seed`, then the initialisation options.
+    fn initial_weights(config: &Config, options: &TrainOptions) -> Result<HashMap<String, Tensor>> {
         let mut init = weights::init(config, options.seed)?;
         if options.forget_bias != 0.0 {
             let d = config.hidden;
@@ -330,7 +360,7 @@ impl Trainer {
             let zeros = init["dec_l3.weight"].zeros_like()?;
             init.insert("dec_l3.weight".into(), zeros);
         }
-        Trainer::from_tensors(config, options, init)
+        Ok(init)
     }
 
     /// Starts from given weights (fine-tuning, or a resumed run).

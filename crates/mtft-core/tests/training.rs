@@ -84,6 +84,7 @@ fn options(seed: u64) -> TrainOptions {
         zero_init_output: false,
         freeze_encoder: false,
         readout_lr_scale: 1.0,
+        fresh_decoder: false,
     }
 }
 
@@ -124,6 +125,46 @@ fn a_frozen_encoder_keeps_its_weights_while_the_decoder_learns() {
     // The gradients say the same: none for a frozen weight.
     let (_, grads) = trainer.gradients(&data).unwrap();
     assert!(!grads.is_empty() && grads.keys().all(|k| mtft_core::train::is_decoder(k)));
+}
+
+#[test]
+fn a_redrawn_decoder_is_a_new_models_and_the_rest_is_kept() {
+    let config = small_config(Variant::Mtft)
+        .with_hidden(16)
+        .with_history_skip(true);
+    let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // Trained weights of another seed, with made-up skip statistics.
+    let mut trained = Trainer::new(&config, options(3)).unwrap().tensors();
+    let stats = Tensor::full(0.5f32, trained["dec_skip.input_std"].dims(), &Device::Cpu).unwrap();
+    trained.insert("dec_skip.input_std".into(), stats);
+    let before: HashMap<String, Vec<f32>> = trained
+        .iter()
+        .map(|(k, t)| (k.clone(), values(t)))
+        .collect();
+    let mut opts = options(9);
+    opts.zero_init_output = true;
+    opts.forget_bias = 2.0;
+    Trainer::redraw_decoder(&config, &opts, &mut trained).unwrap();
+    let new_model = Trainer::new(&config, opts).unwrap().tensors();
+    for (name, was) in &before {
+        let now = values(&trained[name]);
+        if mtft_core::train::is_decoder(name) && !name.starts_with("dec_skip.input_") {
+            assert_eq!(
+                now,
+                values(&new_model[name]),
+                "{name} is not the new model's"
+            );
+            assert_ne!(&now, was, "{name} was not redrawn");
+        } else {
+            assert_eq!(&now, was, "{name} changed");
+        }
+    }
+    // The initialisation options hold for the redrawn decoder too.
+    assert!(values(&trained["dec_l3.weight"]).iter().all(|&w| w == 0.0));
+    let d = config.hidden;
+    assert!(values(&trained["dec_LT.bias_ih"])[d..2 * d]
+        .iter()
+        .all(|&b| b >= 2.0 - 0.3));
 }
 
 #[test]

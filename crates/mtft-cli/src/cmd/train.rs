@@ -128,6 +128,12 @@ pub struct Args {
     /// the steps.
     #[arg(long, requires = "init", conflicts_with = "resume")]
     pub freeze_encoder: bool,
+    /// Draw the decoder's weights (dec_*) afresh from --seed, as a new model's (with
+    /// --forget-bias and --zero-init-output), keeping the rest of --init: the file's
+    /// features under a decoder that has not learnt to read them one way. Not in the
+    /// release.
+    #[arg(long, requires = "init", conflicts_with = "resume")]
+    pub fresh_decoder: bool,
     /// Learning rate of the readout (dec_l3) as a multiple of --lr. Not in the release:
     /// from --zero-init-output, Adam takes about a thousand steps at 1e-3 before the
     /// readout's output reaches the metres of a residual; 10-30 shortens that.
@@ -347,8 +353,14 @@ pub fn run(args: Args) -> Result<()> {
             options.zero_init_output = args.zero_init_output;
             options.freeze_encoder = args.freeze_encoder;
             options.readout_lr_scale = args.readout_lr_scale;
+            options.fresh_decoder = args.fresh_decoder;
             let mut trainer = match init {
-                Some(tensors) => Trainer::from_tensors(&config, options, tensors)?,
+                Some(mut tensors) => {
+                    if options.fresh_decoder {
+                        Trainer::redraw_decoder(&config, &options, &mut tensors)?;
+                    }
+                    Trainer::from_tensors(&config, options, tensors)?
+                }
                 None => Trainer::new(&config, options)?,
             };
             if args.history_skip {
