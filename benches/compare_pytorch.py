@@ -4,8 +4,9 @@
 The PyTorch model below is written from the authors' released model the way their code computes
 it: all H heads of the interaction with one N x N block mask over the whole batch, and
 a Python loop over the decoder steps. Both load the same safetensors weights (a seeded
-f32 initialisation of the preset, or with --checkpoint a model file such as the shipped
-models/argoverse.safetensors, stored in f16, which PyTorch gets as f32) and the same
+f32 initialisation of the preset, or with --checkpoint a model file of the released
+architecture, say one stored in f16, which PyTorch gets as f32; models with our prior or
+history skip are refused, the PyTorch model has neither) and the same
 inputs (scenes of 9 vehicles, 30 % of history missing); the script checks that they
 agree to 1e-4 and prints
 
@@ -32,7 +33,7 @@ from the median step times (the first two steps of each turn are warm-up, not co
 
 Usage (installs torch if it is missing; not part of CI):
     python3 benches/compare_pytorch.py [--preset argoverse] [--threads 2] [--repeats 20] [--rounds 5]
-        [--batches 1,8,32,256] [--checkpoint models/argoverse.safetensors]
+        [--batches 1,8,32,256] [--checkpoint FILE.safetensors]
     python3 benches/compare_pytorch.py --train [--preset argoverse] [--batches 8,32] [--repeats 10]
         [--rounds 3] [--data prepared/train.safetensors]
 The forward comparison needs the mtft Python package (bash scripts/setup.sh builds and
@@ -304,6 +305,16 @@ def main():
         if args.batches == "1,8,32,256":
             args.batches = "8,32"
         return compare_training(args, torch, L, T)
+    if args.checkpoint:
+        from safetensors import safe_open
+
+        with safe_open(args.checkpoint, framework="numpy") as f:
+            recorded = json.loads((f.metadata() or {}).get("mtft.config", "{}"))
+        extra = [k for k in ("prior", "history_skip") if recorded.get(k)]
+        if extra:
+            sys.exit(f"{args.checkpoint}: the model has {' and '.join(extra)} (options of mtft, not "
+                     "of the release), which the PyTorch model here does not; compare the released "
+                     "forward pass with seeded weights or a checkpoint without them")
     import mtft
     # Seeded weights by the fixture rule (fixtures/reference), saved for mtft to load.
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "reference"))

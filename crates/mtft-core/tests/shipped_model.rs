@@ -1,7 +1,8 @@
 //! The default model that ships in models/ against the independent NumPy reference:
 //! `fixtures/models/argoverse_case.safetensors` holds real Argoverse scenes (with and
 //! without hidden target steps) and the predictions that `fixtures/reference/
-//! make_model_case.py` computed from the same weight file, heading alignment included.
+//! make_model_case.py` computed from the same weight file, heading alignment, the kf-ca
+//! prior and the history skip included.
 
 mod common;
 
@@ -21,6 +22,12 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
     .expect("models/argoverse.safetensors ships with the repository");
     assert_eq!(model.config().preset, Preset::Argoverse);
     assert!(model.config().align_heading);
+    // The reference covers the prior and the skip only because the shipped model has them.
+    assert_eq!(
+        model.config().prior,
+        Some(mtft_core::baselines::BaselineKind::KfCa)
+    );
+    assert!(model.config().history_skip);
     let case = Batch::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let bytes = std::fs::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).unwrap();
