@@ -394,7 +394,8 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
     moved.sort();
     assert!(!moved.is_empty(), "the decoder learnt nothing");
     assert!(moved.iter().all(|n| n.starts_with("dec_")), "{moved:?}");
-    // A decoder drawn afresh over the file's features: recorded, and shown by info.
+    // A decoder drawn afresh over the file's features, mirrored scenes: recorded, and
+    // shown by info.
     let fresh = d("f.safetensors");
     let mut args = vec![
         "train",
@@ -404,13 +405,16 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
         &all,
         "-q",
         "--fresh-decoder",
+        "--mirror",
     ];
     args.extend(["--init", init.as_str(), "-o", fresh.as_str()]);
     args.extend(frozen);
     ok(mtft(&args));
     assert_eq!(training_options(&fresh)["fresh_decoder"], true);
+    assert_eq!(training_options(&fresh)["mirror"], true);
     let info = ok(mtft(&["info", "--weights", &fresh]));
-    assert!(String::from_utf8_lossy(&info.stdout).contains("encoder frozen, decoder drawn afresh"));
+    assert!(String::from_utf8_lossy(&info.stdout)
+        .contains("encoder frozen, decoder drawn afresh, scenes mirrored at random"));
     // The history skip: added to a file's network, recorded, and predicting.
     let skip = d("s.safetensors");
     let mut args = vec![

@@ -49,6 +49,10 @@ pub struct TrainOptions {
     pub loss: Loss,
     /// Rotate each training scene by a random angle about its origin.
     pub rotate: bool,
+    /// Mirror each training scene with probability 1/2 ([`mirror_scenes`], after the
+    /// rotation or the heading alignment; not in the release).
+    #[serde(default)]
+    pub mirror: bool,
     /// Random hiding of target steps: k uniform in `int(L*lo) .. int(L*hi) - 1`.
     pub hide_lo: f64,
     pub hide_hi: f64,
@@ -136,6 +140,7 @@ impl TrainOptions {
             halve_every: 25,
             loss: if urban { Loss::L1Final } else { Loss::Mse },
             rotate: urban,
+            mirror: false,
             hide_lo: 0.0,
             hide_hi: 0.9,
             hide_pattern: HidePattern::Uniform,
@@ -474,6 +479,9 @@ impl Trainer {
                 align_scenes(&mut sub);
             } else if self.options.rotate {
                 rotate_scenes(&mut sub, &mut self.rng);
+            }
+            if self.options.mirror {
+                mirror_scenes(&mut sub, &mut self.rng);
             }
             let value = self.step(&sub, lr)?;
             sum += value * chunk.len() as f64;
@@ -890,6 +898,29 @@ fn align_scenes(batch: &mut Batch) {
         *history_len,
         future.as_deref_mut(),
     );
+}
+
+/// Mirrors each scene (history and future, every row) across the x axis of its frame with
+/// probability 1/2: `y -> -y`. A heading-aligned scene stays aligned, and a left turn
+/// becomes a right one; without a map nothing in a scene says which side is which, so
+/// this doubles the shapes of motion that training sees.
+pub fn mirror_scenes(batch: &mut Batch, rng: &mut SplitMix64) {
+    let (l, t) = (batch.history_len, batch.future_len);
+    let mut start = 0;
+    for (s, &size) in batch.scene_sizes.iter().enumerate() {
+        if rng.next_unit() < 0.5 {
+            let flip = |xy: &mut [f32]| xy[1] = -xy[1];
+            batch.history[start * l * 2..(start + size) * l * 2]
+                .chunks_exact_mut(2)
+                .for_each(flip);
+            if let Some(f) = batch.future.as_mut() {
+                f[s * t * 2..(s + 1) * t * 2]
+                    .chunks_exact_mut(2)
+                    .for_each(flip);
+            }
+        }
+        start += size;
+    }
 }
 
 /// Rotates every scene (history and future) by its own random angle about the origin,

@@ -85,6 +85,7 @@ fn options(seed: u64) -> TrainOptions {
         freeze_encoder: false,
         readout_lr_scale: 1.0,
         fresh_decoder: false,
+        mirror: false,
     }
 }
 
@@ -165,6 +166,40 @@ fn a_redrawn_decoder_is_a_new_models_and_the_rest_is_kept() {
     assert!(values(&trained["dec_LT.bias_ih"])[d..2 * d]
         .iter()
         .all(|&b| b >= 2.0 - 0.3));
+}
+
+#[test]
+fn mirroring_flips_about_half_the_scenes_whole_and_leaves_the_rest() {
+    let config = small_config(Variant::Mtft);
+    let data = straight_scenes(&config, 64, 4);
+    let mut mirrored = data.clone();
+    mtft_core::train::mirror_scenes(&mut mirrored, &mut SplitMix64::new(3));
+    let (l, t) = (data.history_len, data.future_len);
+    let (ranges, future) = (data.scene_ranges(), data.future.as_ref().unwrap());
+    let got = mirrored.future.as_ref().unwrap();
+    let mut flipped = 0;
+    for (s, rows) in ranges.iter().enumerate() {
+        let h = rows.start * l * 2..rows.end * l * 2;
+        let f = s * t * 2..(s + 1) * t * 2;
+        let pairs = data.history[h.clone()]
+            .chunks_exact(2)
+            .zip(mirrored.history[h].chunks_exact(2))
+            .chain(
+                future[f.clone()]
+                    .chunks_exact(2)
+                    .zip(got[f].chunks_exact(2)),
+            );
+        let (mut same, mut flip) = (true, true);
+        for (a, b) in pairs {
+            same &= a == b;
+            flip &= a[0] == b[0] && a[1] == -b[1];
+        }
+        // Each scene is one or the other, history and future together (its y is not all 0).
+        assert!(same != flip, "scene {s}");
+        flipped += usize::from(flip);
+    }
+    assert!((16..=48).contains(&flipped), "{flipped} of 64");
+    assert_eq!(mirrored.observed, data.observed);
 }
 
 #[test]

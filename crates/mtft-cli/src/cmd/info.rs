@@ -173,6 +173,7 @@ fn recipe(o: &serde_json::Value) -> Option<String> {
     for (key, words) in [
         ("freeze_encoder", "encoder frozen"),
         ("fresh_decoder", "decoder drawn afresh"),
+        ("mirror", "scenes mirrored at random"),
         ("lr_fan_in", "lr fan-in"),
         ("zero_init_output", "readout from zero"),
     ] {

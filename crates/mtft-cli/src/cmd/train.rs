@@ -74,6 +74,10 @@ pub struct Args {
     /// Random rotation of training scenes: on/off (default: on for urban presets).
     #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
     pub rotate: Option<bool>,
+    /// Mirror each training scene (y -> -y in its frame, after the rotation or the
+    /// heading alignment) with probability 1/2. Not in the release.
+    #[arg(long, conflicts_with = "resume")]
+    pub mirror: bool,
     /// Random hiding of target steps: k from int(L*lo) to int(L*hi)-1.
     #[arg(long, default_value_t = 0.0)]
     pub hide_lo: f64,
@@ -341,6 +345,7 @@ pub fn run(args: Args) -> Result<()> {
             options.halve_every = args.halve_every;
             options.loss = args.loss.unwrap_or(options.loss);
             options.rotate = args.rotate.unwrap_or(options.rotate);
+            options.mirror = args.mirror;
             options.hide_lo = args.hide_lo;
             options.hide_hi = args.hide_hi;
             options.hide_pattern = args.hide_pattern;
