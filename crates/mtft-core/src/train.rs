@@ -905,44 +905,40 @@ fn align_scenes(batch: &mut Batch) {
 /// becomes a right one; without a map nothing in a scene says which side is which, so
 /// this doubles the shapes of motion that training sees.
 pub fn mirror_scenes(batch: &mut Batch, rng: &mut SplitMix64) {
-    let (l, t) = (batch.history_len, batch.future_len);
-    let mut start = 0;
-    for (s, &size) in batch.scene_sizes.iter().enumerate() {
-        if rng.next_unit() < 0.5 {
-            let flip = |xy: &mut [f32]| xy[1] = -xy[1];
-            batch.history[start * l * 2..(start + size) * l * 2]
-                .chunks_exact_mut(2)
-                .for_each(flip);
-            if let Some(f) = batch.future.as_mut() {
-                f[s * t * 2..(s + 1) * t * 2]
-                    .chunks_exact_mut(2)
-                    .for_each(flip);
-            }
-        }
-        start += size;
-    }
+    map_scene_points(batch, || {
+        (rng.next_unit() < 0.5).then_some(|xy: &mut [f32]| xy[1] = -xy[1])
+    });
 }
 
 /// Rotates every scene (history and future) by its own random angle about the origin,
 /// the target's last observed position.
 fn rotate_scenes(batch: &mut Batch, rng: &mut SplitMix64) {
-    let (l, t) = (batch.history_len, batch.future_len);
-    let mut start = 0;
-    for (s, &size) in batch.scene_sizes.iter().enumerate() {
+    map_scene_points(batch, || {
         let angle = rng.next_unit() * std::f64::consts::TAU;
         let (sin, cos) = (angle.sin() as f32, angle.cos() as f32);
-        let turn = |xy: &mut [f32]| {
+        Some(move |xy: &mut [f32]| {
             let (x, y) = (xy[0], xy[1]);
             xy[0] = cos * x - sin * y;
             xy[1] = sin * x + cos * y;
-        };
-        batch.history[start * l * 2..(start + size) * l * 2]
-            .chunks_exact_mut(2)
-            .for_each(turn);
-        if let Some(f) = batch.future.as_mut() {
-            f[s * t * 2..(s + 1) * t * 2]
+        })
+    });
+}
+
+/// Applies to every point of each scene (its rows' history and its future), scene by
+/// scene, the map that `choose` returns for it (None: the scene stays as it is).
+fn map_scene_points<F: Fn(&mut [f32])>(batch: &mut Batch, mut choose: impl FnMut() -> Option<F>) {
+    let (l, t) = (batch.history_len, batch.future_len);
+    let mut start = 0;
+    for (s, &size) in batch.scene_sizes.iter().enumerate() {
+        if let Some(map) = choose() {
+            batch.history[start * l * 2..(start + size) * l * 2]
                 .chunks_exact_mut(2)
-                .for_each(turn);
+                .for_each(&map);
+            if let Some(f) = batch.future.as_mut() {
+                f[s * t * 2..(s + 1) * t * 2]
+                    .chunks_exact_mut(2)
+                    .for_each(&map);
+            }
         }
         start += size;
     }
