@@ -35,7 +35,7 @@ fn main() {
     );
     let mut sweep = vec![1.0f32; 16 << 20];
     println!("rows | f32 panels ms | f16 panels ms | gemm ms (best of 10, cold caches)");
-    for rows in [1, 9, 18, 36, 48, 72, 96] {
+    for rows in [1, 2, 5, 9, 12, 13, 18, 36, 48, 72, 96] {
         let x: Vec<f32> = (0..rows * inputs).map(|i| (i % 13) as f32 * 0.1).collect();
         let mut y = vec![0.0f32; rows * outputs];
         let mut best = [f64::INFINITY; 3];

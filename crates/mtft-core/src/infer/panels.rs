@@ -11,12 +11,17 @@
 //! stored in f16) are held as f16 where AVX-512 converts them, which halves the bytes to
 //! stream and so shortens the product.
 //!
-//! With more rows the product becomes compute-bound, and this kernel's arithmetic rate is
-//! below gemm's on the plain layout: at the largest chunk `predict` sends
-//! ([`crate::PREDICT_CHUNK_ROWS`] rows) gemm is ahead, at half that this kernel
-//! still is, and gemm on these panels is slower than either. Keeping both layouts would
-//! cost another copy of the weights. `benches/examples/enc_l3.rs` times the three side by
-//! side.
+//! With more rows than a group the product becomes compute-bound, and one panel by 12 rows
+//! is the wrong tile for that: each input costs a weight load and 12 broadcasts for 12
+//! FMAs, and each panel is read once per group of rows. Above [`GROUP`] rows the product
+//! runs in tiles of two adjacent panels by [`TILE_ROWS`] rows instead (two weight loads and
+//! 6 broadcasts for 12 FMAs), all row tiles of a pair of panels in turn while the pair is in
+//! L2. On the panel layout, without the repacking gemm does on every call, this kept up
+//! with gemm on the plain layout (AVX2) at the chunks of scenes `predict` sends
+//! ([`crate::PREDICT_CHUNK_ROWS`] rows) and is ahead below, so no second copy of the
+//! weights is kept.
+//! Both kernels sum each output over the inputs in the same order, so they give the
+//! same values. `benches/examples/enc_l3.rs` times the panels against gemm.
 
 use std::ops::Range;
 
@@ -36,6 +41,10 @@ const GROUP: usize = 12;
 /// 6-row one (two row groups at 9 rows, the second reading the panel from L2) was slower
 /// than this layout, alternated in one run.
 const AHEAD: usize = 64;
+
+/// Rows per tile of a product of more than [`GROUP`] rows: two panels by 6 rows are 12
+/// accumulators, as in [`GROUP`].
+const TILE_ROWS: usize = 6;
 
 /// `W^T [inputs, outputs]` rearranged as `[panels][inputs][width]`, `width` the SIMD width
 /// of this CPU (the last panel padded with zeros).
@@ -168,6 +177,8 @@ fn prefetch<T>(_: Option<&T>) {}
 /// One panel's weights: a SIMD vector per input.
 trait Panel<S: Simd>: Copy {
     fn vector(self, simd: S, k: usize) -> S::f32s;
+    /// The number of inputs.
+    fn len(self) -> usize;
     /// Fetch the cache line of input `k` into L1 (nothing if `k` is past the end).
     fn prefetch(self, k: usize);
 }
@@ -179,6 +190,11 @@ impl<S: Simd> Panel<S> for Single<'_, S> {
     #[inline(always)]
     fn vector(self, _: S, k: usize) -> S::f32s {
         self.0[k]
+    }
+
+    #[inline(always)]
+    fn len(self) -> usize {
+        self.0.len()
     }
 
     #[inline(always)]
@@ -197,6 +213,11 @@ impl Panel<pulp::x86::V4> for Half<'_> {
     fn vector(self, simd: pulp::x86::V4, k: usize) -> pulp::f32x16 {
         let bits: std::arch::x86_64::__m256i = pulp::cast(self.0[k].0);
         pulp::cast(simd.avx512f._mm512_cvtph_ps(bits))
+    }
+
+    #[inline(always)]
+    fn len(self) -> usize {
+        self.0.len()
     }
 
     #[inline(always)]
@@ -256,6 +277,52 @@ impl WithSimd for Product<'_> {
 impl Product<'_> {
     #[inline(always)]
     fn run<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
+        if self.rows <= GROUP {
+            self.streamed(simd, panel);
+        } else {
+            self.tiled(simd, panel);
+        }
+    }
+
+    /// More rows: tiles of two panels by [`TILE_ROWS`] rows, every row tile of a pair of
+    /// panels in turn (the pair stays in L2 while they read it).
+    #[inline(always)]
+    fn tiled<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
+        let Product {
+            panels,
+            x,
+            rows,
+            range,
+            y,
+        } = self;
+        let inputs = panels.inputs;
+        let cols = y.len() / rows;
+        let first_col = range.start * panels.width;
+        let width = |p: usize| panels.columns(p..p + 1).len();
+        for p in range.clone().step_by(2) {
+            let at = p * panels.width - first_col;
+            for first in (0..rows).step_by(TILE_ROWS) {
+                let (x, y) = (&x[first * inputs..], &mut y[first * cols + at..]);
+                macro_rules! sized {
+                    ($v:literal, $w:expr, $n:expr; $($g:literal)*) => {
+                        match rows - first {
+                            $($g => tile::<S, P, $g, $v>(simd, $w, x, inputs, y, cols, $n),)*
+                            _ => tile::<S, P, TILE_ROWS, $v>(simd, $w, x, inputs, y, cols, $n),
+                        }
+                    };
+                }
+                if p + 1 < range.end {
+                    sized!(2, [panel(p), panel(p + 1)], [width(p), width(p + 1)]; 1 2 3 4 5);
+                } else {
+                    sized!(1, [panel(p)], [width(p)]; 1 2 3 4 5);
+                }
+            }
+        }
+    }
+
+    /// Up to [`GROUP`] rows: each panel streamed in once, front to back.
+    #[inline(always)]
+    fn streamed<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
         let Product {
             panels,
             x,
@@ -315,6 +382,44 @@ fn group<S: Simd, P: Panel<S>, const G: usize>(
         let out = &mut y[g * cols..][..n];
         let sum = simd.add_f32s(simd.partial_load_f32s(out), *a);
         simd.partial_store_f32s(out, sum);
+    }
+}
+
+/// `G` rows of `x` (each `inputs` long) by `V` adjacent panels, added into `G` rows of
+/// `y` (`cols` apart): the first `n[v]` values of panel `v`'s columns. No prefetch: with
+/// more rows than [`GROUP`] a panel is read by several row tiles, and from the cache after
+/// the first; the hardware's prefetcher keeps up with the first.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn tile<S: Simd, P: Panel<S>, const G: usize, const V: usize>(
+    simd: S,
+    weights: [P; V],
+    x: &[f32],
+    inputs: usize,
+    y: &mut [f32],
+    cols: usize,
+    n: [usize; V],
+) {
+    let len = weights[0].len();
+    let xs: [&[f32]; G] = std::array::from_fn(|g| &x[g * inputs..][..len]);
+    let mut acc = [[simd.splat_f32s(0.0); V]; G];
+    for k in 0..len {
+        let w = weights.map(|w| w.vector(simd, k));
+        for (a, x) in acc.iter_mut().zip(&xs) {
+            let x = simd.splat_f32s(x[k]);
+            for (a, &w) in a.iter_mut().zip(&w) {
+                *a = simd.mul_add_e_f32s(x, w, *a);
+            }
+        }
+    }
+    for (g, a) in acc.iter().enumerate() {
+        let mut at = g * cols;
+        for (a, &n) in a.iter().zip(&n) {
+            let out = &mut y[at..][..n];
+            let sum = simd.add_f32s(simd.partial_load_f32s(out), *a);
+            simd.partial_store_f32s(out, sum);
+            at += S::F32_LANES;
+        }
     }
 }
 
