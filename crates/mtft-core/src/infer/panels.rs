@@ -277,17 +277,6 @@ impl WithSimd for Product<'_> {
 impl Product<'_> {
     #[inline(always)]
     fn run<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
-        if self.rows <= GROUP {
-            self.streamed(simd, panel);
-        } else {
-            self.tiled(simd, panel);
-        }
-    }
-
-    /// More rows: tiles of two panels by [`TILE_ROWS`] rows, every row tile of a pair of
-    /// panels in turn (the pair stays in L2 while they read it).
-    #[inline(always)]
-    fn tiled<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
         let Product {
             panels,
             x,
@@ -299,6 +288,27 @@ impl Product<'_> {
         let cols = y.len() / rows;
         let first_col = range.start * panels.width;
         let width = |p: usize| panels.columns(p..p + 1).len();
+        if rows <= GROUP {
+            // Each panel streamed in once, front to back, in a kernel of as many rows as
+            // there are: a zero row would cost as much as a real one (at 9 rows, 12 would
+            // waste a quarter).
+            for p in range {
+                let (weights, n) = (panel(p), width(p));
+                let y = &mut y[p * panels.width - first_col..];
+                macro_rules! sized {
+                    ($($g:literal)*) => {
+                        match rows {
+                            $($g => group::<S, P, $g>(simd, weights, x, inputs, y, cols, n),)*
+                            _ => group::<S, P, GROUP>(simd, weights, x, inputs, y, cols, n),
+                        }
+                    };
+                }
+                sized!(1 2 3 4 5 6 7 8 9 10 11);
+            }
+            return;
+        }
+        // Tiles of two panels by TILE_ROWS rows, every row tile of a pair of panels in
+        // turn (the pair stays in L2 while they read it).
         for p in range.clone().step_by(2) {
             let at = p * panels.width - first_col;
             for first in (0..rows).step_by(TILE_ROWS) {
@@ -316,42 +326,6 @@ impl Product<'_> {
                 } else {
                     sized!(1, [panel(p)], [width(p)]; 1 2 3 4 5);
                 }
-            }
-        }
-    }
-
-    /// Up to [`GROUP`] rows: each panel streamed in once, front to back.
-    #[inline(always)]
-    fn streamed<S: Simd, P: Panel<S>>(self, simd: S, panel: impl Fn(usize) -> P) {
-        let Product {
-            panels,
-            x,
-            rows,
-            range,
-            y,
-        } = self;
-        let inputs = panels.inputs;
-        let cols = y.len() / rows;
-        let first_col = range.start * panels.width;
-        for p in range {
-            let weights = panel(p);
-            let panel_cols = panels.columns(p..p + 1);
-            let at = panel_cols.start - first_col;
-            for first in (0..rows).step_by(GROUP) {
-                let x = &x[first * inputs..];
-                let y = &mut y[first * cols + at..];
-                // The last group has as many rows as are left: a zero row would cost as much
-                // as a real one (at 9 rows, 12 would waste a quarter).
-                let n = panel_cols.len();
-                macro_rules! sized {
-                    ($($g:literal)*) => {
-                        match rows - first {
-                            $($g => group::<S, P, $g>(simd, weights, x, inputs, y, cols, n),)*
-                            _ => group::<S, P, GROUP>(simd, weights, x, inputs, y, cols, n),
-                        }
-                    };
-                }
-                sized!(1 2 3 4 5 6 7 8 9 10 11);
             }
         }
     }
