@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
 """Forecasting a whole log with `mtft predict`: is it faster than real time?
 
-Writes a synthetic drive log (--vehicles vehicles on a five-lane road, 10 Hz, --minutes
-long, each moving with its own slowly varying speed and lane changes, 5 % of samples
-dropped at random as perception dropouts), converts it to our MCAP track schema with
-`mtft convert`, then times `mtft predict -i log.mcap --stride S -o forecasts.csv` with
+Writes a synthetic drive log (--vehicles vehicles in a platoon on a five-lane road, 10 Hz,
+--minutes long, each faster than the platoon for a minute and then slower, so that they
+overtake each other and the platoon keeps its density however long the log, with lane
+changes, 5 % of samples dropped at random as perception dropouts), converts it to our
+MCAP track schema with `mtft convert`, then times `mtft predict -i log.mcap --stride S -o forecasts.csv` with
 the shipped default model for each --strides value (grid steps of 0.1 s: 5 = every
 0.5 s). Every vehicle is forecast at every prediction time with its neighbours within
 30 m (at most 12), so a scene has about 13 vehicles. Prints, per stride: prediction
@@ -48,10 +49,12 @@ def write_log(path, minutes, vehicles, seed=0):
         for k in range(steps):
             t = k / rate
             for i, c in enumerate(cars):
-                # Speeds vary around the platoon's 13 m/s so vehicles overtake slowly;
-                # a lane change every ~40 s, over 4 s.
-                speed = c["v0"] + 1.5 * math.sin(2 * math.pi * t / c["period"] + c["phase"])
-                c["x"] += speed / rate + (13.0 - c["v0"]) * 0.02 / rate * math.sin(t / 7 + i)
+                # Speeds vary around the platoon's 13 m/s, each vehicle faster than it for a
+                # minute, then slower (so vehicles overtake slowly, and the platoon keeps its
+                # density however long the log); a lane change every ~40 s, over 4 s.
+                speed = (13.0 + (c["v0"] - 13.0) * math.sin(2 * math.pi * t / 120 + c["phase"])
+                         + 1.5 * math.sin(2 * math.pi * t / c["period"] + c["phase"]))
+                c["x"] += speed / rate
                 target = (i + int((t + 3 * i) // 40)) % lanes
                 c["lane"] += max(-0.025, min(0.025, target - c["lane"]))
                 if rng.random() < 0.05:
