@@ -23,6 +23,7 @@
 //!   found), [`sniff`] (what an input path holds), [`config`], [`matmul`] (gemm on
 //!   strided views, shared by the fast engine and training's fused ops).
 
+pub mod backprop;
 pub mod baselines;
 pub mod batch;
 pub mod config;

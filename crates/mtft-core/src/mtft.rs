@@ -12,7 +12,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::baselines;
@@ -106,6 +106,21 @@ impl Mtft {
     /// The candle graph's forward pass ([`Graph::forward`]).
     pub fn forward(&self, inputs: &Inputs, mode: &mut Mode) -> candle_core::Result<Outputs> {
         self.graph.forward(inputs, mode)
+    }
+
+    /// The forward pass from given temporal features ([`Graph::forward_from`]).
+    pub fn forward_from(
+        &self,
+        e_temp: Tensor,
+        inputs: &Inputs,
+        mode: &mut Mode,
+    ) -> candle_core::Result<Outputs> {
+        self.graph.forward_from(e_temp, inputs, mode)
+    }
+
+    /// The scale mask `[H, L, L]` (1 = blocked).
+    pub fn scale_mask(&self) -> &[u8] {
+        self.graph.scale_mask()
     }
 
     /// The prior's path `[B, T, 2]` of each scene's target from checked arrays (None

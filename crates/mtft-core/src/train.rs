@@ -12,10 +12,11 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use crate::backprop;
 use crate::batch::{write_tensors, Batch};
 use crate::config::Config;
 use crate::data::masking::{self, HidePattern};
@@ -495,27 +496,19 @@ impl Trainer {
     /// One optimiser step on a batch as given (already hidden, rotated or aligned):
     /// forward in training mode, backward, Adam at learning rate `lr`. Returns the loss.
     pub fn step(&mut self, batch: &Batch, lr: f64) -> Result<f64> {
-        let (value, grads) = self.loss_and_gradients(batch)?;
+        let (value, grads) = self.gradients(batch)?;
         if !value.is_finite() {
             return Err(Error::Input(format!(
                 "the training loss became {value} at epoch {}; lower the learning rate",
                 self.epoch + 1
             )));
         }
-        let mut grad = |_: &str, var: &Var| -> Result<Option<Vec<f32>>> {
-            Ok(match grads.get(var.as_tensor()) {
-                Some(g) => Some(g.flatten_all()?.to_vec1::<f32>()?),
-                None => None,
-            })
-        };
-        let (options, hidden) = (&self.options, self.config.hidden);
-        let scale = |name: &str, dims: &[usize]| options.lr_scale(hidden, name, dims);
-        self.adam.update(&self.vars, &mut grad, lr, &scale)?;
+        self.apply_gradients(&grads, lr)?;
         Ok(value)
     }
 
     /// One Adam step with given gradients by tensor name (a weight not named stays as it
-    /// is), for checks against other implementations of the optimiser.
+    /// is), also for checks against other implementations of the optimiser.
     pub fn apply_gradients(&mut self, grads: &HashMap<String, Vec<f32>>, lr: f64) -> Result<()> {
         let mut grad = |name: &str, var: &Var| -> Result<Option<Vec<f32>>> {
             match grads.get(name) {
@@ -533,28 +526,70 @@ impl Trainer {
     }
 
     /// The training loss of a batch as given and its gradient with respect to every
-    /// weight (training mode: dropout draws from the trainer's generator).
-    fn loss_and_gradients(&mut self, batch: &Batch) -> Result<(f64, GradStore)> {
+    /// weight being trained, by tensor name (weights that get no gradient, such as the
+    /// unused `enc_l5` or a frozen encoder, are left out). Training mode: dropout draws
+    /// from the trainer's generator. The encoder runs on [`backprop`]'s buffers, the rest
+    /// as the candle graph, whose gradient of `e_temp` the encoder's backward pass takes.
+    pub fn gradients(&mut self, batch: &Batch) -> Result<(f64, HashMap<String, Vec<f32>>)> {
         let inputs = self
             .model
             .inputs(&batch.history, &batch.observed, &batch.scene_sizes)?;
+        let names = backprop::Weights::names(&self.config);
+        let values: HashMap<&str, Vec<f32>> = names
+            .iter()
+            .map(|k| {
+                Ok((
+                    k.as_str(),
+                    self.vars[k].as_tensor().flatten_all()?.to_vec1::<f32>()?,
+                ))
+            })
+            .collect::<Result<_>>()?;
+        let weights = backprop::Weights::new(&self.config, |k| values[k].as_slice());
+        let history = inputs.history.flatten_all()?.to_vec1::<f32>()?;
+        let continuity = inputs.masks.continuity.flatten_all()?.to_vec1::<f32>()?;
+        let vehicles = backprop::Vehicles {
+            history: &history,
+            observed: &batch.observed,
+            continuity: &continuity,
+        };
+        let scale_mask = self.model.scale_mask();
+        let chunks = rayon::current_num_threads();
+        let (e_temp, tape) =
+            backprop::forward(&self.config, &weights, scale_mask, vehicles, chunks);
+        let shape = (
+            batch.observed.len() / self.config.history_len,
+            self.config.hidden,
+        );
+        let e_temp = Var::from_vec(e_temp, shape, &Device::Cpu)?;
+        let train_encoder = !self.options.freeze_encoder;
+        let input = match train_encoder {
+            true => e_temp.as_tensor().clone(),
+            false => e_temp.as_tensor().detach(),
+        };
         let out = self
             .model
-            .forward(&inputs, &mut Mode::Train(&mut self.rng))?;
+            .forward_from(input, &inputs, &mut Mode::Train(&mut self.rng))?;
         let loss = batch_loss(self.options.loss, &out.prediction, batch)?;
         let value = f64::from(loss.to_scalar::<f32>()?);
-        Ok((value, loss.backward()?))
-    }
-
-    /// [`Trainer::loss_and_gradients`] by tensor name (weights that get no gradient, such
-    /// as the unused `enc_l5`, are left out), for checks against other implementations.
-    pub fn gradients(&mut self, batch: &Batch) -> Result<(f64, HashMap<String, Vec<f32>>)> {
-        let (value, grads) = self.loss_and_gradients(batch)?;
+        let store = loss.backward()?;
         let mut named = HashMap::new();
         for (name, var) in &self.vars {
-            if let Some(g) = grads.get(var.as_tensor()) {
+            if let Some(g) = store.get(var.as_tensor()) {
                 named.insert(name.clone(), g.flatten_all()?.to_vec1::<f32>()?);
             }
+        }
+        if train_encoder {
+            let d_e_temp = match store.get(e_temp.as_tensor()) {
+                Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+                None => vec![0.0; shape.0 * shape.1],
+            };
+            named.extend(backprop::backward(
+                &self.config,
+                &weights,
+                scale_mask,
+                &tape,
+                &d_e_temp,
+            ));
         }
         Ok((value, named))
     }

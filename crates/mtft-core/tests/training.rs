@@ -588,3 +588,106 @@ fn scenes_with_no_known_future_step_are_left_out_of_training() {
     assert_eq!(mask[t + 1], 0, "scene 2's own mask follows it");
     assert_eq!(kept.preset().unwrap().unwrap(), Preset::Argoverse);
 }
+
+/// Training's encoder runs on plain buffers (`mtft_core::backprop`), the rest on the candle
+/// graph; at the presets' full size its gradients are the all-candle graph's, for every
+/// variant, with rows where a head sees no observed key (a track seen only at its last step).
+#[test]
+fn the_encoders_buffer_path_gives_the_candle_graphs_gradients() {
+    for variant in [Variant::Mtft, Variant::MTf, Variant::VTf] {
+        let mut config = Config::preset(Preset::Argoverse).with_variant(variant);
+        config.dropout = 0.0;
+        let mut data = straight_scenes(&config, 4, 21);
+        let l = config.history_len;
+        // The first neighbour (or the last target) seen at its last step only.
+        let row = if data.scene_sizes[0] > 1 { 1 } else { 0 };
+        for j in 0..l - 1 {
+            data.observed[row * l + j] = 0;
+        }
+        let init = weights::init(&config, 5).unwrap();
+        let vars: HashMap<String, Var> = init
+            .iter()
+            .map(|(k, t)| (k.clone(), Var::from_tensor(t).unwrap()))
+            .collect();
+        let tensors = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let model = Mtft::new(
+            VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),
+            &config,
+        )
+        .unwrap();
+        let inputs = model
+            .inputs(&data.history, &data.observed, &data.scene_sizes)
+            .unwrap();
+        let future = Tensor::from_vec(
+            data.future.clone().unwrap(),
+            (data.scene_sizes.len(), config.future_len, 2),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let out = model
+            .forward(&inputs, &mut Mode::Train(&mut SplitMix64::new(0)))
+            .unwrap();
+        let want_loss = loss(Loss::L1Final, &out.prediction, &future).unwrap();
+        let store = want_loss.backward().unwrap();
+
+        let mut opts = options(0);
+        opts.loss = Loss::L1Final;
+        let mut trainer = Trainer::from_tensors(&config, opts, init).unwrap();
+        let (got_loss, grads) = trainer.gradients(&data).unwrap();
+        let want_loss = f64::from(want_loss.to_scalar::<f32>().unwrap());
+        assert!(
+            (got_loss - want_loss).abs() <= 1e-5 * want_loss,
+            "{variant}: loss {got_loss} vs {want_loss}"
+        );
+        let largest = vars
+            .values()
+            .filter_map(|v| store.get(v.as_tensor()))
+            .map(|g| {
+                g.abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .fold(0.0f32, f32::max);
+        let largest = f64::from(largest);
+        let mut compared = 0;
+        for (name, var) in &vars {
+            let Some(want) = store.get(var.as_tensor()) else {
+                assert!(
+                    !grads.contains_key(name),
+                    "{variant} {name}: unexpected gradient"
+                );
+                continue;
+            };
+            let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = grads
+                .get(name)
+                .unwrap_or_else(|| panic!("{variant} {name}: no gradient"));
+            let norm = |v: &mut dyn Iterator<Item = f32>| {
+                v.map(|x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt()
+            };
+            let diff = norm(&mut got.iter().zip(&want).map(|(a, b)| a - b));
+            let size = norm(&mut want.iter().copied());
+            // The key biases' gradients are 0 in exact arithmetic (a softmax ignores a
+            // common shift): rounding noise on both sides.
+            let shift_free =
+                name == "TempEL.enc_self_attn.W_K.bias" || name == "GlobalSocial.W_K.bias";
+            let allowed = if shift_free {
+                1e-6 * largest
+            } else {
+                1e-4 * size
+            };
+            assert!(
+                diff <= allowed,
+                "{variant} {name}: difference {diff:e}, gradient size {size:e}"
+            );
+            compared += 1;
+        }
+        assert!(compared >= 30, "{variant}: {compared} tensors compared");
+    }
+}

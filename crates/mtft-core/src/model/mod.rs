@@ -128,6 +128,11 @@ impl Graph {
         self.dtype
     }
 
+    /// The scale mask `[H, L, L]` (1 = blocked) of this config.
+    pub fn scale_mask(&self) -> &[u8] {
+        &self.scale_mask
+    }
+
     /// [`Inputs`] from checked arrays: `filled` is the history `[N, L, 2]` with 0 at
     /// missing steps, `prior` the prior's paths `[B, T, 2]` when the config has one.
     pub fn inputs(
@@ -188,6 +193,17 @@ impl Graph {
         } else {
             self.temporal(history, &masks.observation, &masks.continuity)?
         };
+        self.forward_from(e_temp, inputs, mode)
+    }
+
+    /// The forward pass after the temporal encoder, from each vehicle's `e_temp [N, D]`
+    /// however it was computed (training computes it on [`crate::backprop`]'s path).
+    pub fn forward_from(
+        &self,
+        e_temp: Tensor,
+        inputs: &Inputs,
+        mode: &mut Mode,
+    ) -> candle_core::Result<Outputs> {
         let mut v_tar = self.interaction.forward(&e_temp, &inputs.scenes)?;
         if let (Some(layer), Some(features)) = (&self.skip, &inputs.skip) {
             v_tar = layer.forward(&v_tar, features)?;

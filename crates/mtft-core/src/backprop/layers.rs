@@ -1,0 +1,184 @@
+//! Dense layers and layer norms, forward and backward, on row-major f32 buffers. Products go
+//! to gemm ([`crate::matmul`]) single-threaded: the caller gives each thread its own rows.
+
+use crate::matmul::{matmul, Mat, MatMut};
+
+/// torch.nn.LayerNorm's epsilon, as the released model uses.
+const LN_EPS: f32 = 1e-5;
+
+/// A dense layer's weights as stored in a checkpoint: `W [out, in]` row-major, `b [out]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Dense<'a> {
+    pub weight: &'a [f32],
+    pub bias: &'a [f32],
+}
+
+impl Dense<'_> {
+    pub fn outputs(&self) -> usize {
+        self.bias.len()
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.weight.len() / self.bias.len()
+    }
+
+    /// `y [rows, out] = x [rows, in] W^T + b`; `x` rows are `x_stride` apart.
+    pub fn forward(&self, x: &[f32], rows: usize, x_stride: usize, y: &mut [f32]) {
+        let (i, o) = (self.inputs(), self.outputs());
+        for row in y[..rows * o].chunks_exact_mut(o) {
+            row.copy_from_slice(self.bias);
+        }
+        matmul(
+            MatMut::new(y, rows, o, o),
+            Mat::new(x, rows, i, x_stride),
+            Mat::new(self.weight, o, i, i).t(),
+            true,
+        );
+    }
+
+    /// `dx [rows, in] (+)= dy W`.
+    pub fn backward_input(&self, dy: &[f32], rows: usize, dx: &mut [f32], accumulate: bool) {
+        let (i, o) = (self.inputs(), self.outputs());
+        matmul(
+            MatMut::new(dx, rows, i, i),
+            Mat::new(dy, rows, o, o),
+            Mat::new(self.weight, o, i, i),
+            accumulate,
+        );
+    }
+}
+
+/// Gradients of a dense layer, summed over every use of it.
+#[derive(Clone, Debug)]
+pub struct DenseGrad {
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl DenseGrad {
+    pub fn zeros(inputs: usize, outputs: usize) -> Self {
+        DenseGrad {
+            weight: vec![0.0; inputs * outputs],
+            bias: vec![0.0; outputs],
+        }
+    }
+
+    /// `dW += dy^T x`, `db += sum of the rows of dy`, for `y = x W^T + b` over `rows` rows.
+    pub fn accumulate(&mut self, x: &[f32], x_stride: usize, dy: &[f32], rows: usize) {
+        let o = self.bias.len();
+        let i = self.weight.len() / o;
+        matmul(
+            MatMut::new(&mut self.weight, o, i, i),
+            Mat::new(dy, rows, o, o).t(),
+            Mat::new(x, rows, i, x_stride),
+            true,
+        );
+        add_rows(&mut self.bias, dy);
+    }
+
+    pub fn add(&mut self, other: &DenseGrad) {
+        add(&mut self.weight, &other.weight);
+        add(&mut self.bias, &other.bias);
+    }
+}
+
+/// `acc += x`, elementwise.
+pub fn add(acc: &mut [f32], x: &[f32]) {
+    for (a, b) in acc.iter_mut().zip(x) {
+        *a += b;
+    }
+}
+
+/// `acc[j] += sum over rows of rows[r, j]`.
+pub fn add_rows(acc: &mut [f32], rows: &[f32]) {
+    for row in rows.chunks_exact(acc.len()) {
+        add(acc, row);
+    }
+}
+
+/// What a layer norm's backward pass needs: the normalised input and each row's
+/// reciprocal standard deviation.
+#[derive(Clone, Debug, Default)]
+pub struct NormTape {
+    pub normalised: Vec<f32>,
+    pub rstd: Vec<f32>,
+}
+
+/// Layer norm over rows of `gamma.len()` values (biased variance, as torch): `x` in,
+/// the output written to `y`; the tape keeps `(x - mean) * rstd` and `rstd`.
+pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32]) -> NormTape {
+    let d = gamma.len();
+    let rows = x.len() / d;
+    let mut tape = NormTape {
+        normalised: vec![0.0; x.len()],
+        rstd: vec![0.0; rows],
+    };
+    for (((x, y), xhat), rstd) in x
+        .chunks_exact(d)
+        .zip(y.chunks_exact_mut(d))
+        .zip(tape.normalised.chunks_exact_mut(d))
+        .zip(tape.rstd.iter_mut())
+    {
+        let mean = x.iter().sum::<f32>() / d as f32;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        *rstd = 1.0 / (var + LN_EPS).sqrt();
+        for (j, (xh, y)) in xhat.iter_mut().zip(y.iter_mut()).enumerate() {
+            *xh = (x[j] - mean) * *rstd;
+            *y = *xh * gamma[j] + beta[j];
+        }
+    }
+    tape
+}
+
+/// The backward pass of [`layer_norm`]: `dy` in, `dx` written; `dgamma`, `dbeta` summed.
+pub fn layer_norm_backward(
+    tape: &NormTape,
+    gamma: &[f32],
+    dy: &[f32],
+    dx: &mut [f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+) {
+    let d = gamma.len();
+    for (((dy, dx), xhat), &rstd) in dy
+        .chunks_exact(d)
+        .zip(dx.chunks_exact_mut(d))
+        .zip(tape.normalised.chunks_exact(d))
+        .zip(&tape.rstd)
+    {
+        // dx = rstd (g - mean(g) - xhat mean(g xhat)), g = dy * gamma.
+        let (mut sum_g, mut sum_gx) = (0.0f32, 0.0f32);
+        for j in 0..d {
+            let g = dy[j] * gamma[j];
+            sum_g += g;
+            sum_gx += g * xhat[j];
+            dgamma[j] += dy[j] * xhat[j];
+            dbeta[j] += dy[j];
+        }
+        let (mean_g, mean_gx) = (sum_g / d as f32, sum_gx / d as f32);
+        for j in 0..d {
+            dx[j] = rstd * (dy[j] * gamma[j] - mean_g - xhat[j] * mean_gx);
+        }
+    }
+}
+
+/// Gradients of a layer norm's affine weights.
+#[derive(Clone, Debug)]
+pub struct NormGrad {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+impl NormGrad {
+    pub fn zeros(d: usize) -> Self {
+        NormGrad {
+            gamma: vec![0.0; d],
+            beta: vec![0.0; d],
+        }
+    }
+
+    pub fn add(&mut self, other: &NormGrad) {
+        add(&mut self.gamma, &other.gamma);
+        add(&mut self.beta, &other.beta);
+    }
+}
