@@ -315,6 +315,8 @@ pub struct Trainer {
     pub history: Vec<EpochRecord>,
     /// Best validation loss so far (None before the first validation).
     pub best_val_loss: Option<f64>,
+    /// The encoder's buffers, kept from step to step.
+    tape: backprop::Tape,
 }
 
 impl Trainer {
@@ -407,6 +409,7 @@ impl Trainer {
             epoch: 0,
             history: Vec::new(),
             best_val_loss: None,
+            tape: backprop::Tape::default(),
         })
     }
 
@@ -554,8 +557,8 @@ impl Trainer {
         };
         let scale_mask = self.model.scale_mask();
         let chunks = rayon::current_num_threads();
-        let (e_temp, tape) =
-            backprop::forward(&self.config, &weights, scale_mask, vehicles, chunks);
+        let tape = &mut self.tape;
+        let e_temp = backprop::forward(&self.config, &weights, scale_mask, vehicles, chunks, tape);
         let shape = (
             batch.observed.len() / self.config.history_len,
             self.config.hidden,
@@ -587,7 +590,7 @@ impl Trainer {
                 &self.config,
                 &weights,
                 scale_mask,
-                &tape,
+                &mut self.tape,
                 &d_e_temp,
             ));
         }

@@ -5,7 +5,7 @@
 //! of a step lie side by side and `enc_l2`'s merge reads them as one row of `H * D`.
 
 use super::attention::{self, axpy, dot};
-use super::layers::{layer_norm, layer_norm_backward, Dense, NormTape};
+use super::layers::{layer_norm, layer_norm_backward, sized, zeroed, Dense, NormTape};
 use super::{Grads, Vehicles, Weights};
 use crate::config::Config;
 use crate::model::encoder::PASSES;
@@ -33,7 +33,7 @@ impl Dims {
     }
 }
 
-#[derive(Debug)]
+#[derive(Debug, Default)]
 struct PassTape {
     /// The pass's input `[n L, D]`.
     x: Vec<f32>,
@@ -47,11 +47,11 @@ struct PassTape {
     /// `relu(Linear1(y1))`.
     hidden: Vec<f32>,
     ffn_norm: NormTape,
-    /// The pass's output `[n L H, D]`.
+    /// The pass's output `[n L H, D]` (before that, the attention's `u = ctx + Q`).
     y2: Vec<f32>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Default)]
 struct FusionTape {
     /// `R_c [n H, D]` and its projection.
     r_c: Vec<f32>,
@@ -63,129 +63,142 @@ struct FusionTape {
     alpha: Vec<f32>,
 }
 
-#[derive(Debug)]
+/// Working buffers that nothing reads across a step: the FFN's sum before its layer
+/// norm, and the backward pass's gradients of activations.
+#[derive(Debug, Default)]
+struct Scratch {
+    z: Vec<f32>,
+    d_pre: Vec<f32>,
+    d_flat: Vec<f32>,
+    d_y2: Vec<f32>,
+    d_z: Vec<f32>,
+    d_hidden: Vec<f32>,
+    d_y1: Vec<f32>,
+    d_u: Vec<f32>,
+    d_q: Vec<f32>,
+    d_k: Vec<f32>,
+    d_v: Vec<f32>,
+    d_x: Vec<f32>,
+    fusion: FusionScratch,
+}
+
+/// CRMF's backward buffers: gradients of its Q, K, V and of `R_c`.
+#[derive(Debug, Default)]
+struct FusionScratch {
+    d_q: Vec<f32>,
+    d_k: Vec<f32>,
+    d_v: Vec<f32>,
+    d_r_c: Vec<f32>,
+}
+
+/// One chunk's tape. Its buffers are kept from step to step and resized to each batch.
+#[derive(Debug, Default)]
 pub struct ChunkTape {
     n: usize,
     history: Vec<f32>,
     observed: Vec<u8>,
     continuity: Vec<f32>,
     passes: Vec<PassTape>,
-    fusion: Option<FusionTape>,
+    fusion: FusionTape,
     /// `enc_l3`'s input `[n, rows D]`, its output before the leaky ReLU, and after.
     flat: Vec<f32>,
     pre: Vec<f32>,
     post: Vec<f32>,
+    scratch: Scratch,
+    /// The chunk's weight gradients from the last [`backward`].
+    pub grads: Option<Grads>,
 }
 
-/// `e_temp [n, D]` of a chunk and its tape.
+/// `e_temp [n, D]` of a chunk; what the backward pass needs is written to `t`.
 pub fn forward(
     s: Dims,
     w: &Weights,
     scale_mask: &[u8],
     pe: &[f32],
     part: Vehicles,
-) -> (Vec<f32>, ChunkTape) {
+    t: &mut ChunkTape,
+) -> Vec<f32> {
     let (l, h, d) = (s.l, s.h, s.d);
     let n = part.observed.len() / l;
     let (steps, cells) = (n * l, n * l * h);
     let shape = attention::Shape { n, l, h, d };
+    t.n = n;
+    for (buf, from) in [
+        (&mut t.history, part.history),
+        (&mut t.continuity, part.continuity),
+    ] {
+        buf.clear();
+        buf.extend_from_slice(from);
+    }
+    t.observed.clear();
+    t.observed.extend_from_slice(part.observed);
+    t.passes.resize_with(PASSES, PassTape::default);
 
     // Embedding: enc_l1 of the zero-filled history, plus PE.
-    let mut x = vec![0.0; steps * d];
-    w.enc_l1.forward(part.history, steps, 2, &mut x);
+    let x = sized(&mut t.passes[0].x, steps * d);
+    w.enc_l1.forward(&t.history, steps, 2, x);
     for (r, row) in x.chunks_exact_mut(d).enumerate() {
         for (v, p) in row.iter_mut().zip(&pe[(r % l) * d..][..d]) {
             *v += p;
         }
     }
 
-    let mut passes = Vec::with_capacity(PASSES);
     for pass in 0..PASSES {
-        let mut q = vec![0.0; steps * h * d];
-        let (mut k, mut v) = (q.clone(), q.clone());
-        w.w_q.forward(&x, steps, d, &mut q);
-        w.w_k.forward(&x, steps, d, &mut k);
-        w.w_v.forward(&x, steps, d, &mut v);
-        let mut u = vec![0.0; cells * d];
-        let mut probs = vec![0.0; n * h * l * l];
-        attention::forward(
-            shape,
-            &q,
-            &k,
-            &v,
-            scale_mask,
-            part.observed,
-            &mut u,
-            &mut probs,
-        );
-        let mut y1 = vec![0.0; cells * d];
-        let attn_norm = layer_norm(&u, w.attn_norm.0, w.attn_norm.1, &mut y1);
+        let (done, rest) = t.passes.split_at_mut(pass + 1);
+        let p = &mut done[pass];
+        w.w_q
+            .forward(&p.x, steps, d, sized(&mut p.q, steps * h * d));
+        w.w_k
+            .forward(&p.x, steps, d, sized(&mut p.k, steps * h * d));
+        w.w_v
+            .forward(&p.x, steps, d, sized(&mut p.v, steps * h * d));
+        let u = sized(&mut p.y2, cells * d);
+        let probs = sized(&mut p.probs, n * h * l * l);
+        attention::forward(shape, &p.q, &p.k, &p.v, scale_mask, &t.observed, u, probs);
+        let y1 = sized(&mut p.y1, cells * d);
+        layer_norm(&p.y2, w.attn_norm.0, w.attn_norm.1, y1, &mut p.attn_norm);
         // FFN: LN(Linear2(relu(Linear1(y1))) + y1).
-        let mut hidden = vec![0.0; cells * 2 * d];
-        w.ffn1.forward(&y1, cells, d, &mut hidden);
-        for v in &mut hidden {
+        let hidden = sized(&mut p.hidden, cells * 2 * d);
+        w.ffn1.forward(&p.y1, cells, d, hidden);
+        for v in hidden.iter_mut() {
             *v = v.max(0.0);
         }
-        let mut z = vec![0.0; cells * d];
-        w.ffn2.forward(&hidden, cells, 2 * d, &mut z);
-        for (z, y) in z.iter_mut().zip(&y1) {
+        let z = sized(&mut t.scratch.z, cells * d);
+        w.ffn2.forward(&p.hidden, cells, 2 * d, z);
+        for (z, y) in z.iter_mut().zip(&p.y1) {
             *z += y;
         }
-        let mut y2 = u; // reuse: u is not needed any more
-        let ffn_norm = layer_norm(&z, w.ffn_norm.0, w.ffn_norm.1, &mut y2);
-        let next = if pass + 1 < PASSES {
-            let mut merged = vec![0.0; steps * d];
-            w.enc_l2.forward(&y2, steps, h * d, &mut merged);
-            merged
-        } else {
-            Vec::new()
-        };
-        passes.push(PassTape {
-            x: std::mem::replace(&mut x, next),
-            q,
-            k,
-            v,
-            probs,
-            attn_norm,
-            y1,
-            hidden,
-            ffn_norm,
-            y2,
-        });
+        layer_norm(
+            &t.scratch.z,
+            w.ffn_norm.0,
+            w.ffn_norm.1,
+            &mut p.y2,
+            &mut p.ffn_norm,
+        );
+        if let Some(next) = rest.first_mut() {
+            w.enc_l2
+                .forward(&p.y2, steps, h * d, sized(&mut next.x, steps * d));
+        }
     }
 
-    let r_m = &passes[PASSES - 1].y2;
+    let r_m = &t.passes[PASSES - 1].y2;
     let width = s.rows * d;
-    let mut flat = vec![0.0; n * width];
-    let fusion = match &w.fusion {
-        Some(fus) => Some(fusion_forward(s, fus, r_m, part.continuity, &mut flat)),
-        None => {
-            // The ablations: enc_l2 merges the last pass too, its L rows flattened.
-            w.enc_l2.forward(r_m, steps, h * d, &mut flat);
-            None
-        }
-    };
+    let flat = zeroed(&mut t.flat, n * width);
+    match &w.fusion {
+        Some(fus) => fusion_forward(s, fus, r_m, &t.continuity, flat, &mut t.fusion),
+        // The ablations: enc_l2 merges the last pass too, its L rows flattened.
+        None => w.enc_l2.forward(r_m, steps, h * d, flat),
+    }
     let f3 = w.enc_l3.outputs();
-    let mut pre = vec![0.0; n * f3];
-    w.enc_l3.forward(&flat, n, width, &mut pre);
-    let post: Vec<f32> = pre
-        .iter()
-        .map(|&v| if v > 0.0 { v } else { v * LEAKY_SLOPE })
-        .collect();
+    w.enc_l3
+        .forward(&t.flat, n, width, sized(&mut t.pre, n * f3));
+    let post = sized(&mut t.post, n * f3);
+    for (o, &v) in post.iter_mut().zip(&t.pre) {
+        *o = if v > 0.0 { v } else { v * LEAKY_SLOPE };
+    }
     let mut e_temp = vec![0.0; n * d];
-    w.enc_l4.forward(&post, n, f3, &mut e_temp);
-    let tape = ChunkTape {
-        n,
-        history: part.history.to_vec(),
-        observed: part.observed.to_vec(),
-        continuity: part.continuity.to_vec(),
-        passes,
-        fusion,
-        flat,
-        pre,
-        post,
-    };
-    (e_temp, tape)
+    w.enc_l4.forward(&t.post, n, f3, &mut e_temp);
+    e_temp
 }
 
 /// CRMF: `R_c`, the fusion over the scales, and `[F; R_c]` per vehicle into `flat`.
@@ -195,13 +208,14 @@ fn fusion_forward(
     r_m: &[f32],
     continuity: &[f32],
     flat: &mut [f32],
-) -> FusionTape {
+    t: &mut FusionTape,
+) {
     let (l, h, d) = (s.l, s.h, s.d);
     let n = continuity.len() / (h * l);
     let cells = n * l * h;
     let width = s.rows * d;
     // R_c[v, h] = sum_a w[v, h, a] R_m[v, h, a].
-    let mut r_c = vec![0.0; n * h * d];
+    let r_c = zeroed(&mut t.r_c, n * h * d);
     for veh in 0..n {
         for head in 0..h {
             let out = &mut r_c[(veh * h + head) * d..][..d];
@@ -211,14 +225,12 @@ fn fusion_forward(
             }
         }
     }
-    let mut q = vec![0.0; n * h * d];
-    fus[0].forward(&r_c, n * h, d, &mut q);
-    let mut k = vec![0.0; cells * d];
-    let mut v = vec![0.0; cells * d];
-    fus[1].forward(r_m, cells, d, &mut k);
-    fus[2].forward(r_m, cells, d, &mut v);
+    fus[0].forward(&t.r_c, n * h, d, sized(&mut t.q, n * h * d));
+    fus[1].forward(r_m, cells, d, sized(&mut t.k, cells * d));
+    fus[2].forward(r_m, cells, d, sized(&mut t.v, cells * d));
+    let (r_c, q, k, v) = (&t.r_c, &t.q, &t.k, &t.v);
     let scale = 1.0 / (d as f32).sqrt();
-    let mut alpha = vec![0.0; n * l * h];
+    let alpha = sized(&mut t.alpha, n * l * h);
     for veh in 0..n {
         for a in 0..l {
             let cell = veh * l + a;
@@ -237,13 +249,6 @@ fn fusion_forward(
         }
         flat[veh * width + l * d..][..h * d].copy_from_slice(&r_c[veh * h * d..][..h * d]);
     }
-    FusionTape {
-        r_c,
-        q,
-        k,
-        v,
-        alpha,
-    }
 }
 
 fn softmax(x: &mut [f32]) {
@@ -258,92 +263,90 @@ fn softmax(x: &mut [f32]) {
     }
 }
 
-/// Adds the chunk's gradients, from `d_e [n, D]`, into `g`.
-pub fn backward(
-    s: Dims,
-    w: &Weights,
-    scale_mask: &[u8],
-    t: &ChunkTape,
-    d_e: &[f32],
-    g: &mut Grads,
-) {
+/// The chunk's weight gradients, from `d_e [n, D]`, into `t.grads`.
+pub fn backward(s: Dims, w: &Weights, scale_mask: &[u8], t: &mut ChunkTape, d_e: &[f32]) {
     let (l, h, d) = (s.l, s.h, s.d);
     let n = t.n;
     let (steps, cells) = (n * l, n * l * h);
     let shape = attention::Shape { n, l, h, d };
     let width = s.rows * d;
     let f3 = w.enc_l3.outputs();
+    let g = t.grads.get_or_insert_with(|| Grads::zeros(w));
+    g.clear();
+    let sc = &mut t.scratch;
 
     // enc_l4, the leaky ReLU, enc_l3.
     g.head[1].accumulate(&t.post, f3, d_e, n);
-    let mut d_pre = vec![0.0; n * f3];
-    w.enc_l4.backward_input(d_e, n, &mut d_pre, false);
+    let d_pre = sized(&mut sc.d_pre, n * f3);
+    w.enc_l4.backward_input(d_e, n, d_pre, false);
     for (dp, &p) in d_pre.iter_mut().zip(&t.pre) {
         if p <= 0.0 {
             *dp *= LEAKY_SLOPE;
         }
     }
-    g.head[0].accumulate(&t.flat, width, &d_pre, n);
-    let mut d_flat = vec![0.0; n * width];
-    w.enc_l3.backward_input(&d_pre, n, &mut d_flat, false);
-    drop(d_pre);
+    g.head[0].accumulate(&t.flat, width, &sc.d_pre, n);
+    let d_flat = sized(&mut sc.d_flat, n * width);
+    w.enc_l3.backward_input(&sc.d_pre, n, d_flat, false);
 
     let last = &t.passes[PASSES - 1];
-    let mut d_y2 = vec![0.0; cells * d];
-    match (&w.fusion, &t.fusion) {
-        (Some(fus), Some(ft)) => {
-            fusion_backward(s, fus, ft, &last.y2, &t.continuity, &d_flat, &mut d_y2, g)
+    let d_y2 = sized(&mut sc.d_y2, cells * d);
+    match &w.fusion {
+        Some(fus) => {
+            let tapes = (&t.fusion, &mut sc.fusion);
+            fusion_backward(s, fus, tapes, &last.y2, &t.continuity, &sc.d_flat, d_y2, g)
         }
-        _ => {
-            g.dense[6].accumulate(&last.y2, h * d, &d_flat, steps);
-            w.enc_l2.backward_input(&d_flat, steps, &mut d_y2, false);
+        None => {
+            g.dense[6].accumulate(&last.y2, h * d, &sc.d_flat, steps);
+            w.enc_l2.backward_input(&sc.d_flat, steps, d_y2, false);
         }
     }
-    drop(d_flat);
 
-    let mut d_z = vec![0.0; cells * d];
-    let mut d_hidden = vec![0.0; cells * 2 * d];
-    let mut d_y1 = vec![0.0; cells * d];
-    let mut d_u = vec![0.0; cells * d];
-    let mut d_k = vec![0.0; steps * h * d];
-    let mut d_v = vec![0.0; steps * h * d];
-    let mut d_x = vec![0.0; steps * d];
+    sized(&mut sc.d_z, cells * d);
+    sized(&mut sc.d_hidden, cells * 2 * d);
+    sized(&mut sc.d_y1, cells * d);
+    sized(&mut sc.d_u, cells * d);
+    sized(&mut sc.d_q, steps * h * d);
+    sized(&mut sc.d_k, steps * h * d);
+    sized(&mut sc.d_v, steps * h * d);
+    sized(&mut sc.d_x, steps * d);
     for pass in (0..PASSES).rev() {
         let p = &t.passes[pass];
         // FFN: y2 = LN(z), z = Linear2(relu(Linear1(y1))) + y1.
-        let (ng, rest) = g.norms.split_at_mut(1);
-        let ffn_norm = &mut rest[0];
+        let [attn_norm, ffn_norm] = &mut g.norms[..] else {
+            unreachable!("two layer norms")
+        };
         layer_norm_backward(
             &p.ffn_norm,
             w.ffn_norm.0,
-            &d_y2,
-            &mut d_z,
+            &sc.d_y2,
+            &mut sc.d_z,
             &mut ffn_norm.gamma,
             &mut ffn_norm.beta,
         );
-        g.dense[5].accumulate(&p.hidden, 2 * d, &d_z, cells);
-        w.ffn2.backward_input(&d_z, cells, &mut d_hidden, false);
-        for (dh, &hv) in d_hidden.iter_mut().zip(&p.hidden) {
+        g.dense[5].accumulate(&p.hidden, 2 * d, &sc.d_z, cells);
+        w.ffn2
+            .backward_input(&sc.d_z, cells, &mut sc.d_hidden, false);
+        for (dh, &hv) in sc.d_hidden.iter_mut().zip(&p.hidden) {
             if hv <= 0.0 {
                 *dh = 0.0;
             }
         }
-        g.dense[4].accumulate(&p.y1, d, &d_hidden, cells);
-        d_y1.copy_from_slice(&d_z);
-        w.ffn1.backward_input(&d_hidden, cells, &mut d_y1, true);
+        g.dense[4].accumulate(&p.y1, d, &sc.d_hidden, cells);
+        sc.d_y1.copy_from_slice(&sc.d_z);
+        w.ffn1
+            .backward_input(&sc.d_hidden, cells, &mut sc.d_y1, true);
         // Attention: y1 = LN(u), u = ctx + Q.
-        let attn_norm = &mut ng[0];
         layer_norm_backward(
             &p.attn_norm,
             w.attn_norm.0,
-            &d_y1,
-            &mut d_u,
+            &sc.d_y1,
+            &mut sc.d_u,
             &mut attn_norm.gamma,
             &mut attn_norm.beta,
         );
-        let mut d_q = d_u.clone();
-        d_k.fill(0.0);
-        d_v.fill(0.0);
+        sc.d_q.copy_from_slice(&sc.d_u);
+        sc.d_k.fill(0.0);
+        sc.d_v.fill(0.0);
         attention::backward(
             shape,
             &p.q,
@@ -352,24 +355,24 @@ pub fn backward(
             &p.probs,
             scale_mask,
             &t.observed,
-            &d_u,
-            &mut d_q,
-            &mut d_k,
-            &mut d_v,
+            &sc.d_u,
+            &mut sc.d_q,
+            &mut sc.d_k,
+            &mut sc.d_v,
         );
-        g.dense[1].accumulate(&p.x, d, &d_q, steps);
-        g.dense[2].accumulate(&p.x, d, &d_k, steps);
-        g.dense[3].accumulate(&p.x, d, &d_v, steps);
-        w.w_q.backward_input(&d_q, steps, &mut d_x, false);
-        w.w_k.backward_input(&d_k, steps, &mut d_x, true);
-        w.w_v.backward_input(&d_v, steps, &mut d_x, true);
+        g.dense[1].accumulate(&p.x, d, &sc.d_q, steps);
+        g.dense[2].accumulate(&p.x, d, &sc.d_k, steps);
+        g.dense[3].accumulate(&p.x, d, &sc.d_v, steps);
+        w.w_q.backward_input(&sc.d_q, steps, &mut sc.d_x, false);
+        w.w_k.backward_input(&sc.d_k, steps, &mut sc.d_x, true);
+        w.w_v.backward_input(&sc.d_v, steps, &mut sc.d_x, true);
         if pass > 0 {
             // x = enc_l2(previous pass's output).
             let prev = &t.passes[pass - 1];
-            g.dense[6].accumulate(&prev.y2, h * d, &d_x, steps);
-            w.enc_l2.backward_input(&d_x, steps, &mut d_y2, false);
+            g.dense[6].accumulate(&prev.y2, h * d, &sc.d_x, steps);
+            w.enc_l2.backward_input(&sc.d_x, steps, &mut sc.d_y2, false);
         } else {
-            g.dense[0].accumulate(&t.history, 2, &d_x, steps);
+            g.dense[0].accumulate(&t.history, 2, &sc.d_x, steps);
         }
     }
 }
@@ -379,7 +382,7 @@ pub fn backward(
 fn fusion_backward(
     s: Dims,
     fus: &[Dense; 3],
-    t: &FusionTape,
+    (t, sc): (&FusionTape, &mut FusionScratch),
     r_m: &[f32],
     continuity: &[f32],
     d_flat: &[f32],
@@ -391,10 +394,10 @@ fn fusion_backward(
     let cells = n * l * h;
     let width = s.rows * d;
     let scale = 1.0 / (d as f32).sqrt();
-    let mut d_q = vec![0.0; n * h * d];
-    let mut d_k = vec![0.0; cells * d];
-    let mut d_v = vec![0.0; cells * d];
-    let mut d_r_c = vec![0.0; n * h * d];
+    let d_q = zeroed(&mut sc.d_q, n * h * d);
+    let d_k = zeroed(&mut sc.d_k, cells * d);
+    let d_v = zeroed(&mut sc.d_v, cells * d);
+    let d_r_c = sized(&mut sc.d_r_c, n * h * d);
     let mut d_alpha = vec![0.0; h];
     for veh in 0..n {
         for a in 0..l {
@@ -417,12 +420,12 @@ fn fusion_backward(
         }
         d_r_c[veh * h * d..][..h * d].copy_from_slice(&d_flat[veh * width + l * d..][..h * d]);
     }
-    g.fusion[0].accumulate(&t.r_c, d, &d_q, n * h);
-    fus[0].backward_input(&d_q, n * h, &mut d_r_c, true);
-    g.fusion[1].accumulate(r_m, d, &d_k, cells);
-    g.fusion[2].accumulate(r_m, d, &d_v, cells);
-    fus[1].backward_input(&d_k, cells, d_r_m, false);
-    fus[2].backward_input(&d_v, cells, d_r_m, true);
+    g.fusion[0].accumulate(&t.r_c, d, d_q, n * h);
+    fus[0].backward_input(d_q, n * h, d_r_c, true);
+    g.fusion[1].accumulate(r_m, d, d_k, cells);
+    g.fusion[2].accumulate(r_m, d, d_v, cells);
+    fus[1].backward_input(d_k, cells, d_r_m, false);
+    fus[2].backward_input(d_v, cells, d_r_m, true);
     // R_c's weighted sum over the steps.
     for veh in 0..n {
         for head in 0..h {

@@ -76,6 +76,11 @@ impl DenseGrad {
         add_rows(&mut self.bias, dy);
     }
 
+    pub fn clear(&mut self) {
+        self.weight.fill(0.0);
+        self.bias.fill(0.0);
+    }
+
     pub fn add(&mut self, other: &DenseGrad) {
         add(&mut self.weight, &other.weight);
         add(&mut self.bias, &other.bias);
@@ -105,14 +110,12 @@ pub struct NormTape {
 }
 
 /// Layer norm over rows of `gamma.len()` values (biased variance, as torch): `x` in,
-/// the output written to `y`; the tape keeps `(x - mean) * rstd` and `rstd`.
-pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32]) -> NormTape {
+/// the output written to `y`; `tape` keeps `(x - mean) * rstd` and `rstd`.
+pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32], tape: &mut NormTape) {
     let d = gamma.len();
     let rows = x.len() / d;
-    let mut tape = NormTape {
-        normalised: vec![0.0; x.len()],
-        rstd: vec![0.0; rows],
-    };
+    sized(&mut tape.normalised, x.len());
+    sized(&mut tape.rstd, rows);
     for (((x, y), xhat), rstd) in x
         .chunks_exact(d)
         .zip(y.chunks_exact_mut(d))
@@ -127,7 +130,20 @@ pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32]) -> Norm
             *y = *xh * gamma[j] + beta[j];
         }
     }
-    tape
+}
+
+/// `buf` resized to `len` values, kept from the step before: for buffers written in full
+/// before they are read. Reusing them spares a fresh allocation's page faults each step.
+pub fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    buf.resize(len, 0.0);
+    buf
+}
+
+/// `buf` resized to `len` zeros, for buffers that are accumulated into.
+pub fn zeroed(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    buf.clear();
+    buf.resize(len, 0.0);
+    buf
 }
 
 /// The backward pass of [`layer_norm`]: `dy` in, `dx` written; `dgamma`, `dbeta` summed.
@@ -175,6 +191,11 @@ impl NormGrad {
             gamma: vec![0.0; d],
             beta: vec![0.0; d],
         }
+    }
+
+    pub fn clear(&mut self) {
+        self.gamma.fill(0.0);
+        self.beta.fill(0.0);
     }
 
     pub fn add(&mut self, other: &NormGrad) {

@@ -108,7 +108,7 @@ pub struct Grads {
 }
 
 impl Grads {
-    fn zeros(w: &Weights) -> Self {
+    pub(crate) fn zeros(w: &Weights) -> Self {
         let z = |d: &Dense| DenseGrad::zeros(d.inputs(), d.outputs());
         Grads {
             dense: [w.enc_l1, w.w_q, w.w_k, w.w_v, w.ffn1, w.ffn2, w.enc_l2]
@@ -119,6 +119,16 @@ impl Grads {
             fusion: w.fusion.iter().flatten().map(z).collect(),
             head: [w.enc_l3, w.enc_l4].iter().map(z).collect(),
         }
+    }
+
+    fn clear(&mut self) {
+        let dense = self
+            .dense
+            .iter_mut()
+            .chain(&mut self.fusion)
+            .chain(&mut self.head);
+        dense.for_each(DenseGrad::clear);
+        self.norms.iter_mut().for_each(NormGrad::clear);
     }
 
     fn add(&mut self, other: &Grads) {
@@ -171,48 +181,49 @@ pub struct Vehicles<'a> {
     pub continuity: &'a [f32],
 }
 
-/// What [`backward`] needs of a [`forward`]: one tape per chunk of vehicles.
-#[derive(Debug)]
+/// What [`backward`] needs of a [`forward`]: one tape per chunk of vehicles. A trainer
+/// keeps one from step to step, so that its buffers are allocated once.
+#[derive(Debug, Default)]
 pub struct Tape {
     chunks: Vec<(usize, encoder::ChunkTape)>,
 }
 
-/// `e_temp [N, D]` of every vehicle, and the tape for [`backward`]. The vehicles are split
-/// into `chunks` contiguous chunks (one per thread of the current rayon pool, say), which
-/// run in parallel.
+/// `e_temp [N, D]` of every vehicle; what [`backward`] needs goes to `tape`. The vehicles
+/// are split into `chunks` contiguous chunks (one per thread of the current rayon pool,
+/// say), which run in parallel.
 pub fn forward(
     config: &Config,
     w: &Weights,
     scale_mask: &[u8],
     vehicles: Vehicles,
     chunks: usize,
-) -> (Vec<f32>, Tape) {
+    tape: &mut Tape,
+) -> Vec<f32> {
     let (l, h, d) = (config.history_len, config.heads, config.hidden);
     let n = vehicles.observed.len() / l;
     if n == 0 {
-        return (Vec::new(), Tape { chunks: Vec::new() });
+        tape.chunks.clear();
+        return Vec::new();
     }
     let bounds = split(n, chunks);
     let pe = crate::model::positional_encoding(l, d);
     let dims = encoder::Dims::new(config);
-    let done: Vec<(Vec<f32>, encoder::ChunkTape)> = bounds
-        .par_iter()
-        .map(|&(start, len)| {
+    tape.chunks.resize_with(bounds.len(), Default::default);
+    let done: Vec<Vec<f32>> = tape
+        .chunks
+        .par_iter_mut()
+        .zip(&bounds)
+        .map(|((count, chunk), &(start, len))| {
+            *count = len;
             let part = Vehicles {
                 history: &vehicles.history[start * l * 2..(start + len) * l * 2],
                 observed: &vehicles.observed[start * l..(start + len) * l],
                 continuity: &vehicles.continuity[start * h * l..(start + len) * h * l],
             };
-            encoder::forward(dims, w, scale_mask, &pe, part)
+            encoder::forward(dims, w, scale_mask, &pe, part, chunk)
         })
         .collect();
-    let mut e_temp = Vec::with_capacity(n * d);
-    let mut tapes = Vec::with_capacity(done.len());
-    for ((e, tape), &(_, len)) in done.into_iter().zip(&bounds) {
-        e_temp.extend_from_slice(&e);
-        tapes.push((len, tape));
-    }
-    (e_temp, Tape { chunks: tapes })
+    done.concat()
 }
 
 /// Every encoder weight's gradient, by checkpoint name, from `d_e_temp [N, D]`, the loss's
@@ -221,7 +232,7 @@ pub fn backward(
     config: &Config,
     w: &Weights,
     scale_mask: &[u8],
-    tape: &Tape,
+    tape: &mut Tape,
     d_e_temp: &[f32],
 ) -> Vec<(String, Vec<f32>)> {
     let d = config.hidden;
@@ -232,27 +243,22 @@ pub fn backward(
         starts.push(at);
         at += len;
     }
-    let parts: Vec<Grads> = tape
-        .chunks
-        .par_iter()
+    tape.chunks
+        .par_iter_mut()
         .zip(&starts)
-        .map(|((len, chunk), &start)| {
-            let mut grads = Grads::zeros(w);
-            encoder::backward(
-                dims,
-                w,
-                scale_mask,
-                chunk,
-                &d_e_temp[start * d..(start + len) * d],
-                &mut grads,
-            );
-            grads
-        })
-        .collect();
-    let mut parts = parts.into_iter();
-    let mut total = parts.next().unwrap_or_else(|| Grads::zeros(w));
-    for g in parts {
-        total.add(&g);
+        .for_each(|((len, chunk), &start)| {
+            let d_e = &d_e_temp[start * d..(start + *len) * d];
+            encoder::backward(dims, w, scale_mask, chunk, d_e);
+        });
+    // Summed in chunk order; the first chunk's gradients are taken (its next backward
+    // allocates afresh), the others' buffers stay for the next step.
+    let mut chunks = tape.chunks.iter_mut().map(|(_, c)| &mut c.grads);
+    let mut total = match chunks.next().and_then(Option::take) {
+        Some(g) => g,
+        None => Grads::zeros(w),
+    };
+    for g in chunks.flatten() {
+        total.add(g);
     }
     total.named()
 }
