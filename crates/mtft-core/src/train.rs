@@ -14,6 +14,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::backprop;
@@ -262,13 +263,13 @@ impl Adam {
         }
     }
 
-    /// One step with the gradient `grad(name)` of each weight (None: the weight gets
-    /// none, as the unused `enc_l5`, and stays as it is), each at the learning rate times
+    /// One step with the gradient `grads[name]` of each weight (a weight without one,
+    /// as the unused `enc_l5`, stays as it is), each at the learning rate times
     /// `scale(name, dims)` ([`TrainOptions::lr_scale`]).
     fn update(
         &mut self,
         vars: &BTreeMap<String, Var>,
-        grad: &mut dyn FnMut(&str, &Var) -> Result<Option<Vec<f32>>>,
+        grads: &HashMap<String, Vec<f32>>,
         lr: f64,
         scale: &dyn Fn(&str, &[usize]) -> f64,
     ) -> Result<()> {
@@ -279,19 +280,35 @@ impl Adam {
         let c2_sqrt = (1.0 - Self::B2.powi(self.step as i32)).sqrt();
         let (b1, b2, eps) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32);
         for (name, var) in vars {
-            let Some(g) = grad(name, var)? else {
+            let Some(g) = grads.get(name) else {
                 continue;
             };
+            if g.len() != var.elem_count() {
+                return Err(Error::Input(format!(
+                    "gradient of {name}: {} values for {:?}",
+                    g.len(),
+                    var.dims()
+                )));
+            }
             let step_size = (lr * scale(name, var.dims()) / c1) as f32;
             let c2_sqrt = c2_sqrt as f32;
             let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             let m = self.m.get_mut(name).expect("moments of every weight");
             let v = self.v.get_mut(name).expect("moments of every weight");
-            for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(&g) {
-                *m += (1.0 - b1) * (g - *m);
-                *v = *v * b2 + (1.0 - b2) * g * g;
-                *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
-            }
+            // Element by element, so pieces on different threads give the same bits.
+            let piece = |(((w, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
+                for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(g) {
+                    *m += (1.0 - b1) * (g - *m);
+                    *v = *v * b2 + (1.0 - b2) * g * g;
+                    *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
+                }
+            };
+            const PIECE: usize = 1 << 14;
+            w.par_chunks_mut(PIECE)
+                .zip(m.par_chunks_mut(PIECE))
+                .zip(v.par_chunks_mut(PIECE))
+                .zip(g.par_chunks(PIECE))
+                .for_each(piece);
             var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?)?;
         }
         Ok(())
@@ -513,19 +530,9 @@ impl Trainer {
     /// One Adam step with given gradients by tensor name (a weight not named stays as it
     /// is), also for checks against other implementations of the optimiser.
     pub fn apply_gradients(&mut self, grads: &HashMap<String, Vec<f32>>, lr: f64) -> Result<()> {
-        let mut grad = |name: &str, var: &Var| -> Result<Option<Vec<f32>>> {
-            match grads.get(name) {
-                Some(g) if g.len() != var.elem_count() => Err(Error::Input(format!(
-                    "gradient of {name}: {} values for {:?}",
-                    g.len(),
-                    var.dims()
-                ))),
-                g => Ok(g.cloned()),
-            }
-        };
         let (options, hidden) = (&self.options, self.config.hidden);
         let scale = |name: &str, dims: &[usize]| options.lr_scale(hidden, name, dims);
-        self.adam.update(&self.vars, &mut grad, lr, &scale)
+        self.adam.update(&self.vars, grads, lr, &scale)
     }
 
     /// The training loss of a batch as given and its gradient with respect to every
