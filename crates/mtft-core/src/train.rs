@@ -12,7 +12,9 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use std::cell::RefCell;
+
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Tensor, Var};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -278,7 +280,6 @@ impl Adam {
         // w -= (lr / c1) m / (sqrt(v) / sqrt(c2) + eps).
         let c1 = 1.0 - Self::B1.powi(self.step as i32);
         let c2_sqrt = (1.0 - Self::B2.powi(self.step as i32)).sqrt();
-        let (b1, b2, eps) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32);
         for (name, var) in vars {
             let Some(g) = grads.get(name) else {
                 continue;
@@ -290,27 +291,60 @@ impl Adam {
                     var.dims()
                 )));
             }
-            let step_size = (lr * scale(name, var.dims()) / c1) as f32;
-            let c2_sqrt = c2_sqrt as f32;
-            let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             let m = self.m.get_mut(name).expect("moments of every weight");
             let v = self.v.get_mut(name).expect("moments of every weight");
-            // Element by element, so pieces on different threads give the same bits.
-            let piece = |(((w, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
-                for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(g) {
-                    *m += (1.0 - b1) * (g - *m);
-                    *v = *v * b2 + (1.0 - b2) * g * g;
-                    *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
-                }
+            let op = AdamStep {
+                grad: g,
+                moments: RefCell::new((m, v)),
+                step_size: (lr * scale(name, var.dims()) / c1) as f32,
+                c2_sqrt: c2_sqrt as f32,
             };
-            const PIECE: usize = 1 << 14;
-            w.par_chunks_mut(PIECE)
-                .zip(m.par_chunks_mut(PIECE))
-                .zip(v.par_chunks_mut(PIECE))
-                .zip(g.par_chunks(PIECE))
-                .for_each(piece);
-            var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?)?;
+            var.as_tensor().inplace_op1(&op)?;
         }
+        Ok(())
+    }
+}
+
+/// Adam's update of one weight, applied to the weight's storage in place (no copy out
+/// and back), with its moments.
+struct AdamStep<'a> {
+    grad: &'a [f32],
+    moments: RefCell<(&'a mut Vec<f32>, &'a mut Vec<f32>)>,
+    step_size: f32,
+    c2_sqrt: f32,
+}
+
+impl InplaceOp1 for AdamStep<'_> {
+    fn name(&self) -> &'static str {
+        "adam-step"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let (CpuStorage::F32(weights), Some((start, end))) = (storage, layout.contiguous_offsets())
+        else {
+            candle_core::bail!("Adam updates contiguous f32 weights only");
+        };
+        let w = &mut weights[start..end];
+        let (m, v) = &mut *self.moments.borrow_mut();
+        if w.len() != self.grad.len() || m.len() != w.len() || v.len() != w.len() {
+            candle_core::bail!("Adam: {} weights, {} gradients", w.len(), self.grad.len());
+        }
+        let (b1, b2, eps) = (Adam::B1 as f32, Adam::B2 as f32, Adam::EPS as f32);
+        let (step_size, c2_sqrt) = (self.step_size, self.c2_sqrt);
+        // Element by element, so pieces on different threads give the same bits.
+        let piece = |(((w, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
+            for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(g) {
+                *m += (1.0 - b1) * (g - *m);
+                *v = *v * b2 + (1.0 - b2) * g * g;
+                *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
+            }
+        };
+        const PIECE: usize = 1 << 14;
+        w.par_chunks_mut(PIECE)
+            .zip(m.par_chunks_mut(PIECE))
+            .zip(v.par_chunks_mut(PIECE))
+            .zip(self.grad.par_chunks(PIECE))
+            .for_each(piece);
         Ok(())
     }
 }
@@ -545,16 +579,18 @@ impl Trainer {
             .model
             .inputs(&batch.history, &batch.observed, &batch.scene_sizes)?;
         let names = backprop::Weights::names(&self.config);
-        let values: HashMap<&str, Vec<f32>> = names
+        // The encoder reads the weights where they are: the storages stay locked for
+        // reading (as candle's forward also does) until the gradients are out.
+        let stored: Vec<_> = names
             .iter()
-            .map(|k| {
-                Ok((
-                    k.as_str(),
-                    self.vars[k].as_tensor().flatten_all()?.to_vec1::<f32>()?,
-                ))
-            })
+            .map(|k| self.vars[k].as_tensor().storage_and_layout())
+            .collect();
+        let values: HashMap<&str, &[f32]> = names
+            .iter()
+            .zip(&stored)
+            .map(|(k, (storage, layout))| Ok((k.as_str(), f32_values(storage, layout, k)?)))
             .collect::<Result<_>>()?;
-        let weights = backprop::Weights::new(&self.config, |k| values[k].as_slice());
+        let weights = backprop::Weights::new(&self.config, |k| values[k]);
         let history = inputs.history.flatten_all()?.to_vec1::<f32>()?;
         let continuity = inputs.masks.continuity.flatten_all()?.to_vec1::<f32>()?;
         let vehicles = backprop::Vehicles {
@@ -825,6 +861,22 @@ pub fn loss(kind: Loss, prediction: &Tensor, future: &Tensor) -> candle_core::Re
             let t = diff.dim(1)?;
             diff.abs()?.mean_all()? + diff.narrow(1, t - 1, 1)?.abs()?.mean_all()?
         }
+    }
+}
+
+/// The values of a weight kept as contiguous f32 on the CPU, as the trainer keeps all.
+fn f32_values<'a>(
+    storage: &'a candle_core::Storage,
+    layout: &Layout,
+    name: &str,
+) -> Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(CpuStorage::F32(values)), Some((start, end))) => {
+            Ok(&values[start..end])
+        }
+        _ => Err(Error::Input(format!(
+            "weight {name}: the trainer keeps contiguous f32 weights on the CPU"
+        ))),
     }
 }
 

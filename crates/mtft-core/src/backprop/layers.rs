@@ -1,6 +1,8 @@
 //! Dense layers and layer norms, forward and backward, on row-major f32 buffers. Products go
 //! to gemm ([`crate::matmul`]) single-threaded: the caller gives each thread its own rows.
 
+use rayon::prelude::*;
+
 use crate::matmul::{matmul, Mat, MatMut};
 
 /// torch.nn.LayerNorm's epsilon, as the released model uses.
@@ -34,6 +36,32 @@ impl Dense<'_> {
             Mat::new(self.weight, o, i, i).t(),
             true,
         );
+    }
+
+    /// [`Dense::forward`] for a few rows of a wide layer (a chunk's vehicles into
+    /// `enc_l3`), computed as `W x^T`: gemm's tiles are 64 rows tall, which `out` rows fill
+    /// and a few dozen do not. `scratch` holds the product before it is transposed.
+    pub fn forward_few(
+        &self,
+        x: &[f32],
+        rows: usize,
+        x_stride: usize,
+        y: &mut [f32],
+        scratch: &mut Vec<f32>,
+    ) {
+        let (i, o) = (self.inputs(), self.outputs());
+        let yt = sized(scratch, o * rows);
+        matmul(
+            MatMut::new(yt, o, rows, rows),
+            Mat::new(self.weight, o, i, i),
+            Mat::new(x, rows, i, x_stride).t(),
+            false,
+        );
+        for (r, row) in y[..rows * o].chunks_exact_mut(o).enumerate() {
+            for (j, (y, b)) in row.iter_mut().zip(self.bias).enumerate() {
+                *y = yt[j * rows + r] + b;
+            }
+        }
     }
 
     /// `dx [rows, in] (+)= dy W`.
@@ -87,10 +115,21 @@ impl DenseGrad {
     }
 }
 
-/// `acc += x`, elementwise.
+/// `acc += x`, elementwise (in parallel pieces when long: the sum of two chunks' gradients
+/// of `enc_l3` is 5 M values).
 pub fn add(acc: &mut [f32], x: &[f32]) {
-    for (a, b) in acc.iter_mut().zip(x) {
-        *a += b;
+    const PIECE: usize = 1 << 16;
+    let piece = |(acc, x): (&mut [f32], &[f32])| {
+        for (a, b) in acc.iter_mut().zip(x) {
+            *a += b;
+        }
+    };
+    if acc.len() > PIECE {
+        acc.par_chunks_mut(PIECE)
+            .zip(x.par_chunks(PIECE))
+            .for_each(piece);
+    } else {
+        piece((acc, x));
     }
 }
 
