@@ -68,8 +68,6 @@ struct FusionTape {
 #[derive(Debug, Default)]
 struct Scratch {
     z: Vec<f32>,
-    /// `enc_l3`'s output transposed.
-    pre_t: Vec<f32>,
     d_pre: Vec<f32>,
     d_flat: Vec<f32>,
     d_y2: Vec<f32>,

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 
+use super::attention::dot;
 use crate::matmul::{matmul, Mat, MatMut};
 
 /// torch.nn.LayerNorm's epsilon, as the released model uses.
@@ -161,11 +162,14 @@ pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32], tape: &
         .zip(tape.normalised.chunks_exact_mut(d))
         .zip(tape.rstd.iter_mut())
     {
-        let mean = x.iter().sum::<f32>() / d as f32;
-        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let mean = sum(x) / d as f32;
+        for (xh, &v) in xhat.iter_mut().zip(x) {
+            *xh = v - mean;
+        }
+        let var = dot(xhat, xhat) / d as f32;
         *rstd = 1.0 / (var + LN_EPS).sqrt();
         for (j, (xh, y)) in xhat.iter_mut().zip(y.iter_mut()).enumerate() {
-            *xh = (x[j] - mean) * *rstd;
+            *xh *= *rstd;
             *y = *xh * gamma[j] + beta[j];
         }
     }
@@ -201,20 +205,30 @@ pub fn layer_norm_backward(
         .zip(tape.normalised.chunks_exact(d))
         .zip(&tape.rstd)
     {
-        // dx = rstd (g - mean(g) - xhat mean(g xhat)), g = dy * gamma.
-        let (mut sum_g, mut sum_gx) = (0.0f32, 0.0f32);
+        // dx = rstd (g - mean(g) - xhat mean(g xhat)), g = dy * gamma, with g kept in dx.
         for j in 0..d {
-            let g = dy[j] * gamma[j];
-            sum_g += g;
-            sum_gx += g * xhat[j];
+            dx[j] = dy[j] * gamma[j];
             dgamma[j] += dy[j] * xhat[j];
             dbeta[j] += dy[j];
         }
-        let (mean_g, mean_gx) = (sum_g / d as f32, sum_gx / d as f32);
+        let (mean_g, mean_gx) = (sum(dx) / d as f32, dot(dx, xhat) / d as f32);
         for j in 0..d {
-            dx[j] = rstd * (dy[j] * gamma[j] - mean_g - xhat[j] * mean_gx);
+            dx[j] = rstd * (dx[j] - mean_g - xhat[j] * mean_gx);
         }
     }
+}
+
+/// `sum x[i]` in eight lanes, as [`dot`].
+fn sum(x: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for i in 0..8 {
+            lanes[i] += c[i];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
 /// Gradients of a layer norm's affine weights.
