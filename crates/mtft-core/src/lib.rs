@@ -8,10 +8,12 @@
 //! outputs.
 //!
 //! The layout follows the architecture:
-//! * [`model`]: the network on candle, the readable reference that training runs (the
-//!   masks, the scale-masked attention, the encoder, CRMF, the interaction, the decoder;
-//!   `docs/model.md` describes each).
+//! * [`model`]: the network on candle, the readable reference (the masks, the
+//!   scale-masked attention, the encoder, CRMF, the interaction, the decoder;
+//!   `docs/model.md` describes each); training runs it after the temporal encoder.
 //! * [`infer`]: the fast engine, the same forward pass on plain f32 buffers.
+//! * [`backprop`]: training's temporal encoder on plain f32 buffers, forward and a
+//!   hand-written backward pass.
 //! * [`Mtft`]: the model users load; it checks inputs and picks the engine ([`Engine`]).
 //! * [`data`]: the log readers ([`data::readers`]), resampling, the scene builder, splits,
 //!   the missing-data protocol and the preset logs call for ([`data::preset`]); [`batch`]

@@ -8,6 +8,10 @@
 //! Everything random (initial weights, shuffling, hiding, rotation, dropout) comes from
 //! one seed through SplitMix64 streams, so a run is reproducible. The trainer's state
 //! (weights, Adam moments, epoch, generator) can be saved and resumed.
+//!
+//! A step's gradients come from two halves ([`Trainer::gradients`]): the temporal encoder,
+//! nearly all of the arithmetic, on [`crate::backprop`]'s buffers with its own backward
+//! pass, and the rest (interaction, decoder, loss) as the candle graph of [`crate::model`].
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;

@@ -154,7 +154,15 @@ pub fn forward(
             .forward(&p.x, steps, d, sized(&mut p.v, steps * h * d));
         let u = sized(&mut p.y2, cells * d);
         let probs = sized(&mut p.probs, n * h * l * l);
-        attention::forward(shape, &p.q, &p.k, &p.v, scale_mask, &t.observed, u, probs);
+        let attn = attention::Attention {
+            shape,
+            q: &p.q,
+            k: &p.k,
+            v: &p.v,
+            scale_mask,
+            observed: &t.observed,
+        };
+        attn.forward(u, probs);
         let y1 = sized(&mut p.y1, cells * d);
         layer_norm(&p.y2, w.attn_norm.0, w.attn_norm.1, y1, &mut p.attn_norm);
         // FFN: LN(Linear2(relu(Linear1(y1))) + y1).
@@ -315,21 +323,13 @@ pub fn backward(s: Dims, w: &Weights, scale_mask: &[u8], t: &mut ChunkTape, d_e:
         let [attn_norm, ffn_norm] = &mut g.norms[..] else {
             unreachable!("two layer norms")
         };
-        layer_norm_backward(
-            &p.ffn_norm,
-            w.ffn_norm.0,
-            &sc.d_y2,
-            &mut sc.d_z,
-            &mut ffn_norm.gamma,
-            &mut ffn_norm.beta,
-        );
+        layer_norm_backward(&p.ffn_norm, w.ffn_norm.0, &sc.d_y2, &mut sc.d_z, ffn_norm);
         g.dense[5].accumulate(&p.hidden, 2 * d, &sc.d_z, cells);
         w.ffn2
             .backward_input(&sc.d_z, cells, &mut sc.d_hidden, false);
+        // Written as a select, not a conditional store, so that it vectorises.
         for (dh, &hv) in sc.d_hidden.iter_mut().zip(&p.hidden) {
-            if hv <= 0.0 {
-                *dh = 0.0;
-            }
+            *dh = if hv > 0.0 { *dh } else { 0.0 };
         }
         g.dense[4].accumulate(&p.y1, d, &sc.d_hidden, cells);
         sc.d_y1.copy_from_slice(&sc.d_z);
@@ -341,25 +341,25 @@ pub fn backward(s: Dims, w: &Weights, scale_mask: &[u8], t: &mut ChunkTape, d_e:
             w.attn_norm.0,
             &sc.d_y1,
             &mut sc.d_u,
-            &mut attn_norm.gamma,
-            &mut attn_norm.beta,
+            attn_norm,
         );
         sc.d_q.copy_from_slice(&sc.d_u);
         sc.d_k.fill(0.0);
         sc.d_v.fill(0.0);
-        attention::backward(
+        let attn = attention::Attention {
             shape,
-            &p.q,
-            &p.k,
-            &p.v,
-            &p.probs,
+            q: &p.q,
+            k: &p.k,
+            v: &p.v,
             scale_mask,
-            &t.observed,
-            &sc.d_u,
-            &mut sc.d_q,
-            &mut sc.d_k,
-            &mut sc.d_v,
-        );
+            observed: &t.observed,
+        };
+        let grads = attention::Grads {
+            dq: &mut sc.d_q,
+            dk: &mut sc.d_k,
+            dv: &mut sc.d_v,
+        };
+        attn.backward(&p.probs, &sc.d_u, grads);
         g.dense[1].accumulate(&p.x, d, &sc.d_q, steps);
         g.dense[2].accumulate(&p.x, d, &sc.d_k, steps);
         g.dense[3].accumulate(&p.x, d, &sc.d_v, steps);

@@ -3,7 +3,9 @@
 
 use rayon::prelude::*;
 
-use super::attention::dot;
+use pulp::{Arch, Simd, WithSimd};
+
+use crate::infer::simd;
 use crate::matmul::{matmul, Mat, MatMut};
 
 /// torch.nn.LayerNorm's epsilon, as the released model uses.
@@ -153,24 +155,49 @@ pub struct NormTape {
 /// the output written to `y`; `tape` keeps `(x - mean) * rstd` and `rstd`.
 pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], y: &mut [f32], tape: &mut NormTape) {
     let d = gamma.len();
-    let rows = x.len() / d;
     sized(&mut tape.normalised, x.len());
-    sized(&mut tape.rstd, rows);
-    for (((x, y), xhat), rstd) in x
-        .chunks_exact(d)
-        .zip(y.chunks_exact_mut(d))
-        .zip(tape.normalised.chunks_exact_mut(d))
-        .zip(tape.rstd.iter_mut())
-    {
-        let mean = sum(x) / d as f32;
-        for (xh, &v) in xhat.iter_mut().zip(x) {
-            *xh = v - mean;
-        }
-        let var = dot(xhat, xhat) / d as f32;
-        *rstd = 1.0 / (var + LN_EPS).sqrt();
-        for (j, (xh, y)) in xhat.iter_mut().zip(y.iter_mut()).enumerate() {
-            *xh *= *rstd;
-            *y = *xh * gamma[j] + beta[j];
+    sized(&mut tape.rstd, x.len() / d);
+    Arch::new().dispatch(NormForward {
+        x,
+        gamma,
+        beta,
+        y,
+        tape,
+    });
+}
+
+struct NormForward<'a> {
+    x: &'a [f32],
+    gamma: &'a [f32],
+    beta: &'a [f32],
+    y: &'a mut [f32],
+    tape: &'a mut NormTape,
+}
+
+impl WithSimd for NormForward<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let NormForward {
+            x,
+            gamma,
+            beta,
+            y,
+            tape,
+        } = self;
+        let d = gamma.len();
+        for (((x, y), xhat), rstd) in x
+            .chunks_exact(d)
+            .zip(y.chunks_exact_mut(d))
+            .zip(tape.normalised.chunks_exact_mut(d))
+            .zip(tape.rstd.iter_mut())
+        {
+            let mean = simd::sum(simd, x) / d as f32;
+            *rstd = 1.0 / (simd::squared_deviation(simd, x, mean) / d as f32 + LN_EPS).sqrt();
+            for j in 0..d {
+                xhat[j] = (x[j] - mean) * *rstd;
+                y[j] = xhat[j] * gamma[j] + beta[j];
+            }
         }
     }
 }
@@ -195,40 +222,57 @@ pub fn layer_norm_backward(
     gamma: &[f32],
     dy: &[f32],
     dx: &mut [f32],
-    dgamma: &mut [f32],
-    dbeta: &mut [f32],
+    grad: &mut NormGrad,
 ) {
-    let d = gamma.len();
-    for (((dy, dx), xhat), &rstd) in dy
-        .chunks_exact(d)
-        .zip(dx.chunks_exact_mut(d))
-        .zip(tape.normalised.chunks_exact(d))
-        .zip(&tape.rstd)
-    {
-        // dx = rstd (g - mean(g) - xhat mean(g xhat)), g = dy * gamma, with g kept in dx.
-        for j in 0..d {
-            dx[j] = dy[j] * gamma[j];
-            dgamma[j] += dy[j] * xhat[j];
-            dbeta[j] += dy[j];
-        }
-        let (mean_g, mean_gx) = (sum(dx) / d as f32, dot(dx, xhat) / d as f32);
-        for j in 0..d {
-            dx[j] = rstd * (dx[j] - mean_g - xhat[j] * mean_gx);
-        }
-    }
+    Arch::new().dispatch(NormBackward {
+        tape,
+        gamma,
+        dy,
+        dx,
+        grad,
+    });
 }
 
-/// `sum x[i]` in eight lanes, as [`dot`].
-fn sum(x: &[f32]) -> f32 {
-    let mut lanes = [0.0f32; 8];
-    let chunks = x.chunks_exact(8);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for c in chunks {
-        for i in 0..8 {
-            lanes[i] += c[i];
+struct NormBackward<'a> {
+    tape: &'a NormTape,
+    gamma: &'a [f32],
+    dy: &'a [f32],
+    dx: &'a mut [f32],
+    grad: &'a mut NormGrad,
+}
+
+impl WithSimd for NormBackward<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let NormBackward {
+            tape,
+            gamma,
+            dy,
+            dx,
+            grad,
+        } = self;
+        let d = gamma.len();
+        let (dgamma, dbeta) = (&mut grad.gamma[..d], &mut grad.beta[..d]);
+        for (((dy, dx), xhat), &rstd) in dy
+            .chunks_exact(d)
+            .zip(dx.chunks_exact_mut(d))
+            .zip(tape.normalised.chunks_exact(d))
+            .zip(&tape.rstd)
+        {
+            // dx = rstd (g - mean(g) - xhat mean(g xhat)), g = dy * gamma, kept in dx.
+            for j in 0..d {
+                dx[j] = dy[j] * gamma[j];
+                dgamma[j] += dy[j] * xhat[j];
+                dbeta[j] += dy[j];
+            }
+            let mean_g = simd::sum(simd, dx) / d as f32;
+            let mean_gx = simd::dot(simd, dx, xhat) / d as f32;
+            for j in 0..d {
+                dx[j] = rstd * (dx[j] - mean_g - xhat[j] * mean_gx);
+            }
         }
     }
-    lanes.iter().sum::<f32>() + tail
 }
 
 /// Gradients of a layer norm's affine weights.

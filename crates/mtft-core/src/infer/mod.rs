@@ -32,7 +32,7 @@
 mod attention;
 mod layers;
 pub mod panels;
-mod simd;
+pub(crate) mod simd;
 
 use std::sync::Mutex;
 

@@ -38,7 +38,7 @@ pub(super) fn softmax(x: &mut [f32]) {
 
 /// `sum x_i`, in the CPU's SIMD width.
 #[inline(always)]
-pub(super) fn sum<S: Simd>(simd: S, x: &[f32]) -> f32 {
+pub(crate) fn sum<S: Simd>(simd: S, x: &[f32]) -> f32 {
     let (head, tail) = S::as_simd_f32s(x);
     let acc = head
         .iter()
@@ -48,7 +48,7 @@ pub(super) fn sum<S: Simd>(simd: S, x: &[f32]) -> f32 {
 
 /// `sum (x_i - mean)^2`.
 #[inline(always)]
-pub(super) fn squared_deviation<S: Simd>(simd: S, x: &[f32], mean: f32) -> f32 {
+pub(crate) fn squared_deviation<S: Simd>(simd: S, x: &[f32], mean: f32) -> f32 {
     let (head, tail) = S::as_simd_f32s(x);
     let m = simd.splat_f32s(mean);
     let acc = head.iter().fold(simd.splat_f32s(0.0), |acc, &v| {
@@ -60,7 +60,7 @@ pub(super) fn squared_deviation<S: Simd>(simd: S, x: &[f32], mean: f32) -> f32 {
 
 /// A dot product, in the CPU's SIMD width.
 #[inline(always)]
-pub(super) fn dot<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn dot<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
     let (ha, ta) = S::as_simd_f32s(a);
     let (hb, tb) = S::as_simd_f32s(b);
     let acc = ha
@@ -74,7 +74,7 @@ pub(super) fn dot<S: Simd>(simd: S, a: &[f32], b: &[f32]) -> f32 {
 
 /// `y += w x`.
 #[inline(always)]
-pub(super) fn axpy<S: Simd>(simd: S, w: f32, x: &[f32], y: &mut [f32]) {
+pub(crate) fn axpy<S: Simd>(simd: S, w: f32, x: &[f32], y: &mut [f32]) {
     let (hx, tx) = S::as_simd_f32s(x);
     let (hy, ty) = S::as_mut_simd_f32s(y);
     let w_s = simd.splat_f32s(w);
