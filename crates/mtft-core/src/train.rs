@@ -336,19 +336,18 @@ impl InplaceOp1 for AdamStep<'_> {
         let (b1, b2, eps) = (Adam::B1 as f32, Adam::B2 as f32, Adam::EPS as f32);
         let (step_size, c2_sqrt) = (self.step_size, self.c2_sqrt);
         // Element by element, so pieces on different threads give the same bits.
-        let piece = |(((w, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
-            for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(g) {
-                *m += (1.0 - b1) * (g - *m);
-                *v = *v * b2 + (1.0 - b2) * g * g;
-                *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
-            }
-        };
         const PIECE: usize = 1 << 14;
         w.par_chunks_mut(PIECE)
             .zip(m.par_chunks_mut(PIECE))
             .zip(v.par_chunks_mut(PIECE))
             .zip(self.grad.par_chunks(PIECE))
-            .for_each(piece);
+            .for_each(|(((w, m), v), g)| {
+                for (((w, m), v), g) in w.iter_mut().zip(m).zip(v).zip(g) {
+                    *m += (1.0 - b1) * (g - *m);
+                    *v = *v * b2 + (1.0 - b2) * g * g;
+                    *w -= step_size * *m / (v.sqrt() / c2_sqrt + eps);
+                }
+            });
         Ok(())
     }
 }
