@@ -217,15 +217,7 @@ fn gradients_match_finite_differences() {
                 )
             })
             .collect();
-        let tensors = vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        let model = Mtft::new(
-            VarBuilder::from_tensors(tensors, DType::F64, &Device::Cpu),
-            &config,
-        )
-        .unwrap();
+        let model = model_on(&vars, &config, DType::F64);
         let data = straight_scenes(&config, 3, 9);
         let inputs = model
             .inputs(&data.history, &data.observed, &data.scene_sizes)
@@ -609,15 +601,7 @@ fn the_encoders_buffer_path_gives_the_candle_graphs_gradients() {
             .iter()
             .map(|(k, t)| (k.clone(), Var::from_tensor(t).unwrap()))
             .collect();
-        let tensors = vars
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        let model = Mtft::new(
-            VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),
-            &config,
-        )
-        .unwrap();
+        let model = model_on(&vars, &config, DType::F32);
         let inputs = model
             .inputs(&data.history, &data.observed, &data.scene_sizes)
             .unwrap();
@@ -690,4 +674,17 @@ fn the_encoders_buffer_path_gives_the_candle_graphs_gradients() {
         }
         assert!(compared >= 30, "{variant}: {compared} tensors compared");
     }
+}
+
+/// The candle model on the weights `vars` (so that their gradients can be read).
+fn model_on(vars: &HashMap<String, Var>, config: &Config, dtype: DType) -> Mtft {
+    let tensors = vars
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    Mtft::new(
+        VarBuilder::from_tensors(tensors, dtype, &Device::Cpu),
+        config,
+    )
+    .unwrap()
 }
