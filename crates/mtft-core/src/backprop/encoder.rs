@@ -5,9 +5,10 @@
 //! of a step lie side by side and `enc_l2`'s merge reads them as one row of `H * D`.
 
 use super::attention::{self, axpy, dot};
-use super::layers::{layer_norm, layer_norm_backward, sized, zeroed, Dense, NormTape};
+use super::layers::{layer_norm, layer_norm_backward, sized, zeroed, Dense, DenseGrad, NormTape};
 use super::{Grads, Vehicles, Weights};
 use crate::config::Config;
+use crate::matmul::{matmul, Mat, MatMut};
 use crate::model::encoder::PASSES;
 
 /// leaky_relu's slope after `enc_l3`, as the released model.
@@ -363,17 +364,58 @@ pub fn backward(s: Dims, w: &Weights, scale_mask: &[u8], t: &mut ChunkTape, d_e:
         g.dense[1].accumulate(&p.x, d, &sc.d_q, steps);
         g.dense[2].accumulate(&p.x, d, &sc.d_k, steps);
         g.dense[3].accumulate(&p.x, d, &sc.d_v, steps);
-        w.w_q.backward_input(&sc.d_q, steps, &mut sc.d_x, false);
-        w.w_k.backward_input(&sc.d_k, steps, &mut sc.d_x, true);
-        w.w_v.backward_input(&sc.d_v, steps, &mut sc.d_x, true);
         if pass > 0 {
+            w.w_q.backward_input(&sc.d_q, steps, &mut sc.d_x, false);
+            w.w_k.backward_input(&sc.d_k, steps, &mut sc.d_x, true);
+            w.w_v.backward_input(&sc.d_v, steps, &mut sc.d_x, true);
             // x = enc_l2(previous pass's output).
             let prev = &t.passes[pass - 1];
             g.dense[6].accumulate(&prev.y2, h * d, &sc.d_x, steps);
             w.enc_l2.backward_input(&sc.d_x, steps, &mut sc.d_y2, false);
         } else {
-            g.dense[0].accumulate(&t.history, 2, &sc.d_x, steps);
+            let projections = [(w.w_q, &sc.d_q), (w.w_k, &sc.d_k), (w.w_v, &sc.d_v)];
+            embedding_backward(&t.history, steps, projections, &mut g.dense[0]);
         }
+    }
+}
+
+/// `enc_l1`'s gradient from the gradients `dP` of pass 1's projections `P = x W_P^T + b_P`,
+/// `x = enc_l1(history) + PE`. Its weights see only `dx^T [history, 1]`, and
+/// `dx = sum_P dP W_P`, so that is `sum_P W_P^T (dP^T [history, 1])`: products with 3
+/// columns instead of forming `dx`, three full-size products that nothing else reads.
+fn embedding_backward(
+    history: &[f32],
+    steps: usize,
+    projections: [(Dense, &Vec<f32>); 3],
+    grad: &mut DenseGrad,
+) {
+    let d = grad.bias.len();
+    let mut inputs = Vec::with_capacity(steps * 3);
+    for xy in history.chunks_exact(2) {
+        inputs.extend_from_slice(&[xy[0], xy[1], 1.0]);
+    }
+    let mut total = vec![0.0; d * 3];
+    let mut by_output = Vec::new();
+    for (layer, dp) in projections {
+        let o = layer.outputs();
+        let m = sized(&mut by_output, o * 3);
+        matmul(
+            MatMut::new(m, o, 3, 3),
+            Mat::new(dp, steps, o, o).t(),
+            Mat::new(&inputs, steps, 3, 3),
+            false,
+        );
+        matmul(
+            MatMut::new(&mut total, d, 3, 3),
+            Mat::new(layer.weight, o, d, d).t(),
+            Mat::new(&by_output, o, 3, 3),
+            true,
+        );
+    }
+    for (j, g) in total.chunks_exact(3).enumerate() {
+        grad.weight[j * 2] += g[0];
+        grad.weight[j * 2 + 1] += g[1];
+        grad.bias[j] += g[2];
     }
 }
 
