@@ -553,7 +553,7 @@ impl Trainer {
     /// One optimiser step on a batch as given (already hidden, rotated or aligned):
     /// forward in training mode, backward, Adam at learning rate `lr`. Returns the loss.
     pub fn step(&mut self, batch: &Batch, lr: f64) -> Result<f64> {
-        let (value, grads) = self.gradients(batch)?;
+        let (value, mut grads) = self.gradients(batch)?;
         if !value.is_finite() {
             return Err(Error::Input(format!(
                 "the training loss became {value} at epoch {}; lower the learning rate",
@@ -561,6 +561,7 @@ impl Trainer {
             )));
         }
         self.apply_gradients(&grads, lr)?;
+        self.tape.recycle(&mut grads);
         Ok(value)
     }
 

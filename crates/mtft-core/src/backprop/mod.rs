@@ -15,6 +15,8 @@ pub mod attention;
 pub mod encoder;
 pub mod layers;
 
+use std::collections::HashMap;
+
 use rayon::prelude::*;
 
 use crate::config::Config;
@@ -148,6 +150,61 @@ impl Grads {
         }
     }
 
+    /// [`Grads::named`]'s tensors taken out of `named` (None if one is missing).
+    fn take_named(named: &mut HashMap<String, Vec<f32>>) -> Option<Grads> {
+        let has_fusion = named.contains_key("MultiScaleFus.W_Q.weight");
+        let mut take = |p: &str| -> Option<(Vec<f32>, Vec<f32>)> {
+            Some((
+                named.remove(&format!("{p}.weight"))?,
+                named.remove(&format!("{p}.bias"))?,
+            ))
+        };
+        let mut dense = |names: &[&str]| -> Option<Vec<DenseGrad>> {
+            names
+                .iter()
+                .map(|p| take(p).map(|(weight, bias)| DenseGrad { weight, bias }))
+                .collect()
+        };
+        let fusion = match has_fusion {
+            true => dense(&FUSION)?,
+            false => Vec::new(),
+        };
+        let grads = Grads {
+            dense: dense(&DENSE)?,
+            fusion,
+            head: dense(&HEAD)?,
+            norms: Vec::new(),
+        };
+        let norms = NORMS
+            .iter()
+            .map(|p| {
+                let gamma = named.remove(&format!("{p}.weight"))?;
+                let beta = named.remove(&format!("{p}.bias"))?;
+                Some(NormGrad { gamma, beta })
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(Grads { norms, ..grads })
+    }
+
+    /// Whether these buffers have the sizes of `w`'s gradients.
+    fn fits(&self, w: &Weights) -> bool {
+        let zeros = Grads::zeros(w);
+        let dense = |a: &[DenseGrad], b: &[DenseGrad]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(a, b)| a.weight.len() == b.weight.len() && a.bias.len() == b.bias.len())
+        };
+        dense(&self.dense, &zeros.dense)
+            && dense(&self.fusion, &zeros.fusion)
+            && dense(&self.head, &zeros.head)
+            && self.norms.len() == zeros.norms.len()
+            && self
+                .norms
+                .iter()
+                .all(|n| n.gamma.len() == w.attn_norm.0.len())
+    }
+
     /// By checkpoint name.
     pub fn named(self) -> Vec<(String, Vec<f32>)> {
         let fusion: &[&str] = if self.fusion.is_empty() { &[] } else { &FUSION };
@@ -186,6 +243,17 @@ pub struct Vehicles<'a> {
 #[derive(Debug, Default)]
 pub struct Tape {
     chunks: Vec<(usize, encoder::ChunkTape)>,
+    /// Gradient buffers handed back after the optimiser step ([`Tape::recycle`]).
+    spare: Option<Grads>,
+}
+
+impl Tape {
+    /// Takes the encoder's gradients back out of `grads` once the optimiser has used them,
+    /// so that the next [`backward`] writes into these buffers: fresh ones of this size
+    /// (26 MB at full size) cost a page fault and a zeroing per page on every step.
+    pub fn recycle(&mut self, grads: &mut HashMap<String, Vec<f32>>) {
+        self.spare = Grads::take_named(grads);
+    }
 }
 
 /// `e_temp [N, D]` of every vehicle; what [`backward`] needs goes to `tape`. The vehicles
@@ -242,6 +310,11 @@ pub fn backward(
     for (len, _) in &tape.chunks {
         starts.push(at);
         at += len;
+    }
+    if let (Some(spare), Some((_, first))) = (tape.spare.take(), tape.chunks.first_mut()) {
+        if first.grads.is_none() && spare.fits(w) {
+            first.grads = Some(spare);
+        }
     }
     tape.chunks
         .par_iter_mut()
