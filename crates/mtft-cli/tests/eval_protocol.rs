@@ -545,11 +545,14 @@ fn ablations_named_on_the_command_line_share_one_table() {
 /// The tables of the main binary before the origin and the hiding patterns existed
 /// (`tests/expected/*.csv`, each written by that binary with the command in its name's
 /// comment below): `--origin current` with the default pattern must give every one of
-/// their cells, byte for byte. The Argoverse table's mtft rows were of an earlier default
-/// model and are left out; its Kalman rows still pin the protocol (the same hidden steps
-/// and origin), and the shipped model is checked against NumPy in `shipped_model.rs`.
+/// their cells, byte for byte for the baselines. The model's cells agree to 1e-9
+/// relative: the engine sums in the CPU's SIMD width (pulp: AVX-512, AVX2 or none), so
+/// their last digits differ between machines. The Argoverse table's mtft rows were of an
+/// earlier default model and are left out; its Kalman rows still pin the protocol (the
+/// same hidden steps and origin), and the shipped model is checked against NumPy in
+/// `shipped_model.rs`.
 #[test]
-fn origin_current_reproduces_the_released_tables_bit_for_bit() {
+fn origin_current_reproduces_the_released_tables() {
     let expected = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/expected");
     let dir = tempfile::tempdir().unwrap();
     let cases: [(&str, Vec<std::ffi::OsString>); 2] = [
@@ -595,7 +598,11 @@ fn origin_current_reproduces_the_released_tables_bit_for_bit() {
                 .get(key)
                 .unwrap_or_else(|| panic!("{name}: no row {key:?}"));
             for (col, v) in row {
-                assert_eq!(&ours[col], v, "{name} {key:?} {col}");
+                let close = match (key.1.as_str(), ours[col].parse::<f64>(), v.parse::<f64>()) {
+                    ("mtft", Ok(a), Ok(b)) => (a - b).abs() <= 1e-9 * b.abs().max(1.0),
+                    _ => &ours[col] == v,
+                };
+                assert!(close, "{name} {key:?} {col}: {} against {v}", ours[col]);
             }
             assert_eq!(ours["origin"], "current");
             assert_eq!(ours["pattern"], "uniform");
