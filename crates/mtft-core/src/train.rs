@@ -13,10 +13,9 @@
 //! nearly all of the arithmetic, on [`crate::backprop`]'s buffers with its own backward
 //! pass, and the rest (interaction, decoder, loss) as the candle graph of [`crate::model`].
 
+use std::cell::RefCell;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-
-use std::cell::RefCell;
 
 use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Tensor, Var};
 use candle_nn::VarBuilder;

@@ -673,6 +673,17 @@ fn the_encoders_buffer_path_gives_the_candle_graphs_gradients() {
             compared += 1;
         }
         assert!(compared >= 30, "{variant}: {compared} tensors compared");
+        // A step at learning rate 0 keeps the weights; the next gradients, written into
+        // the buffers that step handed back, are the same.
+        trainer.step(&data, 0.0).unwrap();
+        let (_, again) = trainer.gradients(&data).unwrap();
+        assert_eq!(again.len(), grads.len());
+        for (name, g) in &grads {
+            assert!(
+                again[name] == *g,
+                "{variant} {name}: changed after a step at rate 0"
+            );
+        }
     }
 }
 
