@@ -52,6 +52,8 @@ impl Plan {
         let scale = (d as f32).sqrt();
         let rows = y.len() / d;
         let mut weights = vec![0.0; l];
+        let mut seen = Vec::with_capacity(l);
+        let whole_vectors = d % S::F32_LANES == 0;
         for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
             let (vehicle, a) = (s / l, s % l);
             let steps = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
@@ -60,21 +62,19 @@ impl Plan {
                     |step: usize, part: usize| &steps[step * width + (part * h + head) * d..][..d];
                 let keys = &blocked[((vehicle * h + head) * l + a) * l..][..l];
                 let q = at(a, 0);
-                for ((b, w), &k) in weights.iter_mut().enumerate().zip(keys) {
-                    *w = if k == 0 {
-                        dot(simd, q, at(b, 1)) / scale
-                    } else {
-                        f32::NEG_INFINITY
-                    };
+                seen.clear();
+                seen.extend((0..l).filter(|&b| keys[b] == 0));
+                weights.fill(f32::NEG_INFINITY);
+                if whole_vectors {
+                    scores(simd, q, |b| at(b, 1), &seen, scale, &mut weights);
+                } else {
+                    for &b in &seen {
+                        weights[b] = dot(simd, q, at(b, 1)) / scale;
+                    }
                 }
                 masked_softmax(&mut weights);
                 // The residual is the projected query of the head.
-                o.copy_from_slice(q);
-                for (b, &w) in weights.iter().enumerate() {
-                    if w != 0.0 {
-                        axpy(simd, w, at(b, 2), o);
-                    }
-                }
+                mix(simd, q, |b| at(b, 2), &weights, o);
             }
         }
         self.attn_norm.apply(simd, y);
@@ -155,5 +155,97 @@ impl Plan {
             row[..l * d].copy_from_slice(&fused[i * l * d..(i + 1) * l * d]);
             row[l * d..].copy_from_slice(&r_c[i * h * d..(i + 1) * h * d]);
         }
+    }
+}
+
+/// Keys scored together: four independent sums keep the FMA units busy where one
+/// [`dot`] waits on each of its own additions.
+const KEYS: usize = 4;
+
+/// `weights[b] = <q, k_b> / scale` for the keys `seen`, rows a whole number of vectors.
+/// Each sum runs over the vectors in order and is reduced as [`dot`] reduces it, so the
+/// scores are [`dot`]'s to the bit; only several keys are in flight at once.
+#[inline(always)]
+fn scores<'a, S: Simd>(
+    simd: S,
+    q: &[f32],
+    key: impl Fn(usize) -> &'a [f32],
+    seen: &[usize],
+    scale: f32,
+    weights: &mut [f32],
+) {
+    let q = S::as_simd_f32s(q).0;
+    let mut groups = seen.chunks_exact(KEYS);
+    for group in &mut groups {
+        let k: [&[S::f32s]; KEYS] =
+            std::array::from_fn(|j| &S::as_simd_f32s(key(group[j])).0[..q.len()]);
+        let mut acc = [simd.splat_f32s(0.0); KEYS];
+        for (c, &q) in q.iter().enumerate() {
+            for (a, k) in acc.iter_mut().zip(&k) {
+                *a = simd.mul_add_e_f32s(q, k[c], *a);
+            }
+        }
+        for (&b, a) in group.iter().zip(acc) {
+            weights[b] = simd.reduce_sum_f32s(a) / scale;
+        }
+    }
+    for &b in groups.remainder() {
+        let k = &S::as_simd_f32s(key(b)).0[..q.len()];
+        let a = q.iter().zip(k).fold(simd.splat_f32s(0.0), |a, (&q, &k)| {
+            simd.mul_add_e_f32s(q, k, a)
+        });
+        weights[b] = simd.reduce_sum_f32s(a) / scale;
+    }
+}
+
+/// `o = q + sum_b weights[b] v_b` over the keys of non-zero weight, in order of b: with
+/// rows a multiple of 8 (or 4) vectors, [`axpy`]'s sums to the bit, each group of output
+/// vectors held in registers over all the keys instead of read and written back for each.
+#[inline(always)]
+fn mix<'a, S: Simd>(
+    simd: S,
+    q: &[f32],
+    value: impl Fn(usize) -> &'a [f32] + Copy,
+    weights: &[f32],
+    o: &mut [f32],
+) {
+    let vectors = q.len() / S::F32_LANES;
+    if vectors % 8 == 0 {
+        mix_in::<S, 8>(simd, q, value, weights, o);
+    } else if vectors % 4 == 0 {
+        mix_in::<S, 4>(simd, q, value, weights, o);
+    } else {
+        o.copy_from_slice(q);
+        for (b, &w) in weights.iter().enumerate() {
+            if w != 0.0 {
+                axpy(simd, w, value(b), o);
+            }
+        }
+    }
+}
+
+/// [`mix`] in groups of `G` vectors (`G` dividing the row's vectors).
+#[inline(always)]
+fn mix_in<'a, S: Simd, const G: usize>(
+    simd: S,
+    q: &[f32],
+    value: impl Fn(usize) -> &'a [f32],
+    weights: &[f32],
+    o: &mut [f32],
+) {
+    let q = S::as_simd_f32s(q).0;
+    let o = S::as_mut_simd_f32s(o).0;
+    for (g, (o, q)) in o.chunks_exact_mut(G).zip(q.chunks_exact(G)).enumerate() {
+        let mut acc: [S::f32s; G] = std::array::from_fn(|j| q[j]);
+        for (b, &w) in weights.iter().enumerate() {
+            if w != 0.0 {
+                let w = simd.splat_f32s(w);
+                let v = &S::as_simd_f32s(value(b)).0[g * G..][..G];
+                for j in 0..G {
+                    acc[j] = simd.mul_add_e_f32s(w, v[j], acc[j]);
+                }
+            }
+        }
+        o.copy_from_slice(&acc);
     }
 }
