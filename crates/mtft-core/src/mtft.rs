@@ -14,6 +14,7 @@ use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 use crate::baselines;
 use crate::batch::Batch;
@@ -215,6 +216,7 @@ impl Mtft {
         // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
         let total: usize = scene_sizes.iter().sum();
         let chunk_rows = total.div_ceil(total.div_ceil(PREDICT_CHUNK_ROWS));
+        let mut chunks = Vec::new(); // (scenes, rows)
         let (mut first_scene, mut first_row) = (0, 0);
         while first_scene < scene_sizes.len() {
             let (mut end, mut rows) = (first_scene, 0);
@@ -222,25 +224,44 @@ impl Mtft {
                 rows += scene_sizes[end];
                 end += 1;
             }
-            let range = first_row..first_row + rows;
-            let sizes = &scene_sizes[first_scene..end];
-            let observed = &observed[range.start * l..range.end * l];
-            let history = &filled[range.start * l * 2..range.end * l * 2];
-            if let Engine::Fast(plan) = &self.engine {
-                let prior = self.prior_paths(history, observed, sizes);
-                let skip = self
-                    .config
-                    .history_skip
-                    .then(|| skip::features(history, observed, sizes, l, prior.as_deref()));
-                let mut out = plan
-                    .forward(history, observed, sizes, skip.as_deref())
-                    .prediction;
-                if let Some(prior) = prior {
-                    out.iter_mut().zip(prior).for_each(|(p, q)| *p += q);
-                }
-                prediction.extend(out);
-            } else {
-                let inputs = self.inputs(history, observed, sizes)?;
+            chunks.push((first_scene..end, first_row..first_row + rows));
+            (first_scene, first_row) = (end, first_row + rows);
+        }
+        let inputs = |rows: &std::ops::Range<usize>| {
+            (
+                &filled[rows.start * l * 2..rows.end * l * 2],
+                &observed[rows.start * l..rows.end * l],
+            )
+        };
+        if let Engine::Fast(plan) = &self.engine {
+            // The chunks run side by side, one per thread (each pass still splits its own
+            // work, which an idle thread takes over): inside a chunk the threads meet at
+            // every layer, and its scalar parts (the prior, the interaction, the decoder)
+            // would leave the other thread waiting. The result is the same either way.
+            let parts: Vec<Vec<f32>> = chunks
+                .par_iter()
+                .map(|(scenes, rows)| {
+                    let sizes = &scene_sizes[scenes.clone()];
+                    let (history, observed) = inputs(rows);
+                    let prior = self.prior_paths(history, observed, sizes);
+                    let skip = self
+                        .config
+                        .history_skip
+                        .then(|| skip::features(history, observed, sizes, l, prior.as_deref()));
+                    let mut out = plan
+                        .forward(history, observed, sizes, skip.as_deref())
+                        .prediction;
+                    if let Some(prior) = prior {
+                        out.iter_mut().zip(prior).for_each(|(p, q)| *p += q);
+                    }
+                    out
+                })
+                .collect();
+            parts.into_iter().for_each(|part| prediction.extend(part));
+        } else {
+            for (scenes, rows) in &chunks {
+                let (history, observed) = inputs(rows);
+                let inputs = self.inputs(history, observed, &scene_sizes[scenes.clone()])?;
                 let out = Device::Cpu.with_context(|| self.forward(&inputs, &mut Mode::Eval))?;
                 prediction.extend(
                     out.prediction
@@ -249,7 +270,6 @@ impl Mtft {
                         .to_vec1::<f32>()?,
                 );
             }
-            (first_scene, first_row) = (end, range.end);
         }
         if let Some(headings) = &headings {
             heading::restore(&mut prediction, headings);
