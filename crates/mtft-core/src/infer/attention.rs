@@ -54,28 +54,38 @@ impl Plan {
         let mut weights = vec![0.0; l];
         let mut seen = Vec::with_capacity(l);
         let whole_vectors = d % S::F32_LANES == 0;
-        for (s, heads) in (first_step..).zip(y.chunks_exact_mut(h * d)) {
-            let (vehicle, a) = (s / l, s % l);
+        // Head by head within each vehicle: one head's Q/K/V rows of a vehicle stay in L1
+        // while its queries read them (all heads' rows of a vehicle do not).
+        let last_step = first_step + rows / h;
+        let mut start = first_step;
+        while start < last_step {
+            let vehicle = start / l;
+            let end = ((vehicle + 1) * l).min(last_step);
             let steps = &qkv[vehicle * l * width..(vehicle + 1) * l * width];
-            for (head, o) in heads.chunks_exact_mut(d).enumerate() {
+            for head in 0..h {
                 let at =
                     |step: usize, part: usize| &steps[step * width + (part * h + head) * d..][..d];
-                let keys = &blocked[((vehicle * h + head) * l + a) * l..][..l];
-                let q = at(a, 0);
-                seen.clear();
-                seen.extend((0..l).filter(|&b| keys[b] == 0));
-                weights.fill(f32::NEG_INFINITY);
-                if whole_vectors {
-                    scores(simd, q, |b| at(b, 1), &seen, scale, &mut weights);
-                } else {
-                    for &b in &seen {
-                        weights[b] = dot(simd, q, at(b, 1)) / scale;
+                for s in start..end {
+                    let a = s % l;
+                    let o = &mut y[((s - first_step) * h + head) * d..][..d];
+                    let keys = &blocked[((vehicle * h + head) * l + a) * l..][..l];
+                    let q = at(a, 0);
+                    seen.clear();
+                    seen.extend((0..l).filter(|&b| keys[b] == 0));
+                    weights.fill(f32::NEG_INFINITY);
+                    if whole_vectors {
+                        scores(simd, q, |b| at(b, 1), &seen, scale, &mut weights);
+                    } else {
+                        for &b in &seen {
+                            weights[b] = dot(simd, q, at(b, 1)) / scale;
+                        }
                     }
+                    masked_softmax(&mut weights);
+                    // The residual is the projected query of the head.
+                    mix(simd, q, |b| at(b, 2), &weights, o);
                 }
-                masked_softmax(&mut weights);
-                // The residual is the projected query of the head.
-                mix(simd, q, |b| at(b, 2), &weights, o);
             }
+            start = end;
         }
         self.attn_norm.apply(simd, y);
         self.ffn1.product(y, rows, hidden);
@@ -88,10 +98,12 @@ impl Plan {
         self.ffn_norm.apply_shifted(simd, y, &self.ffn2.bias);
         if let Some(qkv) = next_qkv {
             let steps = rows / h;
-            // enc_l2's output with a column of ones for `qkv_biased`.
-            let mut x = vec![1.0; steps * (d + 1)];
-            self.enc_l2.apply_strided(y, steps, &mut x, d + 1);
-            self.qkv_biased.product(&x, steps, qkv);
+            // enc_l2's output with a column of ones for `qkv_biased`, written where the
+            // FFN's hidden layer was (it is read no more, and its pages are in place).
+            let x = &mut hidden[..steps * (d + 1)];
+            x.fill(1.0);
+            self.enc_l2.apply_strided(y, steps, x, d + 1);
+            self.qkv_biased.product(x, steps, qkv);
         }
     }
 
