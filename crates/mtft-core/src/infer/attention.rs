@@ -108,7 +108,17 @@ impl Plan {
     }
 
     /// CRMF: `[F; R_c]` of a group of vehicles into `out [n, (L + H) D]`, from `R_m` in `y`.
-    pub(super) fn crmf(&self, fusion: &Fusion, y: &[f32], blocked: &[u8], out: &mut [f32]) {
+    /// Run in the CPU's SIMD width (its element-wise loops vectorise; no sum changes
+    /// order).
+    #[inline(always)]
+    pub(super) fn crmf<S: Simd>(
+        &self,
+        _: S,
+        fusion: &Fusion,
+        y: &[f32],
+        blocked: &[u8],
+        out: &mut [f32],
+    ) {
         let (l, d, h) = (self.l, self.d, self.h);
         let n = blocked.len() / (h * l * l);
         let weights = continuity_weights(&information_increment(blocked, l), l); // [n, H, L]
@@ -145,10 +155,10 @@ impl Plan {
         for i in 0..n {
             for a in 0..l {
                 let r = &y[(i * l + a) * h * d..][..h * d];
-                for (head, s) in alpha.iter_mut().enumerate() {
-                    let k = (i * h + head) * d;
-                    *s = (dot(Scalar, &q_k[k..k + d], &r[head * d..][..d]) + q_b[i * h + head])
-                        / scale;
+                let q_k = &q_k[i * h * d..][..h * d];
+                head_dots(q_k, r, d, &mut alpha);
+                for ((s, b), _) in alpha.iter_mut().zip(&q_b[i * h..]).zip(0..h) {
+                    *s = (*s + b) / scale;
                 }
                 softmax(&mut alpha);
                 let m = &mut mixed[(i * l + a) * d..][..d];
@@ -259,5 +269,29 @@ fn mix_in<'a, S: Simd, const G: usize>(
             }
         }
         o.copy_from_slice(&acc);
+    }
+}
+
+/// `out[g] = <a_g, b_g>` for the `d`-long rows g of `a` and `b`, each summed in order
+/// as [`dot`] sums on [`Scalar`] (so the same values), four rows at a time so that four
+/// sums are in flight rather than one.
+#[inline(always)]
+fn head_dots(a: &[f32], b: &[f32], d: usize, out: &mut [f32]) {
+    let mut groups = out.chunks_exact_mut(4);
+    let mut g = 0;
+    for o in &mut groups {
+        let (a, b) = (&a[g * d..][..4 * d], &b[g * d..][..4 * d]);
+        let mut acc = [0.0f32; 4];
+        for c in 0..d {
+            for (j, acc) in acc.iter_mut().enumerate() {
+                *acc += a[j * d + c] * b[j * d + c];
+            }
+        }
+        o.copy_from_slice(&acc);
+        g += 4;
+    }
+    for (j, o) in groups.into_remainder().iter_mut().enumerate() {
+        let at = (g + j) * d;
+        *o = dot(Scalar, &a[at..at + d], &b[at..at + d]);
     }
 }

@@ -354,7 +354,13 @@ impl Plan {
             .zip(y.par_chunks(vehicles * l * h * d))
             .zip(blocked.par_chunks(vehicles * h * l * l))
             .for_each(|((out, r_m), blocked)| match &self.fusion {
-                Some(fusion) => self.crmf(fusion, r_m, blocked, out),
+                Some(fusion) => Arch::new().dispatch(CrmfJob {
+                    plan: self,
+                    fusion,
+                    y: r_m,
+                    blocked,
+                    out,
+                }),
                 None => self.enc_l2.apply(r_m, r_m.len() / (h * d), out),
             });
 
@@ -519,6 +525,29 @@ impl WithSimd for PassJob<'_> {
             next_qkv,
         } = self;
         plan.pass(simd, first_step, qkv, blocked, y, hidden, next_qkv);
+    }
+}
+
+struct CrmfJob<'a> {
+    plan: &'a Plan,
+    fusion: &'a Fusion,
+    y: &'a [f32],
+    blocked: &'a [u8],
+    out: &'a mut [f32],
+}
+
+impl WithSimd for CrmfJob<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) {
+        let CrmfJob {
+            plan,
+            fusion,
+            y,
+            blocked,
+            out,
+        } = self;
+        plan.crmf(simd, fusion, y, blocked, out);
     }
 }
 
