@@ -14,12 +14,14 @@
 //! With more rows than a group the product becomes compute-bound, and one panel by 12 rows
 //! is the wrong tile for that: each input costs a weight load and 12 broadcasts for 12
 //! FMAs, and each panel is read once per group of rows. Above [`GROUP`] rows the product
-//! runs in tiles of two adjacent panels by [`TILE_ROWS`] rows instead (two weight loads and
-//! 6 broadcasts for 12 FMAs), all row tiles of a pair of panels in turn while the pair is in
-//! L2. On the panel layout, without the repacking gemm does on every call, this kept up
-//! with gemm on the plain layout (AVX2) at the chunks of scenes `predict` sends
-//! ([`crate::PREDICT_CHUNK_ROWS`] rows) and is ahead below, so no second copy of the
-//! weights is kept.
+//! runs in tiles of adjacent panels by [`TILE_ROWS`] rows instead, all row tiles of a group
+//! of panels in turn while the group is in L2: two panels on AVX2 (two weight loads and 6
+//! broadcasts for 12 FMAs in its 16 registers), four with AVX-512's 32 (four loads and 6
+//! broadcasts for 24 FMAs; at 96 rows on one AVX-512 core, 14 ms where two panels took
+//! 25 and gemm on the plain layout 16-23). On the panel layout, without the repacking
+//! gemm does on every call, this keeps up with gemm at the chunks of scenes `predict`
+//! sends ([`crate::PREDICT_CHUNK_ROWS`] rows) and is ahead below, so no second copy of
+//! the weights is kept.
 //! Both kernels sum each output over the inputs in the same order, so they give the
 //! same values. `benches/examples/enc_l3.rs` times the panels against gemm.
 
@@ -43,7 +45,7 @@ const GROUP: usize = 12;
 const AHEAD: usize = 64;
 
 /// Rows per tile of a product of more than [`GROUP`] rows: two panels by 6 rows are 12
-/// accumulators, as in [`GROUP`].
+/// accumulators, as in [`GROUP`] (four panels, with AVX-512, 24).
 const TILE_ROWS: usize = 6;
 
 /// `W^T [inputs, outputs]` rearranged as `[panels][inputs][width]`, `width` the SIMD width
@@ -307,9 +309,10 @@ impl Product<'_> {
             }
             return;
         }
-        // Tiles of two panels by TILE_ROWS rows, every row tile of a pair of panels in
-        // turn (the pair stays in L2 while they read it).
-        for p in range.clone().step_by(2) {
+        // Tiles of two panels (four with AVX-512's 32 registers) by TILE_ROWS rows, every
+        // row tile of a group of panels in turn (the group stays in L2 while they read it).
+        let step = if S::F32_LANES >= 16 { 4 } else { 2 };
+        for p in range.clone().step_by(step) {
             let at = p * panels.width - first_col;
             for first in (0..rows).step_by(TILE_ROWS) {
                 let (x, y) = (&x[first * inputs..], &mut y[first * cols + at..]);
@@ -321,10 +324,13 @@ impl Product<'_> {
                         }
                     };
                 }
-                if p + 1 < range.end {
-                    sized!(2, [panel(p), panel(p + 1)], [width(p), width(p + 1)]; 1 2 3 4 5);
-                } else {
-                    sized!(1, [panel(p)], [width(p)]; 1 2 3 4 5);
+                let w = |v: usize| panel(p + v);
+                let n = |v: usize| width(p + v);
+                match (range.end - p).min(step) {
+                    4 => sized!(4, [w(0), w(1), w(2), w(3)], [n(0), n(1), n(2), n(3)]; 1 2 3 4 5),
+                    3 => sized!(3, [w(0), w(1), w(2)], [n(0), n(1), n(2)]; 1 2 3 4 5),
+                    2 => sized!(2, [w(0), w(1)], [n(0), n(1)]; 1 2 3 4 5),
+                    _ => sized!(1, [w(0)], [n(0)]; 1 2 3 4 5),
                 }
             }
         }
