@@ -17,8 +17,7 @@
 //! runs in tiles of adjacent panels by [`TILE_ROWS`] rows instead, all row tiles of a group
 //! of panels in turn while the group is in L2: two panels on AVX2 (two weight loads and 6
 //! broadcasts for 12 FMAs in its 16 registers), four with AVX-512's 32 (four loads and 6
-//! broadcasts for 24 FMAs; at 96 rows on one AVX-512 core, 14 ms where two panels took
-//! 25 and gemm on the plain layout 16-23). On the panel layout, without the repacking
+//! broadcasts for 24 FMAs). On the panel layout, without the repacking
 //! gemm does on every call, this keeps up with gemm at the chunks of scenes `predict`
 //! sends ([`crate::PREDICT_CHUNK_ROWS`] rows) and is ahead below, so no second copy of
 //! the weights is kept.
