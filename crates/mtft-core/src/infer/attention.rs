@@ -157,7 +157,7 @@ impl Plan {
                 let r = &y[(i * l + a) * h * d..][..h * d];
                 let q_k = &q_k[i * h * d..][..h * d];
                 head_dots(q_k, r, d, &mut alpha);
-                for ((s, b), _) in alpha.iter_mut().zip(&q_b[i * h..]).zip(0..h) {
+                for (s, b) in alpha.iter_mut().zip(&q_b[i * h..]) {
                     *s = (*s + b) / scale;
                 }
                 softmax(&mut alpha);
@@ -293,5 +293,91 @@ fn head_dots(a: &[f32], b: &[f32], d: usize, out: &mut [f32]) {
     for (j, o) in groups.into_remainder().iter_mut().enumerate() {
         let at = (g + j) * d;
         *o = dot(Scalar, &a[at..at + d], &b[at..at + d]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use pulp::{Arch, WithSimd};
+
+    use super::*;
+
+    /// Rows of `d` values, none of them round: each product and partial sum rounds.
+    fn rows(n: usize, d: usize, seed: usize) -> Vec<f32> {
+        (0..n * d)
+            .map(|i| ((i * 7919 + seed * 104_729) % 1999) as f32 / 997.0 - 1.0)
+            .collect()
+    }
+
+    /// What the kernels are rewrites of: one [`dot`] per key, one [`axpy`] per value.
+    struct Check(usize);
+
+    impl WithSimd for Check {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, simd: S) {
+            let (d, l) = (self.0, 11);
+            let (q, k, v) = (rows(1, d, 1), rows(l, d, 2), rows(l, d, 3));
+            let seen = [0, 1, 3, 4, 5, 7, 8, 10]; // two groups of four and none left
+            for seen in [&seen[..], &seen[..7], &seen[..1]] {
+                let mut got = vec![f32::NEG_INFINITY; l];
+                scores(simd, &q, |b| row(&k, d, b), seen, 3.0, &mut got);
+                let mut want = vec![f32::NEG_INFINITY; l];
+                for &b in seen {
+                    want[b] = dot(simd, &q, row(&k, d, b)) / 3.0;
+                }
+                assert_eq!(bits(&got), bits(&want), "scores, d = {d}, keys {seen:?}");
+            }
+            let weights: Vec<f32> = (0..l)
+                .map(|b| {
+                    if b % 3 == 1 {
+                        0.0
+                    } else {
+                        0.1 + b as f32 / 7.0
+                    }
+                })
+                .collect();
+            let mut got = vec![0.0; d];
+            mix(simd, &q, |b| row(&v, d, b), &weights, &mut got);
+            let mut want = q.clone();
+            for (b, &w) in weights.iter().enumerate() {
+                if w != 0.0 {
+                    axpy(simd, w, row(&v, d, b), &mut want);
+                }
+            }
+            assert_eq!(bits(&got), bits(&want), "mix, d = {d}");
+        }
+    }
+
+    fn row(m: &[f32], d: usize, b: usize) -> &[f32] {
+        &m[b * d..(b + 1) * d]
+    }
+
+    fn bits(x: &[f32]) -> Vec<u32> {
+        x.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn the_attention_kernels_give_dot_and_axpy_to_the_bit() {
+        // 128: 8 vectors (AVX-512) or 16 (AVX2), mixed in groups of 8; 64: in groups of 4
+        // on AVX-512; 48: 3 vectors on AVX-512, 6 on AVX2, the plain fallback of `mix`.
+        for d in [128, 64, 48] {
+            Arch::new().dispatch(Check(d));
+            Check(d).with_simd(Scalar);
+        }
+    }
+
+    #[test]
+    fn head_dots_are_scalar_dots_to_the_bit() {
+        let d = 37;
+        for heads in [1, 4, 5, 9] {
+            let (a, b) = (rows(heads, d, 4), rows(heads, d, 5));
+            let mut got = vec![0.0; heads];
+            head_dots(&a, &b, d, &mut got);
+            let want: Vec<f32> = (0..heads)
+                .map(|g| dot(Scalar, &a[g * d..][..d], &b[g * d..][..d]))
+                .collect();
+            assert_eq!(bits(&got), bits(&want), "{heads} heads");
+        }
     }
 }
