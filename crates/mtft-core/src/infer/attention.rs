@@ -232,16 +232,17 @@ fn mix<'a, S: Simd>(
     o: &mut [f32],
 ) {
     let vectors = q.len() / S::F32_LANES;
-    if vectors % 8 == 0 {
-        mix_in::<S, 8>(simd, q, value, weights, o);
+    if q.len() % S::F32_LANES != 0 || vectors == 0 {
+        // A row shorter than a vector, or with a tail: the plain updates below.
+    } else if vectors % 8 == 0 {
+        return mix_in::<S, 8>(simd, q, value, weights, o);
     } else if vectors % 4 == 0 {
-        mix_in::<S, 4>(simd, q, value, weights, o);
-    } else {
-        o.copy_from_slice(q);
-        for (b, &w) in weights.iter().enumerate() {
-            if w != 0.0 {
-                axpy(simd, w, value(b), o);
-            }
+        return mix_in::<S, 4>(simd, q, value, weights, o);
+    }
+    o.copy_from_slice(q);
+    for (b, &w) in weights.iter().enumerate() {
+        if w != 0.0 {
+            axpy(simd, w, value(b), o);
         }
     }
 }
@@ -319,7 +320,12 @@ mod tests {
             let (d, l) = (self.0, 11);
             let (q, k, v) = (rows(1, d, 1), rows(l, d, 2), rows(l, d, 3));
             let seen = [0, 1, 3, 4, 5, 7, 8, 10]; // two groups of four and none left
-            for seen in [&seen[..], &seen[..7], &seen[..1]] {
+                                                  // `scores` takes rows of whole vectors (`pass` checks), `mix` any row.
+            let whole = d % S::F32_LANES == 0;
+            for seen in [&seen[..], &seen[..7], &seen[..1]]
+                .into_iter()
+                .filter(|_| whole)
+            {
                 let mut got = vec![f32::NEG_INFINITY; l];
                 scores(simd, &q, |b| row(&k, d, b), seen, 3.0, &mut got);
                 let mut want = vec![f32::NEG_INFINITY; l];
@@ -360,8 +366,9 @@ mod tests {
     #[test]
     fn the_attention_kernels_give_dot_and_axpy_to_the_bit() {
         // 128: 8 vectors (AVX-512) or 16 (AVX2), mixed in groups of 8; 64: in groups of 4
-        // on AVX-512; 48: 3 vectors on AVX-512, 6 on AVX2, the plain fallback of `mix`.
-        for d in [128, 64, 48] {
+        // on AVX-512; 48: 3 vectors on AVX-512, 6 on AVX2, the plain fallback of `mix`; 8
+        // and 20: shorter than an AVX-512 vector, or with a tail.
+        for d in [128, 64, 48, 8, 20] {
             Arch::new().dispatch(Check(d));
             Check(d).with_simd(Scalar);
         }
