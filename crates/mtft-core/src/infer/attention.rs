@@ -53,7 +53,6 @@ impl Plan {
         let rows = y.len() / d;
         let mut weights = vec![0.0; l];
         let mut seen = Vec::with_capacity(l);
-        let whole_vectors = d % S::F32_LANES == 0;
         // Head by head within each vehicle: one head's Q/K/V rows of a vehicle stay in L1
         // while its queries read them (all heads' rows of a vehicle do not).
         let last_step = first_step + rows / h;
@@ -73,13 +72,7 @@ impl Plan {
                     seen.clear();
                     seen.extend((0..l).filter(|&b| keys[b] == 0));
                     weights.fill(f32::NEG_INFINITY);
-                    if whole_vectors {
-                        scores(simd, q, |b| at(b, 1), &seen, scale, &mut weights);
-                    } else {
-                        for &b in &seen {
-                            weights[b] = dot(simd, q, at(b, 1)) / scale;
-                        }
-                    }
+                    scores(simd, q, |b| at(b, 1), &seen, scale, &mut weights);
                     masked_softmax(&mut weights);
                     // The residual is the projected query of the head.
                     mix(simd, q, |b| at(b, 2), &weights, o);
@@ -184,9 +177,10 @@ impl Plan {
 /// [`dot`] waits on each of its own additions.
 const KEYS: usize = 4;
 
-/// `weights[b] = <q, k_b> / scale` for the keys `seen`, rows a whole number of vectors.
-/// Each sum runs over the vectors in order and is reduced as [`dot`] reduces it, so the
-/// scores are [`dot`]'s to the bit; only several keys are in flight at once.
+/// `weights[b] = <q, k_b> / scale` for the keys `seen`: [`dot`]'s values to the bit.
+/// With rows a whole number of vectors each sum runs over the vectors in order and is
+/// reduced as [`dot`] reduces it, several keys in flight at once; other rows, and the last
+/// keys, by [`dot`] itself.
 #[inline(always)]
 fn scores<'a, S: Simd>(
     simd: S,
@@ -196,13 +190,14 @@ fn scores<'a, S: Simd>(
     scale: f32,
     weights: &mut [f32],
 ) {
-    let q = S::as_simd_f32s(q).0;
-    let mut groups = seen.chunks_exact(KEYS);
+    let whole_vectors = q.len() % S::F32_LANES == 0;
+    let mut groups = seen.chunks_exact(if whole_vectors { KEYS } else { usize::MAX });
+    let vectors = S::as_simd_f32s(q).0;
     for group in &mut groups {
         let k: [&[S::f32s]; KEYS] =
-            std::array::from_fn(|j| &S::as_simd_f32s(key(group[j])).0[..q.len()]);
+            std::array::from_fn(|j| &S::as_simd_f32s(key(group[j])).0[..vectors.len()]);
         let mut acc = [simd.splat_f32s(0.0); KEYS];
-        for (c, &q) in q.iter().enumerate() {
+        for (c, &q) in vectors.iter().enumerate() {
             for (a, k) in acc.iter_mut().zip(&k) {
                 *a = simd.mul_add_e_f32s(q, k[c], *a);
             }
@@ -212,11 +207,7 @@ fn scores<'a, S: Simd>(
         }
     }
     for &b in groups.remainder() {
-        let k = &S::as_simd_f32s(key(b)).0[..q.len()];
-        let a = q.iter().zip(k).fold(simd.splat_f32s(0.0), |a, (&q, &k)| {
-            simd.mul_add_e_f32s(q, k, a)
-        });
-        weights[b] = simd.reduce_sum_f32s(a) / scale;
+        weights[b] = dot(simd, q, key(b)) / scale;
     }
 }
 
@@ -319,13 +310,9 @@ mod tests {
         fn with_simd<S: Simd>(self, simd: S) {
             let (d, l) = (self.0, 11);
             let (q, k, v) = (rows(1, d, 1), rows(l, d, 2), rows(l, d, 3));
-            let seen = [0, 1, 3, 4, 5, 7, 8, 10]; // two groups of four and none left
-                                                  // `scores` takes rows of whole vectors (`pass` checks), `mix` any row.
-            let whole = d % S::F32_LANES == 0;
-            for seen in [&seen[..], &seen[..7], &seen[..1]]
-                .into_iter()
-                .filter(|_| whole)
-            {
+            // Two groups of four and none left, one group and three left, one key.
+            let seen = [0, 1, 3, 4, 5, 7, 8, 10];
+            for seen in [&seen[..], &seen[..7], &seen[..1]] {
                 let mut got = vec![f32::NEG_INFINITY; l];
                 scores(simd, &q, |b| row(&k, d, b), seen, 3.0, &mut got);
                 let mut want = vec![f32::NEG_INFINITY; l];
