@@ -16,6 +16,8 @@ use mtft_core::{Batch, Config, Preset};
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() {
+    // As `mtft train`.
+    mtft_core::train::candle_ops_on_calling_thread();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let preset: Preset = args
         .first()

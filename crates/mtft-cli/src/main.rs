@@ -44,6 +44,9 @@ fn main() -> ExitCode {
     if matches!(cli.command, Command::Predict(_) | Command::Eval(_)) {
         alloc::release_freed_memory_promptly();
     }
+    if matches!(cli.command, Command::Train(_)) {
+        mtft_core::train::candle_ops_on_calling_thread();
+    }
     let result = match cli.command {
         Command::Predict(a) => cmd::predict::run(a),
         Command::Eval(a) => cmd::eval::run(a),

@@ -45,6 +45,20 @@ pub enum Loss {
     L1Final,
 }
 
+/// Has candle run its element-wise ops on the thread that calls them, unless
+/// `CANDLE_NUM_THREADS` says otherwise; for programs that train, called at the start of
+/// `main` (it sets that variable, which candle reads once, at its first such op).
+///
+/// Candle hands every op of 64 K values or more to a pool of its own threads. A training
+/// step's candle half is small tensors, but its backward pass adds up the gradient of each
+/// LSTM weight (64 K values) once per decoder step, and each add then waits for a pool
+/// thread to wake, which takes longer than the add. Matrix products keep their threads.
+pub fn candle_ops_on_calling_thread() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
 /// Training settings; [`TrainOptions::released`] is the recipe of the release.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainOptions {
