@@ -76,6 +76,19 @@ impl<'a> Weights<'a> {
             .collect()
     }
 
+    /// The layers of [`DENSE`], in its order.
+    fn dense(&self) -> [Dense<'a>; 7] {
+        [
+            self.enc_l1,
+            self.w_q,
+            self.w_k,
+            self.w_v,
+            self.ffn1,
+            self.ffn2,
+            self.enc_l2,
+        ]
+    }
+
     /// The weights from `get(name)`, which gives each of [`Weights::names`].
     pub fn new(config: &Config, get: impl Fn(&str) -> &'a [f32]) -> Self {
         let dense = |p: &str| Dense {
@@ -113,10 +126,7 @@ impl Grads {
     pub(crate) fn zeros(w: &Weights) -> Self {
         let z = |d: &Dense| DenseGrad::zeros(d.inputs(), d.outputs());
         Grads {
-            dense: [w.enc_l1, w.w_q, w.w_k, w.w_v, w.ffn1, w.ffn2, w.enc_l2]
-                .iter()
-                .map(z)
-                .collect(),
+            dense: w.dense().iter().map(z).collect(),
             norms: vec![NormGrad::zeros(w.attn_norm.0.len()); 2],
             fusion: w.fusion.iter().flatten().map(z).collect(),
             head: [w.enc_l3, w.enc_l4].iter().map(z).collect(),
@@ -186,23 +196,23 @@ impl Grads {
         Some(Grads { norms, ..grads })
     }
 
-    /// Whether these buffers have the sizes of `w`'s gradients.
+    /// Whether these buffers have the sizes of `w`'s gradients (compared, not allocated:
+    /// they are 26 MB at full size).
     fn fits(&self, w: &Weights) -> bool {
-        let zeros = Grads::zeros(w);
-        let dense = |a: &[DenseGrad], b: &[DenseGrad]| {
-            a.len() == b.len()
-                && a.iter()
-                    .zip(b)
-                    .all(|(a, b)| a.weight.len() == b.weight.len() && a.bias.len() == b.bias.len())
+        let fits = |g: &[DenseGrad], layers: &[Dense]| {
+            g.len() == layers.len()
+                && g.iter().zip(layers).all(|(g, l)| {
+                    g.weight.len() == l.inputs() * l.outputs() && g.bias.len() == l.outputs()
+                })
         };
-        dense(&self.dense, &zeros.dense)
-            && dense(&self.fusion, &zeros.fusion)
-            && dense(&self.head, &zeros.head)
-            && self.norms.len() == zeros.norms.len()
-            && self
-                .norms
-                .iter()
-                .all(|n| n.gamma.len() == w.attn_norm.0.len())
+        let fusion: Vec<Dense> = w.fusion.iter().flatten().copied().collect();
+        fits(&self.dense, &w.dense())
+            && fits(&self.fusion, &fusion)
+            && fits(&self.head, &[w.enc_l3, w.enc_l4])
+            && self.norms.len() == 2
+            && self.norms.iter().all(|n| {
+                n.gamma.len() == w.attn_norm.0.len() && n.beta.len() == w.attn_norm.1.len()
+            })
     }
 
     /// By checkpoint name.
