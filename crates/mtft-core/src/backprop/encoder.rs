@@ -199,8 +199,10 @@ pub fn forward(
         None => w.enc_l2.forward(r_m, steps, h * d, flat),
     }
     let f3 = w.enc_l3.outputs();
+    // Its product lands transposed in a backward buffer that is free until then.
+    let pre = sized(&mut t.pre, n * f3);
     w.enc_l3
-        .forward(&t.flat, n, width, sized(&mut t.pre, n * f3));
+        .forward_few(&t.flat, n, width, pre, &mut t.scratch.d_pre);
     let post = sized(&mut t.post, n * f3);
     for (o, &v) in post.iter_mut().zip(&t.pre) {
         *o = if v > 0.0 { v } else { v * LEAKY_SLOPE };
