@@ -190,10 +190,13 @@ fn scores<'a, S: Simd>(
     scale: f32,
     weights: &mut [f32],
 ) {
-    let whole_vectors = q.len() % S::F32_LANES == 0;
-    let mut groups = seen.chunks_exact(if whole_vectors { KEYS } else { usize::MAX });
+    // Groups of KEYS keys for rows of whole vectors; the rest one by one.
+    let grouped = match whole_vectors::<S>(q) {
+        true => seen.len() - seen.len() % KEYS,
+        false => 0,
+    };
     let vectors = S::as_simd_f32s(q).0;
-    for group in &mut groups {
+    for group in seen[..grouped].chunks_exact(KEYS) {
         let k: [&[S::f32s]; KEYS] =
             std::array::from_fn(|j| &S::as_simd_f32s(key(group[j])).0[..vectors.len()]);
         let mut acc = [simd.splat_f32s(0.0); KEYS];
@@ -206,9 +209,16 @@ fn scores<'a, S: Simd>(
             weights[b] = simd.reduce_sum_f32s(a) / scale;
         }
     }
-    for &b in groups.remainder() {
+    for &b in &seen[grouped..] {
         weights[b] = dot(simd, q, key(b)) / scale;
     }
+}
+
+/// Whether `row` is a whole number of SIMD vectors (none left over), which the grouped
+/// kernels below take.
+#[inline(always)]
+fn whole_vectors<S: Simd>(row: &[f32]) -> bool {
+    row.len() % S::F32_LANES == 0
 }
 
 /// `o = q + sum_b weights[b] v_b` over the keys of non-zero weight, in order of b: with
@@ -223,13 +233,13 @@ fn mix<'a, S: Simd>(
     o: &mut [f32],
 ) {
     let vectors = q.len() / S::F32_LANES;
-    if q.len() % S::F32_LANES != 0 || vectors == 0 {
-        // A row shorter than a vector, or with a tail: the plain updates below.
-    } else if vectors % 8 == 0 {
+    if whole_vectors::<S>(q) && vectors % 8 == 0 {
         return mix_in::<S, 8>(simd, q, value, weights, o);
-    } else if vectors % 4 == 0 {
+    }
+    if whole_vectors::<S>(q) && vectors % 4 == 0 {
         return mix_in::<S, 4>(simd, q, value, weights, o);
     }
+    // A row shorter than a vector, or with a tail, or of another number of vectors.
     o.copy_from_slice(q);
     for (b, &w) in weights.iter().enumerate() {
         if w != 0.0 {
