@@ -825,3 +825,79 @@ fn every_pattern_hides_the_rule_s_share_and_trailing_hides_the_last_step() {
         last_rows["uniform"] < last_rows["trailing"] && last_rows["mix"] < last_rows["trailing"]
     );
 }
+
+/// `mtft eval --future optional` against the truth that `mtft predict` writes beside its
+/// forecasts, scored here by hand: every track at every whole second, each horizon over the
+/// targets known at its last step and their known steps.
+#[test]
+fn incomplete_futures_are_scored_over_their_known_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pred, tab) = (dir.path().join("p.csv"), dir.path().join("t.csv"));
+    let common = args![
+        "-i",
+        logs("argoverse1"),
+        "-m",
+        "kf-cv",
+        "--targets",
+        "all",
+        "--future",
+        "optional"
+    ];
+    let mut predict = args!["predict", "-q", "-o", pred].to_vec();
+    predict.extend(common.clone());
+    ok(&mtft(&predict));
+    let mut eval = args!["eval", "-q", "--buckets", "none", "-o", tab].to_vec();
+    eval.extend(common);
+    ok(&mtft(&eval));
+
+    // Per target: the Euclidean error at each step whose truth the log holds.
+    let text = std::fs::read_to_string(&pred).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| head.iter().position(|h| *h == name).unwrap();
+    let mut errors: BTreeMap<(String, String, String), Vec<Option<f64>>> = BTreeMap::new();
+    for line in lines {
+        let r = split(line);
+        let key = (
+            r[col("recording")].clone(),
+            r[col("target_id")].clone(),
+            r[col("prediction_time")].clone(),
+        );
+        let step: usize = r[col("step")].parse().unwrap();
+        let e = errors.entry(key).or_insert_with(|| vec![None; 30]);
+        if !r[col("true_x")].is_empty() {
+            let v = |c: &str| r[col(c)].parse::<f64>().unwrap();
+            e[step - 1] = Some((v("x") - v("true_x")).hypot(v("y") - v("true_y")));
+        }
+    }
+    let at = |steps: usize| {
+        let scored: Vec<&Vec<Option<f64>>> =
+            errors.values().filter(|e| e[steps - 1].is_some()).collect();
+        let ade = scored
+            .iter()
+            .map(|e| {
+                let known: Vec<f64> = e[..steps].iter().flatten().copied().collect();
+                known.iter().sum::<f64>() / known.len() as f64
+            })
+            .sum::<f64>()
+            / scored.len() as f64;
+        let fde = scored.iter().map(|e| e[steps - 1].unwrap()).sum::<f64>() / scored.len() as f64;
+        (scored.len(), ade, fde)
+    };
+    let rows = table(&tab);
+    let row = &rows[&("as observed".to_string(), "kf-cv".to_string())];
+    assert_eq!(num(row, "scenes") as usize, errors.len());
+    let (n3, ade3, fde3) = at(30);
+    let (n1, ade1, fde1) = at(10);
+    // Some targets leave the log early: the horizons score fewer of them, fewer the later.
+    assert!(n3 < n1 && n1 < errors.len(), "{n3} {n1} {}", errors.len());
+    assert_eq!(num(row, "scored") as usize, n3);
+    assert_eq!(num(row, "scored_3s") as usize, n3);
+    assert_eq!(num(row, "scored_1s") as usize, n1);
+    // The CSV of predict rounds positions; the errors agree to well under a millimetre.
+    let near = |a: f64, b: f64| assert!((a - b).abs() < 1e-4, "{a} != {b}");
+    near(num(row, "ade"), ade3);
+    near(num(row, "fde"), fde3);
+    near(num(row, "ade_1s"), ade1);
+    near(num(row, "fde_1s"), fde1);
+}

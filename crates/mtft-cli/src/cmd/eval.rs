@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use mtft_core::data::masking::{HidePattern, BUCKETS};
 use mtft_core::data::origin::Origin;
-use mtft_core::data::scene::{self, TargetRule};
+use mtft_core::data::scene::{self, FutureRule, TargetRule};
 use mtft_core::eval::metrics::DEFAULT_MISS_THRESHOLD_M;
 use mtft_core::eval::{self, EvalOptions, Evaluator, MaskRule};
 use mtft_core::output::SceneMeta;
@@ -49,6 +49,10 @@ use super::ModelArgs;
 /// (FDE > 2 m) over the whole future. 5 Hz presets: 1 s = 5 steps, up to 5 s;
 /// 10 Hz: 1 s = 10 steps, up to 3 s.
 ///
+/// Incomplete futures (--future optional, or batch files prepared so): every track with
+/// history is a target, and each horizon scores the targets whose truth is known at its
+/// last step, over their known steps; the table says how many it scored ("scored").
+///
 /// Models (--model, comma-separated): mtft (--weights, or the preset's default model),
 /// cv, kf-cv, kf-ca (physics baselines: constant velocity; Kalman filters with a
 /// constant-velocity or constant-acceleration state that predict through missing steps),
@@ -64,6 +68,7 @@ use super::ModelArgs;
 ///   mtft eval -i fixtures/logs/highd/01_tracks.csv --model cv,kf-cv,kf-ca
 ///   mtft eval -i prepared/ --weights model.safetensors --rule exact -o table.csv
 ///   mtft eval -i test.safetensors --predictions theirs.safetensors
+///   mtft eval -i fixtures/logs/argoverse1 --targets all --future optional -m kf-cv,kf-ca
 #[derive(Debug, clap::Args)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
@@ -105,6 +110,11 @@ pub struct Args {
     /// Miss threshold of MR on FDE, metres.
     #[arg(long, value_name = "M", default_value_t = DEFAULT_MISS_THRESHOLD_M)]
     pub miss_threshold: f64,
+    /// Whether a target needs its whole future in the log: required (default) or
+    /// optional (every track with history at each time; the horizons score the known
+    /// steps).
+    #[arg(long, value_name = "RULE", default_value = "required")]
+    pub future: FutureRule,
     /// Evaluate these predictions (`prediction` [B, T, 2], as written by
     /// `mtft predict -o x.safetensors`) against the one input batch file, as observed.
     #[arg(long, value_name = "FILE")]
@@ -241,7 +251,16 @@ pub fn run(args: Args) -> Result<()> {
     let mut targets: BTreeSet<(String, String)> = BTreeSet::new();
     let (n_inputs, skipped) = match classified {
         Inputs::Logs(logs) => {
-            let build = args.scene.build_options(preset, l, t, TargetRule::Auto)?;
+            let mut build = args.scene.build_options(preset, l, t, TargetRule::Auto)?;
+            build.future = args.future;
+            if build.future == FutureRule::Optional
+                && build.target_rule(false) == TargetRule::Incomplete
+            {
+                return Err(inputs::Exit::usage(
+                    "--future optional: the incomplete (IArgoverse) rule needs complete futures",
+                )
+                .into());
+            }
             let bar = inputs::progress(logs.len() as u64, "evaluating", args.quiet);
             let stats = inputs::for_each_log(&logs, &build, &read, &bar, |input, loaded| {
                 let scenes = loaded.into_scenes();

@@ -153,8 +153,8 @@ pub struct Args {
     pub plot: Option<PathBuf>,
     /// Whether a target needs its whole future in the log: required (default) or
     /// optional (scenes up to each log's end, the truth kept where the log holds it, as
-    /// `future_observed`; `mtft train` masks its loss to those steps, `mtft eval` needs
-    /// complete futures).
+    /// `future_observed`; `mtft train` masks its loss to those steps, `mtft eval` scores
+    /// the known steps).
     #[arg(long, value_name = "RULE", default_value = "required")]
     pub future: FutureRule,
     /// Print nothing but errors.

@@ -46,19 +46,25 @@ pub fn horizon_steps(seconds: f64, rate_hz: f64) -> Result<usize> {
     Ok(whole as usize)
 }
 
-/// Sums over samples of the errors up to one horizon of `steps` steps.
+/// Sums over samples of the errors up to one horizon of `steps` steps. A sample counts
+/// at a horizon when its truth is known at the horizon's last step; its other unknown
+/// steps are left out of its sums (incomplete futures, [`MetricsAccumulator::add_known`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 struct HorizonSums {
-    /// Σ over samples and steps 1..=steps of dx² + dy².
+    /// Σ over samples and known steps 1..=steps of dx² + dy².
     squared: f64,
     /// Σ over samples of dx² + dy² at step `steps`.
     squared_last: f64,
-    /// Σ over samples of the mean Euclidean error over steps 1..=steps.
+    /// Σ over samples of the mean Euclidean error over the known steps 1..=steps.
     mean_distance: f64,
     /// Σ over samples of the Euclidean error at step `steps`.
     last_distance: f64,
     /// Samples whose error at step `steps` exceeds the miss threshold.
     misses: u64,
+    /// Samples counted (known at step `steps`).
+    samples: u64,
+    /// Known steps of the counted samples within 1..=steps.
+    known_steps: u64,
 }
 
 impl HorizonSums {
@@ -68,22 +74,36 @@ impl HorizonSums {
         self.mean_distance += o.mean_distance;
         self.last_distance += o.last_distance;
         self.misses += o.misses;
+        self.samples += o.samples;
+        self.known_steps += o.known_steps;
     }
 
-    fn finish(&self, samples: u64, steps: usize) -> HorizonMetrics {
-        let m = samples as f64;
-        HorizonMetrics {
-            paper_rmse: (self.squared / (m * steps as f64 * 2.0)).sqrt(),
+    /// The metrics, or `None` when no sample is known at the horizon's last step.
+    fn finish(&self) -> Option<HorizonMetrics> {
+        if self.samples == 0 {
+            return None;
+        }
+        let m = self.samples as f64;
+        Some(HorizonMetrics {
+            paper_rmse: (self.squared / (self.known_steps as f64 * 2.0)).sqrt(),
             per_step_rmse: (self.squared_last / m).sqrt(),
             ade: self.mean_distance / m,
             fde: self.last_distance / m,
             miss_rate: self.misses as f64 / m,
-        }
+            samples: self.samples,
+            known_steps: self.known_steps,
+        })
     }
 }
 
-/// Checks the shapes and values of a `[B, T, 2]` pair; returns B.
-fn check_pair(prediction: &[f32], future: &[f32], future_len: usize) -> Result<usize> {
+/// Checks the shapes and values of a `[B, T, 2]` pair, and of the mask of known steps
+/// `[B, T]` when given (only known steps must be finite); returns B.
+fn check_pair(
+    prediction: &[f32],
+    future: &[f32],
+    known: Option<&[u8]>,
+    future_len: usize,
+) -> Result<usize> {
     if future_len == 0 {
         return Err(Error::Input("future has 0 steps".into()));
     }
@@ -94,8 +114,18 @@ fn check_pair(prediction: &[f32], future: &[f32], future_len: usize) -> Result<u
             future.len()
         )));
     }
+    if let Some(k) = known {
+        if k.len() * 2 != future.len() {
+            return Err(Error::Input(format!(
+                "the mask of known future steps has {} values for {} future values, expected B*T",
+                k.len(),
+                future.len()
+            )));
+        }
+    }
+    let is_known = |i: usize| known.is_none_or(|k| k[i / 2] != 0);
     for (name, values) in [("prediction", prediction), ("future", future)] {
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = (0..values.len()).find(|&i| is_known(i) && !values[i].is_finite()) {
             let t2 = future_len * 2;
             return Err(Error::Input(format!(
                 "{name}[{}, {}, {}] = {}, expected a finite number",
@@ -110,36 +140,55 @@ fn check_pair(prediction: &[f32], future: &[f32], future_len: usize) -> Result<u
 }
 
 /// Adds each sample's errors to `sums[h]` for the horizon of `steps[h]` steps (each
-/// `1..=T`). Inputs must have passed [`check_pair`].
+/// `1..=T`), over its known steps (`known [B, T]`, every step when `None`). Inputs must
+/// have passed [`check_pair`].
 fn accumulate(
     prediction: &[f32],
     future: &[f32],
+    known: Option<&[u8]>,
     future_len: usize,
     miss_threshold_m: f64,
     steps: &[usize],
     sums: &mut [HorizonSums],
 ) {
     let t2 = future_len * 2;
-    // Per sample prefix sums: squared[t], distance[t] over steps 1..=t.
+    // Per sample prefix sums over the known steps 1..=t: squared[t], distance[t], count[t].
     let mut squared = vec![0.0f64; future_len + 1];
     let mut distance = vec![0.0f64; future_len + 1];
+    let mut count = vec![0u64; future_len + 1];
     let mut last_sq = vec![0.0f64; future_len + 1];
-    for (p, y) in prediction.chunks_exact(t2).zip(future.chunks_exact(t2)) {
+    for (b, (p, y)) in prediction
+        .chunks_exact(t2)
+        .zip(future.chunks_exact(t2))
+        .enumerate()
+    {
+        let mask = known.map(|k| &k[b * future_len..(b + 1) * future_len]);
         for t in 0..future_len {
-            let dx = f64::from(p[2 * t]) - f64::from(y[2 * t]);
-            let dy = f64::from(p[2 * t + 1]) - f64::from(y[2 * t + 1]);
-            let sq = dx * dx + dy * dy;
+            let seen = mask.is_none_or(|m| m[t] != 0);
+            let sq = if seen {
+                let dx = f64::from(p[2 * t]) - f64::from(y[2 * t]);
+                let dy = f64::from(p[2 * t + 1]) - f64::from(y[2 * t + 1]);
+                dx * dx + dy * dy
+            } else {
+                0.0
+            };
             last_sq[t + 1] = sq;
             squared[t + 1] = squared[t] + sq;
             distance[t + 1] = distance[t] + sq.sqrt();
+            count[t + 1] = count[t] + u64::from(seen);
         }
         for (&n, s) in steps.iter().zip(sums.iter_mut()) {
+            if mask.is_some_and(|m| m[n - 1] == 0) {
+                continue;
+            }
             let fde = last_sq[n].sqrt();
             s.squared += squared[n];
             s.squared_last += last_sq[n];
-            s.mean_distance += distance[n] / n as f64;
+            s.mean_distance += distance[n] / count[n] as f64;
             s.last_distance += fde;
             s.misses += u64::from(fde > miss_threshold_m);
+            s.samples += 1;
+            s.known_steps += count[n];
         }
     }
 }
@@ -153,7 +202,7 @@ fn evaluate(
     steps: usize,
     miss_threshold_m: f64,
 ) -> Result<Option<HorizonMetrics>> {
-    let b = check_pair(prediction, future, future_len)?;
+    let b = check_pair(prediction, future, None, future_len)?;
     if b == 0 || steps > future_len {
         return Ok(None);
     }
@@ -161,12 +210,13 @@ fn evaluate(
     accumulate(
         prediction,
         future,
+        None,
         future_len,
         miss_threshold_m,
         &[steps],
         &mut sums,
     );
-    Ok(Some(sums[0].finish(b as u64, steps)))
+    Ok(sums[0].finish())
 }
 
 fn evaluate_within(
@@ -337,10 +387,18 @@ pub struct HorizonMetrics {
     pub fde: f64,
     /// Share of samples with FDE above the miss threshold.
     pub miss_rate: f64,
+    /// Samples scored: those whose truth is known at the horizon's last step (all of
+    /// them when every future is complete).
+    #[serde(default)]
+    pub samples: u64,
+    /// Known steps of those samples within the horizon (`samples * steps` when every
+    /// future is complete), over which ADE and the paper RMSE are taken.
+    #[serde(default)]
+    pub known_steps: u64,
 }
 
 /// The metrics at one horizon; `metrics` is absent when the horizon is longer than the
-/// evaluated future.
+/// evaluated future, or when no sample's truth is known at its last step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct HorizonReport {
     pub seconds: f64,
@@ -432,10 +490,23 @@ impl MetricsAccumulator {
 
     /// Adds one batch. On error (shapes, a non-finite value) nothing is added.
     pub fn add(&mut self, prediction: &[f32], future: &[f32]) -> Result<()> {
-        let b = check_pair(prediction, future, self.future_len)?;
+        self.add_known(prediction, future, None)
+    }
+
+    /// Adds one batch whose futures may be incomplete: `known [B, T]` (1 where the truth
+    /// is known; every step when `None`). Each horizon scores the samples known at its
+    /// last step, over their known steps; what unknown steps hold is never read.
+    pub fn add_known(
+        &mut self,
+        prediction: &[f32],
+        future: &[f32],
+        known: Option<&[u8]>,
+    ) -> Result<()> {
+        let b = check_pair(prediction, future, known, self.future_len)?;
         accumulate(
             prediction,
             future,
+            known,
             self.future_len,
             self.miss_threshold_m,
             &self.steps,
@@ -484,24 +555,35 @@ impl MetricsAccumulator {
                 .iter()
                 .position(|&s| s == n)
                 .expect("steps of a fitting horizon");
-            self.sums[i].finish(self.samples, n)
+            self.sums[i].finish()
+        };
+        let Some(overall) = metrics(self.future_len) else {
+            return Err(Error::Input(format!(
+                "none of the {} samples has its truth known at the last future step (step {})",
+                self.samples, self.future_len
+            )));
         };
         Ok(MetricsReport {
             samples: self.samples,
             rate_hz: self.rate_hz,
             future_len: self.future_len,
             miss_threshold_m: self.miss_threshold_m,
-            overall: metrics(self.future_len),
+            overall,
             horizons: self
                 .horizons
                 .iter()
                 .map(|&(seconds, steps)| HorizonReport {
                     seconds,
                     steps,
-                    metrics: (steps <= self.future_len).then(|| metrics(steps)),
+                    metrics: (steps <= self.future_len).then(|| metrics(steps)).flatten(),
                 })
                 .collect(),
         })
+    }
+
+    /// Whether some sample is known at the last future step ([`Self::finish`] needs one).
+    pub fn scored_overall(&self) -> bool {
+        self.sums.last().is_some_and(|s| s.samples > 0)
     }
 }
 
@@ -582,6 +664,80 @@ mod tests {
 
     fn close(a: f64, b: f64) {
         assert!((a - b).abs() < 1e-12, "{a} != {b}");
+    }
+
+    /// Three samples, T = 3 at 1 Hz, prediction zero; the truth's errors by step:
+    /// A 5, 10, 15 m (all known); B 1, ?, 3 m (step 2 unknown, NaN); C 2, 2, ? m.
+    /// Worked by hand: at 1 s A, B, C count; at 2 s A and C (B's step 2 is unknown);
+    /// at 3 s A and B, B over its known steps 1 and 3.
+    #[test]
+    fn incomplete_futures_score_the_known_steps() {
+        let future = [
+            3.0,
+            4.0,
+            6.0,
+            8.0,
+            9.0,
+            12.0, // A
+            0.0,
+            1.0,
+            f32::NAN,
+            f32::NAN,
+            0.0,
+            3.0, // B
+            0.0,
+            2.0,
+            0.0,
+            2.0,
+            f32::NAN,
+            7.0, // C
+        ];
+        let known = [1, 1, 1, 1, 0, 1, 1, 1, 0];
+        let prediction = [0.0f32; 18];
+        let mut acc = MetricsAccumulator::new(3, 1.0, &[1.0, 2.0], 2.5).unwrap();
+        acc.add_known(&prediction, &future, Some(&known)).unwrap();
+        let r = acc.finish().unwrap();
+        let one = r.at(1.0).unwrap();
+        close(one.ade, 8.0 / 3.0);
+        close(one.fde, 8.0 / 3.0);
+        assert_eq!((one.samples, one.known_steps), (3, 3));
+        let two = r.at(2.0).unwrap();
+        close(two.ade, (7.5 + 2.0) / 2.0);
+        close(two.fde, (10.0 + 2.0) / 2.0);
+        close(two.miss_rate, 0.5);
+        assert_eq!((two.samples, two.known_steps), (2, 4));
+        let all = r.overall;
+        close(all.ade, (10.0 + 2.0) / 2.0);
+        close(all.fde, (15.0 + 3.0) / 2.0);
+        close(all.paper_rmse, (360.0f64 / 10.0).sqrt());
+        close(all.per_step_rmse, (117.0f64).sqrt());
+        assert_eq!((all.samples, all.known_steps), (2, 5));
+        // A future complete by its mask scores as one given without a mask.
+        let mut masked = MetricsAccumulator::new(3, 1.0, &[1.0, 2.0], 2.5).unwrap();
+        let mut plain = masked.clone();
+        masked
+            .add_known(&prediction[..6], &future[..6], Some(&known[..3]))
+            .unwrap();
+        plain.add(&prediction[..6], &future[..6]).unwrap();
+        assert_eq!(masked.finish().unwrap(), plain.finish().unwrap());
+    }
+
+    #[test]
+    fn a_future_unknown_at_its_last_step_everywhere_has_no_overall_score() {
+        let mut acc = MetricsAccumulator::new(2, 1.0, &[1.0, 2.0], 2.0).unwrap();
+        acc.add_known(&[0.0; 4], &[1.0, 0.0, f32::NAN, 0.0], Some(&[1, 0]))
+            .unwrap();
+        assert!(!acc.scored_overall());
+        let err = acc.finish().unwrap_err().to_string();
+        assert!(err.contains("last future step"), "{err}");
+        // A NaN at a known step is still refused, naming it.
+        let err = acc
+            .add_known(&[0.0; 4], &[f32::NAN, 0.0, 0.0, 0.0], Some(&[1, 0]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("future[0, 0, 0]"), "{err}");
+        // So is a mask of the wrong length.
+        assert!(acc.add_known(&[0.0; 4], &[0.0; 4], Some(&[1])).is_err());
     }
 
     /// Two samples, T = 2, at 1 Hz (so 1 s = 1 step, 2 s = 2 steps); ground truth zero.

@@ -384,7 +384,7 @@ impl RowState {
                         0.0
                     },
                     missing_share_max: self.missing_max,
-                    metrics: if self.scenes > 0 {
+                    metrics: if self.scenes > 0 && self.accs[m].scored_overall() {
                         Some(self.accs[m].finish()?)
                     } else {
                         None
@@ -397,8 +397,13 @@ impl RowState {
 
 /// The values of the scenes `keep` of `[B, T, 2]` predictions or futures.
 fn keep_scenes(values: &[f32], future_len: usize, keep: &[bool]) -> Vec<f32> {
+    keep_rows(values, future_len * 2, keep)
+}
+
+/// The rows `keep` of `values`, `width` values a row (a `[B, T]` mask: `width` T).
+fn keep_rows<V: Copy>(values: &[V], width: usize, keep: &[bool]) -> Vec<V> {
     values
-        .chunks_exact(future_len * 2)
+        .chunks_exact(width)
         .zip(keep)
         .filter(|(_, &k)| k)
         .flat_map(|(v, _)| v.iter().copied())
@@ -552,7 +557,6 @@ impl Evaluator {
                 self.future_len
             )));
         }
-        batch.require_complete_future("evaluation")?;
         if batch.num_scenes() == 0 {
             return Ok(());
         }
@@ -632,14 +636,17 @@ impl Evaluator {
                 self.last_missing.count(&select_scenes(&masked, &last));
             }
             let future = masked.future.as_deref().unwrap_or(&[]);
+            let known = masked.future_observed.as_deref();
             let t = self.future_len;
+            let known_last = known.map(|k| keep_rows(k, t, &last));
             for (m, model) in self.models.iter().enumerate() {
                 let pred = model.predict(&masked, t)?;
-                self.rows[r].accs[m].add(&pred, future)?;
+                self.rows[r].accs[m].add_known(&pred, future, known)?;
                 if any_last {
-                    self.last_missing.accs[m].add(
+                    self.last_missing.accs[m].add_known(
                         &keep_scenes(&pred, t, &last),
                         &keep_scenes(future, t, &last),
+                        known_last.as_deref(),
                     )?;
                 }
             }
@@ -702,7 +709,6 @@ pub fn evaluate_predictions(
             "the batch has no ground truth (`future`)".into(),
         ));
     };
-    batch.require_complete_future("evaluation")?;
     if prediction.len() != future.len() {
         return Err(Error::Input(format!(
             "{} predicted values for {} scenes of T = {} ({} values)",
@@ -717,16 +723,18 @@ pub fn evaluate_predictions(
         MetricsAccumulator::new(t, rate_hz, &opts.horizons_s, opts.miss_threshold_m)
             .map(|a| vec![a])
     };
+    let known = batch.future_observed.as_deref();
     let mut observed = RowState::new(AS_OBSERVED.into(), None, acc()?);
     observed.count(batch);
-    observed.accs[0].add(prediction, future)?;
+    observed.accs[0].add_known(prediction, future, known)?;
     let mut last_missing = RowState::new(LAST_STEP_MISSING.into(), None, acc()?);
     let last = origin::last_step_missing(batch);
     if last.contains(&true) {
         last_missing.count(&select_scenes(batch, &last));
-        last_missing.accs[0].add(
+        last_missing.accs[0].add_known(
             &keep_scenes(prediction, t, &last),
             &keep_scenes(future, t, &last),
+            known.map(|k| keep_rows(k, t, &last)).as_deref(),
         )?;
     }
     let mut rows = observed.finish(&[name])?;
@@ -926,6 +934,33 @@ impl EvalTable {
             }
             s.push('\n');
         }
+        let incomplete = |r: &EvalRow| {
+            r.metrics.as_ref().is_some_and(|m| {
+                m.overall.samples < r.scenes
+                    || m.horizons
+                        .iter()
+                        .any(|h| h.metrics.is_some_and(|x| x.samples < r.scenes))
+            })
+        };
+        if self.rows.iter().any(incomplete) {
+            let _ = writeln!(
+                s,
+                "\nScored: targets whose truth is known at k seconds (incomplete futures; \
+                 ADE over their known steps), then at the whole future"
+            );
+            let mut cols = cols.clone();
+            cols.push("all".into());
+            head(&mut s, &cols);
+            for r in &self.rows {
+                prefix(&mut s, r);
+                let at = |h: f64| r.metrics.as_ref().and_then(|m| m.at(h)).map(|m| m.samples);
+                let overall = r.metrics.as_ref().map(|m| m.overall.samples);
+                for n in self.horizons_s.iter().map(|&h| at(h)).chain([overall]) {
+                    let _ = write!(s, "  {:>7}", n.map_or("-".to_string(), |n| n.to_string()));
+                }
+                s.push('\n');
+            }
+        }
         if self.rows.iter().any(|r| r.excluded > 0) {
             let _ = writeln!(s, "\nexcluded (real gaps beyond the bucket):");
             let mut seen = Vec::new();
@@ -941,7 +976,8 @@ impl EvalTable {
 
     /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,model,scenes,
     /// excluded,missing_share_mean,_min,_max,paper_rmse_1s,...,per_step_rmse_1s,...,
-    /// ade_1s,...,fde_1s,...,mr_1s,...,ade,fde,mr` (the last three over the whole future). `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
+    /// ade_1s,...,fde_1s,...,mr_1s,...,ade,fde,mr,scored_1s,...,scored` (ade, fde, mr over the
+    /// whole future; scored: the targets whose truth is known at that horizon's last step). `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
     /// and `bucket_hi` its shares (empty for the as-observed and last-step-missing rows). Full precision; empty
     /// cells where a row has no scene or a horizon is beyond the future.
     pub fn to_csv(&self) -> String {
@@ -962,7 +998,11 @@ impl EvalTable {
                 let _ = write!(s, ",{name}_{}", tag(h));
             }
         }
-        s.push_str(",ade,fde,mr\n");
+        s.push_str(",ade,fde,mr");
+        for &h in &self.horizons_s {
+            let _ = write!(s, ",scored_{}", tag(h));
+        }
+        s.push_str(",scored\n");
         for r in &self.rows {
             let (lo, hi) = match r.bounds {
                 Some([lo, hi]) => (lo.to_string(), hi.to_string()),
@@ -1003,13 +1043,29 @@ impl EvalTable {
             }
             match &r.metrics {
                 Some(m) => {
-                    let _ = writeln!(
+                    let _ = write!(
                         s,
                         ",{},{},{}",
                         m.overall.ade, m.overall.fde, m.overall.miss_rate
                     );
                 }
-                None => s.push_str(",,,\n"),
+                None => s.push_str(",,,"),
+            }
+            // Targets scored at each horizon and over the whole future (their truth known
+            // at its last step).
+            for &h in &self.horizons_s {
+                match r.metrics.as_ref().and_then(|m| m.at(h)) {
+                    Some(m) => {
+                        let _ = write!(s, ",{}", m.samples);
+                    }
+                    None => s.push(','),
+                }
+            }
+            match &r.metrics {
+                Some(m) => {
+                    let _ = writeln!(s, ",{}", m.overall.samples);
+                }
+                None => s.push_str(",\n"),
             }
         }
         s
