@@ -80,6 +80,11 @@ pub struct TrainOptions {
     /// Where the hidden steps are (the release: uniform).
     #[serde(default)]
     pub hide_pattern: HidePattern,
+    /// Share of training scenes whose target is left as observed, not hidden (0: every
+    /// scene drawn from the hiding rule, as in the release; not in the release). The
+    /// validation pass keeps the rule alone, so its numbers compare across runs.
+    #[serde(default)]
+    pub observed_share: f64,
     /// The frame of a scene after hiding (the release: current, the true position at the
     /// prediction time even when hidden; `last-observed` re-centres, as a real gap is).
     #[serde(default)]
@@ -165,6 +170,7 @@ impl TrainOptions {
             hide_lo: 0.0,
             hide_hi: 0.9,
             hide_pattern: HidePattern::Uniform,
+            observed_share: 0.0,
             origin: Origin::Current,
             seed: 0,
             epoch_scenes: None,
@@ -202,6 +208,12 @@ impl TrainOptions {
             return Err(Error::Config(format!(
                 "learning rate {} must be positive",
                 self.learning_rate
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.observed_share) {
+            return Err(Error::Config(format!(
+                "--observed-share {} must be within 0..=1",
+                self.observed_share
             )));
         }
         if !(0.0 <= self.hide_lo && self.hide_lo <= self.hide_hi && self.hide_hi <= 1.0) {
@@ -492,7 +504,8 @@ impl Trainer {
         let mut rng = SplitMix64::named(self.options.seed, "skip statistics");
         let ranges = data.scene_ranges();
         let scenes: Vec<usize> = (0..data.num_scenes().min(SKIP_STATISTICS_SCENES)).collect();
-        let (_, inputs) = self.as_seen(data, &ranges, &scenes, &mut rng)?;
+        let share = self.options.observed_share;
+        let (_, inputs) = self.as_seen(data, &ranges, &scenes, share, &mut rng)?;
         let features = inputs
             .skip
             .expect("a model with the history skip has its inputs")
@@ -507,17 +520,18 @@ impl Trainer {
     }
 
     /// The `chosen` scenes of `data` as training sees them, without rotation: hidden by
-    /// the training's rule (drawing from `rng`), re-centred, aligned; and the model's
-    /// inputs for them.
+    /// the training's rule (drawing from `rng`; `observed_share` of them left as
+    /// observed), re-centred, aligned; and the model's inputs for them.
     fn as_seen(
         &self,
         data: &Batch,
         ranges: &[std::ops::Range<usize>],
         chosen: &[usize],
+        observed_share: f64,
         rng: &mut SplitMix64,
     ) -> Result<(Batch, Inputs)> {
         let mut sub = gather(data, ranges, chosen);
-        hide_target_steps(&mut sub, &self.options, rng)?;
+        hide_target_steps(&mut sub, &self.options, observed_share, rng)?;
         if self.config.align_heading {
             align_scenes(&mut sub);
         }
@@ -545,7 +559,8 @@ impl Trainer {
         let (mut sum, mut count) = (0.0, 0);
         for chunk in order.chunks(self.options.batch_size) {
             let mut sub = gather(train, &ranges, chunk);
-            hide_target_steps(&mut sub, &self.options, &mut self.rng)?;
+            let share = self.options.observed_share;
+            hide_target_steps(&mut sub, &self.options, share, &mut self.rng)?;
             if self.config.align_heading {
                 align_scenes(&mut sub);
             } else if self.options.rotate {
@@ -686,7 +701,7 @@ impl Trainer {
         let (mut ade_count, mut fde_count) = (0usize, 0usize);
         let t = self.config.future_len;
         for chunk in order.chunks(self.options.batch_size) {
-            let (sub, inputs) = self.as_seen(data, &ranges, chunk, &mut rng)?;
+            let (sub, inputs) = self.as_seen(data, &ranges, chunk, 0.0, &mut rng)?;
             let out = self.model.forward(&inputs, &mut Mode::Eval)?;
             loss_sum += f64::from(
                 batch_loss(self.options.loss, &out.prediction, &sub)?.to_scalar::<f32>()?,
@@ -982,10 +997,20 @@ fn gather(data: &Batch, ranges: &[std::ops::Range<usize>], chosen: &[usize]) -> 
 }
 
 /// The release's count rule ([`masking::hide_released`]) with the options' pattern on
-/// every scene's target, drawing from the trainer's own stream, then the options' origin.
-fn hide_target_steps(batch: &mut Batch, o: &TrainOptions, rng: &mut SplitMix64) -> Result<()> {
+/// every scene's target but a share `observed_share` left as observed, drawing from the
+/// trainer's own stream, then the options' origin.
+fn hide_target_steps(
+    batch: &mut Batch,
+    o: &TrainOptions,
+    observed_share: f64,
+    rng: &mut SplitMix64,
+) -> Result<()> {
     let l = batch.history_len;
     for range in batch.scene_ranges() {
+        // No draw at share 0, so runs without the option keep their streams.
+        if observed_share > 0.0 && rng.next_unit() < observed_share {
+            continue;
+        }
         let row = range.start;
         let observed = &mut batch.observed[row * l..(row + 1) * l];
         masking::hide_released(rng, observed, o.hide_lo, o.hide_hi, o.hide_pattern);
@@ -1055,5 +1080,54 @@ fn map_scene_points<F: Fn(&mut [f32])>(batch: &mut Batch, mut choose: impl FnMut
             }
         }
         start += size;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 400 one-vehicle scenes of L = 20, every step observed.
+    fn observed_scenes() -> Batch {
+        let (l, n) = (20, 400);
+        Batch {
+            history_len: l,
+            future_len: 1,
+            history: vec![0.0; n * l * 2],
+            observed: vec![1; n * l],
+            scene_sizes: vec![1; n],
+            future: Some(vec![0.0; n * 2]),
+            ..Batch::default()
+        }
+    }
+
+    /// Scenes whose target kept every step.
+    fn untouched(b: &Batch) -> usize {
+        b.observed
+            .chunks_exact(b.history_len)
+            .filter(|o| o.iter().all(|&x| x == 1))
+            .count()
+    }
+
+    #[test]
+    fn the_observed_share_of_scenes_is_left_unhidden() {
+        let mut o = TrainOptions::released(&Config::preset(crate::Preset::Argoverse));
+        (o.hide_lo, o.hide_hi) = (0.5, 0.9); // at least 10 of 20 steps hidden otherwise
+        for (share, lo, hi) in [(0.0, 0, 0), (1.0, 400, 400), (0.33, 100, 165)] {
+            let mut b = observed_scenes();
+            let mut rng = SplitMix64::new(7);
+            hide_target_steps(&mut b, &o, share, &mut rng).unwrap();
+            let kept = untouched(&b);
+            assert!(
+                (lo..=hi).contains(&kept),
+                "share {share}: {kept} of 400 untouched"
+            );
+        }
+        // The validation pass ignores the share: every scene is hidden.
+        let mut opts = o.clone();
+        opts.observed_share = 1.0;
+        assert!(opts.validate().is_ok());
+        opts.observed_share = 1.5;
+        assert!(opts.validate().is_err());
     }
 }

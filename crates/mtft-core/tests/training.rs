@@ -75,6 +75,7 @@ fn options(seed: u64) -> TrainOptions {
         hide_lo: 0.0,
         hide_hi: 0.5,
         hide_pattern: mtft_core::data::masking::HidePattern::Uniform,
+        observed_share: 0.0,
         origin: mtft_core::data::origin::Origin::Current,
         seed,
         epoch_scenes: None,

@@ -87,6 +87,11 @@ pub struct Args {
     /// (the last k steps) or mix (one of the three per scene).
     #[arg(long, value_name = "PATTERN", default_value = "mix")]
     pub hide_pattern: HidePattern,
+    /// Share of training scenes whose target is not hidden at all (0-1; 0: every scene
+    /// hidden by the rule above, as in the release). Validation hides every scene, so
+    /// its numbers compare across runs. Not in the release.
+    #[arg(long, value_name = "SHARE", default_value_t = 0.0)]
+    pub observed_share: f64,
     /// The scene's frame after hiding: last-observed (re-centred on the target's last
     /// observed position, as a real gap) or current (the release: the true position at
     /// the prediction time, even when hidden).
@@ -348,6 +353,7 @@ pub fn run(args: Args) -> Result<()> {
             options.mirror = args.mirror;
             options.hide_lo = args.hide_lo;
             options.hide_hi = args.hide_hi;
+            options.observed_share = args.observed_share;
             options.hide_pattern = args.hide_pattern;
             options.origin = args.origin;
             options.seed = args.seed;
