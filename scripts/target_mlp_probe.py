@@ -7,7 +7,7 @@ data, and a network that does not is limited by its training (steps, architectur
 by the data. kf-ca is the independent NumPy filter of fixtures/reference/.
 
     mtft prepare DEST/argoverse1 --preset argoverse -o av/
-    python3 scripts/target_mlp_probe.py av/train.safetensors av/val.safetensors [decoder]
+    python3 scripts/target_mlp_probe.py av/train.safetensors av/val.safetensors [decoder] [--hidden D]
 
 With `decoder` the network is instead MTFT's decoder fed by the history skip alone (a
 linear layer from the same standardised inputs to D = 128, then the LSTM cell unrolled 30
@@ -22,6 +22,7 @@ copy is re-centred on its target's last observed position (the truth moves with 
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 
@@ -114,12 +115,20 @@ def scores(residual):
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("train")
+    ap.add_argument("val")
+    ap.add_argument("mode", nargs="?", choices=["mlp", "decoder"], default="mlp")
+    ap.add_argument("--hidden", type=int, default=128, help="D of the decoder (decoder mode)")
+    ap.add_argument("--epochs", type=int, help="passes over the training copies")
+    ap.add_argument("--curve", action="store_true", help="print the validation ADE (as observed) after each epoch")
+    args = ap.parse_args()
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    th, to, tf = targets(sys.argv[1])
+    th, to, tf = targets(args.train)
     train = [c for h, o, f in zip(th, to, tf) for c in augment(h, o, f, rng)]
-    vh, vo, vf = targets(sys.argv[2])
+    vh, vo, vf = targets(args.val)
     val = {"as observed": list(zip(vh, vo, vf)), "last 5 steps missing": []}
     for h, o, f in zip(vh, vo, vf):
         keep = o.copy()
@@ -129,9 +138,9 @@ def main() -> None:
     Xt, Yt = features(train)
     mu, sd = Xt.mean(0), Xt.std(0) + 1e-3
     Xt, Yt = torch.tensor((Xt - mu) / sd), torch.tensor(Yt)
-    decoder = sys.argv[3:] == ["decoder"]
+    decoder = args.mode == "decoder"
     if decoder:
-        net = SkipDecoder(Xt.shape[1])
+        net = SkipDecoder(Xt.shape[1], args.hidden)
         opt = torch.optim.Adam(net.parameters(), lr=1e-3)
         epochs, batch = 24, 16
     else:
@@ -141,7 +150,10 @@ def main() -> None:
         torch.nn.init.zeros_(net[-1].bias)
         opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
         epochs, batch = 150, 64
-    for _ in range(epochs):
+    epochs = args.epochs or epochs
+    Xc, Yc = features(val["as observed"])
+    Xc = torch.tensor((Xc - mu) / sd)
+    for epoch in range(epochs):
         net.train()
         perm = torch.randperm(len(Xt))
         for i in range(0, len(Xt), batch):
@@ -151,6 +163,12 @@ def main() -> None:
             opt.zero_grad()
             loss.backward()
             opt.step()
+        if args.curve:
+            net.eval()
+            with torch.no_grad():
+                ade, fde = scores(Yc - net(Xc).numpy())
+            steps = (epoch + 1) * ((len(Xt) + batch - 1) // batch)
+            print(f"epoch {epoch + 1} ({steps} steps): validation as observed ADE {ade:.3f} FDE {fde:.3f}", flush=True)
     net.eval()
     print(f"{'skip decoder' if decoder else 'MLP'}: {len(Xt)} training copies from {len(th)} scenes")
     for name, copies in val.items():
