@@ -518,7 +518,12 @@ fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
 ///   replaced by a regular file;
 /// * a symbolic link stays: its target is replaced, by a temporary file in the target's
 ///   own folder (a rename across folders is not atomic);
-/// * an existing file keeps its permission bits (a private 0600 file stays private).
+/// * an existing file keeps its permission bits (a private 0600 file stays private);
+/// * a read-only file is refused (the rename would replace it despite its bits).
+///
+/// The temporary has a short name of its own ([`crate::tempfiles::name_in`]) and is
+/// registered while it exists, so a signal handler can remove it
+/// ([`crate::tempfiles::remove_all`]).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     match std::fs::metadata(path) {
@@ -533,30 +538,43 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     }
     let target = link_target(path).map_err(|e| Error::io(path, e))?;
     let path = target.as_path();
-    let mode = std::fs::metadata(path).ok().map(|m| m.permissions());
+    let existing = std::fs::metadata(path).ok().filter(|m| m.is_file());
+    if let Some(m) = &existing {
+        // Also root, whom the bits do not stop, is told: the user marked it read-only.
+        let denied = m.permissions().readonly()
+            || std::fs::OpenOptions::new()
+                .write(true)
+                .open(path)
+                .is_err_and(|e| e.kind() == std::io::ErrorKind::PermissionDenied);
+        if denied {
+            return Err(Error::io(
+                path,
+                std::io::Error::new(
+                    std::io::ErrorKind::PermissionDenied,
+                    "the file is read-only: not replaced",
+                ),
+            ));
+        }
+    }
+    let mode = existing.map(|m| m.permissions());
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let name = path.file_name().unwrap_or_default();
     let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+        let (tmp, mut f) =
+            crate::tempfiles::Temporary::create(crate::tempfiles::name_in(dir, name))?;
         // Before any byte is written: the data is never readable under looser bits.
         if let Some(mode) = &mode {
             f.set_permissions(mode.clone())?;
         }
         f.write_all(bytes)?;
         f.sync_all()?;
-        std::fs::rename(&tmp, path)
+        drop(f);
+        tmp.rename_to(path)
     })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
+    result.map_err(|e| Error::io(path, e))
 }
 
 /// The file a chain of symbolic links at `path` ends at (`path` itself when it is not
