@@ -3,11 +3,16 @@
 //! Exit codes, the same for every command: 0 success, 1 a runtime error (bad input,
 //! unreadable file, model failure), 2 a usage error (clap's, or a flag value or output
 //! path the command refuses before reading anything), 3 no scene could be built from
-//! the input (`predict`, `eval`, `prepare`; nothing is written).
+//! the input (`predict`, `eval`, `prepare`; nothing is written); 130 and 143 when
+//! stopped by SIGINT or SIGTERM (a file being written is removed, never left half done).
+//!
+//! Error messages are printed with their control characters escaped
+//! ([`mtft_core::error::printable`]): text from a file cannot drive the terminal.
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use mtft_core::error::printable;
 
 mod alloc;
 mod cmd;
@@ -39,6 +44,7 @@ fn main() -> ExitCode {
         std::env::set_var("RUST_LIB_BACKTRACE", "0");
     }
     let cli = Cli::parse();
+    remove_temporaries_on_signals();
     // Bulk inference holds few, long-lived buffers; training's candle graph frees and
     // allocates large tensors at every op, so it keeps mimalloc's delay.
     if matches!(cli.command, Command::Predict(_) | Command::Eval(_)) {
@@ -60,23 +66,24 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            // A closed pipe (`mtft ... | head`) is not an error worth reporting.
-            if e.chain().any(|c| {
+            let broken_pipe = e.chain().any(|c| {
                 c.downcast_ref::<std::io::Error>()
                     .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
-            }) {
-                return ExitCode::SUCCESS;
-            }
-            eprintln!("error: {e}");
+            });
+            eprintln!("error: {}", printable(&e.to_string()));
             // A cause already quoted by the message above it (an OS error inside
             // "path: reason") is not printed again.
             let mut above = e.to_string();
             for cause in e.chain().skip(1) {
                 let text = cause.to_string();
                 if !above.contains(&text) {
-                    eprintln!("  caused by: {text}");
+                    eprintln!("  caused by: {}", printable(&text));
                 }
                 above = text;
+            }
+            if broken_pipe {
+                // `mtft ... -o - | head`: what was read is not the whole output.
+                eprintln!("  the reader of the output closed it early: the output is incomplete");
             }
             if let Some(exit) = e.downcast_ref::<cmd::inputs::Exit>() {
                 return ExitCode::from(exit.code);
@@ -84,4 +91,20 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// On SIGINT or SIGTERM, removes the temporary file of a write in progress (the output
+/// is then neither half written nor replaced) and exits as a shell reports a signal:
+/// 128 + its number (130, 143).
+fn remove_temporaries_on_signals() {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) else {
+        return;
+    };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            mtft_core::tempfiles::remove_all();
+            std::process::exit(128 + signal);
+        }
+    });
 }

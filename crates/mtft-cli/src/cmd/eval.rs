@@ -258,7 +258,7 @@ pub fn run(args: Args) -> Result<()> {
             bar.finish_and_clear();
             if !args.quiet {
                 for w in &stats.warnings {
-                    eprintln!("warning: {w}");
+                    eprintln!("warning: {}", mtft_core::error::printable(w));
                 }
             }
             (logs.len(), inputs::skipped(&stats.build, &stats.read))

@@ -518,10 +518,50 @@ pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
     bar
 }
 
-/// Writes `bytes` to `path` whole or not at all.
+/// Writes `bytes` to `path` whole or not at all; `-` is stdout.
 pub fn write_output(path: &Path, bytes: &[u8]) -> Result<()> {
+    if path.as_os_str() == "-" {
+        return write_stdout(bytes).context("writing stdout");
+    }
     mtft_core::batch::write_atomically(path, bytes)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes `bytes` to stdout; a closed stdout or a closed pipe is an error (the run
+/// then exits 1), not a silent loss of the output.
+fn write_stdout(bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    if stdout_was_closed() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::BrokenPipe,
+            "stdout is closed: nothing can be written to it",
+        ));
+    }
+    let mut out = std::io::stdout().lock();
+    out.write_all(bytes)?;
+    out.flush()
+}
+
+/// Whether descriptor 1 was closed when the program started. Rust's runtime then opens
+/// /dev/null read-write in its place (writes would vanish with success); a shell's
+/// `> /dev/null` opens it write-only, which is a wish to discard the output.
+#[cfg(target_os = "linux")]
+fn stdout_was_closed() -> bool {
+    let to_null = std::fs::read_link("/proc/self/fd/1").is_ok_and(|p| p == Path::new("/dev/null"));
+    let flags = std::fs::read_to_string("/proc/self/fdinfo/1")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix("flags:"))
+                .and_then(|v| u32::from_str_radix(v.trim(), 8).ok())
+        });
+    // O_ACCMODE == O_RDWR.
+    to_null && flags.is_some_and(|f| f & 0o3 == 0o2)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn stdout_was_closed() -> bool {
+    false
 }
 
 /// The file stem, for the recording name of a batch file without metadata.

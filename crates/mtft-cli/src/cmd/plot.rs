@@ -24,7 +24,7 @@ pub struct Args {
     /// Predictions written by `mtft predict -o FILE.json`.
     #[arg(value_name = "PREDICTIONS.json")]
     pub input: PathBuf,
-    /// The SVG file to write.
+    /// The SVG file to write (`-`: stdout).
     #[arg(long, short = 'o', value_name = "FILE.svg")]
     pub output: PathBuf,
     /// Target ids to draw (default: the first scenes).
@@ -63,7 +63,10 @@ pub fn run(args: Args) -> Result<()> {
         "drew {} of {} scenes -> {}",
         svg.matches("<clipPath").count(),
         predictions.scenes.len(),
-        args.output.display()
+        match args.output.as_os_str() == "-" {
+            true => "stdout".to_string(),
+            false => args.output.display().to_string(),
+        }
     );
     Ok(())
 }

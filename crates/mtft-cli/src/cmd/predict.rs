@@ -1,6 +1,5 @@
 //! `mtft predict`: track logs (or batch files) in, predictions in the log's frame out.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -80,7 +79,7 @@ pub struct Args {
     /// Unit of positions in CSV and JSON: log (the log's own: ft for NGSIM), m or ft.
     #[arg(long, value_name = "UNIT", default_value = "log", value_parser = ["log", "m", "ft"])]
     pub units: String,
-    /// Also draw the predictions as an SVG file.
+    /// Also draw the predictions as an SVG file (`-`: to stdout, when --output is a file).
     #[arg(long, value_name = "FILE.svg")]
     pub plot: Option<PathBuf>,
     /// Target ids to plot (default: the first scenes).
@@ -332,11 +331,6 @@ pub fn run(args: Args) -> Result<()> {
     };
     let out = &args.output;
     match kind {
-        OutputKind::Csv if out.as_os_str() == "-" => {
-            let mut stdout = std::io::stdout().lock();
-            stdout.write_all(predictions.to_csv().as_bytes())?;
-            stdout.flush()?;
-        }
         OutputKind::Csv => inputs::write_output(out, predictions.to_csv().as_bytes())?,
         OutputKind::Json => inputs::write_output(out, predictions.to_json().as_bytes())?,
         OutputKind::Mcap => {
@@ -379,7 +373,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if !args.quiet {
         for w in &loaded.warnings {
-            eprintln!("warning: {w}");
+            eprintln!("warning: {}", mtft_core::error::printable(w));
         }
         let models: Vec<&str> = resolved.predictors.iter().map(|p| p.name()).collect();
         let dest = if out.as_os_str() == "-" {
@@ -395,7 +389,10 @@ pub fn run(args: Args) -> Result<()> {
             inputs::elapsed(start.elapsed()),
             args.plot
                 .as_ref()
-                .map(|p| format!(", {}", p.display()))
+                .map(|p| match p.as_os_str() == "-" {
+                    true => ", stdout".to_string(),
+                    false => format!(", {}", p.display()),
+                })
                 .unwrap_or_default(),
             match kind {
                 OutputKind::Mcap => "m".to_string(),
@@ -426,6 +423,12 @@ fn check_paths(args: &Args, specs: &[inputs::ModelSpec]) -> Result<()> {
         inputs::ModelSpec::Named(_, f) => Some(f.as_path()),
         _ => None,
     }));
+    if args.output.as_os_str() == "-" && args.plot.as_deref() == Some(Path::new("-")) {
+        return Err(inputs::Exit::usage(
+            "--plot -: stdout already takes the --output CSV; give the plot a file name",
+        )
+        .into());
+    }
     let mut outs = vec![("--output", args.output.as_path())];
     outs.extend(args.plot.as_deref().map(|p| ("--plot", p)));
     inputs::check_outputs(&ins, &outs)

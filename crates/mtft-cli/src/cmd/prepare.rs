@@ -347,7 +347,7 @@ pub fn run(args: Args) -> Result<()> {
             );
         }
         for w in &report.warnings {
-            eprintln!("warning: {w}");
+            eprintln!("warning: {}", mtft_core::error::printable(w));
         }
     }
     Ok(())

@@ -84,6 +84,30 @@ pub fn candle_text(e: &candle_core::Error) -> String {
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+/// `text` safe to print on a terminal: control characters (C0, DEL, C1: escape
+/// sequences, carriage returns, newlines) and the bidirectional overrides that reorder
+/// what is shown are written as `\x1b` or `\u{202e}`. For every message that may hold
+/// text from a file (ids, cells, paths, names); the CLI and the Python binding pass
+/// their error messages through it.
+pub fn printable(text: &str) -> std::borrow::Cow<'_, str> {
+    fn hidden(c: char) -> bool {
+        c.is_control()
+            || matches!(c, '\u{200e}' | '\u{200f}' | '\u{061c}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+    }
+    if !text.contains(hidden) {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len() + 8);
+    for c in text.chars() {
+        match c {
+            c if hidden(c) && (c as u32) < 0x80 => out.push_str(&format!("\\x{:02x}", c as u32)),
+            c if hidden(c) => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    std::borrow::Cow::Owned(out)
+}
+
 /// An empty vector with room for `len` elements, or [`Error::Memory`] naming `what`: for
 /// the buffers whose size an input decides, so that a huge input is an error, not an
 /// abort of the process.
@@ -102,5 +126,19 @@ impl Error {
             path: path.into(),
             source,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::printable;
+
+    #[test]
+    fn control_characters_are_escaped_for_the_terminal() {
+        assert_eq!(printable("a/b.csv:3: id `7`"), "a/b.csv:3: id `7`");
+        assert_eq!(
+            printable("id `\x1b[31mred\x07` \r\n\u{9b}2J \u{202e}txt.exe"),
+            "id `\\x1b[31mred\\x07` \\x0d\\x0a\\u{9b}2J \\u{202e}txt.exe"
+        );
     }
 }
