@@ -113,7 +113,12 @@ pub fn classify(paths: &[PathBuf], format: Option<Format>) -> Result<Inputs, Inp
     }
     match (batches.is_empty(), logs.is_empty()) {
         (false, false) => Err(InputError::Mixed),
-        (false, true) => Ok(Inputs::Batches(batches)),
-        _ => Ok(Inputs::Logs(logs)),
+        (false, true) => {
+            // A batch file given twice is read once, as a log is.
+            let mut seen = std::collections::HashSet::new();
+            batches.retain(|b| seen.insert(std::fs::canonicalize(b).unwrap_or_else(|_| b.clone())));
+            Ok(Inputs::Batches(batches))
+        }
+        _ => Ok(Inputs::Logs(crate::data::load::distinct(logs))),
     }
 }

@@ -10,9 +10,15 @@
 //!
 //! Inputs are read a group at a time in parallel and handed to the caller in input
 //! order, so results never depend on the number of threads and memory holds one group.
+//!
+//! Recording names are unique within a run ([`recording_bases`], docs/formats.md): a
+//! file given twice is read once ([`distinct`]); files of the same stem in different
+//! folders are named by the end of their path (`a/1`, `b/1`); a name still shared (two
+//! MCAP channels whose `recording` metadata is the same) is an error.
 
+use std::collections::HashMap;
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
@@ -161,7 +167,30 @@ pub fn load_input(
     read: &ReadOptions,
     build: &BuildOptions,
 ) -> Result<Loaded, LoadError> {
-    let (recordings, warning) = read_input_lenient(input, read)?;
+    load_named(input, None, read, build)
+}
+
+/// [`load_input`], its recordings named from `base` (see [`recording_bases`]) instead
+/// of the file's own stem.
+fn load_named(
+    input: &Input,
+    base: Option<&str>,
+    read: &ReadOptions,
+    build: &BuildOptions,
+) -> Result<Loaded, LoadError> {
+    let (mut recordings, warning) = read_input_lenient(input, read)?;
+    if let Some(base) = base {
+        let own = base_name(input);
+        for rec in &mut recordings {
+            // `1` or `1#location`, not the `10` of an MCAP channel's own name.
+            match rec.name.strip_prefix(own.as_str()) {
+                Some(rest) if rest.is_empty() || rest.starts_with('#') => {
+                    rec.name = format!("{base}{rest}");
+                }
+                _ => {}
+            }
+        }
+    }
     let mut loaded = Loaded {
         scenes: Vec::with_capacity(recordings.len()),
         recordings: Vec::new(),
@@ -183,6 +212,103 @@ pub fn load_input(
     Ok(loaded)
 }
 
+/// What a reader names an input's recordings after: the file stem, or `XX` of highD's
+/// `XX_tracks.csv`.
+fn base_name(input: &Input) -> String {
+    let name = input.path.file_name().map(|n| n.to_string_lossy());
+    match name.as_deref().and_then(|n| n.strip_suffix("_tracks.csv")) {
+        Some(id) if input.format == Format::Highd => id.to_string(),
+        _ => super::stem(&input.path),
+    }
+}
+
+/// The inputs without repeats: a file given twice (also as another spelling of its
+/// path, through a link, or once alone and once in its folder) is read once, where it
+/// first comes.
+pub fn distinct(inputs: Vec<Input>) -> Vec<Input> {
+    let mut seen = std::collections::HashSet::new();
+    inputs
+        .into_iter()
+        .filter(|i| seen.insert(std::fs::canonicalize(&i.path).unwrap_or_else(|_| i.path.clone())))
+        .collect()
+}
+
+/// Per input, the name its recordings start with when it is not the reader's own
+/// ([`base_name`]: the file stem): `None` for a stem no other input has. Inputs of the
+/// same stem are named by their last folders (of the absolute path), as few as tell them
+/// apart (`a/1`, `b/1`; `x/a/1`, `y/a/1`), then with the file's extension (`d/1.csv`,
+/// `d/1.mcap`).
+pub fn recording_bases(inputs: &[Input]) -> Vec<Option<String>> {
+    let bases: Vec<String> = inputs.iter().map(base_name).collect();
+    let mut groups: HashMap<&str, Vec<usize>> = HashMap::new();
+    for (i, b) in bases.iter().enumerate() {
+        groups.entry(b.as_str()).or_default().push(i);
+    }
+    let mut out = vec![None; inputs.len()];
+    for (base, members) in groups {
+        if members.len() < 2 {
+            continue;
+        }
+        let folders: Vec<Vec<String>> = members.iter().map(|&i| folders(&inputs[i].path)).collect();
+        let deepest = folders.iter().map(Vec::len).max().unwrap_or(0);
+        let label = |k: usize, d: usize, with_ext: bool| {
+            let f = &folders[k];
+            let mut parts: Vec<String> = f[f.len().saturating_sub(d)..].to_vec();
+            parts.push(match with_ext {
+                true => inputs[members[k]]
+                    .path
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| base.to_string()),
+                false => base.to_string(),
+            });
+            parts.join("/")
+        };
+        let mut chosen = None;
+        'search: for with_ext in [false, true] {
+            for d in 1..=deepest.max(1) {
+                let labels: Vec<String> =
+                    (0..members.len()).map(|k| label(k, d, with_ext)).collect();
+                let mut sorted = labels.clone();
+                sorted.sort_unstable();
+                sorted.dedup();
+                if sorted.len() == labels.len() {
+                    chosen = Some(labels);
+                    break 'search;
+                }
+            }
+        }
+        // Different files whose paths still read alike: their place in the input list.
+        let labels = chosen.unwrap_or_else(|| {
+            (0..members.len())
+                .map(|k| format!("{}~{}", label(k, deepest, true), k + 1))
+                .collect()
+        });
+        for (k, l) in labels.into_iter().enumerate() {
+            out[members[k]] = Some(l);
+        }
+    }
+    out
+}
+
+/// The folders of `path`, made absolute and with `..` taken back (`mtft.ray` names
+/// logs from the same absolute paths).
+fn folders(path: &Path) -> Vec<String> {
+    use std::path::Component;
+    let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let mut out: Vec<String> = Vec::new();
+    for c in abs.parent().map(Path::components).into_iter().flatten() {
+        match c {
+            Component::Normal(n) => out.push(n.to_string_lossy().into_owned()),
+            Component::ParentDir => {
+                out.pop();
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
 /// Loads every input and hands it, with its index, to `each` in input order;
 /// `progress(done, total)` follows each group. Ends with [`LoadError::NoScene`] when no
 /// scene was built.
@@ -196,14 +322,17 @@ pub fn for_each<E: From<LoadError>>(
 ) -> Result<LoadStats, E> {
     let mut stats = LoadStats::default();
     let group = pace.group.max(1);
+    let bases = recording_bases(inputs);
+    // Recording name -> the input it came from.
+    let mut names: HashMap<String, usize> = HashMap::new();
     for (g, chunk) in inputs.chunks(group).enumerate() {
+        let first = g * group;
+        let load =
+            |(k, i): (usize, &Input)| load_named(i, bases[first + k].as_deref(), read, build);
         let loaded: Vec<Result<Loaded, LoadError>> = if group == 1 {
-            chunk.iter().map(|i| load_input(i, read, build)).collect()
+            chunk.iter().enumerate().map(load).collect()
         } else {
-            chunk
-                .par_iter()
-                .map(|i| load_input(i, read, build))
-                .collect()
+            chunk.par_iter().enumerate().map(load).collect()
         };
         for (k, (input, l)) in chunk.iter().zip(loaded).enumerate() {
             stats.inputs += 1;
@@ -216,10 +345,28 @@ pub fn for_each<E: From<LoadError>>(
                 }
                 Err(e) => return Err(e.into()),
             };
+            for rec in &l.recordings {
+                if let Some(&other) = names.get(&rec.name) {
+                    let also = match other == first + k {
+                        true => "another recording of this file".to_string(),
+                        false => format!("a recording of {}", inputs[other].path.display()),
+                    };
+                    return Err(LoadError::Data(DataError::file(
+                        &input.path,
+                        format!(
+                            "recording `{}` is also the name of {also}: recording names must be unique \
+                             (an MCAP channel's `recording` metadata names its recording)",
+                            rec.name
+                        ),
+                    ))
+                    .into());
+                }
+                names.insert(rec.name.clone(), first + k);
+            }
             stats.read.add(&l.read);
             stats.build.add(&l.build);
             stats.warnings.extend(l.warning.clone());
-            each(g * group + k, input, l)?;
+            each(first + k, input, l)?;
         }
         progress(g * group + chunk.len(), inputs.len());
     }
@@ -234,13 +381,14 @@ pub fn for_each<E: From<LoadError>>(
     Ok(stats)
 }
 
-/// Every input the paths stand for (a folder: its logs), in order.
+/// Every input the paths stand for (a folder: its logs), in order; a file given twice
+/// is one input ([`distinct`]).
 pub fn discover_all(paths: &[PathBuf], format: Option<Format>) -> DataResult<Vec<Input>> {
     let mut inputs = Vec::new();
     for p in paths {
         inputs.extend(discover(p, format)?);
     }
-    Ok(inputs)
+    Ok(distinct(inputs))
 }
 
 /// The formats of the inputs, sorted, each once.
