@@ -131,33 +131,90 @@ pub enum TargetRule {
     Ids(BTreeSet<String>),
 }
 
+/// The rule names `--targets` takes (aliases after the first four).
+const TARGET_RULES: [&str; 6] = [
+    "auto",
+    "dataset",
+    "all",
+    "incomplete",
+    "agent",
+    "iargoverse",
+];
+
 impl FromStr for TargetRule {
     type Err = String;
-    /// `auto`, `dataset`, `all`, `incomplete` (also `iargoverse`), or `ids:7,12,...`
-    /// (also a bare comma list).
+    /// A rule, `auto`, `dataset` (also `agent`), `all`, `incomplete` (also
+    /// `iargoverse`), or track ids: `ids:7,12,...`, which is the way for any id, or,
+    /// without the prefix, a comma list (`7,12`) or one number (`7`). Any other bare word
+    /// is a mistyped rule, not an id: an error that names the closest rule.
     fn from_str(s: &str) -> Result<Self, String> {
-        Ok(match s.to_ascii_lowercase().as_str() {
-            "auto" => TargetRule::Auto,
-            "dataset" | "agent" => TargetRule::Dataset,
-            "all" => TargetRule::All,
-            "incomplete" | "iargoverse" => TargetRule::Incomplete,
-            _ => {
-                let list = s.strip_prefix("ids:").unwrap_or(s);
-                let ids: BTreeSet<String> = list
-                    .split(',')
-                    .map(str::trim)
-                    .filter(|x| !x.is_empty())
-                    .map(str::to_string)
-                    .collect();
-                if ids.is_empty() {
-                    return Err(format!(
-                        "targets `{s}`: expected auto, dataset, all, incomplete or ids:ID,ID,..."
-                    ));
-                }
-                TargetRule::Ids(ids)
+        let word = s.trim();
+        match word.to_ascii_lowercase().as_str() {
+            "auto" => return Ok(TargetRule::Auto),
+            "dataset" | "agent" => return Ok(TargetRule::Dataset),
+            "all" => return Ok(TargetRule::All),
+            "incomplete" | "iargoverse" => return Ok(TargetRule::Incomplete),
+            _ => {}
+        }
+        let expected = "expected auto, dataset, all, incomplete, or track ids as ids:ID,ID,... \
+                        (without `ids:`, a comma list or a single number)";
+        let prefixed = word
+            .get(..4)
+            .filter(|p| p.eq_ignore_ascii_case("ids:"))
+            .map(|_| &word[4..]);
+        let list = match prefixed {
+            Some(rest) => rest,
+            None if word.contains(',')
+                || (!word.is_empty() && word.bytes().all(|b| b.is_ascii_digit())) =>
+            {
+                word
             }
-        })
+            None => {
+                let lower = word.to_ascii_lowercase();
+                let closest = TARGET_RULES
+                    .iter()
+                    .map(|r| (edit_distance(&lower, r), *r))
+                    .min()
+                    .filter(|(d, r)| *d <= (r.len() / 3).max(2));
+                let hint = closest
+                    .map(|(_, r)| format!(" (did you mean `{r}`?)"))
+                    .unwrap_or_default();
+                return Err(format!(
+                    "targets `{s}` is not a rule{hint}: {expected}; a track id named like a word is ids:{word}"
+                ));
+            }
+        };
+        let ids: BTreeSet<String> = list
+            .split(',')
+            .map(str::trim)
+            .filter(|x| !x.is_empty())
+            .map(str::to_string)
+            .collect();
+        if ids.is_empty() {
+            return Err(format!("targets `{s}`: no id given: {expected}"));
+        }
+        Ok(TargetRule::Ids(ids))
     }
+}
+
+/// Edits (insertions, deletions, substitutions, swaps of neighbours) from `a` to `b`.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
+    // Three rows of the table: two back (for swaps), the last, the current.
+    let mut two: Vec<usize> = vec![0; b.len() + 1];
+    let mut last: Vec<usize> = (0..=b.len()).collect();
+    for i in 1..=a.len() {
+        let mut row = vec![i; b.len() + 1];
+        for j in 1..=b.len() {
+            let cost = usize::from(a[i - 1] != b[j - 1]);
+            row[j] = (last[j] + 1).min(row[j - 1] + 1).min(last[j - 1] + cost);
+            if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
+                row[j] = row[j].min(two[j - 2] + 1);
+            }
+        }
+        two = std::mem::replace(&mut last, row);
+    }
+    last[b.len()]
 }
 
 impl fmt::Display for TargetRule {
