@@ -294,6 +294,7 @@ impl<'a> Cells<'a> {
         if b.is_empty() {
             return Err(self.err(i, "empty id"));
         }
+        check_id(b).map_err(|m| self.err(i, m))?;
         Ok(b)
     }
 
@@ -353,6 +354,22 @@ pub(crate) fn check_coord(v: f64) -> Result<f64, String> {
 /// Parses a decimal number; accepts `nan`, `inf` in any case.
 pub(crate) fn parse_f64(s: &str) -> Option<f64> {
     s.parse::<f64>().ok()
+}
+
+/// The longest track id a reader takes, in bytes. Real ids are short; a longer one is
+/// a damaged file, and would be copied into every scene, row id and output line.
+pub const MAX_ID_BYTES: usize = 256;
+
+/// Refuses an id longer than [`MAX_ID_BYTES`] (every reader's ids pass here).
+pub(crate) fn check_id(id: &[u8]) -> Result<(), String> {
+    if id.len() <= MAX_ID_BYTES {
+        return Ok(());
+    }
+    Err(format!(
+        "an id of {} bytes (`{}`): ids are at most {MAX_ID_BYTES} bytes",
+        id.len(),
+        truncate(&String::from_utf8_lossy(&id[..id.len().min(160)]))
+    ))
 }
 
 pub(crate) fn truncate(s: &str) -> String {

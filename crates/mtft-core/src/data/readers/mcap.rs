@@ -205,10 +205,16 @@ impl Walker<'_> {
                                 return Ok(());
                             }
                             let out_of_range = frame.objects.iter().find_map(|o| {
-                                [o.x, o.y, o.length, o.width]
-                                    .into_iter()
-                                    .flatten()
-                                    .find_map(|v| check_coord(v).err())
+                                let long_id = match &o.id {
+                                    Id::Text(s) => super::csvutil::check_id(s.as_bytes()).err(),
+                                    _ => None,
+                                };
+                                long_id.or_else(|| {
+                                    [o.x, o.y, o.length, o.width]
+                                        .into_iter()
+                                        .flatten()
+                                        .find_map(|v| check_coord(v).err())
+                                })
                             });
                             if let Some(m) = out_of_range {
                                 let e = DataError::new(
