@@ -1023,13 +1023,56 @@ impl EvalTable {
     }
 }
 
-/// Quotes a CSV field when it needs it.
+/// A text field of a CSV output (an id, a recording or model name; never a number
+/// column): quoted when it needs it, and defused for spreadsheets. A cell that starts
+/// with `=`, `+`, `-`, `@`, a tab or a carriage return is a formula to Excel, LibreOffice
+/// and Sheets, so one that is not a plain number (`-7` stays `-7`) is written with a
+/// leading `'`, which they take as "text" (docs/formats.md).
 pub(crate) fn csv_field(s: &str) -> String {
+    let defused;
+    let s = if s.starts_with(['=', '+', '-', '@', '\t', '\r']) && !plain_number(s) {
+        defused = format!("'{s}");
+        defused.as_str()
+    } else {
+        s
+    };
     if s.contains([',', '"', '\n', '\r']) || s.starts_with(' ') || s.ends_with(' ') {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
         s.to_string()
     }
+}
+
+/// `-12`, `+3.5`, `-1e-3`: a sign, digits, an optional fraction and exponent (what a
+/// spreadsheet reads as a number, not a formula).
+fn plain_number(s: &str) -> bool {
+    let b = s.as_bytes();
+    let mut i = usize::from(matches!(b.first(), Some(b'+' | b'-')));
+    let digits = |i: &mut usize| {
+        let start = *i;
+        while b.get(*i).is_some_and(u8::is_ascii_digit) {
+            *i += 1;
+        }
+        *i > start
+    };
+    let mut any = digits(&mut i);
+    if b.get(i) == Some(&b'.') {
+        i += 1;
+        any |= digits(&mut i);
+    }
+    if !any {
+        return false;
+    }
+    if matches!(b.get(i), Some(b'e' | b'E')) {
+        i += 1;
+        if matches!(b.get(i), Some(b'+' | b'-')) {
+            i += 1;
+        }
+        if !digits(&mut i) {
+            return false;
+        }
+    }
+    i == b.len()
 }
 
 #[cfg(test)]
@@ -1206,5 +1249,23 @@ mod tests {
         assert_eq!(s.scene_sizes, vec![2]);
         assert_eq!(s.history, (4..12).map(|v| v as f32).collect::<Vec<_>>());
         assert_eq!(s.future.unwrap(), vec![2.0, 3.0]);
+    }
+
+    #[test]
+    fn formula_cells_are_defused_and_numbers_kept() {
+        for (cell, out) in [
+            ("=HYPERLINK(\"x\")", "\"'=HYPERLINK(\"\"x\"\")\""),
+            ("@SUM(A1)", "'@SUM(A1)"),
+            ("+cmd|' /C calc'!A0", "'+cmd|' /C calc'!A0"),
+            ("-2+3", "'-2+3"),
+            ("\tx", "'\tx"),
+            ("-7", "-7"),
+            ("+1.5e-3", "+1.5e-3"),
+            ("-", "'-"),
+            ("7", "7"),
+            ("a=b", "a=b"),
+        ] {
+            assert_eq!(csv_field(cell), out, "{cell}");
+        }
     }
 }

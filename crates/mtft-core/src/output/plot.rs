@@ -39,11 +39,21 @@ impl Default for PlotOptions {
     }
 }
 
+/// Text for XML 1.0 content and attributes. Control characters are not allowed there,
+/// not even as character references, nor are U+FFFE and U+FFFF: each is drawn as U+FFFD.
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '&' => out.push_str("&amp;"),
+            '<' => out.push_str("&lt;"),
+            '>' => out.push_str("&gt;"),
+            '"' => out.push_str("&quot;"),
+            c if c.is_control() || c == '\u{fffe}' || c == '\u{ffff}' => out.push('\u{fffd}'),
+            c => out.push(c),
+        }
+    }
+    out
 }
 
 fn rgb(m: usize) -> String {
@@ -405,6 +415,14 @@ mod tests {
             "truth, history, two models"
         );
         assert_eq!(s, svg(&preds(), &PlotOptions::default()).unwrap());
+    }
+
+    #[test]
+    fn control_characters_are_replaced_in_the_xml() {
+        assert_eq!(
+            esc("a\x1b[2J\x00b\u{ffff}\t&"),
+            "a\u{fffd}[2J\u{fffd}b\u{fffd}\u{fffd}&amp;"
+        );
     }
 
     #[test]
