@@ -18,7 +18,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
 
 use crate::batch::{batch_dict, str_list};
-use crate::error::{data_to_py, to_py, value_error};
+use crate::error::{load_to_py, to_py, value_error};
 
 fn parse<T: std::str::FromStr<Err = String>>(value: Option<&str>) -> PyResult<Option<T>> {
     value
@@ -221,8 +221,7 @@ pub fn prepare<'py>(
             stats.warnings,
         ))
     });
-    let (batch, inputs, formats, read_stats, build_stats, warnings) =
-        result.map_err(|e| data_to_py(e.into()))?;
+    let (batch, inputs, formats, read_stats, build_stats, warnings) = result.map_err(load_to_py)?;
     let out = batch_dict(py, &batch, "prepare")?;
     let stats = PyDict::new(py);
     stats.set_item("inputs", inputs)?;

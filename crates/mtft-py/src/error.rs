@@ -7,9 +7,17 @@
 //!   or weight file, a tensor of the wrong shape, a malformed log row, an unknown preset):
 //!   `ValueError`;
 //! * an input too large for the memory available: `MemoryError`;
-//! * a failure inside the tensor library: `RuntimeError`.
+//! * a failure inside the tensor library: `RuntimeError`;
+//! * no scene could be built from the logs: `mtft.NoSceneError`, a `ValueError`, so a
+//!   caller that tells "nothing to forecast" from a bad log tells them by type, not by
+//!   the message (which holds the log's path).
+//!
+//! Messages have their control characters escaped
+//! ([`mtft_core::error::printable`]), as the CLI prints them.
 
+use mtft_core::data::load::LoadError;
 use mtft_core::data::DataError;
+use mtft_core::error::printable;
 use mtft_core::Error;
 use pyo3::exceptions::{
     PyFileExistsError, PyFileNotFoundError, PyIsADirectoryError, PyMemoryError,
@@ -17,14 +25,23 @@ use pyo3::exceptions::{
 };
 use pyo3::PyErr;
 
+pyo3::create_exception!(
+    _mtft,
+    NoSceneError,
+    PyValueError,
+    "No scene could be built from the logs (`mtft predict` exits 3): nothing to forecast, \
+     not a malformed log."
+);
+
 /// Converts an error of `mtft-core`.
 pub fn to_py(e: Error) -> PyErr {
+    let message = printable(&e.to_string()).into_owned();
     match e {
-        Error::Io { ref source, .. } => io_error(source, e.to_string()),
+        Error::Io { ref source, .. } => io_error(source, message),
         Error::Data(d) => data_to_py(d),
-        Error::Candle(_) => PyRuntimeError::new_err(e.to_string()),
-        Error::Memory { .. } => PyMemoryError::new_err(e.to_string()),
-        _ => PyValueError::new_err(e.to_string()),
+        Error::Candle(_) => PyRuntimeError::new_err(message),
+        Error::Memory { .. } => PyMemoryError::new_err(message),
+        _ => PyValueError::new_err(message),
     }
 }
 
@@ -34,15 +51,24 @@ pub fn data_to_py(e: DataError) -> PyErr {
         .source
         .as_deref()
         .and_then(|s| s.downcast_ref::<std::io::Error>());
+    let message = printable(&e.to_string()).into_owned();
     match io {
-        Some(io) => io_error(io, e.to_string()),
-        None => PyValueError::new_err(e.to_string()),
+        Some(io) => io_error(io, message),
+        None => PyValueError::new_err(message),
+    }
+}
+
+/// Converts an error of reading logs and building their scenes.
+pub fn load_to_py(e: LoadError) -> PyErr {
+    match e {
+        LoadError::NoScene(n) => NoSceneError::new_err(printable(&n.to_string()).into_owned()),
+        other => data_to_py(other.into()),
     }
 }
 
 /// A `ValueError` about an argument.
 pub fn value_error(message: impl Into<String>) -> PyErr {
-    PyValueError::new_err(message.into())
+    PyValueError::new_err(printable(&message.into()).into_owned())
 }
 
 fn io_error(e: &std::io::Error, message: String) -> PyErr {

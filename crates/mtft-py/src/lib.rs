@@ -37,6 +37,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 fn _mtft(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", mtft_core::VERSION)?;
     m.add_class::<model::Model>()?;
+    m.add("NoSceneError", m.py().get_type::<error::NoSceneError>())?;
     m.add_function(wrap_pyfunction!(batch::read_batch, m)?)?;
     m.add_function(wrap_pyfunction!(batch::write_batch, m)?)?;
     m.add_function(wrap_pyfunction!(data::prepare, m)?)?;

@@ -23,12 +23,14 @@ scene, target first), ``future`` and predictions ``[B, T, 2]``.
 
 Errors are built-in exceptions: ``ValueError`` for bad arrays, shapes, options or file
 contents (the message names the argument, or the file, line and column), ``OSError``
-(``FileNotFoundError``, ``PermissionError``, ...) when a file cannot be read or written.
-Messages are those the ``mtft`` command prints.
+(``FileNotFoundError``, ``PermissionError``, ...) when a file cannot be read or written;
+``NoSceneError`` (a ``ValueError``) when no scene could be built from the logs.
+Messages are those the ``mtft`` command prints, control characters escaped.
 """
 
 from ._mtft import (
     Model as Model,
+    NoSceneError as NoSceneError,
     __version__ as __version__,
     metrics as metrics,
     prepare as prepare,
@@ -37,4 +39,4 @@ from ._mtft import (
 )
 from .forecast import forecast as forecast
 
-__all__ = ["Model", "forecast", "metrics", "prepare", "read_batch", "write_batch", "__version__"]
+__all__ = ["Model", "NoSceneError", "forecast", "metrics", "prepare", "read_batch", "write_batch", "__version__"]

@@ -7,7 +7,7 @@ from typing import Dict, List, Literal, Mapping, Optional, Sequence, TypedDict, 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Model", "__version__", "metrics", "prepare", "read_batch", "write_batch"]
+__all__ = ["Model", "NoSceneError", "__version__", "metrics", "prepare", "read_batch", "write_batch"]
 __version__: str
 
 # Names for annotations only (not at runtime; use them under `if TYPE_CHECKING:`).
@@ -99,6 +99,10 @@ class _MetricsReport(TypedDict):
     overall: _HorizonMetrics
     """Over the whole future: the Argoverse ADE, FDE and MR."""
     horizons: List[_HorizonReport]
+
+class NoSceneError(ValueError):
+    """No scene could be built from the logs (``mtft predict`` exits 3): nothing to
+    forecast, not a malformed log. Raised by :func:`prepare`."""
 
 @final
 class Model:

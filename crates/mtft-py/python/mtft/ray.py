@@ -30,7 +30,7 @@ except ImportError:  # pragma: no cover - exercised only without ray
         "mtft.ray needs Ray Data: pip install 'mtft[ray]' (or pip install 'ray[data]')"
     )
 
-from ._mtft import Model, prepare
+from ._mtft import Model, NoSceneError, prepare
 
 _Path = Union[str, "os.PathLike[str]"]
 if TYPE_CHECKING:
@@ -75,9 +75,6 @@ _SCENE_OPTIONS = {
     "length_unit",
 }
 _BASELINES = {"cv", "kf-cv", "kf-ca"}
-# The message of mtft.prepare when a log yields no scene: no rows, as in `mtft predict`
-# on a folder, not an error.
-_NO_SCENE = "no scene could be built"
 
 
 def _natural_key(path: str) -> List[Tuple[str, int]]:
@@ -112,6 +109,59 @@ def log_files(paths: Union[_Path, Sequence[_Path]]) -> List[str]:
         out.extend(sorted(found, key=_natural_key))
     if not out:
         raise ValueError("paths is empty: give at least one log file or folder")
+    # A file given twice (or alone and in its folder) is read once, as by the CLI.
+    seen = set()
+    unique = []
+    for f in out:
+        key = os.path.realpath(f)
+        if key not in seen:
+            seen.add(key)
+            unique.append(f)
+    return unique
+
+
+def _base_name(path: str) -> str:
+    """What the readers name a log's recordings after: the file stem, ``XX`` of highD's
+    ``XX_tracks.csv``."""
+    name = os.path.basename(path)
+    if name.endswith("_tracks.csv"):
+        return name[: -len("_tracks.csv")]
+    return os.path.splitext(name)[0]
+
+
+def recording_bases(files: Sequence[str]) -> List[Optional[str]]:
+    """The names of the CLI's rule (docs/formats.md) for logs of the same stem: their
+    last folders, as few as tell them apart (``a/1``, ``b/1``), then with the extension;
+    ``None`` for a stem no other log has. ``files`` are absolute, as :func:`log_files`
+    gives them."""
+    groups: Dict[str, List[int]] = {}
+    for i, f in enumerate(files):
+        groups.setdefault(_base_name(f), []).append(i)
+    out: List[Optional[str]] = [None] * len(files)
+    for base, members in groups.items():
+        if len(members) < 2:
+            continue
+        folders = [[c for c in os.path.dirname(os.path.normpath(files[i])).split(os.sep) if c]
+                   for i in members]
+        deepest = max(len(f) for f in folders)
+
+        def label(k: int, d: int, ext: bool) -> str:
+            last = os.path.basename(files[members[k]]) if ext else base
+            return "/".join(folders[k][max(0, len(folders[k]) - d):] + [last])
+
+        chosen = None
+        for ext in (False, True):
+            for d in range(1, max(deepest, 1) + 1):
+                labels = [label(k, d, ext) for k in range(len(members))]
+                if len(set(labels)) == len(labels):
+                    chosen = labels
+                    break
+            if chosen is not None:
+                break
+        if chosen is None:
+            chosen = [f"{label(k, deepest, True)}~{k + 1}" for k in range(len(members))]
+        for k, lab in enumerate(chosen):
+            out[members[k]] = lab
     return out
 
 
@@ -149,12 +199,18 @@ def _read_log(row: Dict[str, Any], *, preset: "_Preset", preset_given: bool, uni
     path = row["path"]
     try:
         s: Dict[str, Any] = dict(prepare(path, preset, **options))
+    except NoSceneError:
+        # No scene is no rows, as in `mtft predict` on a folder, not an error.
+        return {"path": path, "scenes": None, "error": None}
     except Exception as e:  # noqa: BLE001 - every failure is reported with its log
-        msg = str(e)
-        if _NO_SCENE in msg:
-            return {"path": path, "scenes": None, "error": None}
-        return {"path": path, "scenes": None, "error": f"{type(e).__name__}: {msg}"}
+        return {"path": path, "scenes": None, "error": f"{type(e).__name__}: {e}"}
     formats = s["stats"]["formats"]
+    base = row.get("base")
+    if base is not None:
+        # The reader named the recordings after the file's stem; another log has it too.
+        own = _base_name(path) if formats == ["highd"] else os.path.splitext(os.path.basename(path))[0]
+        s["recordings"] = [base + r[len(own):] if r == own or r.startswith(own + "#") else r
+                           for r in s["recordings"]]
     # The CLI takes the preset from highD and NGSIM logs; here it is one for every log.
     if not preset_given and formats[0] in ("highd", "ngsim") and formats[0] != preset:
         return {
@@ -295,7 +351,9 @@ def predict_logs(
     log's absolute path) and ``error`` (null). A log that cannot be read, built or
     forecast (malformed, an ``at`` time outside it, ...) gives a single row with only
     ``path`` and ``error`` (the exception's type and message, which names the file,
-    line or value) set; a log with no scene gives no row. Rows of one log come in the
+    line or value) set; a log with no scene gives no row. Recording names follow the
+    CLI's rule (:func:`recording_bases`): logs of the same stem in different folders are
+    ``a/1`` and ``b/1``, a file given twice is read once. Rows of one log come in the
     CLI's order; logs come in no particular order. ``write_csv``, ``write_parquet``,
     ``filter`` etc. are Ray's.
     """
@@ -339,7 +397,9 @@ def predict_logs(
         ray.init()
     if concurrency is None:
         concurrency = max(1, int(ray.cluster_resources().get("CPU", 1)) // threads)
-    ds: "ray.data.Dataset" = ray.data.from_items([{"path": f} for f in files])
+    ds: "ray.data.Dataset" = ray.data.from_items(
+        [{"path": f, "base": b} for f, b in zip(files, recording_bases(files))]
+    )
     ds = ds.map(
         functools.partial(
             _read_log, preset=model_preset, units=units, options=options,
