@@ -68,8 +68,10 @@ pub struct SceneArgs {
     /// Force the reader: csv, highd, ngsim, argoverse, interaction or mcap (default: detected).
     #[arg(long, value_name = "FORMAT")]
     pub format: Option<Format>,
-    /// Targets: auto (the dataset's own, else all), dataset, all, or ids:ID,ID,...
-    /// (default: all for `mtft predict`, auto for `mtft eval`).
+    /// Targets: auto (the dataset's own, else all), dataset, all, incomplete, or track
+    /// ids as ids:ID,ID,... (a comma list or a single number also works without `ids:`;
+    /// any other word is taken for a rule). Default: all for `mtft predict`, auto for
+    /// `mtft eval`.
     #[arg(long, value_name = "RULE")]
     pub targets: Option<TargetRule>,
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
