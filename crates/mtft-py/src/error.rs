@@ -25,8 +25,10 @@ use pyo3::exceptions::{
 };
 use pyo3::PyErr;
 
+// Module `mtft`, as `mtft.Model`: the exception pickles (Ray sends it between
+// processes) and reads as `mtft.NoSceneError`.
 pyo3::create_exception!(
-    _mtft,
+    mtft,
     NoSceneError,
     PyValueError,
     "No scene could be built from the logs (`mtft predict` exits 3): nothing to forecast, \

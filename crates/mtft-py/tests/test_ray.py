@@ -152,6 +152,36 @@ def test_a_bad_log_is_reported_by_path_and_the_others_kept(mtft_bin, tmp_path, r
 
 
 @needs_ray
+def test_a_bad_log_whose_path_reads_like_no_scene_still_gives_its_row(tmp_path, ray_session):
+    # The folder's name holds the words of the no-scene message: errors are told apart
+    # by their type, so the malformed log is reported and the short one gives no row.
+    folder = tmp_path / "no scene could be built"
+    folder.mkdir()
+    lines = (LOGS / "argoverse1" / "1.csv").read_text().splitlines()
+    row = lines[1].split(",")
+    row[3] = "abc"
+    bad = folder / "2.csv"
+    bad.write_text("\n".join([lines[0], ",".join(row)] + lines[2:]) + "\n")
+    short = folder / "3.csv"
+    short.write_text("\n".join(lines[:2]) + "\n")
+    ours = ray_rows(folder, at="end", min_history=2)
+    assert [r["path"] for r in ours] == [str(bad)]
+    assert "abc" in ours[0]["error"], ours[0]["error"]
+
+
+@needs_ray
+def test_same_stems_are_named_as_the_cli_names_them(mtft_bin, tmp_path, ray_session):
+    for sub in ("a", "b"):
+        (tmp_path / "logs" / sub).mkdir(parents=True)
+        shutil.copy(LOGS / "argoverse1" / "1.csv", tmp_path / "logs" / sub / "1.csv")
+    a1 = tmp_path / "logs" / "a" / "1.csv"
+    theirs = cli_rows(mtft_bin, tmp_path, [tmp_path / "logs"], "--at", "end")
+    ours = ray_rows([a1, tmp_path / "logs"], at="end")
+    assert {r[0] for r in theirs} == {r["recording"] for r in ours} == {"a/1", "b/1"}
+    same_rows(ours, theirs)
+
+
+@needs_ray
 def test_a_time_outside_a_log_is_that_logs_error(ray_session):
     ours = ray_rows([LOGS / "argoverse1" / "1.csv", LOGS / "highd" / "01_tracks.csv"],
                     weights=TINY_WEIGHTS, at=3.0)
