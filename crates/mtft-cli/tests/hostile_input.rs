@@ -9,6 +9,11 @@ use std::process::{Command, Output};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 
+// Recordings of the same name, text that is hostile to terminals, XML or spreadsheets,
+// signals during the write, hostile output paths.
+#[path = "hostile_input/names_and_outputs.rs"]
+mod names_and_outputs;
+
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
 }

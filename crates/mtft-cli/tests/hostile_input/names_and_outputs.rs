@@ -3,34 +3,12 @@
 //! the write, long, read-only or special output paths, mistyped rules.
 
 use std::ffi::OsStr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
 use mtft_core::data::{self, Format, Input, ReadOptions};
 
-fn logs(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/logs")
-        .join(rel)
-}
-
-fn mtft<S: AsRef<OsStr>>(args: &[S]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mtft"))
-        .args(args)
-        .output()
-        .expect("run mtft")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Exit code `code`, and never a panic.
-fn exits(o: &Output, code: i32) {
-    let err = stderr(o);
-    assert!(!err.contains("panicked"), "{err}");
-    assert_eq!(o.status.code(), Some(code), "{err}");
-}
+use super::{exits, logs, mtft, stderr};
 
 /// `mtft predict -m cv -q -i INPUTS... -o OUT EXTRA...`.
 fn predict(inputs: &[&Path], out: &Path, extra: &[&str]) -> Output {
