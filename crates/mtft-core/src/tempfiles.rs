@@ -19,7 +19,7 @@ fn live() -> MutexGuard<'static, Vec<PathBuf>> {
 }
 
 /// A fresh temporary name in `dir` for the output `name`: `.mtft-` and 16 hex digits of
-/// a hash of the name, the process and a counter, `.tmp`: 30 bytes whatever the output's
+/// a hash of the name, the process and a counter, `.tmp`: 26 bytes whatever the output's
 /// name is, so an output name of up to NAME_MAX (255) bytes has a temporary beside it.
 pub fn name_in(dir: &Path, name: &std::ffi::OsStr) -> PathBuf {
     let mut h = DefaultHasher::new();
@@ -96,7 +96,7 @@ mod tests {
         let a = name_in(Path::new("d"), long.as_ref());
         let b = name_in(Path::new("d"), long.as_ref());
         assert_ne!(a, b);
-        assert_eq!(a.file_name().unwrap().len(), 30, "{a:?}");
+        assert_eq!(a.file_name().unwrap().len(), 26, "{a:?}");
     }
 
     #[test]
