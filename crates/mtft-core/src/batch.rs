@@ -241,7 +241,7 @@ impl Batch {
     /// Reads a batch file, checking names, dtypes, shapes and observed positions.
     pub fn read(path: impl AsRef<Path>) -> Result<Batch> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
         let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors {
             path: path.into(),
             reason: e.to_string(),
@@ -448,7 +448,7 @@ pub fn write_prediction(
 /// Reads `prediction` f32 `[B, T, 2]` back: returns the values and T.
 pub fn read_prediction(path: impl AsRef<Path>) -> Result<(Vec<f32>, usize)> {
     let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors {
         path: path.into(),
         reason: e.to_string(),

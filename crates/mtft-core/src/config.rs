@@ -132,6 +132,16 @@ impl FromStr for Variant {
     }
 }
 
+/// The longest history or future, in steps, of a model or a scene (1000 s at 10 Hz):
+/// a length from a file or an argument is checked against it before it is allocated.
+pub const MAX_LEN: usize = 10_000;
+
+/// Bounds of a model's sizes (the released model: D = 128, H = 5).
+pub const MAX_HIDDEN: usize = 8192;
+pub const MAX_HEADS: usize = 256;
+/// The most parameters a model may have (4 GB of f32); the released one has 4.4 million.
+pub const MAX_PARAMETERS: usize = 1 << 30;
+
 /// Everything that fixes the model's shapes and behaviour.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Config {
@@ -244,6 +254,25 @@ impl Config {
         if d == 0 || d % 4 != 0 {
             return Err(Error::Config(format!(
                 "hidden size {d} must be a positive multiple of 4 (the decoder uses D/2 and D/4)"
+            )));
+        }
+        for (name, v, max) in [
+            ("history_len", l, MAX_LEN),
+            ("future_len", t, MAX_LEN),
+            ("hidden", d, MAX_HIDDEN),
+            ("heads", h, MAX_HEADS),
+        ] {
+            if v > max {
+                return Err(Error::Config(format!(
+                    "{name} {v} is more than the limit of {max}"
+                )));
+            }
+        }
+        // Within those bounds the shapes cannot overflow; their total is bounded too.
+        if self.parameter_count() > MAX_PARAMETERS {
+            return Err(Error::Config(format!(
+                "{} parameters (history_len {l}, hidden {d}, heads {h}) are more than the limit of {MAX_PARAMETERS}",
+                self.parameter_count()
             )));
         }
         if !(0.0..1.0).contains(&dropout) {

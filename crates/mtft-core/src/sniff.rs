@@ -2,7 +2,6 @@
 //! PyTorch checkpoint, a folder written by `mtft prepare`, or track logs. `mtft predict`
 //! and `mtft eval` take any of them as input and decide here which reader applies.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use crate::data::{discover, DataError, Format, Input, Location};
@@ -16,10 +15,10 @@ pub fn is_safetensors(path: &Path) -> bool {
     {
         return true;
     }
-    let mut head = [0u8; 10];
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut head))
-        .is_ok_and(|_| {
+    crate::files::read_head(path, 10)
+        .ok()
+        .and_then(|h| <[u8; 10]>::try_from(h).ok())
+        .is_some_and(|head| {
             head[8] == b'{'
                 && head[9] == b'"'
                 && u64::from_le_bytes(head[..8].try_into().unwrap_or_default()) < 100_000_000
@@ -28,10 +27,7 @@ pub fn is_safetensors(path: &Path) -> bool {
 
 /// A PyTorch checkpoint (a zip archive): it records no preset.
 pub fn is_pth(path: &Path) -> bool {
-    let mut head = [0u8; 2];
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_exact(&mut head))
-        .is_ok_and(|_| &head == b"PK")
+    crate::files::read_head(path, 2).is_ok_and(|head| head == b"PK")
 }
 
 /// The inputs of a run.

@@ -775,7 +775,7 @@ impl Trainer {
 
     /// Resumes from [`Trainer::save_state`]'s file. `epochs` may extend the run.
     pub fn resume(path: &Path, epochs: Option<usize>) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
         let bad = |reason: String| Error::Safetensors {
             path: path.into(),
             reason,

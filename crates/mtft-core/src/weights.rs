@@ -50,7 +50,7 @@ pub enum Storage {
 /// Reads a safetensors or `.pth` weight file (chosen by its first bytes), resolves its
 /// config and checks every tensor against it.
 pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<String, Tensor>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
     // torch.save writes a zip archive ("PK"); anything else is taken for safetensors.
     let (tensors, metadata) = if bytes.starts_with(b"PK") {
         (read_pth(path)?, BTreeMap::new())
@@ -112,12 +112,25 @@ pub fn read_pth(path: &Path) -> Result<HashMap<String, Tensor>> {
         path: path.into(),
         reason: crate::error::candle_text(&e),
     };
-    let mut tensors = candle_core::pickle::read_all(path).map_err(pickle_error)?;
+    crate::pth_guard::check(path).map_err(|reason| Error::Pickle {
+        path: path.into(),
+        reason,
+    })?;
+    // A panic in candle's reader (a forged pickle) is an error about the file.
+    let read = |key: Option<&str>| {
+        crate::pth_guard::quietly(|| candle_core::pickle::read_all_with_key(path, key))
+            .map_err(|panic| Error::Pickle {
+                path: path.into(),
+                reason: format!("its pickle is malformed ({panic})"),
+            })?
+            .map_err(pickle_error)
+    };
+    let mut tensors = read(None)?;
     for key in ["state_dict", "model"] {
         if !tensors.is_empty() {
             break;
         }
-        tensors = candle_core::pickle::read_all_with_key(path, Some(key)).map_err(pickle_error)?;
+        tensors = read(Some(key))?;
     }
     if tensors.is_empty() {
         return Err(Error::Pickle {

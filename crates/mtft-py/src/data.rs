@@ -15,7 +15,7 @@ use mtft_core::data::scene::{
 use mtft_core::data::{CsvLayout, Format, LengthUnit, ReadOptions, TimeUnit};
 use mtft_core::Preset;
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyString};
+use pyo3::types::{PyBool, PyDict, PyInt, PyString};
 
 use crate::batch::{batch_dict, str_list};
 use crate::error::{data_to_py, to_py, value_error};
@@ -24,6 +24,25 @@ fn parse<T: std::str::FromStr<Err = String>>(value: Option<&str>) -> PyResult<Op
     value
         .map(|v| v.parse::<T>().map_err(value_error))
         .transpose()
+}
+
+/// A count or length argument: a whole number that fits in `usize`, else a `ValueError`
+/// naming it (where pyo3 would raise `OverflowError` or `TypeError`). None stays None.
+pub(crate) fn size_arg(name: &str, value: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
+    let Some(v) = value.filter(|v| !v.is_none()) else {
+        return Ok(None);
+    };
+    if v.is_instance_of::<PyBool>() || !v.is_instance_of::<PyInt>() {
+        let kind = v.get_type().name()?;
+        return Err(value_error(format!("{name} must be an integer, got {kind}")));
+    }
+    match v.extract::<u64>().ok().and_then(|n| usize::try_from(n).ok()) {
+        Some(n) => Ok(Some(n)),
+        None => Err(value_error(format!(
+            "{name} {v} is out of range: expected a whole number from 0 to {}",
+            usize::MAX
+        ))),
+    }
 }
 
 /// `path` as one path or a list of them.
@@ -106,7 +125,7 @@ fn times(obj: &Bound<'_, PyAny>) -> PyResult<Vec<PredictionTime>> {
 /// ``mtft prepare PATH --preset PRESET --split none`` (``all.safetensors``).
 #[pyfunction]
 #[pyo3(signature = (
-    path, preset, *, format=None, targets=None, neighbours="auto", max_neighbours=12,
+    path, preset, *, format=None, targets=None, neighbours="auto", max_neighbours=None,
     radius=30.0, longitudinal_range=27.432, lane_width=3.7, stride=None, min_history=None,
     history_len=None, future_len=None, tolerance=None, max_gap=None, skip_bad_rows=false,
     time_column=None, id_column=None, x_column=None, y_column=None, type_column=None,
@@ -120,14 +139,14 @@ pub fn prepare<'py>(
     format: Option<&str>,
     targets: Option<&Bound<'py, PyAny>>,
     neighbours: &str,
-    max_neighbours: usize,
+    max_neighbours: Option<&Bound<'py, PyAny>>,
     radius: f64,
     longitudinal_range: f64,
     lane_width: f64,
-    stride: Option<usize>,
-    min_history: Option<usize>,
-    history_len: Option<usize>,
-    future_len: Option<usize>,
+    stride: Option<&Bound<'py, PyAny>>,
+    min_history: Option<&Bound<'py, PyAny>>,
+    history_len: Option<&Bound<'py, PyAny>>,
+    future_len: Option<&Bound<'py, PyAny>>,
     tolerance: Option<f64>,
     max_gap: Option<f64>,
     skip_bad_rows: bool,
@@ -152,22 +171,24 @@ pub fn prepare<'py>(
     if let Some(at) = at {
         build.at = times(at)?;
     }
-    if let Some(l) = history_len {
+    if let Some(l) = size_arg("history_len", history_len)? {
         build.history_len = l;
     }
-    if let Some(t) = future_len {
+    if let Some(t) = size_arg("future_len", future_len)? {
         build.future_len = t;
     }
     if let Some(t) = targets {
         build.targets = self::targets(t)?;
     }
     build.neighbours = neighbours.parse::<NeighbourRule>().map_err(value_error)?;
-    build.max_neighbours = max_neighbours;
+    if let Some(k) = size_arg("max_neighbours", max_neighbours)? {
+        build.max_neighbours = k;
+    }
     build.radius = radius;
     build.longitudinal_range = longitudinal_range;
     build.lane_width = lane_width;
-    build.stride = stride;
-    build.min_history = min_history;
+    build.stride = size_arg("stride", stride)?;
+    build.min_history = size_arg("min_history", min_history)?;
     build.tolerance = tolerance;
     build.max_gap = max_gap;
     build

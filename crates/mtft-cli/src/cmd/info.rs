@@ -113,7 +113,7 @@ fn truncate(s: &str) -> String {
 /// How a model file written by `mtft train` was trained, from its metadata: the epochs and
 /// the kept one, then the recipe of its last `mtft train` run.
 fn training_summary(path: &std::path::Path) -> Option<String> {
-    let bytes = std::fs::read(path).ok()?;
+    let bytes = mtft_core::files::read_regular(path).ok()?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
     let meta = meta.metadata().as_ref()?;
     let record: serde_json::Value = serde_json::from_str(meta.get("mtft.training.record")?).ok()?;

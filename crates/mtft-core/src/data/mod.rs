@@ -203,6 +203,37 @@ pub struct Track {
 
 pub const IDENTITY: [f64; 4] = [1.0, 0.0, 0.0, 1.0];
 
+/// How far scene axes may be from orthonormal: each column's length from 1, their dot
+/// product from 0 (rounding in a writer's cos/sin stays far below).
+pub const AXES_TOLERANCE: f64 = 1e-6;
+
+/// Checks scene axes (row-major 2x2 `A`, [`Track::axes`]): finite and orthonormal within
+/// [`AXES_TOLERANCE`], so that a scene's frame is a rotation (or a reflection) of the
+/// log's and no distance changes. The error says what is wrong.
+pub fn check_axes(a: &[f64; 4]) -> Result<(), String> {
+    if a.iter().any(|v| !v.is_finite()) {
+        return Err(format!("axes {a:?} are not finite"));
+    }
+    let (c0, c1) = ([a[0], a[2]], [a[1], a[3]]);
+    let len = |c: [f64; 2]| c[0].hypot(c[1]);
+    let dot = c0[0] * c1[0] + c0[1] * c1[1];
+    for (i, c) in [c0, c1].into_iter().enumerate() {
+        if (len(c) - 1.0).abs() > AXES_TOLERANCE {
+            return Err(format!(
+                "axes {a:?} are not orthonormal: column {i} has length {}, not 1",
+                len(c)
+            ));
+        }
+    }
+    // Unit columns at right angles: |det A| = 1 follows.
+    if dot.abs() > AXES_TOLERANCE {
+        return Err(format!(
+            "axes {a:?} are not orthonormal: its columns' dot product is {dot}, not 0"
+        ));
+    }
+    Ok(())
+}
+
 impl Track {
     pub fn len(&self) -> usize {
         self.t.len()
@@ -228,6 +259,9 @@ pub struct Recording {
     pub prediction_time: Option<f64>,
     /// The log's nominal frame period in seconds, when the format fixes one.
     pub frame_period: Option<f64>,
+    /// Where the times were read from and in which unit, for messages about them
+    /// (`column `timestamp`, read as seconds`); None when the format fixes both.
+    pub time_source: Option<String>,
     pub stats: ReadStats,
 }
 
@@ -422,6 +456,7 @@ impl RecordingBuilder {
             tracks,
             prediction_time: None,
             frame_period: None,
+            time_source: None,
             stats,
         })
     }
@@ -492,7 +527,7 @@ pub fn read_from_bytes(
 
 /// Reads a whole file into memory, naming it in the error.
 pub(crate) fn read_bytes(path: &Path) -> DataResult<Vec<u8>> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    let bytes = crate::files::read_regular(path).map_err(|e| DataError::io(path, e))?;
     if bytes.is_empty() {
         return Err(DataError::file(path, "the file is empty"));
     }

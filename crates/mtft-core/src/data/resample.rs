@@ -55,6 +55,60 @@ pub fn frame_period(rec: &Recording) -> Option<f64> {
     if let Some(p) = rec.frame_period.filter(|p| p.is_finite() && *p > 0.0) {
         return Some(p);
     }
+    median_step(rec)
+}
+
+/// How many grid steps the median sample interval may span, or what fraction of one,
+/// before the times are taken to be in another unit (10 s or 2 ms at 5 Hz; a
+/// millisecond clock read as seconds makes a 10 Hz log's 0.1 s steps 100 s).
+pub const MAX_STEP_RATIO: f64 = 50.0;
+pub const MIN_STEP_RATIO: f64 = 0.01;
+
+/// Refuses times that cannot be meant: a median interval between samples implausible
+/// for a grid of step `dt` (see [`MAX_STEP_RATIO`]), or times (the median of the tracks'
+/// first and last) so large that f64 does not resolve a hundredth of that interval (a
+/// clock offset by 1e15 s would put two steps at the same time). The message names where the times came from and the unit flag.
+pub fn check_time_units(rec: &Recording, dt: f64) -> Result<(), String> {
+    if rec.time_span().is_none() {
+        return Ok(());
+    }
+    let source = rec.time_source.as_deref().unwrap_or("the log's times");
+    let step = median_step(rec);
+    if let Some(p) = step {
+        if p > MAX_STEP_RATIO * dt || p < MIN_STEP_RATIO * dt {
+            return Err(format!(
+                "its samples are a median {p} s apart ({source}), implausible for the \
+                 preset's {dt} s step: are the times in another unit? Give it with \
+                 --time-unit s|ms|us|ns (Python: time_unit=)"
+            ));
+        }
+    }
+    // The typical time (a stray far sample is the resampler's to refuse, by track).
+    let mut ends: Vec<f64> = rec
+        .tracks
+        .iter()
+        .flat_map(|t| [t.t.first(), t.t.last()])
+        .flatten()
+        .map(|t| t.abs())
+        .collect();
+    let mid = ends.len() / 2;
+    let (_, &mut magnitude, _) = ends.select_nth_unstable_by(mid, f64::total_cmp);
+    let step = step.unwrap_or(dt);
+    if magnitude * f64::EPSILON > step / 100.0 {
+        return Err(format!(
+            "its times are around {magnitude:e} s ({source}), where f64 resolves only \
+             {:e} s, too coarse for samples {step} s apart: are the times in another unit \
+             (--time-unit s|ms|us|ns, Python: time_unit=)? Otherwise subtract an offset \
+             from them",
+            magnitude * f64::EPSILON
+        ));
+    }
+    Ok(())
+}
+
+/// The median interval between consecutive samples of a track, pooled over the
+/// recording (intervals under [`SAME_TIME`] left out).
+fn median_step(rec: &Recording) -> Option<f64> {
     let mut d: Vec<f64> = rec
         .tracks
         .iter()

@@ -87,7 +87,7 @@ use serde::Serialize;
 use super::resample::{self, Grid, Rule};
 use super::{DataError, DataResult, Recording, NO_LANE};
 use crate::batch::{Batch, PRESET_KEY};
-use crate::config::{Config, Preset};
+use crate::config::{Config, Preset, MAX_LEN};
 
 /// Metadata keys written by [`to_batch`] (all JSON unless noted; arrays have one entry
 /// per scene, in scene order).
@@ -309,6 +309,10 @@ pub fn check_times(rec: &Recording, opts: &BuildOptions) -> Result<(), String> {
     Ok(())
 }
 
+/// The most neighbours a scene may keep (a scene's rows are allocated per prediction
+/// time; real scenes have tens).
+pub const MAX_NEIGHBOURS: usize = 10_000;
+
 /// Below this speed (m/s) at the prediction time a target's heading is undefined.
 pub const HEADING_MIN_SPEED: f64 = 1.0;
 
@@ -359,6 +363,8 @@ impl BuildOptions {
         1.0 / self.preset.rate_hz()
     }
 
+    /// Any stride of at least one step is taken: one longer than a recording gives its
+    /// first prediction time only (for a forecast, the log's last timestamp).
     pub fn stride_steps(&self) -> usize {
         self.stride
             .unwrap_or(self.preset.rate_hz().round() as usize)
@@ -373,9 +379,27 @@ impl BuildOptions {
         }
     }
 
+    /// Checks every option before anything is allocated or looped over: lengths and
+    /// counts within bounds, distances and times finite and non-negative.
     pub fn validate(&self) -> Result<(), String> {
-        if self.history_len == 0 || self.future_len == 0 {
-            return Err("history and future lengths must be at least 1".into());
+        for (name, v) in [
+            ("history_len", self.history_len),
+            ("future_len", self.future_len),
+        ] {
+            if v == 0 || v > MAX_LEN {
+                return Err(format!(
+                    "{name} {v} must be between 1 and {MAX_LEN} steps"
+                ));
+            }
+        }
+        if self.stride == Some(0) {
+            return Err("stride 0: the stride must be at least 1 step".into());
+        }
+        if self.max_neighbours > MAX_NEIGHBOURS {
+            return Err(format!(
+                "max_neighbours {} must be at most {MAX_NEIGHBOURS}",
+                self.max_neighbours
+            ));
         }
         for (name, v) in [
             ("radius", self.radius),
@@ -399,14 +423,14 @@ impl BuildOptions {
                 }
             }
         }
-        if self.min_history.is_some_and(|m| m > self.history_len) {
+        if let Some(m) = self.min_history.filter(|&m| m > self.history_len) {
             return Err(format!(
-                "min history exceeds the history length {}",
+                "min_history {m} exceeds the history length {}",
                 self.history_len
             ));
         }
         if self.min_history == Some(0) {
-            return Err("min history must be at least 1 observed step".into());
+            return Err("min_history 0: a target needs at least 1 observed step".into());
         }
         Ok(())
     }
@@ -775,6 +799,10 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
         return Ok((Vec::new(), stats));
     }
     let dt = opts.dt();
+    resample::check_time_units(rec, dt).map_err(|e| {
+        let path = rec.sources.first().cloned().unwrap_or_default();
+        DataError::file(&path, format!("recording {}: {e}", rec.name))
+    })?;
     let rule = Rule::for_recording(rec, dt, opts.tolerance, opts.max_gap);
     let mut builder = Builder {
         rec,
@@ -815,7 +843,8 @@ pub fn build_scenes(rec: &Recording, opts: &BuildOptions) -> DataResult<(Vec<Sce
         };
         let clamp = |v: f64| v.clamp(-resample::MAX_INDEX, resample::MAX_INDEX) as i64;
         let k_first = clamp(((t_min - rule.tolerance - grid.anchor) / dt).ceil());
-        let stride = opts.stride_steps() as i64;
+        // A stride beyond i64 is longer than any grid (MAX_INDEX steps): the same.
+        let stride = i64::try_from(opts.stride_steps()).unwrap_or(i64::MAX);
         if forecast {
             // Step 0 is the last timestamp itself.
             let first = k_first.saturating_add(opts.min_history_steps() as i64 - 1);
@@ -953,8 +982,13 @@ impl Builder<'_> {
             if active.is_empty() {
                 // Jump to the first prediction step whose window reaches the next piece.
                 let Some(p) = pieces.get(next) else { break };
+                // In whole strides; past `end` (or i64) when the stride is that long.
                 let ahead = p.rs.first - k0;
-                k0 += (ahead + stride - 1) / stride * stride;
+                let jump = ((ahead - 1) / stride + 1).checked_mul(stride);
+                match jump.and_then(|j| k0.checked_add(j)) {
+                    Some(k) => k0 = k,
+                    None => break,
+                }
                 continue;
             }
             stats.prediction_times += 1;
@@ -1190,7 +1224,10 @@ impl Builder<'_> {
                     }
                 }
             }
-            k0 += stride;
+            match k0.checked_add(stride) {
+                Some(k) => k0 = k,
+                None => break,
+            }
         }
         Ok(())
     }

@@ -13,10 +13,12 @@ Needs ``ray[data]`` (``pip install mtft[ray]``); ``import mtft`` alone never imp
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import pickle
 import re
+import stat
 from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
@@ -86,10 +88,24 @@ def _natural_key(path: str) -> List[Tuple[str, int]]:
     return [(parts[i], int(parts[i + 1]) if i + 1 < len(parts) else -1) for i in range(0, len(parts), 2)]
 
 
+def _require_regular(path: str) -> None:
+    """A FIFO, socket or device named like a log would block a worker or never end: it
+    is refused by name, as ``mtft predict -i`` refuses it (links are followed)."""
+    mode = os.stat(path).st_mode
+    if not stat.S_ISREG(mode):
+        what = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "a device"
+        raise OSError(
+            errno.EINVAL,
+            f"{path}: {what}, not a regular file: only regular files are read; "
+            "remove it from the folder or give the logs one by one",
+        )
+
+
 def log_files(paths: Union[_Path, Sequence[_Path]]) -> List[str]:
     """The logs a list of files and folders stands for, as ``mtft predict -i`` finds them:
     a folder's ``.csv``, ``.txt`` and ``.mcap`` files at any depth (not hidden ones, not
-    highD's meta files, which are read with their ``XX_tracks.csv``), in natural order.
+    highD's meta files, which are read with their ``XX_tracks.csv``), in natural order;
+    one of them that is not a regular file (a FIFO, a device) raises ``OSError``.
     Paths are made absolute, so that workers started elsewhere find them."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -106,7 +122,9 @@ def log_files(paths: Union[_Path, Sequence[_Path]]) -> List[str]:
                 if f.startswith(".") or f.endswith(("_tracksMeta.csv", "_recordingMeta.csv")):
                     continue
                 if f.lower().endswith((".csv", ".txt", ".mcap")):
-                    found.append(os.path.join(root, f))
+                    path = os.path.join(root, f)
+                    _require_regular(path)
+                    found.append(path)
         if not found:
             raise ValueError(f"{p}: the folder holds no .csv, .txt or .mcap file")
         out.extend(sorted(found, key=_natural_key))

@@ -77,6 +77,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
     times.sort_by(f64::total_cmp);
     times.dedup();
     r.prediction_time = times.get(OBSERVED_FRAMES - 1).copied();
+    r.time_source = Some("column `TIMESTAMP`, read as seconds".into());
     Ok(r)
 }
 

@@ -7,9 +7,10 @@
 //! `.mcap` files (recursively, hidden ones skipped, in natural name order so `2.csv`
 //! comes before `10.csv`); highD meta files are read with their tracks file, not alone.
 //! `--format` forces a reader for every file. An empty or unreadable file is handed to
-//! the generic reader, whose error names it.
+//! the generic reader, whose error names it. A folder's entry with a log name that is
+//! not a regular file (a FIFO, a socket, a device; links are followed) is an error
+//! naming it.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use super::{argoverse, csvutil, highd, interaction, ngsim};
@@ -24,10 +25,7 @@ pub struct Input {
 
 /// Detects the format of one file from its first bytes.
 pub fn detect_format(path: &Path) -> DataResult<Format> {
-    let mut head = Vec::with_capacity(65536);
-    std::fs::File::open(path)
-        .and_then(|f| f.take(65536).read_to_end(&mut head))
-        .map_err(|e| DataError::io(path, e))?;
+    let head = crate::files::read_head(path, 65536).map_err(|e| DataError::io(path, e))?;
     if head.is_empty() {
         return Err(DataError::file(path, "the file is empty"));
     }
@@ -123,10 +121,15 @@ fn collect(dir: &Path, out: &mut Vec<PathBuf>) -> DataResult<()> {
         let ft = entry.file_type().map_err(|e| DataError::io(&p, e))?;
         if ft.is_dir() {
             collect(&p, out)?;
-        } else {
-            if is_log_name(&p) {
-                out.push(p);
-            }
+        } else if is_log_name(&p) {
+            // A FIFO or device named like a log would block or never end: refuse it by
+            // name rather than skip it, so that no log of the folder goes unread unseen.
+            crate::files::check_regular(&p).map_err(|e| {
+                let mut d = DataError::io(&p, e);
+                d.message += "; remove it from the folder or give the logs one by one";
+                d
+            })?;
+            out.push(p);
         }
     }
     Ok(())

@@ -113,6 +113,8 @@ struct Columns {
     time: usize,
     /// Time values are divided by this to give seconds.
     per_second: f64,
+    /// The column and its unit, for messages (see [`Recording::time_source`]).
+    time_source: String,
     id: usize,
     x: usize,
     y: usize,
@@ -158,6 +160,13 @@ fn columns(path: &Path, h: &Header, layout: &CsvLayout) -> DataResult<Columns> {
         }
     };
     let unit = layout.time_unit.unwrap_or(implied);
+    let unit_name = match unit {
+        TimeUnit::Seconds => "seconds".to_string(),
+        TimeUnit::Millis => "milliseconds".to_string(),
+        TimeUnit::Micros => "microseconds".to_string(),
+        TimeUnit::Nanos => "nanoseconds".to_string(),
+        TimeUnit::Frames => format!("frames at {} Hz", layout.frame_rate.unwrap_or(0.0)),
+    };
     let per_second = match unit {
         TimeUnit::Seconds => 1.0,
         TimeUnit::Millis => 1e3,
@@ -177,6 +186,10 @@ fn columns(path: &Path, h: &Header, layout: &CsvLayout) -> DataResult<Columns> {
     Ok(Columns {
         time,
         per_second,
+        time_source: format!(
+            "column `{}`, read as {unit_name}",
+            csvutil::truncate(&h.names[time])
+        ),
         id: named(&layout.id_column, "track id", ID)?,
         x: named(&layout.x_column, "x", X)?,
         y: named(&layout.y_column, "y", Y)?,
@@ -341,10 +354,9 @@ pub(crate) fn read_bytes_as(
         } else {
             base.clone()
         };
-        out.push((
-            ord,
-            b.finish(path, name, Format::Csv, vec![path.to_path_buf()])?,
-        ));
+        let mut r = b.finish(path, name, Format::Csv, vec![path.to_path_buf()])?;
+        r.time_source = Some(cols.time_source.clone());
+        out.push((ord, r));
     }
     out.sort_by_key(|(o, _)| *o);
     Ok(out.into_iter().map(|(_, r)| r).collect())

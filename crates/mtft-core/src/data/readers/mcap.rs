@@ -10,6 +10,8 @@
 //!   may be `null` (a missing observation); `type`, `length`, `width`, `lane`, `target`
 //!   (the dataset's own prediction target), `direction` (highD driving direction) and
 //!   `axes` (the scene axes, row-major 2x2, see [`crate::data::Track::axes`]) are optional.
+//!   Axes must be finite and orthonormal ([`crate::data::check_axes`]); others make the
+//!   message a malformed row.
 //! * The message's `log_time` is the timestamp in nanoseconds (clamped to 0..2^64); the
 //!   JSON `timestamp` is authoritative.
 //! * Each channel is one recording. Channel metadata: `recording` (its name),
@@ -21,7 +23,9 @@
 //! ([`McapRead::recordings`]) and an error saying where it stopped ([`McapRead::error`]).
 //! Chunks compressed with zstd or lz4 are read; a chunk claiming more than 1 GiB
 //! uncompressed, or more than 2048 times its compressed size plus 1 MiB, is refused
-//! rather than allocated.
+//! rather than allocated. Every CRC the file carries is checked (a zero CRC is one the
+//! writer did not compute): each chunk's (before its records are read), each
+//! attachment's, the data section's and the summary's.
 
 use std::collections::BTreeMap;
 use std::io::Cursor;
@@ -31,8 +35,8 @@ use serde::{Deserialize, Serialize};
 
 use super::csvutil::check_coord;
 use crate::data::{
-    read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
-    RecordingBuilder, IDENTITY, NO_LANE,
+    check_axes, read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions,
+    Recording, RecordingBuilder, IDENTITY, NO_LANE,
 };
 
 pub const TOPIC: &str = "/mtft/tracks";
@@ -88,6 +92,16 @@ enum Id {
     Text(String),
     Int(i64),
     UInt(u64),
+}
+
+impl std::fmt::Display for Id {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Id::Text(s) => f.write_str(s),
+            Id::Int(v) => write!(f, "{v}"),
+            Id::UInt(v) => write!(f, "{v}"),
+        }
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -209,6 +223,10 @@ impl Walker<'_> {
                                     .into_iter()
                                     .flatten()
                                     .find_map(|v| check_coord(v).err())
+                                    .or_else(|| {
+                                        let a = o.axes.as_ref()?;
+                                        check_axes(a).err().map(|e| format!("object `{}`: {e}", o.id))
+                                    })
                             });
                             if let Some(m) = out_of_range {
                                 let e = DataError::new(
@@ -220,11 +238,7 @@ impl Walker<'_> {
                                 return Ok(());
                             }
                             for o in frame.objects {
-                                let id = match &o.id {
-                                    Id::Text(s) => s.clone(),
-                                    Id::Int(v) => v.to_string(),
-                                    Id::UInt(v) => v.to_string(),
-                                };
+                                let id = o.id.to_string();
                                 let tr = b.track(
                                     id.as_bytes(),
                                     o.kind.as_deref().unwrap_or("").as_bytes(),
@@ -234,8 +248,7 @@ impl Walker<'_> {
                                 if let Some(d) = o.direction {
                                     info.direction = d;
                                 }
-                                if let Some(a) = o.axes.filter(|a| a.iter().all(|v| v.is_finite()))
-                                {
+                                if let Some(a) = o.axes {
                                     info.axes = a;
                                 }
                                 if let (None, Some(l), Some(w)) = (info.size, o.length, o.width) {
@@ -353,6 +366,20 @@ impl Walker<'_> {
                 ),
             ));
         }
+        // Zero means the writer computed no CRC.
+        if header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(&plain);
+            if crc != header.uncompressed_crc {
+                return Err(DataError::new(
+                    path,
+                    at,
+                    format!(
+                        "chunk CRC mismatch: its data has CRC32 {crc:#010x}, its header says {:#010x} (the chunk is damaged)",
+                        header.uncompressed_crc
+                    ),
+                ));
+            }
+        }
         // The chunk's records, with the same bounds checks as the top level.
         let mut pos = 0usize;
         let mut n = 0usize;
@@ -436,6 +463,7 @@ pub(crate) fn read_from(path: &Path, bytes: &[u8], opts: &ReadOptions) -> DataRe
                     .get("prediction_time")
                     .and_then(|v| v.parse().ok());
                 r.frame_period = s.metadata.get("frame_period").and_then(|v| v.parse().ok());
+                r.time_source = Some("message field `timestamp`, read as seconds".into());
                 r.stats.ignored_messages = w.ignored;
                 recordings.push(r);
             }
@@ -523,9 +551,20 @@ fn walk(w: &mut Walker, bytes: &[u8]) -> DataResult<()> {
                 Record::Chunk { header, data } => w.chunk(header, &data, pos)?,
                 _ => return Err(DataError::new(path, at, "malformed chunk record")),
             },
+            // The CRC32 at the end of an attachment covers the rest of its record.
+            op::ATTACHMENT if body.len() >= 4 => {
+                let (covered, crc) = body.split_at(body.len() - 4);
+                check_crc(path, pos, "attachment", covered, crc)?;
+            }
             // Every message is read by now, but a file cut inside its summary (or one
             // whose footer is not followed by the closing magic) is still damaged.
-            op::DATA_END | op::FOOTER => return check_end(path, bytes, pos),
+            op::DATA_END | op::FOOTER => {
+                if opcode == op::DATA_END && body.len() >= 4 {
+                    // The data section: everything before this record.
+                    check_crc(path, pos, "data section", &bytes[..p], &body[..4])?;
+                }
+                return check_end(path, bytes, pos);
+            }
             _ => {}
         }
         pos += 9 + rlen;
@@ -542,13 +581,49 @@ fn check_end(path: &Path, bytes: &[u8], from: u64) -> DataResult<()> {
         && bytes[n - MAGIC.len() - FOOTER_LEN] == ::mcap::records::op::FOOTER
         && bytes[n - MAGIC.len() - FOOTER_LEN + 1..n - MAGIC.len() - 20] == 20u64.to_le_bytes();
     if ok {
-        return Ok(());
+        // The summary CRC covers the summary section and the footer up to the CRC.
+        let footer = n - MAGIC.len() - FOOTER_LEN;
+        let field = |i: usize| &bytes[footer + 9 + i..];
+        let summary_start = u64::from_le_bytes(field(0)[..8].try_into().unwrap_or_default());
+        let start = if summary_start == 0 {
+            footer as u64
+        } else {
+            summary_start
+        };
+        if start > footer as u64 {
+            return Err(DataError::new(
+                path,
+                Location::offset(footer as u64),
+                format!("the footer's summary start {summary_start} lies beyond the footer"),
+            ));
+        }
+        return check_crc(
+            path,
+            footer as u64,
+            "summary",
+            &bytes[start as usize..footer + 9 + 16],
+            &field(16)[..4],
+        );
     }
     Err(DataError::new(
         path,
         Location::offset(from),
         "the file is cut after its messages: the summary or footer that follows is \
          truncated (every message before it was read)",
+    ))
+}
+
+/// Checks a little-endian CRC32 field against `covered` (a zero field: none written).
+fn check_crc(path: &Path, at: u64, what: &str, covered: &[u8], field: &[u8]) -> DataResult<()> {
+    let saved = u32::from_le_bytes(field.try_into().unwrap_or_default());
+    let crc = crc32fast::hash(covered);
+    if saved == 0 || saved == crc {
+        return Ok(());
+    }
+    Err(DataError::new(
+        path,
+        Location::offset(at),
+        format!("{what} CRC mismatch: its bytes have CRC32 {crc:#010x}, the file says {saved:#010x} (the file is damaged)"),
     ))
 }
 
