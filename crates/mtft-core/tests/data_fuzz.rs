@@ -353,3 +353,85 @@ fn forged_batch_headers_are_errors() {
         exercise_batch(&bytes);
     }
 }
+
+/// Sizes as options get them: small ones, the bounds, and the absurd.
+fn size() -> impl Strategy<Value = usize> {
+    use mtft_core::config::MAX_LEN;
+    prop_oneof![
+        4 => 0usize..40,
+        1 => Just(MAX_LEN),
+        1 => Just(MAX_LEN + 1),
+        1 => Just(1usize << 63),
+        1 => Just(usize::MAX),
+        1 => any::<usize>(),
+    ]
+}
+
+fn argoverse_recording() -> &'static Recording {
+    static REC: std::sync::OnceLock<Recording> = std::sync::OnceLock::new();
+    REC.get_or_init(|| {
+        let bytes = std::fs::read(logs().join("argoverse1/1.csv")).unwrap();
+        read_from_bytes(
+            Format::Argoverse,
+            Path::new("1.csv"),
+            &bytes,
+            &ReadOptions::default(),
+        )
+        .unwrap()
+        .remove(0)
+    })
+}
+
+proptest! {
+    #![proptest_config(config(120))]
+
+    /// Any lengths, strides, prediction times and clock (unit and offset): the options
+    /// are refused, or the scenes come out quickly with the shapes the options say and
+    /// finite numbers; never a panic, a hang or an allocation of the size asked.
+    #[test]
+    fn any_options_are_refused_or_built_quickly(
+        history_len in size(),
+        future_len in size(),
+        stride in prop::option::of(size()),
+        min_history in prop::option::of(size()),
+        forecast in any::<bool>(),
+        at in prop::collection::vec(-1.0..2.0f64, 0..3),
+        scale in prop_oneof![Just(1.0), Just(1e-3), Just(1e3), Just(1e9)],
+        offset in prop_oneof![Just(0.0), -1e16..1e16f64],
+    ) {
+        use mtft_core::data::scene::{FutureRule, PredictionTime};
+        let mut rec = argoverse_recording().clone();
+        for tr in &mut rec.tracks {
+            for t in &mut tr.t {
+                *t = *t * scale + offset;
+            }
+        }
+        rec.prediction_time = rec.prediction_time.map(|t| t * scale + offset);
+        let (t0, t1) = rec.time_span().unwrap();
+        let opts = BuildOptions {
+            history_len,
+            future_len,
+            stride,
+            min_history,
+            future: if forecast { FutureRule::Optional } else { FutureRule::Required },
+            targets: TargetRule::All,
+            at: at.iter().map(|u| PredictionTime::Seconds(t0 + u * (t1 - t0))).collect(),
+            ..BuildOptions::new(Preset::Argoverse)
+        };
+        // Valid lengths up to MAX_LEN are built only up to 500 steps here: a forecast of
+        // every step holds some 600 rows of them.
+        if opts.validate().is_err() || history_len.max(future_len) > 500 {
+            return Ok(());
+        }
+        let start = std::time::Instant::now();
+        if let Ok((scenes, _)) = build_scenes(&rec, &opts) {
+            prop_assert!(start.elapsed() < std::time::Duration::from_secs(20));
+            for s in &scenes {
+                prop_assert_eq!(s.history.len(), s.rows.len() * history_len * 2);
+                prop_assert_eq!(s.future.len(), future_len * 2);
+                prop_assert!(s.time.is_finite());
+                prop_assert!(s.history.iter().chain(&s.future).all(|v| v.is_finite()));
+            }
+        }
+    }
+}

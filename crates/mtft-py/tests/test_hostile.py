@@ -11,7 +11,7 @@ import pytest
 from safetensors.numpy import load_file, save_file
 
 import mtft
-from conftest import TINY_WEIGHTS, arrays
+from conftest import LOGS, TINY_WEIGHTS, arrays
 
 
 def test_scene_sizes_that_wrap_around_raise_value_error(tiny_model, tmp_path):
@@ -124,3 +124,105 @@ except MemoryError as e:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "MemoryError: out of memory: could not allocate" in out.stdout, out.stdout
+
+
+ARGO = LOGS / "argoverse1" / "1.csv"
+
+
+def test_a_huge_stride_ends_at_once_and_zero_is_a_value_error():
+    out = mtft.forecast(ARGO, stride=2**64 - 1)
+    assert len(set(out["prediction_times"].tolist())) == 1
+    for bad, match in [(0, "stride 0"), (2**64, "stride 18446744073709551616 is out of range"), (-1, "stride -1 is out of range")]:
+        with pytest.raises(ValueError, match=match):
+            mtft.forecast(ARGO, stride=bad)
+
+
+@pytest.mark.parametrize("name", ["history_len", "future_len", "min_history", "max_neighbours", "stride"])
+@pytest.mark.parametrize("value", [2**63, 10**12, 2**64, -5, 1.5, "7", True])
+def test_size_arguments_are_checked_before_anything_is_allocated(name, value):
+    if name == "stride" and value in (2**63, 10**12):
+        # A stride beyond the log: its last timestamp only.
+        out = mtft.prepare(ARGO, "argoverse", future="optional", stride=value)
+        assert len(set(out["prediction_times"])) == 1
+        return
+    with pytest.raises(ValueError, match=name):
+        mtft.prepare(ARGO, "argoverse", future="optional", **{name: value})
+
+
+def test_random_keyword_arguments_raise_an_ordinary_exception_or_build():
+    # A seeded sweep over prepare's keywords with the values callers get wrong.
+    rng = np.random.default_rng(32)
+    values = [None, 0, 1, 3, 20, 10_000, 10_001, 2**31, 2**63, 2**64 - 1, 2**64, -1, 0.5, float("nan"), float("inf"), 1e300, "x", True]
+    sizes = ["history_len", "future_len", "min_history", "max_neighbours", "stride"]
+    floats = ["radius", "longitudinal_range", "lane_width", "tolerance", "max_gap"]
+    for _ in range(150):
+        kwargs = {}
+        for name in sizes + floats:
+            if rng.random() < 0.3:
+                kwargs[name] = values[rng.integers(len(values))]
+        if rng.random() < 0.3:
+            kwargs["at"] = [1e300, -1e300, 0.0, "end"][rng.integers(4)]
+        try:
+            out = mtft.prepare(ARGO, "argoverse", future="optional", **kwargs)
+        except (ValueError, TypeError, OSError, MemoryError):
+            continue
+        except BaseException as e:  # a PanicException would land here
+            pytest.fail(f"{kwargs}: {type(e).__name__}: {e}")
+        assert np.isfinite(out["history"]).all(), kwargs
+
+
+def _pth(path, pickle_bytes):
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as z:
+        z.writestr("archive/data.pkl", pickle_bytes)
+    return path
+
+
+def test_a_pickle_nested_a_million_deep_is_a_value_error_not_a_crash(tmp_path):
+    # In a child process: a stack overflow would kill it with SIGSEGV.
+    path = _pth(tmp_path / "deep.pth", b"\x80\x02)" + b"\x85" * 1_000_000 + b".")
+    code = f"""
+import mtft
+try:
+    mtft.Model.load({str(path)!r}, preset="highd")
+except ValueError as e:
+    print("ValueError:", e)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "ValueError:" in out.stdout and "more than 200 deep" in out.stdout, out.stdout
+
+
+def test_devices_and_fifos_raise_os_error_naming_them(tmp_path):
+    import os
+
+    with pytest.raises(OSError, match="/dev/zero: a character device, not a regular file"):
+        mtft.Model.load("/dev/zero")
+    with pytest.raises(OSError, match="/dev/zero"):
+        mtft.read_batch("/dev/zero")
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    (folder / "1.csv").write_bytes(ARGO.read_bytes())
+    os.mkfifo(folder / "2.csv")
+    with pytest.raises(OSError, match=r"2.csv: a FIFO, not a regular file"):
+        mtft.prepare(folder, "argoverse")
+    with pytest.raises(OSError, match=r"2.csv: a FIFO, not a regular file"):
+        mtft.prepare(folder / "2.csv", "argoverse")
+    from mtft.ray import log_files
+
+    with pytest.raises(OSError, match=r"2.csv: a FIFO, not a regular file"):
+        log_files(folder)
+
+
+def test_nanosecond_epochs_in_a_timestamp_column_are_a_value_error(tmp_path):
+    rows = ["timestamp,id,x,y"]
+    for k in range(60):
+        t = 1_700_000_000_000_000_000 + k * 100_000_000
+        rows += [f"{t},a,{k},0", f"{t},b,{k},4"]
+    log = tmp_path / "ns.csv"
+    log.write_text("\n".join(rows) + "\n")
+    with pytest.raises(ValueError, match=r"ns.csv: .*column `timestamp`, read as seconds.*time_unit="):
+        mtft.prepare(log, "argoverse", future="optional")
+    out = mtft.prepare(log, "argoverse", future="optional", time_unit="ns")
+    assert out["history"].shape[0] > 0
