@@ -145,25 +145,16 @@ fn walk<R: BufRead>(r: &mut R) -> Result<(), Stop> {
                 w.push_entry(1, 1, 1)?;
             }
             b'N' | 0x88 | 0x89 | b')' | b'}' | b'd' | b']' => w.push_entry(1, 1, 1)?,
-            b'K' => {
-                skip(r, 1, "BININT1")?;
-                w.push_entry(1, 1, 1)?;
-            }
-            b'M' => {
-                skip(r, 2, "BININT2")?;
-                w.push_entry(1, 1, 1)?;
-            }
-            b'J' => {
-                skip(r, 4, "BININT")?;
-                w.push_entry(1, 1, 1)?;
-            }
-            b'G' => {
-                skip(r, 8, "BINFLOAT")?;
-                w.push_entry(1, 1, 1)?;
-            }
-            0x8a => {
-                let n = byte(r)?;
-                skip(r, u64::from(n), "LONG1")?;
+            // BININT1, BININT2, BININT, BINFLOAT and LONG1 (its length byte first).
+            op @ (b'K' | b'M' | b'J' | b'G' | 0x8a) => {
+                let n = match op {
+                    b'K' => 1,
+                    b'M' => 2,
+                    b'J' => 4,
+                    b'G' => 8,
+                    _ => u64::from(byte(r)?),
+                };
+                skip(r, n, "a number")?;
                 w.push_entry(1, 1, 1)?;
             }
             // candle allocates the claimed length before reading it.
