@@ -43,14 +43,36 @@ fn a_huge_stride_ends_at_once_and_a_zero_stride_is_a_usage_error() {
     let dir = tempfile::tempdir().unwrap();
     let log = fixtures().join("logs/argoverse1/1.csv");
     let out = dir.path().join("x.csv");
-    for stride in ["18446744073709551615", "9223372036854775807", "9223372036854775808"] {
+    for stride in [
+        "18446744073709551615",
+        "9223372036854775807",
+        "9223372036854775808",
+    ] {
         let (code, err) = mtft(&[
-            "predict", "-i", s(&log), "-m", "kf-cv", "--stride", stride, "-o", s(&out),
+            "predict",
+            "-i",
+            s(&log),
+            "-m",
+            "kf-cv",
+            "--stride",
+            stride,
+            "-o",
+            s(&out),
         ]);
         assert_eq!(code, 0, "{err}");
         assert!(err.contains("at 1 prediction time"), "{err}");
     }
-    let (code, err) = mtft(&["predict", "-i", s(&log), "-m", "cv", "--stride", "0", "-o", s(&out)]);
+    let (code, err) = mtft(&[
+        "predict",
+        "-i",
+        s(&log),
+        "-m",
+        "cv",
+        "--stride",
+        "0",
+        "-o",
+        s(&out),
+    ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("stride 0"), "{err}");
 }
@@ -66,10 +88,17 @@ fn a_weight_file_with_an_absurd_config_is_an_error_in_info_and_predict() {
     config["future_len"] = serde_json::json!(1_000_000_000_000u64);
     metadata.insert("mtft.config".into(), config.to_string());
     let w = dir.path().join("big.safetensors");
-    std::fs::write(&w, safetensors::serialize(st.tensors(), Some(metadata)).unwrap()).unwrap();
+    std::fs::write(
+        &w,
+        safetensors::serialize(st.tensors(), Some(metadata)).unwrap(),
+    )
+    .unwrap();
     let (code, err) = mtft(&["info", "--weights", s(&w)]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("big.safetensors") && err.contains("future_len 1000000000000"), "{err}");
+    assert!(
+        err.contains("big.safetensors") && err.contains("future_len 1000000000000"),
+        "{err}"
+    );
     let log = fixtures().join("logs/highd/01_tracks.csv");
     let out = dir.path().join("p.csv");
     let (code, err) = mtft(&["predict", "-i", s(&log), "-w", s(&w), "-o", s(&out)]);
@@ -93,7 +122,10 @@ fn a_pth_nesting_a_million_tuples_is_refused_by_import_and_info() {
     let out = dir.path().join("w.safetensors");
     let (code, err) = mtft(&["import", s(&p), "--preset", "highd", "-o", s(&out)]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("deep.pth") && err.contains("more than 200 deep"), "{err}");
+    assert!(
+        err.contains("deep.pth") && err.contains("more than 200 deep"),
+        "{err}"
+    );
     assert!(!out.exists());
     let (code, err) = mtft(&["info", "--weights", s(&p), "--preset", "highd"]);
     assert_eq!(code, 1, "{err}");
@@ -104,12 +136,23 @@ fn devices_and_fifos_are_refused_by_name_instead_of_read_forever() {
     let dir = tempfile::tempdir().unwrap();
     let (code, err) = mtft(&["info", "--weights", "/dev/zero"]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("/dev/zero: a character device, not a regular file"), "{err}");
+    assert!(
+        err.contains("/dev/zero: a character device, not a regular file"),
+        "{err}"
+    );
     let (code, err) = mtft(&["info", "--batch", "/dev/zero"]);
     assert_eq!(code, 1, "{err}");
-    std::fs::copy(fixtures().join("logs/argoverse1/1.csv"), dir.path().join("1.csv")).unwrap();
+    std::fs::copy(
+        fixtures().join("logs/argoverse1/1.csv"),
+        dir.path().join("1.csv"),
+    )
+    .unwrap();
     let fifo = dir.path().join("2.csv");
-    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
     let out = dir.path().join("out");
     std::fs::create_dir(&out).unwrap();
     let o = out.join("p.csv");
@@ -153,7 +196,10 @@ fn a_changed_digit_in_an_mcap_chunk_is_a_crc_error() {
     std::fs::remove_file(&out).unwrap();
     let (code, err) = mtft(&["predict", "-i", s(&p), "-m", "cv", "-o", s(&out)]);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("t.mcap: byte offset") && err.contains("chunk CRC mismatch"), "{err}");
+    assert!(
+        err.contains("t.mcap: byte offset") && err.contains("chunk CRC mismatch"),
+        "{err}"
+    );
     assert!(!out.exists());
 }
 
@@ -165,7 +211,10 @@ fn collapsed_or_skewed_mcap_axes_are_errors() {
         let (p, _) = mcap_file(dir.path(), Some(axes));
         let (code, err) = mtft(&["predict", "-i", s(&p), "-m", "cv", "-o", s(&out)]);
         assert_eq!(code, 1, "{err}");
-        assert!(err.contains("t.mcap") && err.contains("not orthonormal"), "{err}");
+        assert!(
+            err.contains("t.mcap") && err.contains("not orthonormal"),
+            "{err}"
+        );
     }
     let (p, _) = mcap_file(dir.path(), Some([0.0, -1.0, 1.0, 0.0]));
     let (code, err) = mtft(&["predict", "-i", s(&p), "-m", "cv", "-o", s(&out)]);
@@ -177,7 +226,11 @@ fn nanosecond_epochs_read_as_seconds_are_an_error_suggesting_the_unit() {
     let dir = tempfile::tempdir().unwrap();
     let mut text = "timestamp,id,x,y\n".to_string();
     for k in 0..60u64 {
-        text += &format!("{},a,{k},0\n{},b,{k},4\n", 1_700_000_000_000_000_000 + k * 100_000_000, 1_700_000_000_000_000_000 + k * 100_000_000);
+        text += &format!(
+            "{},a,{k},0\n{},b,{k},4\n",
+            1_700_000_000_000_000_000 + k * 100_000_000,
+            1_700_000_000_000_000_000 + k * 100_000_000
+        );
     }
     let log = dir.path().join("ns.csv");
     std::fs::write(&log, text).unwrap();
@@ -189,7 +242,15 @@ fn nanosecond_epochs_read_as_seconds_are_an_error_suggesting_the_unit() {
         "{err}"
     );
     let (code, err) = mtft(&[
-        "predict", "-i", s(&log), "-m", "cv", "-o", s(&out), "--time-unit", "ns",
+        "predict",
+        "-i",
+        s(&log),
+        "-m",
+        "cv",
+        "-o",
+        s(&out),
+        "--time-unit",
+        "ns",
     ]);
     assert_eq!(code, 0, "{err}");
 }

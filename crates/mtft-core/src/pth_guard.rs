@@ -260,7 +260,11 @@ pub fn check(path: &Path) -> Result<(), String> {
     let infos = match quietly(|| candle_core::pickle::read_pth_tensor_info(path, false, None)) {
         Ok(Ok(infos)) => infos,
         Ok(Err(_)) => return Ok(()),
-        Err(panic) => return Err(format!("a tensor's rebuild arguments are malformed ({panic})")),
+        Err(panic) => {
+            return Err(format!(
+                "a tensor's rebuild arguments are malformed ({panic})"
+            ))
+        }
     };
     for info in infos {
         let l = &info.layout;

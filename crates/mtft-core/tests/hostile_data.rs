@@ -95,8 +95,7 @@ fn tiny_with_config(dir: &Path, edit: impl Fn(&mut serde_json::Value)) -> PathBu
     let bytes = std::fs::read(fixtures().join("tiny/tiny.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let mut metadata: std::collections::HashMap<String, String> =
-        meta.metadata().clone().unwrap();
+    let mut metadata: std::collections::HashMap<String, String> = meta.metadata().clone().unwrap();
     let mut config: serde_json::Value =
         serde_json::from_str(&metadata[weights::CONFIG_KEY]).unwrap();
     edit(&mut config);
@@ -139,8 +138,8 @@ fn config_sizes_from_a_weight_file_are_bounded_at_load() {
 fn pth(dir: &Path, pickle: &[u8], entries: &[(&str, Vec<u8>)]) -> PathBuf {
     let p = dir.join("forged.pth");
     let mut z = zip::ZipWriter::new(std::fs::File::create(&p).unwrap());
-    let stored = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Stored);
+    let stored =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     z.start_file("archive/data.pkl", stored).unwrap();
     z.write_all(pickle).unwrap();
     for (name, bytes) in entries {
@@ -225,7 +224,9 @@ fn state_dict(shape: &[i32], short: bool) -> Vec<u8> {
         pk.extend(b"tRu.");
         return pk;
     }
-    let strides: Vec<i32> = (0..shape.len()).map(|i| shape[i + 1..].iter().product()).collect();
+    let strides: Vec<i32> = (0..shape.len())
+        .map(|i| shape[i + 1..].iter().product())
+        .collect();
     pk.extend(ints(&strides));
     pk.extend(b"\x89ccollections\nOrderedDict\n)Rt"); // requires_grad, hooks, args tuple
     pk.extend(b"Ru.");
@@ -236,11 +237,12 @@ fn state_dict(shape: &[i32], short: bool) -> Vec<u8> {
 fn a_pth_tensor_claiming_more_bytes_than_its_entry_is_refused_before_allocation() {
     let dir = tempfile::tempdir().unwrap();
     let data = vec![("data/0", vec![0u8; 16])];
-    let e = load_error(&pth(dir.path(), &state_dict(&[1 << 30, 1 << 30], false), &data));
-    assert!(
-        e.contains("enc_l1.weight") && e.contains("16 bytes"),
-        "{e}"
-    );
+    let e = load_error(&pth(
+        dir.path(),
+        &state_dict(&[1 << 30, 1 << 30], false),
+        &data,
+    ));
+    assert!(e.contains("enc_l1.weight") && e.contains("16 bytes"), "{e}");
     // The same tensor at a size the entry holds reads (and fails later, as a wrong model).
     let e = load_error(&pth(dir.path(), &state_dict(&[2, 2], false), &data));
     assert!(e.contains("MultiScaleFus"), "{e}");
@@ -255,8 +257,13 @@ fn mcap_bytes(compression: Option<::mcap::Compression>) -> Vec<u8> {
 }
 
 fn read_mcap(bytes: &[u8]) -> Result<Vec<Recording>, String> {
-    read_from_bytes(Format::Mcap, Path::new("t.mcap"), bytes, &ReadOptions::default())
-        .map_err(|e| e.to_string())
+    read_from_bytes(
+        Format::Mcap,
+        Path::new("t.mcap"),
+        bytes,
+        &ReadOptions::default(),
+    )
+    .map_err(|e| e.to_string())
 }
 
 #[test]
@@ -275,7 +282,10 @@ fn a_changed_digit_in_a_chunk_fails_its_crc() {
     // Compressed chunks are checked after decompression.
     let z = mcap_bytes(Some(::mcap::Compression::Zstd));
     read_mcap(&z).unwrap();
-    let chunk = z.iter().position(|&b| b == ::mcap::records::op::CHUNK).unwrap();
+    let chunk = z
+        .iter()
+        .position(|&b| b == ::mcap::records::op::CHUNK)
+        .unwrap();
     let mut bad = z.clone();
     bad[chunk + 200] ^= 0x10;
     assert!(read_mcap(&bad).is_err());
@@ -304,7 +314,12 @@ fn the_data_section_and_summary_crcs_are_checked() {
 #[test]
 fn scene_axes_must_be_orthonormal() {
     let (c, s) = (0.6f64, 0.8f64);
-    for ok in [[1.0, 0.0, 0.0, 1.0], [c, -s, s, c], [0.0, 1.0, 1.0, 0.0], [0.0, -1.0, -1.0, 0.0]] {
+    for ok in [
+        [1.0, 0.0, 0.0, 1.0],
+        [c, -s, s, c],
+        [0.0, 1.0, 1.0, 0.0],
+        [0.0, -1.0, -1.0, 0.0],
+    ] {
         check_axes(&ok).unwrap();
     }
     for bad in [
@@ -317,7 +332,11 @@ fn scene_axes_must_be_orthonormal() {
         assert!(check_axes(&bad).is_err(), "{bad:?}");
     }
     // Through the MCAP reader: the message is a malformed row, named by its offset.
-    for (axes, good) in [([c, -s, s, c], true), ([0.0; 4], false), ([1.0, 0.001, 0.0, 1.0], false)] {
+    for (axes, good) in [
+        ([c, -s, s, c], true),
+        ([0.0; 4], false),
+        ([1.0, 0.001, 0.0, 1.0], false),
+    ] {
         let mut recs = argoverse("1.csv");
         recs[0].tracks[0].axes = axes;
         let bytes = mcap::to_bytes(&recs).unwrap();
@@ -328,7 +347,10 @@ fn scene_axes_must_be_orthonormal() {
             }
             Err(e) => {
                 assert!(!good, "{e}");
-                assert!(e.contains("t.mcap: byte offset") && e.contains("axes"), "{e}");
+                assert!(
+                    e.contains("t.mcap: byte offset") && e.contains("axes"),
+                    "{e}"
+                );
             }
         }
     }
@@ -345,7 +367,12 @@ fn csv_log(offset: f64, step: f64) -> String {
     let mut s = "timestamp,id,x,y\n".to_string();
     for k in 0..60 {
         for id in 0..2 {
-            s += &format!("{},{id},{},{}\n", offset + k as f64 * step, k as f64, id * 4);
+            s += &format!(
+                "{},{id},{},{}\n",
+                offset + k as f64 * step,
+                k as f64,
+                id * 4
+            );
         }
     }
     s
@@ -369,15 +396,21 @@ fn implausible_time_units_are_refused_naming_the_column() {
     let (scenes, _) = build_scenes(&generic(&text, Some(TimeUnit::Nanos))[0], &opts).unwrap();
     assert!(!scenes.is_empty());
     // Seconds read as milliseconds: steps of 0.1 ms.
-    let e = build_scenes(&generic(&csv_log(0.0, 0.1), Some(TimeUnit::Millis))[0], &opts)
-        .unwrap_err()
-        .to_string();
+    let e = build_scenes(
+        &generic(&csv_log(0.0, 0.1), Some(TimeUnit::Millis))[0],
+        &opts,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("read as milliseconds"), "{e}");
     // A clock offset by 1e15 s: f64 cannot tell 0.1 s steps apart there.
     let e = build_scenes(&generic(&csv_log(1e15, 0.1), None)[0], &opts)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("resolves only") && e.contains("timestamp"), "{e}");
+    assert!(
+        e.contains("resolves only") && e.contains("timestamp"),
+        "{e}"
+    );
     // Epoch seconds and a plain 10 Hz log are fine.
     for offset in [0.0, 1.7e9] {
         build_scenes(&generic(&csv_log(offset, 0.1), None)[0], &opts).unwrap();
@@ -393,7 +426,11 @@ fn no_reader_opens_what_is_not_a_regular_file() {
         .status()
         .unwrap()
         .success());
-    std::fs::copy(fixtures().join("logs/argoverse1/1.csv"), dir.path().join("1.csv")).unwrap();
+    std::fs::copy(
+        fixtures().join("logs/argoverse1/1.csv"),
+        dir.path().join("1.csv"),
+    )
+    .unwrap();
     // Each of these would block on open, or read /dev/zero without end.
     let e = data::discover(dir.path(), None).unwrap_err().to_string();
     assert!(e.contains("2.csv: a FIFO, not a regular file"), "{e}");
@@ -406,7 +443,9 @@ fn no_reader_opens_what_is_not_a_regular_file() {
         .to_string();
     assert!(e.contains("a FIFO"), "{e}");
     for p in [Path::new("/dev/zero"), fifo.as_path()] {
-        let e = weights::load(p, &LoadOptions::default()).unwrap_err().to_string();
+        let e = weights::load(p, &LoadOptions::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("not a regular file"), "{e}");
         assert!(mtft_core::Batch::read(p).is_err());
         assert!(!mtft_core::sniff::is_safetensors(p) && !mtft_core::sniff::is_pth(p));

@@ -34,9 +34,15 @@ pub(crate) fn size_arg(name: &str, value: Option<&Bound<'_, PyAny>>) -> PyResult
     };
     if v.is_instance_of::<PyBool>() || !v.is_instance_of::<PyInt>() {
         let kind = v.get_type().name()?;
-        return Err(value_error(format!("{name} must be an integer, got {kind}")));
+        return Err(value_error(format!(
+            "{name} must be an integer, got {kind}"
+        )));
     }
-    match v.extract::<u64>().ok().and_then(|n| usize::try_from(n).ok()) {
+    match v
+        .extract::<u64>()
+        .ok()
+        .and_then(|n| usize::try_from(n).ok())
+    {
         Some(n) => Ok(Some(n)),
         None => Err(value_error(format!(
             "{name} {v} is out of range: expected a whole number from 0 to {}",

@@ -387,9 +387,7 @@ impl BuildOptions {
             ("future_len", self.future_len),
         ] {
             if v == 0 || v > MAX_LEN {
-                return Err(format!(
-                    "{name} {v} must be between 1 and {MAX_LEN} steps"
-                ));
+                return Err(format!("{name} {v} must be between 1 and {MAX_LEN} steps"));
             }
         }
         if self.stride == Some(0) {

@@ -35,8 +35,8 @@ use serde::{Deserialize, Serialize};
 
 use super::csvutil::check_coord;
 use crate::data::{
-    check_axes, read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions,
-    Recording, RecordingBuilder, IDENTITY, NO_LANE,
+    check_axes, read_bytes, stem, DataError, DataResult, Format, Location, ReadOptions, Recording,
+    RecordingBuilder, IDENTITY, NO_LANE,
 };
 
 pub const TOPIC: &str = "/mtft/tracks";
@@ -225,7 +225,9 @@ impl Walker<'_> {
                                     .find_map(|v| check_coord(v).err())
                                     .or_else(|| {
                                         let a = o.axes.as_ref()?;
-                                        check_axes(a).err().map(|e| format!("object `{}`: {e}", o.id))
+                                        check_axes(a)
+                                            .err()
+                                            .map(|e| format!("object `{}`: {e}", o.id))
                                     })
                             });
                             if let Some(m) = out_of_range {
