@@ -257,15 +257,19 @@ pub fn check(path: &Path) -> Result<(), String> {
             Ok(()) | Err(Stop::Unfollowed) => {}
         }
     }
-    let infos = match quietly(|| candle_core::pickle::read_pth_tensor_info(path, false, None)) {
-        Ok(Ok(infos)) => infos,
-        Ok(Err(_)) => return Ok(()),
-        Err(panic) => {
-            return Err(format!(
-                "a tensor's rebuild arguments are malformed ({panic})"
-            ))
+    // The tensors as weights::read_pth looks for them: at the top, or in a nested dict.
+    let mut infos = Vec::new();
+    for key in [None, Some("state_dict"), Some("model")] {
+        match quietly(|| candle_core::pickle::read_pth_tensor_info(path, false, key)) {
+            Ok(Ok(found)) => infos.extend(found),
+            Ok(Err(_)) => {}
+            Err(panic) => {
+                return Err(format!(
+                    "a tensor's rebuild arguments are malformed ({panic})"
+                ))
+            }
         }
-    };
+    }
     for info in infos {
         let l = &info.layout;
         // The bytes from the tensor's offset to its last element, as candle reads them.

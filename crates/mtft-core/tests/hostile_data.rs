@@ -243,6 +243,14 @@ fn a_pth_tensor_claiming_more_bytes_than_its_entry_is_refused_before_allocation(
         &data,
     ));
     assert!(e.contains("enc_l1.weight") && e.contains("16 bytes"), "{e}");
+    // The same under a `state_dict` key, where the loader also looks.
+    let inner = state_dict(&[1 << 30, 1 << 30], false);
+    let mut nested = b"\x80\x02}(".to_vec();
+    nested.extend(unicode("state_dict"));
+    nested.extend(&inner[2..inner.len() - 1]);
+    nested.extend(b"u.");
+    let e = load_error(&pth(dir.path(), &nested, &data));
+    assert!(e.contains("enc_l1.weight") && e.contains("16 bytes"), "{e}");
     // The same tensor at a size the entry holds reads (and fails later, as a wrong model).
     let e = load_error(&pth(dir.path(), &state_dict(&[2, 2], false), &data));
     assert!(e.contains("MultiScaleFus"), "{e}");
