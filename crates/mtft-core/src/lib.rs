@@ -40,6 +40,7 @@ mod mtft;
 pub mod output;
 pub mod rng;
 pub mod sniff;
+pub mod stream;
 pub mod train;
 pub mod weights;
 

@@ -119,9 +119,18 @@ impl Predictions {
                 }
                 What::Group(gi) => {
                     let (rec, t, lifetime, idx) = &groups[gi];
-                    let (body, scene) = self.prediction_frame(rec, *t, *lifetime, idx);
-                    write(&mut w, pred_channel, ns, &body)?;
-                    write(&mut w, pred_scene, ns, &scene)?;
+                    write(
+                        &mut w,
+                        pred_channel,
+                        ns,
+                        &self.prediction_message(rec, *t, idx),
+                    )?;
+                    write(
+                        &mut w,
+                        pred_scene,
+                        ns,
+                        &self.prediction_scene(*t, *lifetime, idx),
+                    )?;
                 }
             }
         }
@@ -129,14 +138,9 @@ impl Predictions {
         Ok(w.into_inner().into_inner())
     }
 
-    /// The `/mtft/predictions` message and the SceneUpdate of one prediction time.
-    fn prediction_frame(
-        &self,
-        rec: &str,
-        t: f64,
-        lifetime: f64,
-        idx: &[usize],
-    ) -> (String, String) {
+    /// The `/mtft/predictions` message ([`PREDICTION_SCHEMA_JSON`]) of the scenes `idx`
+    /// of recording `rec` at prediction time `t` (also what `mtft stream` prints).
+    pub fn prediction_message(&self, rec: &str, t: f64, idx: &[usize]) -> String {
         #[derive(Serialize)]
         struct Point {
             time: f64,
@@ -164,7 +168,6 @@ impl Predictions {
             targets: Vec<Target<'a>>,
         }
         let mut targets = Vec::with_capacity(idx.len());
-        let mut entities = Vec::with_capacity(idx.len());
         for &i in idx {
             let sc = &self.scenes[i];
             let timed = |pts: &[[f64; 2]]| -> Vec<Point> {
@@ -215,7 +218,21 @@ impl Predictions {
                     })
                     .collect(),
             });
+        }
+        let body = Frame {
+            timestamp: t,
+            recording: rec,
+            rate_hz: self.rate_hz,
+            targets,
+        };
+        serde_json::to_string(&body).unwrap_or_default()
+    }
 
+    /// The `/mtft/predictions/scene` SceneUpdate of the scenes `idx` at time `t`.
+    fn prediction_scene(&self, t: f64, lifetime: f64, idx: &[usize]) -> String {
+        let mut entities = Vec::with_capacity(idx.len());
+        for &i in idx {
+            let sc = &self.scenes[i];
             let observed: Vec<[f64; 2]> = sc.history.iter().flatten().copied().collect();
             let mut lines = Vec::new();
             if observed.len() >= 2 {
@@ -252,16 +269,7 @@ impl Predictions {
             };
             entities.push(ent.json(t, lifetime));
         }
-        let body = Frame {
-            timestamp: t,
-            recording: rec,
-            rate_hz: self.rate_hz,
-            targets,
-        };
-        (
-            serde_json::to_string(&body).unwrap_or_default(),
-            foxglove::scene_update(&entities),
-        )
+        foxglove::scene_update(&entities)
     }
 
     /// Scenes grouped by (recording, prediction time), in order of first appearance:

@@ -111,6 +111,92 @@ struct ObjectMsg {
     axes: Option<[f64; 4]>,
 }
 
+/// One `mtft.TrackFrame` message, parsed and checked ([`parse_frame`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrackFrame {
+    /// Seconds on the log's clock (finite).
+    pub timestamp: f64,
+    pub objects: Vec<TrackObject>,
+}
+
+/// One object of a [`TrackFrame`]; every coordinate is within the readers' range.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrackObject {
+    pub id: String,
+    /// Metres; `None` when not observed (`null`, or only one of the two given).
+    pub xy: Option<[f64; 2]>,
+    pub kind: Option<String>,
+    /// Length and width, metres, when both are given.
+    pub size: Option<[f64; 2]>,
+    pub lane: Option<i32>,
+    pub target: bool,
+    pub direction: Option<i8>,
+    /// Only finite axes are kept.
+    pub axes: Option<[f64; 4]>,
+}
+
+/// Why a message is not a usable `mtft.TrackFrame`.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameError {
+    /// Not JSON of the schema (serde's message).
+    Json(String),
+    /// The timestamp is NaN or infinite.
+    Timestamp,
+    /// A coordinate or size out of range (the message names the value).
+    Coordinate(String),
+}
+
+impl std::fmt::Display for FrameError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FrameError::Json(e) => write!(f, "not a valid {SCHEMA_NAME}: {e}"),
+            FrameError::Timestamp => f.write_str("the timestamp is not finite"),
+            FrameError::Coordinate(m) => f.write_str(m),
+        }
+    }
+}
+
+/// Parses one `mtft.TrackFrame` message (the body of an MCAP message, or one line of a
+/// JSON-lines stream) and checks its timestamp and coordinates.
+pub fn parse_frame(data: &[u8]) -> Result<TrackFrame, FrameError> {
+    let frame: FrameMsg =
+        serde_json::from_slice(data).map_err(|e| FrameError::Json(e.to_string()))?;
+    if !frame.timestamp.is_finite() {
+        return Err(FrameError::Timestamp);
+    }
+    let out_of_range = frame.objects.iter().find_map(|o| {
+        [o.x, o.y, o.length, o.width]
+            .into_iter()
+            .flatten()
+            .find_map(|v| check_coord(v).err())
+    });
+    if let Some(m) = out_of_range {
+        return Err(FrameError::Coordinate(m));
+    }
+    let objects = frame
+        .objects
+        .into_iter()
+        .map(|o| TrackObject {
+            id: match o.id {
+                Id::Text(s) => s,
+                Id::Int(v) => v.to_string(),
+                Id::UInt(v) => v.to_string(),
+            },
+            xy: o.x.zip(o.y).map(|(x, y)| [x, y]),
+            kind: o.kind,
+            size: o.length.zip(o.width).map(|(l, w)| [l, w]),
+            lane: o.lane.map(|l| l.clamp(-1_000_000, 1_000_000) as i32),
+            target: o.target.unwrap_or(false),
+            direction: o.direction,
+            axes: o.axes.filter(|a| a.iter().all(|v| v.is_finite())),
+        })
+        .collect();
+    Ok(TrackFrame {
+        timestamp: frame.timestamp,
+        objects,
+    })
+}
+
 /// What [`read_lenient`] got from a file: the recordings read before any damage, and the
 /// error where reading stopped.
 #[derive(Debug)]
@@ -192,82 +278,44 @@ impl Walker<'_> {
                     self.messages += 1;
                     let b = &mut state.builder;
                     b.stats.rows += 1;
-                    match serde_json::from_slice::<FrameMsg>(&data) {
-                        Ok(frame) => {
-                            b.stats.rows += frame.objects.len().saturating_sub(1) as u64;
-                            if !frame.timestamp.is_finite() {
-                                let e = DataError::new(
-                                    self.path,
-                                    at.clone(),
-                                    "message timestamp is not finite",
-                                );
-                                b.stats.skip(self.opts, e)?;
-                                return Ok(());
-                            }
-                            let out_of_range = frame.objects.iter().find_map(|o| {
-                                [o.x, o.y, o.length, o.width]
-                                    .into_iter()
-                                    .flatten()
-                                    .find_map(|v| check_coord(v).err())
-                            });
-                            if let Some(m) = out_of_range {
-                                let e = DataError::new(
-                                    self.path,
-                                    at.clone(),
-                                    format!("message {}: {m}", header.sequence),
-                                );
-                                b.stats.skip(self.opts, e)?;
-                                return Ok(());
-                            }
-                            for o in frame.objects {
-                                let id = match &o.id {
-                                    Id::Text(s) => s.clone(),
-                                    Id::Int(v) => v.to_string(),
-                                    Id::UInt(v) => v.to_string(),
-                                };
-                                let tr = b.track(
-                                    id.as_bytes(),
-                                    o.kind.as_deref().unwrap_or("").as_bytes(),
-                                );
-                                let info = &mut b.tracks[tr as usize];
-                                info.target |= o.target.unwrap_or(false);
-                                if let Some(d) = o.direction {
-                                    info.direction = d;
-                                }
-                                if let Some(a) = o.axes.filter(|a| a.iter().all(|v| v.is_finite()))
-                                {
-                                    info.axes = a;
-                                }
-                                if let (None, Some(l), Some(w)) = (info.size, o.length, o.width) {
-                                    info.size = Some([l, w]);
-                                }
-                                let lane = match o.lane {
-                                    Some(l) => {
-                                        b.has_lanes = true;
-                                        l.clamp(-1_000_000, 1_000_000) as i32
-                                    }
-                                    None => NO_LANE,
-                                };
-                                b.push(
-                                    tr,
-                                    frame.timestamp,
-                                    o.x.unwrap_or(f64::NAN),
-                                    o.y.unwrap_or(f64::NAN),
-                                    lane,
-                                );
-                            }
-                        }
+                    let frame = match parse_frame(&data) {
+                        Ok(frame) => frame,
                         Err(e) => {
-                            let err = DataError::new(
-                                self.path,
-                                at.clone(),
-                                format!(
+                            let message = match e {
+                                FrameError::Json(e) => format!(
                                     "message {} is not a valid {SCHEMA_NAME}: {e}",
                                     header.sequence
                                 ),
-                            );
-                            b.stats.skip(self.opts, err)?;
+                                FrameError::Timestamp => "message timestamp is not finite".into(),
+                                FrameError::Coordinate(m) => {
+                                    format!("message {}: {m}", header.sequence)
+                                }
+                            };
+                            b.stats
+                                .skip(self.opts, DataError::new(self.path, at.clone(), message))?;
+                            return Ok(());
                         }
+                    };
+                    b.stats.rows += frame.objects.len().saturating_sub(1) as u64;
+                    for o in frame.objects {
+                        let tr =
+                            b.track(o.id.as_bytes(), o.kind.as_deref().unwrap_or("").as_bytes());
+                        let info = &mut b.tracks[tr as usize];
+                        info.target |= o.target;
+                        if let Some(d) = o.direction {
+                            info.direction = d;
+                        }
+                        if let Some(a) = o.axes {
+                            info.axes = a;
+                        }
+                        if info.size.is_none() {
+                            info.size = o.size;
+                        }
+                        if o.lane.is_some() {
+                            b.has_lanes = true;
+                        }
+                        let [x, y] = o.xy.unwrap_or([f64::NAN; 2]);
+                        b.push(tr, frame.timestamp, x, y, o.lane.unwrap_or(NO_LANE));
                     }
                 }
                 Some(None) => self.ignored += 1,
@@ -598,53 +646,60 @@ pub fn to_bytes_with(
     let schema = w.add_schema(SCHEMA_NAME, "jsonschema", SCHEMA_JSON.as_bytes())?;
     for rec in recordings {
         let channel = w.add_channel(schema, TOPIC, "json", &channel_metadata(rec))?;
-        let order = super::generic::frame_order(rec);
-        let mut seq = 0u32;
-        let mut i = 0;
-        while i < order.len() {
-            let (ti, si) = order[i];
-            let t = rec.tracks[ti].t[si];
-            let mut objects = Vec::new();
-            while i < order.len() && rec.tracks[order[i].0].t[order[i].1] == t {
-                let (ti, si) = order[i];
-                let tr = &rec.tracks[ti];
-                objects.push(ObjectMsg {
-                    id: Id::Text(tr.id.clone()),
-                    x: Some(tr.x[si]),
-                    y: Some(tr.y[si]),
-                    kind: (!tr.kind.is_empty()).then(|| tr.kind.clone()),
-                    length: tr.size.map(|s| s[0]),
-                    width: tr.size.map(|s| s[1]),
-                    lane: tr
-                        .lane
-                        .get(si)
-                        .copied()
-                        .filter(|&l| l != NO_LANE)
-                        .map(i64::from),
-                    target: tr.target.then_some(true),
-                    direction: (tr.direction != 0).then_some(tr.direction),
-                    axes: (tr.axes != IDENTITY).then_some(tr.axes),
-                });
-                i += 1;
-            }
-            let data = serde_json::to_vec(&FrameMsg {
-                timestamp: t,
-                objects,
-            })
-            .map_err(|e| ::mcap::McapError::Io(std::io::Error::other(e)))?;
+        for (seq, (t, data)) in frame_messages(rec).enumerate() {
             let ns = (t * 1e9).clamp(0.0, u64::MAX as f64) as u64;
             w.write_to_known_channel(
                 &::mcap::records::MessageHeader {
                     channel_id: channel,
-                    sequence: seq,
+                    sequence: seq as u32,
                     log_time: ns,
                     publish_time: ns,
                 },
-                &data,
+                data.as_bytes(),
             )?;
-            seq = seq.wrapping_add(1);
         }
     }
     w.finish()?;
     Ok(w.into_inner().into_inner())
+}
+
+/// The `mtft.TrackFrame` messages of a recording, one per distinct timestamp in time
+/// order, as JSON: what [`write`] stores and `mtft convert LOG out.jsonl` prints.
+pub fn frame_messages(rec: &Recording) -> impl Iterator<Item = (f64, String)> + '_ {
+    let order = super::generic::frame_order(rec);
+    let mut i = 0;
+    std::iter::from_fn(move || {
+        let &(ti, si) = order.get(i)?;
+        let t = rec.tracks[ti].t[si];
+        let mut objects = Vec::new();
+        while i < order.len() && rec.tracks[order[i].0].t[order[i].1] == t {
+            let (ti, si) = order[i];
+            let tr = &rec.tracks[ti];
+            objects.push(ObjectMsg {
+                id: Id::Text(tr.id.clone()),
+                x: Some(tr.x[si]),
+                y: Some(tr.y[si]),
+                kind: (!tr.kind.is_empty()).then(|| tr.kind.clone()),
+                length: tr.size.map(|s| s[0]),
+                width: tr.size.map(|s| s[1]),
+                lane: tr
+                    .lane
+                    .get(si)
+                    .copied()
+                    .filter(|&l| l != NO_LANE)
+                    .map(i64::from),
+                target: tr.target.then_some(true),
+                direction: (tr.direction != 0).then_some(tr.direction),
+                axes: (tr.axes != IDENTITY).then_some(tr.axes),
+            });
+            i += 1;
+        }
+        // Plain data: serialisation cannot fail.
+        let json = serde_json::to_string(&FrameMsg {
+            timestamp: t,
+            objects,
+        })
+        .unwrap_or_default();
+        Some((t, json))
+    })
 }
