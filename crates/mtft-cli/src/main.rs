@@ -30,6 +30,7 @@ enum Command {
     Train(cmd::train::Args),
     Prepare(cmd::prepare::Args),
     Convert(cmd::convert::Args),
+    Stream(cmd::stream::Args),
 }
 
 fn main() -> ExitCode {
@@ -41,7 +42,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     // Bulk inference holds few, long-lived buffers; training's candle graph frees and
     // allocates large tensors at every op, so it keeps mimalloc's delay.
-    if matches!(cli.command, Command::Predict(_) | Command::Eval(_)) {
+    if matches!(
+        cli.command,
+        Command::Predict(_) | Command::Eval(_) | Command::Stream(_)
+    ) {
         alloc::release_freed_memory_promptly();
     }
     if matches!(cli.command, Command::Train(_)) {
@@ -56,6 +60,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cmd::train::run(a),
         Command::Prepare(a) => cmd::prepare::run(a),
         Command::Convert(a) => cmd::convert::run(a),
+        Command::Stream(a) => cmd::stream::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,4 +1,5 @@
-//! `mtft convert`: between track-log formats (any readable log to MCAP or generic CSV).
+//! `mtft convert`: between track-log formats (any readable log to MCAP or generic CSV),
+//! or to the JSON-lines stream of `mtft.TrackFrame` messages that `mtft stream` reads.
 
 use std::path::PathBuf;
 
@@ -10,15 +11,18 @@ use mtft_core::data::{self, Format, ReadOptions};
 use super::inputs;
 use super::prepare::CsvArgs;
 
-/// Convert a track log to our MCAP track schema or to a generic CSV
-/// (`timestamp,track_id,object_type,x,y,...`, seconds and metres).
+/// Convert a track log to our MCAP track schema, to a generic CSV
+/// (`timestamp,track_id,object_type,x,y,...`, seconds and metres), or to JSON lines
+/// (.jsonl, or `-` for stdout): one `mtft.TrackFrame` message per frame, in time order,
+/// the input of `mtft stream` (`mtft convert log.csv - | mtft stream`).
 #[derive(Debug, clap::Args)]
 #[command(after_help = super::inputs::EXIT_CODES)]
 pub struct Args {
     /// The log to read (any format `mtft prepare` reads).
     #[arg(value_name = "INPUT")]
     pub input: PathBuf,
-    /// The file to write; its extension (.mcap or .csv) picks the format unless --to is given.
+    /// The file to write; its extension (.mcap, .csv or .jsonl) picks the format unless
+    /// --to is given; `-` writes JSON lines to stdout.
     #[arg(value_name = "OUTPUT")]
     pub output: PathBuf,
     /// Force the reader: csv, highd, ngsim, argoverse, interaction or mcap.
@@ -37,8 +41,20 @@ pub struct Args {
     pub csv: CsvArgs,
 }
 
+/// Where the frames go as JSON lines, if they do: `-` or a `.jsonl` output without --to.
+fn json_lines(args: &Args) -> bool {
+    args.to.is_none()
+        && (args.output.as_os_str() == "-"
+            || args
+                .output
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("jsonl")))
+}
+
 pub fn run(args: Args) -> Result<()> {
+    let jsonl = json_lines(&args);
     let to = match args.to {
+        None if jsonl => Format::Mcap,
         Some(f) => f,
         None => match args
             .output
@@ -51,7 +67,7 @@ pub fn run(args: Args) -> Result<()> {
             Some("csv") => Format::Csv,
             _ => {
                 return Err(inputs::usage(anyhow::anyhow!(
-                "{}: cannot tell the output format from the extension: give --to mcap or --to csv",
+                "{}: cannot tell the output format from the extension (.mcap, .csv, .jsonl): give --to mcap or --to csv",
                 args.output.display()
             )))
             }
@@ -78,6 +94,7 @@ pub fn run(args: Args) -> Result<()> {
     let input = &inputs[0];
     let (recordings, warning) = data::read_input_lenient(input, &opts)?;
     match to {
+        _ if jsonl => write_json_lines(&recordings, &args.output)?,
         Format::Mcap => data::readers::mcap::write(&recordings, &args.output)?,
         _ => data::readers::generic::write(&recordings, &args.output)?,
     }
@@ -97,7 +114,7 @@ pub fn run(args: Args) -> Result<()> {
             input.path.display(),
             input.format,
             args.output.display(),
-            to,
+            if jsonl { "json lines".to_string() } else { to.to_string() },
             recordings.len(),
             tracks,
             samples,
@@ -110,4 +127,33 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The frames of every recording as JSON lines, to stdout (`-`) or a file written whole.
+fn write_json_lines(recordings: &[data::Recording], out: &std::path::Path) -> Result<()> {
+    if recordings.len() > 1 {
+        bail!(
+            "the input holds {} recordings; a stream of frames holds one (convert to .mcap instead)",
+            recordings.len()
+        );
+    }
+    let lines = recordings
+        .iter()
+        .flat_map(data::readers::mcap::frame_messages);
+    if out.as_os_str() == "-" {
+        // Written as it is made: a reader downstream starts on the first frame.
+        let mut stdout = std::io::BufWriter::new(std::io::stdout().lock());
+        for (_, line) in lines {
+            stdout.write_all(line.as_bytes())?;
+            stdout.write_all(b"\n")?;
+        }
+        stdout.flush()?;
+        return Ok(());
+    }
+    let mut bytes = Vec::new();
+    for (_, line) in lines {
+        bytes.extend_from_slice(line.as_bytes());
+        bytes.push(b'\n');
+    }
+    inputs::write_output(out, &bytes)
 }

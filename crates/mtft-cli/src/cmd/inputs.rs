@@ -72,6 +72,21 @@ pub struct SceneArgs {
     /// (default: all for `mtft predict`, auto for `mtft eval`).
     #[arg(long, value_name = "RULE")]
     pub targets: Option<TargetRule>,
+    #[command(flatten)]
+    pub rules: SceneRules,
+    /// Grid steps between prediction times (default: one second's worth).
+    #[arg(long, value_name = "STEPS")]
+    pub stride: Option<usize>,
+    /// Skip and count malformed rows (and read a damaged MCAP up to the damage).
+    #[arg(long)]
+    pub skip_bad_rows: bool,
+    #[command(flatten)]
+    pub csv: CsvArgs,
+}
+
+/// How a scene is built around a target at a prediction time (shared with `mtft stream`).
+#[derive(Debug, clap::Args)]
+pub struct SceneRules {
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
     #[arg(long, value_name = "RULE", default_value = "auto")]
     pub neighbours: NeighbourRule,
@@ -87,9 +102,6 @@ pub struct SceneArgs {
     /// Lane width used by the lanes rule when the log has no lane ids, metres.
     #[arg(long, value_name = "M", default_value_t = 3.7)]
     pub lane_width: f64,
-    /// Grid steps between prediction times (default: one second's worth).
-    #[arg(long, value_name = "STEPS")]
-    pub stride: Option<usize>,
     /// Observed history steps a target needs in its window (default: all L when the
     /// future is required, 1 for a forecast).
     #[arg(long, value_name = "N")]
@@ -100,11 +112,31 @@ pub struct SceneArgs {
     /// Resampling: the longest gap (s) between samples that is interpolated over.
     #[arg(long, value_name = "SECONDS")]
     pub max_gap: Option<f64>,
-    /// Skip and count malformed rows (and read a damaged MCAP up to the damage).
-    #[arg(long)]
-    pub skip_bad_rows: bool,
-    #[command(flatten)]
-    pub csv: CsvArgs,
+}
+
+impl SceneRules {
+    /// The builder's options of these flags (targets: the builder's default).
+    pub fn build_options(
+        &self,
+        preset: Preset,
+        history_len: usize,
+        future_len: usize,
+    ) -> Result<BuildOptions> {
+        let mut b = BuildOptions::new(preset);
+        b.history_len = history_len;
+        b.future_len = future_len;
+        b.neighbours = self.neighbours;
+        b.max_neighbours = self.max_neighbours;
+        b.radius = self.radius;
+        b.longitudinal_range = self.longitudinal_range;
+        b.lane_width = self.lane_width;
+        b.min_history = self.min_history;
+        b.tolerance = self.tolerance;
+        b.max_gap = self.max_gap;
+        b.validate()
+            .map_err(|e| Exit::usage(format!("invalid scene options: {e}")))?;
+        Ok(b)
+    }
 }
 
 impl SceneArgs {
@@ -123,21 +155,9 @@ impl SceneArgs {
         future_len: usize,
         targets: TargetRule,
     ) -> Result<BuildOptions> {
-        let mut b = BuildOptions::new(preset);
-        b.history_len = history_len;
-        b.future_len = future_len;
+        let mut b = self.rules.build_options(preset, history_len, future_len)?;
         b.targets = self.targets.clone().unwrap_or(targets);
-        b.neighbours = self.neighbours;
-        b.max_neighbours = self.max_neighbours;
-        b.radius = self.radius;
-        b.longitudinal_range = self.longitudinal_range;
-        b.lane_width = self.lane_width;
         b.stride = self.stride;
-        b.min_history = self.min_history;
-        b.tolerance = self.tolerance;
-        b.max_gap = self.max_gap;
-        b.validate()
-            .map_err(|e| Exit::usage(format!("invalid scene options: {e}")))?;
         Ok(b)
     }
 }

@@ -6,6 +6,7 @@ pub mod inputs;
 pub mod plot;
 pub mod predict;
 pub mod prepare;
+pub mod stream;
 pub mod train;
 
 use std::path::PathBuf;
