@@ -118,6 +118,7 @@ fn stream_matches_predict(log: &Path, column: usize, scale: f64, frames: &[usize
     let log_text = std::fs::read_to_string(log).unwrap();
     let ext = log.extension().unwrap().to_str().unwrap();
     let mut compared = 0;
+    let mut worst = 0f64;
     for &k in frames.iter().filter(|&&k| k < n_frames) {
         let frame = &out[k];
         let t = frame["timestamp"].as_f64().unwrap();
@@ -156,6 +157,7 @@ fn stream_matches_predict(log: &Path, column: usize, scale: f64, frames: &[usize
             assert_eq!(g.len(), w.len());
             for (s, (a, b)) in g.iter().zip(w).enumerate() {
                 let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+                worst = worst.max(d);
                 assert!(
                     d <= 1e-5,
                     "{}: frame {k} ({t} s), target {id}, step {}: stream {a:?}, predict {b:?} ({d:e} m apart)",
@@ -167,6 +169,10 @@ fn stream_matches_predict(log: &Path, column: usize, scale: f64, frames: &[usize
         }
     }
     assert!(compared > 0, "{}: nothing compared", log.display());
+    eprintln!(
+        "{}: {compared} targets compared, largest difference {worst:e} m",
+        log.display()
+    );
 }
 
 /// Early frames (a short history), the middle, and the end.
@@ -254,7 +260,10 @@ fn bad_lines_are_named_and_skipped_or_end_a_strict_run() {
             "{l}"
         );
     }
-    let o = stream(&["-m", "cv", "--strict"], input.as_bytes());
+    let o = stream(
+        &["-m", "cv", "--strict", "--backlog", "all"],
+        input.as_bytes(),
+    );
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("line 4:"), "{err}");

@@ -11,11 +11,13 @@
 //! builds the scenes of `mtft predict --at t` ([`crate::data::scene::build_scenes`]:
 //! same resampling, targets, neighbours and frames; targets `all`, or the ids asked for,
 //! with at least `min_history` observed steps in the window). The numbers are therefore
-//! those of `mtft predict --at t` on the log up to that frame. One difference can remain
-//! on logs whose sampling is irregular: the frame period behind the resampling tolerance
-//! and the longest interpolated gap is the median interval of the kept samples, where a
-//! whole log gives the median of all of its samples (set it with
-//! [`StreamOptions::frame_period`] to pin it).
+//! those of `mtft predict --at t` on the log up to that frame. That includes the frame
+//! period behind the resampling tolerance and the longest interpolated gap: a log's is
+//! the median interval between consecutive samples of its tracks, so the forecaster
+//! counts every interval it has seen (a count per distinct value, at most
+//! [`MAX_INTERVALS`] values; beyond that a new value counts as its nearest neighbour).
+//! What it cannot count is the interval across a track's absence longer than a window,
+//! since the track is forgotten; [`StreamOptions::frame_period`] pins the period instead.
 //!
 //! Frames are checked before anything is kept ([`Forecaster::update`]): a frame not newer
 //! than the last one, an id twice in one frame, or a non-finite or out-of-range position
@@ -37,7 +39,8 @@ pub struct StreamOptions {
     /// The scene builder's options (preset, L, T, neighbour rule, `min_history`,
     /// resampling overrides); targets, future and prediction times are the stream's own.
     pub build: BuildOptions,
-    /// The log's frame period in seconds; `None`: the median interval of the kept samples.
+    /// The log's frame period in seconds; `None`: the median interval between consecutive
+    /// samples of a track, over every sample seen (as a log's).
     pub frame_period: Option<f64>,
     /// Name of the recording in the predictions (`mtft.PredictionFrame.recording`).
     pub recording: String,
@@ -88,6 +91,54 @@ impl std::fmt::Display for FrameError {
 }
 
 impl std::error::Error for FrameError {}
+
+/// Distinct sample intervals counted for the frame period (module doc).
+pub const MAX_INTERVALS: usize = 1 << 16;
+
+/// Counts of the intervals between consecutive samples of a track, for their median.
+#[derive(Clone, Debug, Default)]
+struct Intervals {
+    /// Bits of a positive f64 (ordered as the values) -> count.
+    counts: BTreeMap<u64, u64>,
+    total: u64,
+}
+
+impl Intervals {
+    fn add(&mut self, d: f64) {
+        let mut key = d.to_bits();
+        if self.counts.len() >= MAX_INTERVALS && !self.counts.contains_key(&key) {
+            let below = self.counts.range(..key).next_back().map(|(&k, _)| k);
+            let above = self.counts.range(key..).next().map(|(&k, _)| k);
+            let dist = |k: u64| (f64::from_bits(k) - d).abs();
+            key = match (below, above) {
+                (Some(b), Some(a)) => {
+                    if dist(b) <= dist(a) {
+                        b
+                    } else {
+                        a
+                    }
+                }
+                (Some(k), None) | (None, Some(k)) => k,
+                (None, None) => key,
+            };
+        }
+        *self.counts.entry(key).or_insert(0) += 1;
+        self.total += 1;
+    }
+
+    /// The element at index `total / 2` in sorted order, as the readers' median.
+    fn median(&self) -> Option<f64> {
+        let mid = self.total / 2;
+        let mut seen = 0;
+        for (&k, &c) in &self.counts {
+            seen += c;
+            if seen > mid {
+                return Some(f64::from_bits(k));
+            }
+        }
+        None
+    }
+}
 
 #[derive(Clone, Copy, Debug)]
 struct Sample {
@@ -143,6 +194,7 @@ pub struct Forecaster {
     next_serial: u64,
     latest: Option<f64>,
     capacity: usize,
+    intervals: Intervals,
     stats: StreamStats,
 }
 
@@ -189,6 +241,7 @@ impl Forecaster {
             next_serial: 0,
             latest: None,
             capacity,
+            intervals: Intervals::default(),
             stats: StreamStats::default(),
         })
     }
@@ -334,6 +387,11 @@ impl Forecaster {
                 tr.size = o.size;
             }
             if let Some([x, y]) = o.xy {
+                if let Some(prev) = tr.samples.back() {
+                    if time - prev.t > SAME_TIME {
+                        self.intervals.add(time - prev.t);
+                    }
+                }
                 if tr.samples.len() == self.capacity {
                     tr.samples.pop_front();
                     self.stats.overflowed_samples += 1;
@@ -399,7 +457,7 @@ impl Forecaster {
             format: Format::Mcap,
             tracks,
             prediction_time: None,
-            frame_period: self.opts.frame_period,
+            frame_period: self.opts.frame_period.or_else(|| self.intervals.median()),
             stats: Default::default(),
         }
     }

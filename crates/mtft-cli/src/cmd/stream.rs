@@ -74,7 +74,8 @@ pub struct Args {
     /// Forecast only these track ids (comma-separated; default: every track).
     #[arg(long, value_name = "IDS", value_delimiter = ',')]
     pub ids: Vec<String>,
-    /// The log's frame period, seconds (default: the median interval of the kept samples).
+    /// The log's frame period, seconds (default: the median interval between a track's
+    /// consecutive samples, over the whole stream, as for a log).
     #[arg(long, value_name = "SECONDS")]
     pub frame_period: Option<f64>,
     /// Recording name written in the predictions.
