@@ -9,6 +9,7 @@
 //! | [`batch`] | `batch` | `mtft.read_batch`, `mtft.write_batch` |
 //! | [`data`] | `data` (readers, scene builder) | `mtft.prepare` |
 //! | [`metrics`] | `metrics` | `mtft.metrics` |
+//! | [`stream`] | `stream` | `mtft.Forecaster` (`update`, `forecast`) |
 //! | [`error`] | `error`, `data::error` | every core error becomes a built-in Python exception |
 //! | [`convert`] | | numpy arrays in (checked, converted to float32 C order) and out |
 //!
@@ -26,6 +27,7 @@ mod data;
 mod error;
 mod metrics;
 mod model;
+mod stream;
 
 /// mimalloc keeps freed memory for reuse: with the system allocator every large tensor
 /// of a forward pass came from fresh pages, and their page faults cost about a sixth of
@@ -37,6 +39,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 fn _mtft(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", mtft_core::VERSION)?;
     m.add_class::<model::Model>()?;
+    m.add_class::<stream::Forecaster>()?;
     m.add_function(wrap_pyfunction!(batch::read_batch, m)?)?;
     m.add_function(wrap_pyfunction!(batch::write_batch, m)?)?;
     m.add_function(wrap_pyfunction!(data::prepare, m)?)?;

@@ -39,6 +39,11 @@ fn parse_variant(variant: Option<&str>) -> PyResult<Option<Variant>> {
 }
 
 impl Model {
+    /// The loaded weights (a `Forecaster` keeps its own copy).
+    pub(crate) fn mtft(&self) -> &Mtft {
+        &self.inner
+    }
+
     fn open(py: Python<'_>, path: &Path, options: LoadOptions) -> PyResult<Self> {
         let inner = py.detach(|| Mtft::load(path, &options)).map_err(to_py)?;
         Ok(Model {
@@ -92,7 +97,7 @@ impl Model {
     /// Raises ``FileNotFoundError`` saying which weights are needed and how to make them
     /// (``mtft train``, ``mtft import``) when there are none.
     #[staticmethod]
-    fn default(py: Python<'_>, preset: &str) -> PyResult<Self> {
+    pub(crate) fn default(py: Python<'_>, preset: &str) -> PyResult<Self> {
         let preset = preset.parse::<Preset>().map_err(to_py)?;
         let file = default_weights::file_name(preset);
         // The core's folders, then the weights shipped inside the package.

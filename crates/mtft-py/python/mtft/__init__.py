@@ -17,6 +17,10 @@ Example::
     f = mtft.forecast("tracks.mcap", at="end")           # every vehicle, at the log's end
     print(f["target_ids"], f["prediction"][0])           # [B, T, 2] in the log's frame
 
+    live = mtft.Forecaster(preset="argoverse")           # frame by frame, as they come
+    live.update(12.3, ["7", "9"], [[1.5, -2.0], [8.0, 3.1]])
+    ids, pred, times = live.forecast()                   # [N, T, 2] at the latest frame
+
 Arrays follow the batch format: ``history`` ``[N, L, 2]`` float32 metres (relative to
 each scene's target), ``observed`` ``[N, L]`` 0/1, ``scene_sizes`` ``[B]`` (rows per
 scene, target first), ``future`` and predictions ``[B, T, 2]``.
@@ -28,6 +32,7 @@ Messages are those the ``mtft`` command prints.
 """
 
 from ._mtft import (
+    Forecaster as Forecaster,
     Model as Model,
     __version__ as __version__,
     metrics as metrics,
@@ -37,4 +42,4 @@ from ._mtft import (
 )
 from .forecast import forecast as forecast
 
-__all__ = ["Model", "forecast", "metrics", "prepare", "read_batch", "write_batch", "__version__"]
+__all__ = ["Forecaster", "Model", "forecast", "metrics", "prepare", "read_batch", "write_batch", "__version__"]

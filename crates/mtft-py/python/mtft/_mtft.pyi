@@ -2,12 +2,12 @@
 
 import os
 import pathlib
-from typing import Dict, List, Literal, Mapping, Optional, Sequence, TypedDict, Union, final
+from typing import Dict, List, Literal, Mapping, Optional, Sequence, Tuple, TypedDict, Union, final
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Model", "__version__", "metrics", "prepare", "read_batch", "write_batch"]
+__all__ = ["Forecaster", "Model", "__version__", "metrics", "prepare", "read_batch", "write_batch"]
 __version__: str
 
 # Names for annotations only (not at runtime; use them under `if TYPE_CHECKING:`).
@@ -153,6 +153,34 @@ class Model:
     def config(self) -> Dict[str, Union[str, int, float]]:
         """The whole config (``preset``, ``variant``, ``history_len``, ``future_len``,
         ``hidden``, ``heads``, ``dropout``, ``align_heading``)."""
+
+@final
+class Forecaster:
+    """Live forecasting, a frame at a time: the forecasts of ``mtft predict --at T`` on
+    the log up to the latest frame, from each track's last history window."""
+
+    def __new__(
+        cls,
+        model: Union[Model, _PathLike, None] = None,
+        *,
+        preset: Optional[_Preset] = None,
+        min_history: int = 1,
+    ) -> "Forecaster": ...
+    def update(self, time: float, ids: Sequence[Union[str, int]], xy: _ArrayLike) -> None:
+        """Adds one frame: ``ids`` (N) and ``xy`` ``[N, 2]`` metres at ``time`` seconds.
+        ``ValueError`` (nothing kept) for a frame not newer than the last, an id twice,
+        a NaN or out-of-range position, or mismatched shapes."""
+    def forecast(
+        self, ids: Optional[Sequence[Union[str, int]]] = None
+    ) -> Tuple[List[str], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """``(ids, prediction [N, T, 2], times [T])`` at the latest frame, log frame,
+        metres and seconds. Releases the GIL."""
+    @property
+    def num_tracks(self) -> int:
+        """Tracks kept now."""
+    @property
+    def time(self) -> Optional[float]:
+        """Time of the latest frame."""
 
 def read_batch(path: _PathLike) -> _Batch:
     """Reads a batch file (``OSError`` if unreadable, ``ValueError`` if invalid)."""
