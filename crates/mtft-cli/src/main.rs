@@ -35,6 +35,7 @@ enum Command {
     Train(cmd::train::Args),
     Prepare(cmd::prepare::Args),
     Convert(cmd::convert::Args),
+    Stream(cmd::stream::Args),
 }
 
 fn main() -> ExitCode {
@@ -47,7 +48,10 @@ fn main() -> ExitCode {
     remove_temporaries_on_signals();
     // Bulk inference holds few, long-lived buffers; training's candle graph frees and
     // allocates large tensors at every op, so it keeps mimalloc's delay.
-    if matches!(cli.command, Command::Predict(_) | Command::Eval(_)) {
+    if matches!(
+        cli.command,
+        Command::Predict(_) | Command::Eval(_) | Command::Stream(_)
+    ) {
         alloc::release_freed_memory_promptly();
     }
     if matches!(cli.command, Command::Train(_)) {
@@ -62,6 +66,7 @@ fn main() -> ExitCode {
         Command::Train(a) => cmd::train::run(a),
         Command::Prepare(a) => cmd::prepare::run(a),
         Command::Convert(a) => cmd::convert::run(a),
+        Command::Stream(a) => cmd::stream::run(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -42,6 +42,7 @@ pub mod output;
 mod pth_guard;
 pub mod rng;
 pub mod sniff;
+pub mod stream;
 pub mod tempfiles;
 pub mod train;
 pub mod weights;
