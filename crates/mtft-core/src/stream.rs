@@ -458,6 +458,7 @@ impl Forecaster {
             tracks,
             prediction_time: None,
             frame_period: self.opts.frame_period.or_else(|| self.intervals.median()),
+            time_source: None,
             stats: Default::default(),
         }
     }
