@@ -164,6 +164,12 @@ fn devices_and_fifos_are_refused_by_name_instead_of_read_forever() {
     let (code, err) = mtft(&["predict", "-i", "/dev/zero", "-m", "cv", "-o", s(&o)]);
     assert_eq!(code, 1, "{err}");
     assert!(!o.exists());
+    // mtft plot reads its JSON the same way.
+    let svg = out.join("p.svg");
+    let (code, err) = mtft(&["plot", s(&fifo), "-o", s(&svg)]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("2.csv") && err.contains("a FIFO, not a regular file"), "{err}");
+    assert!(!svg.exists());
 }
 
 /// The Argoverse fixture as MCAP in uncompressed chunks, `axes` set on its first track.

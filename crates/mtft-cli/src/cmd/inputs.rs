@@ -160,6 +160,9 @@ impl SceneArgs {
         let mut b = self.rules.build_options(preset, history_len, future_len)?;
         b.targets = self.targets.clone().unwrap_or(targets);
         b.stride = self.stride;
+        // Again with the stride, which the shared rules leave out.
+        b.validate()
+            .map_err(|e| Exit::usage(format!("invalid scene options: {e}")))?;
         Ok(b)
     }
 }

@@ -43,8 +43,11 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<()> {
     inputs::check_outputs(&[&args.input], &[("--output", &args.output)])?;
-    let text = std::fs::read_to_string(&args.input)
+    // A regular file only, read up to its size (a FIFO or a device would block or not end).
+    let bytes = mtft_core::files::read_regular(&args.input)
         .with_context(|| format!("reading {}", args.input.display()))?;
+    let text = String::from_utf8(bytes)
+        .with_context(|| format!("reading {}: not UTF-8 text", args.input.display()))?;
     let predictions = Predictions::from_json(&text)
         .with_context(|| format!("reading {}", args.input.display()))?;
     let opts = PlotOptions {
