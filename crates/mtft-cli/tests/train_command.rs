@@ -446,7 +446,7 @@ fn trains_on_incomplete_futures_with_a_physics_prior() {
         "predict", "-i", &all, "-w", &skip, "-o", &csv, "-q",
     ]));
     assert!(std::fs::read_to_string(&csv).unwrap().lines().count() > 30);
-    // eval needs the whole truth.
-    let o = mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]);
-    assert_ne!(o.status.code(), Some(0));
+    // eval scores the known steps and says how many targets each horizon scored.
+    let o = ok(mtft(&["eval", "-i", &all, "-w", &d("m.safetensors")]));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("\nScored: targets whose truth is known"));
 }
