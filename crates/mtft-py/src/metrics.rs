@@ -15,7 +15,8 @@ use crate::error::{to_py, value_error};
 /// T = 30); each must be a whole number of steps. Returns a dict::
 ///
 ///     {"samples": B, "rate_hz": ..., "future_len": T, "miss_threshold_m": 2.0,
-///      "overall": {"paper_rmse", "per_step_rmse", "ade", "fde", "miss_rate"},
+///      "overall": {"paper_rmse", "per_step_rmse", "ade", "fde", "miss_rate", "samples",
+///                  "known_steps"},
 ///      "horizons": [{"seconds": 1.0, "steps": 5, "metrics": {...}}, ...]}
 ///
 /// ``paper_rmse`` is the paper's RMSE (cumulative over steps 1..k, per coordinate);

@@ -82,6 +82,10 @@ class _HorizonMetrics(TypedDict):
     ade: float
     fde: float
     miss_rate: float
+    samples: int
+    """Samples scored: those whose truth is known at the horizon's last step."""
+    known_steps: int
+    """Their known steps within the horizon (ADE and the paper RMSE are over these)."""
 
 class _HorizonReportBase(TypedDict):
     seconds: float
