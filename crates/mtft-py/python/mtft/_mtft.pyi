@@ -215,7 +215,7 @@ def prepare(
     format: Optional[Literal["csv", "highd", "ngsim", "argoverse", "interaction", "mcap"]] = None,
     targets: Union[str, Sequence[str], None] = None,
     neighbours: Literal["auto", "lanes", "radius"] = "auto",
-    max_neighbours: int = 12,
+    max_neighbours: Optional[int] = None,
     radius: float = 30.0,
     longitudinal_range: float = 27.432,
     lane_width: float = 3.7,
