@@ -287,26 +287,33 @@ fn mcap_output_opens_in_python_with_one_scene_update_per_prediction_time() {
 import json, sys
 try:
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 except ImportError:
-    sys.exit("the Python `mcap` package is missing: pip install -r requirements-dev.txt")
+    sys.exit("the Python `mcap` and `mcap-protobuf-support` packages are missing: pip install -r requirements-dev.txt")
 counts, times, prev = {}, [], 0
 with open(sys.argv[1], "rb") as f:
     reader = make_reader(f)
+    factory = DecoderFactory()
     for schema, channel, message in reader.iter_messages():
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
         assert message.log_time >= prev, "messages in time order"
         prev = message.log_time
-        body = json.loads(message.data)
+        if channel.topic.endswith("/scene"):
+            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "protobuf"
+            assert channel.message_encoding == "protobuf"
+            # Decoded with the protobuf descriptor the file carries (the SDK's).
+            decoded = factory.decoder_for(channel.message_encoding, schema)(message.data)
+            assert type(decoded).DESCRIPTOR.full_name == "foxglove.SceneUpdate"
         if channel.topic == "/mtft/predictions/scene":
-            assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "jsonschema"
-            assert channel.message_encoding == "json"
-            json.loads(schema.data)
             times.append(message.log_time)
-            for e in body["entities"]:
-                lines = e["lines"]
-                assert len(lines) == 4, "history, truth, mtft, cv"
-                assert all(len(l["points"]) >= 2 for l in lines)
+            for e in decoded.entities:
+                assert e.frame_id == "map" and e.timestamp.ToNanoseconds() == message.log_time
+                assert len(e.lines) == 4, "history, truth, mtft, cv"
+                assert all(len(l.points) >= 2 for l in e.lines)
+        if channel.topic == "/mtft/tracks/scene":
+            assert all(len(e.cubes) == 1 and len(e.texts) == 1 for e in decoded.entities)
         if channel.topic == "/mtft/predictions":
+            body = json.loads(message.data)
             assert schema.name == "mtft.PredictionFrame"
             assert all(len(t["predictions"]) == 2 for t in body["targets"])
 print(json.dumps({"counts": counts, "scene_updates": len(times), "distinct": len(set(times))}))

@@ -3,6 +3,7 @@ pub mod eval;
 pub mod import;
 pub mod info;
 pub mod inputs;
+pub mod live;
 pub mod plot;
 pub mod predict;
 pub mod prepare;

@@ -40,12 +40,17 @@ use super::ModelArgs;
 /// newest frame and counts the forecasts skipped; --backlog all forecasts every due frame
 /// (the reader then waits: for replaying a file as fast as it goes).
 ///
+/// --foxglove HOST:PORT also serves the frames and forecasts live to the Foxglove app
+/// (Open connection, Foxglove WebSocket, ws://HOST:PORT) on the topics of `mtft
+/// predict`'s MCAP output; a slow client misses messages rather than slowing the forecasts.
+///
 /// Exit codes: 0 success; 1 an error (weights, a bad line under --strict, output closed);
 /// 2 a usage error; 3 no frame could be read.
 ///
 /// Examples:
 ///   mtft convert fixtures/logs/argoverse1/1.csv - | mtft stream --backlog all
 ///   mtft stream --follow tracks.jsonl --stride 5 -m mtft,kf-cv > forecasts.jsonl
+///   mtft convert log.csv - | mtft stream --foxglove 127.0.0.1:8765 > /dev/null
 #[derive(Debug, clap::Args)]
 #[command(verbatim_doc_comment)]
 pub struct Args {
@@ -84,6 +89,10 @@ pub struct Args {
     /// A bad line ends the run (exit code 1) instead of being skipped.
     #[arg(long)]
     pub strict: bool,
+    /// Serve the frames and forecasts live to the Foxglove app on HOST:PORT (port 0: any
+    /// free port; the address is printed on stderr).
+    #[arg(long, value_name = "HOST:PORT")]
+    pub foxglove: Option<String>,
     #[command(flatten)]
     pub rules: SceneRules,
     /// Print nothing but errors (no summary).
@@ -125,6 +134,15 @@ pub fn run(args: Args) -> Result<()> {
         ),
         None => Box::new(std::io::stdin()),
     };
+    let mut live = match &args.foxglove {
+        Some(addr) => {
+            let l = super::live::Live::start(addr, &args.recording)?;
+            let host = addr.rsplit_once(':').map_or(addr.as_str(), |(h, _)| h);
+            eprintln!("foxglove: serving on ws://{host}:{}", l.port());
+            Some(l)
+        }
+        None => None,
+    };
     let (tx, rx) = mpsc::sync_channel::<Line>(CHANNEL);
     let follow = args.follow.then(|| args.input.clone());
     std::thread::spawn(move || read_lines(source, follow, tx));
@@ -145,7 +163,13 @@ pub fn run(args: Args) -> Result<()> {
             },
         };
         s.lines = line;
-        let accepted = frame.and_then(|f| forecaster.update_frame(&f).map_err(|e| e.to_string()));
+        let accepted = frame.and_then(|f| {
+            forecaster.update_frame(&f).map_err(|e| e.to_string())?;
+            if let Some(l) = live.as_mut() {
+                l.frame(&f);
+            }
+            Ok(())
+        });
         match accepted {
             Ok(()) => {
                 s.frames += 1;
@@ -186,6 +210,9 @@ pub fn run(args: Args) -> Result<()> {
         out.write_all(msg.as_bytes())?;
         out.write_all(b"\n")?;
         out.flush()?;
+        if let Some(l) = &live {
+            l.forecast(&msg, &f.predictions, f.time);
+        }
         s.latencies.push(start.elapsed());
         s.forecasts += 1;
         s.targets += n as u64;

@@ -21,7 +21,7 @@ impl Predictions {
             .profile("")
             .library(format!("mtft {}", crate::VERSION))
             .create(Cursor::new(Vec::new()))?;
-        let scene_schema_text = foxglove::scene_update_schema();
+        let (scene_schema_sdk, scene_encoding) = foxglove::scene_update_schema();
         let track_schema = w.add_schema(SCHEMA_NAME, "jsonschema", SCHEMA_JSON.as_bytes())?;
         let pred_schema = w.add_schema(
             PREDICTION_SCHEMA_NAME,
@@ -29,9 +29,9 @@ impl Predictions {
             PREDICTION_SCHEMA_JSON.as_bytes(),
         )?;
         let scene_schema = w.add_schema(
-            foxglove::SCENE_UPDATE,
-            "jsonschema",
-            scene_schema_text.as_bytes(),
+            &scene_schema_sdk.name,
+            &scene_schema_sdk.encoding,
+            &scene_schema_sdk.data,
         )?;
         let units = BTreeMap::from([("units".to_string(), "m".to_string())]);
 
@@ -58,7 +58,7 @@ impl Predictions {
         let tracks_scene = if recordings.is_empty() {
             None
         } else {
-            Some(w.add_channel(scene_schema, TRACKS_SCENE_TOPIC, "json", &units)?)
+            Some(w.add_channel(scene_schema, TRACKS_SCENE_TOPIC, &scene_encoding, &units)?)
         };
         for (ri, rec) in recordings.iter().enumerate() {
             let meta = crate::data::readers::mcap::channel_metadata(rec);
@@ -79,7 +79,8 @@ impl Predictions {
             rec_frames.push(f);
         }
         let pred_channel = w.add_channel(pred_schema, PREDICTIONS_TOPIC, "json", &units)?;
-        let pred_scene = w.add_channel(scene_schema, PREDICTIONS_SCENE_TOPIC, "json", &units)?;
+        let pred_scene =
+            w.add_channel(scene_schema, PREDICTIONS_SCENE_TOPIC, &scene_encoding, &units)?;
         let horizon = self.future_len as f64 / self.rate_hz;
         let groups = self.groups(horizon);
         for (gi, g) in groups.iter().enumerate() {
@@ -89,9 +90,8 @@ impl Predictions {
 
         let mut seq: HashMap<u16, u32> = HashMap::new();
         let mut write =
-            |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, body: &str| {
+            |w: &mut ::mcap::Writer<Cursor<Vec<u8>>>, channel: u16, ns: u64, data: &[u8]| {
                 let s = seq.entry(channel).or_insert(0);
-                let data = body.as_bytes();
                 let header = ::mcap::records::MessageHeader {
                     channel_id: channel,
                     sequence: *s,
@@ -112,7 +112,7 @@ impl Predictions {
                     let (t, lifetime, objects) = &rec_frames[rec][frame];
                     let (frame_msg, scene) =
                         track_frame(r, *t, *lifetime, objects, targets.get(r.name.as_str()));
-                    write(&mut w, channel, ns, &frame_msg)?;
+                    write(&mut w, channel, ns, frame_msg.as_bytes())?;
                     if let Some(c) = tracks_scene {
                         write(&mut w, c, ns, &scene)?;
                     }
@@ -123,13 +123,13 @@ impl Predictions {
                         &mut w,
                         pred_channel,
                         ns,
-                        &self.prediction_message(rec, *t, idx),
+                        self.prediction_message(rec, *t, idx).as_bytes(),
                     )?;
                     write(
                         &mut w,
                         pred_scene,
                         ns,
-                        &self.prediction_scene(*t, *lifetime, idx),
+                        &foxglove::encode(&self.prediction_scene(*t, *lifetime, idx)),
                     )?;
                 }
             }
@@ -228,8 +228,14 @@ impl Predictions {
         serde_json::to_string(&body).unwrap_or_default()
     }
 
-    /// The `/mtft/predictions/scene` SceneUpdate of the scenes `idx` at time `t`.
-    fn prediction_scene(&self, t: f64, lifetime: f64, idx: &[usize]) -> String {
+    /// The `/mtft/predictions/scene` SceneUpdate of the scenes `idx` at time `t`, shown
+    /// for `lifetime` seconds (also what `mtft stream --foxglove` serves).
+    pub fn prediction_scene(
+        &self,
+        t: f64,
+        lifetime: f64,
+        idx: &[usize],
+    ) -> ::foxglove::messages::SceneUpdate {
         let mut entities = Vec::with_capacity(idx.len());
         for &i in idx {
             let sc = &self.scenes[i];
@@ -267,9 +273,9 @@ impl Predictions {
                 ],
                 ..Entity::default()
             };
-            entities.push(ent.json(t, lifetime));
+            entities.push(ent.at(t, lifetime));
         }
-        foxglove::scene_update(&entities)
+        foxglove::scene_update(entities)
     }
 
     /// Scenes grouped by (recording, prediction time), in order of first appearance:
@@ -317,7 +323,7 @@ fn track_frame(
     lifetime: f64,
     objects: &[(usize, usize)],
     targets: Option<&BTreeSet<&str>>,
-) -> (String, String) {
+) -> (String, Vec<u8>) {
     #[derive(Serialize)]
     struct Object<'a> {
         id: &'a str,
@@ -364,27 +370,11 @@ fn track_frame(
             direction: (tr.direction != 0).then_some(tr.direction),
             axes: (tr.axes != IDENTITY).then_some(tr.axes),
         });
-        let [len, wid] = tr.size.unwrap_or([4.5, 1.8]);
         let is_target = tr.target || targets.is_some_and(|s| s.contains(tr.id.as_str()));
-        let color = if is_target { TARGET_BOX } else { OTHER_BOX };
-        let ent = Entity {
-            id: format!("{}/{}", rec.name, tr.id),
-            cubes: vec![foxglove::cube(
-                x,
-                y,
-                0.75,
-                heading(tr, si),
-                [len, wid, 1.5],
-                color,
-            )],
-            texts: vec![foxglove::text(x, y, 2.5, &tr.id, LABEL, 12.0)],
-            metadata: vec![
-                ("track_id".into(), tr.id.clone()),
-                ("type".into(), tr.kind.clone()),
-            ],
-            ..Entity::default()
-        };
-        entities.push(ent.json(t, lifetime));
+        entities.push(
+            track_box(&rec.name, &tr.id, &tr.kind, [x, y], heading(tr, si), tr.size, is_target)
+                .at(t, lifetime),
+        );
     }
     let frame = Frame {
         timestamp: t,
@@ -392,8 +382,56 @@ fn track_frame(
     };
     (
         serde_json::to_string(&frame).unwrap_or_default(),
-        foxglove::scene_update(&entities),
+        foxglove::encode(&foxglove::scene_update(entities)),
     )
+}
+
+/// The box and label of one tracked object at `xy`, turned by `yaw`, in recording `rec`
+/// (the SceneUpdate entities of `/mtft/tracks/scene`).
+fn track_box(
+    rec: &str,
+    id: &str,
+    kind: &str,
+    xy: [f64; 2],
+    yaw: f64,
+    size: Option<[f64; 2]>,
+    is_target: bool,
+) -> Entity {
+    let [len, wid] = size.unwrap_or([4.5, 1.8]);
+    let color = if is_target { TARGET_BOX } else { OTHER_BOX };
+    let [x, y] = xy;
+    Entity {
+        id: format!("{rec}/{id}"),
+        cubes: vec![foxglove::cube(x, y, 0.75, yaw, [len, wid, 1.5], color)],
+        texts: vec![foxglove::text(x, y, 2.5, id, LABEL, 12.0)],
+        metadata: vec![
+            ("track_id".into(), id.to_string()),
+            ("type".into(), kind.to_string()),
+        ],
+        ..Entity::default()
+    }
+}
+
+/// The `/mtft/tracks/scene` SceneUpdate of one live frame of recording `rec`: a box and
+/// label for each object with a position, shown for `lifetime` seconds; `yaw(id, xy)` is
+/// the heading to draw it with.
+pub fn frame_scene(
+    rec: &str,
+    frame: &crate::data::readers::mcap::TrackFrame,
+    lifetime: f64,
+    mut yaw: impl FnMut(&str, [f64; 2]) -> f64,
+) -> ::foxglove::messages::SceneUpdate {
+    let entities = frame
+        .objects
+        .iter()
+        .filter_map(|o| {
+            let xy = o.xy?;
+            let kind = o.kind.as_deref().unwrap_or("");
+            let e = track_box(rec, &o.id, kind, xy, yaw(&o.id, xy), o.size, o.target);
+            Some(e.at(frame.timestamp, lifetime))
+        })
+        .collect();
+    foxglove::scene_update(entities)
 }
 
 /// One frame of a recording: time, lifetime until the next frame, (track, sample) of

@@ -1,5 +1,5 @@
 //! Predictions in the log's own frame, and their writers: CSV, JSON and MCAP (our
-//! prediction schema plus `foxglove.SceneUpdate` line primitives).
+//! prediction schema plus `foxglove.SceneUpdate` drawings, protobuf through Foxglove's SDK).
 //!
 //! [`Predictions::from_batch`] maps each scene's predicted `[T, 2]` (metres, scene frame,
 //! relative to the target's last observed position) back to the log frame with the
@@ -43,7 +43,7 @@ mod mcap;
 pub mod plot;
 
 pub use mcap::{
-    PREDICTIONS_SCENE_TOPIC, PREDICTIONS_TOPIC, PREDICTION_SCHEMA_JSON, PREDICTION_SCHEMA_NAME,
+    frame_scene, PREDICTIONS_SCENE_TOPIC, PREDICTIONS_TOPIC, PREDICTION_SCHEMA_JSON, PREDICTION_SCHEMA_NAME,
     TRACKS_SCENE_TOPIC,
 };
 
@@ -57,7 +57,7 @@ use crate::batch::{Batch, PRESET_KEY};
 use crate::data::scene::{keys, scene_to_log};
 use crate::data::{Recording, FEET, IDENTITY};
 use crate::error::{Error, Result};
-use foxglove::{Color, Entity};
+use self::foxglove::{Color, Entity};
 
 /// Unit of written positions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -509,8 +509,12 @@ mod tests {
             let m = m.unwrap();
             if m.channel.topic == PREDICTIONS_SCENE_TOPIC {
                 scene_updates += 1;
-                let v: Value = serde_json::from_slice(&m.data).unwrap();
-                assert_eq!(v["entities"][0]["lines"].as_array().unwrap().len(), 3);
+                assert_eq!(m.channel.message_encoding, "protobuf");
+                let v = <::foxglove::messages::SceneUpdate as ::foxglove::Decode>::decode(
+                    &m.data[..],
+                )
+                .unwrap();
+                assert_eq!(v.entities[0].lines.len(), 3);
             }
         }
         assert_eq!(scene_updates, 2);

@@ -224,6 +224,34 @@ pub fn parse_frame(data: &[u8]) -> Result<TrackFrame, FrameError> {
     })
 }
 
+impl TrackFrame {
+    /// The frame as an `mtft.TrackFrame` message again (ids as strings): what
+    /// [`parse_frame`] reads back to the same frame.
+    pub fn to_json(&self) -> String {
+        let frame = FrameMsg {
+            timestamp: self.timestamp,
+            objects: self
+                .objects
+                .iter()
+                .map(|o| ObjectMsg {
+                    id: Id::Text(o.id.clone()),
+                    x: o.xy.map(|p| p[0]),
+                    y: o.xy.map(|p| p[1]),
+                    kind: o.kind.clone(),
+                    length: o.size.map(|s| s[0]),
+                    width: o.size.map(|s| s[1]),
+                    lane: o.lane.map(i64::from),
+                    target: o.target.then_some(true),
+                    direction: o.direction,
+                    axes: o.axes,
+                })
+                .collect(),
+        };
+        // Finite numbers and strings only: serialising cannot fail.
+        serde_json::to_string(&frame).unwrap_or_default()
+    }
+}
+
 /// What [`read_lenient`] got from a file: the recordings read before any damage, and the
 /// error where reading stopped.
 #[derive(Debug)]
@@ -791,4 +819,23 @@ pub fn frame_messages(rec: &Recording) -> impl Iterator<Item = (f64, String)> + 
         .unwrap_or_default();
         Some((t, json))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_written_as_json_reads_back_the_same() {
+        let text = br#"{"timestamp": 12.5, "objects": [
+            {"id": 7, "x": 1.5, "y": -2.0, "type": "car", "length": 4.2, "width": 1.9,
+             "lane": 3, "target": true, "direction": 1, "axes": [0, 1, -1, 0]},
+            {"id": "b", "x": null, "y": 4.0}]}"#;
+        let frame = parse_frame(text).unwrap();
+        assert_eq!(frame.objects[0].id, "7");
+        assert_eq!(frame.objects[1].xy, None, "one coordinate is not a position");
+        let json = frame.to_json();
+        assert_eq!(parse_frame(json.as_bytes()).unwrap(), frame, "{json}");
+        assert!(!json.contains("\"target\":false"), "{json}");
+    }
 }
