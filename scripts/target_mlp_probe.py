@@ -122,6 +122,9 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=128, help="D of the decoder (decoder mode)")
     ap.add_argument("--epochs", type=int, help="passes over the training copies")
     ap.add_argument("--curve", action="store_true", help="print the validation ADE (as observed) after each epoch")
+    ap.add_argument("--loss", choices=["displacement", "l1-final"],
+                    help="the training loss: the mean Euclidean displacement (the MLP's default) or "
+                         "mtft's urban L1 plus final-step L1 (the decoder's default)")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
@@ -151,6 +154,7 @@ def main() -> None:
         opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
         epochs, batch = 150, 64
     epochs = args.epochs or epochs
+    loss_kind = args.loss or ("l1-final" if decoder else "displacement")
     Xc, Yc = features(val["as observed"])
     Xc = torch.tensor((Xc - mu) / sd)
     for epoch in range(epochs):
@@ -159,7 +163,10 @@ def main() -> None:
         for i in range(0, len(Xt), batch):
             b = perm[i:i + batch]
             r = (Yt[b] - net(Xt[b])).view(-1, T, 2)
-            loss = r.abs().mean() + r[:, -1].abs().mean() if decoder else r.norm(dim=2).mean()
+            if loss_kind == "l1-final":
+                loss = r.abs().mean() + r[:, -1].abs().mean()
+            else:
+                loss = r.norm(dim=2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

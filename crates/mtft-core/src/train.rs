@@ -43,6 +43,9 @@ pub enum Loss {
     /// Mean absolute error over all steps and coordinates plus the same at the last
     /// step only (urban presets).
     L1Final,
+    /// Mean Euclidean distance over the steps: the ADE itself, the metric the forecasts
+    /// are judged by (L1 per coordinate pulls towards the median of each axis instead).
+    Displacement,
 }
 
 /// Has candle run its element-wise ops on the thread that calls them, unless
@@ -893,8 +896,18 @@ pub fn loss(kind: Loss, prediction: &Tensor, future: &Tensor) -> candle_core::Re
             let t = diff.dim(1)?;
             diff.abs()?.mean_all()? + diff.narrow(1, t - 1, 1)?.abs()?.mean_all()?
         }
+        Loss::Displacement => distances(&diff)?.mean_all(),
     }
 }
+
+/// Euclidean length of each step of `diff` `[B, T, 2]`, as `[B, T]`. The small constant
+/// under the root keeps the gradient finite where a prediction is exact.
+fn distances(diff: &Tensor) -> candle_core::Result<Tensor> {
+    (diff.sqr()?.sum(2)? + DISTANCE_EPS)?.sqrt()
+}
+
+/// Square metres added under the distance's root (a millimetre's square).
+const DISTANCE_EPS: f64 = 1e-6;
 
 /// The values of a weight kept as contiguous f32 on the CPU, as the trainer keeps all.
 fn f32_values<'a>(
@@ -948,6 +961,11 @@ fn batch_loss(kind: Loss, prediction: &Tensor, batch: &Batch) -> candle_core::Re
     match kind {
         Loss::Mse => mean(diff.sqr()?, steps),
         Loss::L1Final => mean(diff.abs()?, steps)? + mean(diff.narrow(1, t - 1, 1)?.abs()?, last)?,
+        // `mean` halves for two coordinates a step; a distance is one value a step.
+        Loss::Displacement => distances(&diff)?
+            .broadcast_mul(&known.squeeze(2)?)?
+            .sum_all()?
+            .affine(1.0 / f64::from(steps.max(1.0)), 0.0),
     }
 }
 

@@ -509,6 +509,50 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
 }
 
 #[test]
+fn the_displacement_loss_is_the_mean_distance_over_the_known_steps() {
+    // As above, with the Euclidean loss: sqrt(dx^2 + dy^2 + 1e-6) a known step, averaged
+    // over the known steps; with the whole future known, the plain `loss` gives the same.
+    let config = small_config(Variant::Mtft);
+    let t = config.future_len;
+    let mut data = straight_scenes(&config, 2, 3);
+    let mut opts = options(1);
+    opts.loss = Loss::Displacement;
+    let predicted = Trainer::new(&config, opts.clone())
+        .unwrap()
+        .model()
+        .predict(&data.history, &data.observed, &data.scene_sizes)
+        .unwrap();
+    let future = data.future.clone().unwrap();
+    let distance = |i: usize| {
+        let dx = f64::from(predicted[2 * i] - future[2 * i]);
+        let dy = f64::from(predicted[2 * i + 1] - future[2 * i + 1]);
+        (dx * dx + dy * dy + 1e-6).sqrt()
+    };
+    let complete = (0..2 * t).map(distance).sum::<f64>() / (2 * t) as f64;
+    let (value, _) = Trainer::new(&config, opts.clone())
+        .unwrap()
+        .gradients(&data)
+        .unwrap();
+    assert!((value - complete).abs() < 1e-5 * complete, "{value} vs {complete}");
+
+    let mut known = vec![1u8; 2 * t];
+    known[t + 2..].fill(0);
+    let f = data.future.as_mut().unwrap();
+    for (i, &k) in known.iter().enumerate() {
+        if k == 0 {
+            f[2 * i] = f32::NAN;
+            f[2 * i + 1] = f32::NAN;
+        }
+    }
+    data.future_observed = Some(known.clone());
+    let want = (0..2 * t).filter(|&i| known[i] == 1).map(distance).sum::<f64>() / (t + 2) as f64;
+    let (value, grads) = Trainer::new(&config, opts).unwrap().gradients(&data).unwrap();
+    assert!((value - want).abs() < 1e-5 * want, "loss {value}, want {want}");
+    assert!((want - complete).abs() > 1e-3 * complete, "the masked steps count");
+    assert!(grads.values().flatten().all(|g| g.is_finite()));
+}
+
+#[test]
 fn the_loss_counts_only_the_known_future_steps() {
     // Scene 0 has its whole future, scene 1 only its first two steps: the loss is the
     // mean over the known steps (and the final-step term over scene 0 alone), whatever

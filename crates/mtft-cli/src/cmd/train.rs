@@ -68,7 +68,8 @@ pub struct Args {
     /// Halve the learning rate every this many epochs.
     #[arg(long, default_value_t = 25)]
     pub halve_every: usize,
-    /// Loss (default: mse for highway presets, l1-final for urban ones).
+    /// Loss (default: mse for highway presets, l1-final for urban ones; displacement is
+    /// the mean Euclidean error, the ADE).
     #[arg(long, value_parser = parse_loss)]
     pub loss: Option<Loss>,
     /// Random rotation of training scenes: on/off (default: on for urban presets).
@@ -186,7 +187,10 @@ fn parse_loss(s: &str) -> Result<Loss, String> {
     match s {
         "mse" => Ok(Loss::Mse),
         "l1-final" => Ok(Loss::L1Final),
-        _ => Err(format!("unknown loss `{s}` (expected mse or l1-final)")),
+        "displacement" => Ok(Loss::Displacement),
+        _ => Err(format!(
+            "unknown loss `{s}` (expected mse, l1-final or displacement)"
+        )),
     }
 }
 
