@@ -510,8 +510,9 @@ fn a_saved_model_records_its_training_and_predicts_like_the_trainer() {
 
 #[test]
 fn the_displacement_loss_is_the_mean_distance_over_the_known_steps() {
-    // As above, with the Euclidean loss: sqrt(dx^2 + dy^2 + 1e-6) a known step, averaged
-    // over the known steps; with the whole future known, the plain `loss` gives the same.
+    // The Euclidean loss: sqrt(dx^2 + dy^2 + 1e-6) a step, averaged over the steps of a
+    // complete future, and over the known steps only of an incomplete one (the test
+    // below does the same for the L1 loss).
     let config = small_config(Variant::Mtft);
     let t = config.future_len;
     let mut data = straight_scenes(&config, 2, 3);
