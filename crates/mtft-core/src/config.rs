@@ -175,6 +175,20 @@ pub struct Config {
     /// steps what the full encoder has not yet learnt on a CPU budget.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub history_skip: bool,
+    /// Move each scene so that its target's last observed position is the origin before
+    /// the forward pass, and the prediction back after it ([`crate::Mtft::predict`]). Ours,
+    /// not the release's: a model trained with the origin at the last observed position
+    /// then forecasts the same whatever frame a caller's scene is in (a hidden target's
+    /// true current position, a log's axes), as a real tracker would see it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub recentre: bool,
+    /// Each forecast is the mean of the network on the scene and on its mirror image
+    /// (`y -> -y` in the frame the network sees, after heading alignment), the second
+    /// mirrored back. Ours, not the release's: without a map nothing says which side of
+    /// a road is which, so the two are equally good forecasts whose mean errs less; it
+    /// costs a second forward pass. `single_pass` on a loaded model turns it off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mirror_average: bool,
 }
 
 impl Config {
@@ -197,6 +211,8 @@ impl Config {
             align_heading: false,
             prior: None,
             history_skip: false,
+            recentre: false,
+            mirror_average: false,
         }
     }
 
@@ -217,6 +233,16 @@ impl Config {
 
     pub fn with_history_skip(mut self, skip: bool) -> Self {
         self.history_skip = skip;
+        self
+    }
+
+    pub fn with_recentre(mut self, recentre: bool) -> Self {
+        self.recentre = recentre;
+        self
+    }
+
+    pub fn with_mirror_average(mut self, mirror: bool) -> Self {
+        self.mirror_average = mirror;
         self
     }
 

@@ -1,5 +1,7 @@
-//! The model as its users see it: [`Mtft`] checks a batch, runs one of the two engines
-//! on it and adds the physics prior when the config has one.
+//! The model as its users see it: [`Mtft`] checks a batch, puts each scene in the frame
+//! the network was trained in (re-centred, heading-aligned, when the config says so), runs
+//! one of the two engines on it (twice, on the scene and its mirror image, for a model
+//! with mirror averaging) and adds the physics prior when the config has one.
 //!
 //! * [`Engine::Graph`]: the candle reference ([`crate::model::Graph`]), differentiable,
 //!   the one training runs ([`Mtft::forward`]).
@@ -22,7 +24,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::infer::Plan;
 use crate::model::nn::Mode;
-use crate::model::{heading, skip};
+use crate::model::{frame, heading, skip};
 use crate::model::{Graph, Inputs, Outputs};
 use crate::weights::{self, LoadOptions};
 
@@ -78,6 +80,14 @@ impl Mtft {
 
     pub fn config(&self) -> &Config {
         &self.config
+    }
+
+    /// The same model with one forward pass per forecast: mirror averaging
+    /// ([`Config::mirror_average`]) off, at half the cost. The weights are shared.
+    pub fn single_pass(&self) -> Mtft {
+        let mut model = self.clone();
+        model.config.mirror_average = false;
+        model
     }
 
     pub fn engine(&self) -> &Engine {
@@ -193,6 +203,11 @@ impl Mtft {
 
     /// Predictions `[B, T, 2]` (row-major) for a batch given as plain arrays.
     ///
+    /// Around the network the config's frame options apply, in this order: re-centring
+    /// on each target's last observed position ([`Config::recentre`]), heading alignment
+    /// ([`Config::align_heading`]), and the mean over the scene and its mirror image
+    /// ([`Config::mirror_average`]); see [`crate::model::frame`].
+    ///
     /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
     pub fn predict(
@@ -205,12 +220,53 @@ impl Mtft {
         // both paths then read this copy, with 0 at missing steps.
         let mut filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
+        let offsets = self
+            .config
+            .recentre
+            .then(|| frame::recentre(&mut filled, observed, scene_sizes, l));
         // A heading-aligned model sees each scene turned to its target's heading (which
         // reads observed steps only).
         let headings = self
             .config
             .align_heading
             .then(|| heading::align(&mut filled, observed, scene_sizes, l, None));
+        let mut prediction = self.network_pass(&filled, observed, scene_sizes)?;
+        if self.config.mirror_average {
+            frame::mirror(&mut filled);
+            let mut mirrored = self.network_pass(&filled, observed, scene_sizes)?;
+            frame::mirror(&mut mirrored);
+            prediction
+                .iter_mut()
+                .zip(mirrored)
+                .for_each(|(p, q)| *p = 0.5 * (*p + q));
+        }
+        if let Some(headings) = &headings {
+            heading::restore(&mut prediction, headings);
+        }
+        if let Some(offsets) = &offsets {
+            frame::restore_offsets(&mut prediction, offsets);
+        }
+        // The last guard: no caller (Python included) gets a NaN back as a prediction.
+        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "the model predicted a non-finite value for scene {} at step {} \
+                 (an input or weight out of range)",
+                i / (2 * t),
+                i % (2 * t) / 2 + 1
+            )));
+        }
+        Ok(prediction)
+    }
+
+    /// The network and its prior on checked inputs (0 at missing steps) in the frame
+    /// the network sees: predictions `[B, T, 2]` in that frame.
+    fn network_pass(
+        &self,
+        filled: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
+        let (l, t) = (self.config.history_len, self.config.future_len);
         let mut prediction =
             crate::error::reserve(scene_sizes.len().saturating_mul(t * 2), "the predictions")?;
         // Chunks of about equal size (a pass has a fixed cost, so no small last chunk).
@@ -270,18 +326,6 @@ impl Mtft {
                         .to_vec1::<f32>()?,
                 );
             }
-        }
-        if let Some(headings) = &headings {
-            heading::restore(&mut prediction, headings);
-        }
-        // The last guard: no caller (Python included) gets a NaN back as a prediction.
-        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
-                "the model predicted a non-finite value for scene {} at step {} \
-                 (an input or weight out of range)",
-                i / (2 * t),
-                i % (2 * t) / 2 + 1
-            )));
         }
         Ok(prediction)
     }

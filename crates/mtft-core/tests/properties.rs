@@ -264,3 +264,89 @@ fn a_heading_aligned_model_turns_its_predictions_with_the_scene() {
         );
     }
 }
+
+fn shifted(points: &[f32], by: [f32; 2]) -> Vec<f32> {
+    points
+        .chunks_exact(2)
+        .flat_map(|p| [p[0] + by[0], p[1] + by[1]])
+        .collect()
+}
+
+fn mirrored(points: &[f32]) -> Vec<f32> {
+    points.chunks_exact(2).flat_map(|p| [p[0], -p[1]]).collect()
+}
+
+#[test]
+fn a_recentring_model_moves_its_predictions_with_the_scene() {
+    // `recentre` makes the prediction move with the scene: shift a scene, and the
+    // prediction shifts by as much. Without it the network sees absolute positions.
+    let mut rng = SplitMix64::new(8);
+    let base_config = Config::preset(Preset::Argoverse)
+        .with_align_heading(true)
+        .with_prior(Some(mtft_core::baselines::BaselineKind::KfCa));
+    let recentring = fixture_model(&base_config.clone().with_recentre(true), 11);
+    let plain = fixture_model(&base_config, 11);
+    let l = recentring.config().history_len;
+    let s = random_scenes(&mut rng, l, &[3, 5, 1], 0.3);
+    let base = predict(&recentring, &s);
+    for by in [[12.5, -3.0], [-40.0, 75.0]] {
+        let moved = Scenes {
+            history: shifted(&s.history, by),
+            observed: s.observed.clone(),
+            sizes: s.sizes.clone(),
+        };
+        let worst = max_abs_diff(&predict(&recentring, &moved), &shifted(&base, by));
+        assert!(worst < 1e-3, "shift {by:?}: off by {worst} m");
+        let plain_worst = max_abs_diff(
+            &predict(&plain, &moved),
+            &shifted(&predict(&plain, &s), by),
+        );
+        assert!(
+            plain_worst > 1e-2,
+            "the plain model should see the shift (off by {plain_worst})"
+        );
+    }
+}
+
+#[test]
+fn a_mirror_averaging_model_mirrors_its_predictions_with_the_scene() {
+    // The mean over a scene and its mirror image is mirror-symmetric: mirror the scene
+    // (about its target's heading, here along +x), and the prediction mirrors. One pass
+    // (`single_pass`) is not, and the average is the mean of the two single passes.
+    let mut rng = SplitMix64::new(9);
+    let config = Config::preset(Preset::Argoverse).with_align_heading(true);
+    let model = fixture_model(&config.clone().with_mirror_average(true), 11);
+    let one = model.single_pass();
+    assert!(!one.config().mirror_average);
+    let l = config.history_len;
+    let mut s = random_scenes(&mut rng, l, &[3, 5, 1], 0.3);
+    // Targets that drive along +x, so that mirroring keeps their heading.
+    let mut row = 0;
+    for &size in &s.sizes {
+        for i in 0..l {
+            s.history[(row * l + i) * 2] = i as f32 * 1.5 - 30.0;
+            s.history[(row * l + i) * 2 + 1] = 0.0;
+        }
+        row += size;
+    }
+    let flip = Scenes {
+        history: mirrored(&s.history),
+        observed: s.observed.clone(),
+        sizes: s.sizes.clone(),
+    };
+    let (direct, of_mirror) = (predict(&one, &s), predict(&one, &flip));
+    let mean: Vec<f32> = direct
+        .iter()
+        .zip(mirrored(&of_mirror))
+        .map(|(a, b)| 0.5 * (a + b))
+        .collect();
+    let base = predict(&model, &s);
+    assert!(max_abs_diff(&base, &mean) < 1e-4);
+    let worst = max_abs_diff(&predict(&model, &flip), &mirrored(&base));
+    assert!(worst < 1e-3, "off by {worst} m");
+    let one_worst = max_abs_diff(&of_mirror, &mirrored(&direct));
+    assert!(
+        one_worst > 1e-2,
+        "one pass should see the mirror (off by {one_worst})"
+    );
+}

@@ -15,6 +15,7 @@ pub mod attention;
 pub mod crmf;
 pub mod decoder;
 pub mod encoder;
+pub mod frame;
 pub mod fused;
 pub mod heading;
 pub mod interaction;
