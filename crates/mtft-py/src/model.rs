@@ -158,6 +158,17 @@ impl Model {
         PyArray1::from_vec(py, prediction).reshape([sizes.len(), config.future_len, 2])
     }
 
+    /// The same model with one forward pass per forecast: for a model whose config has
+    /// ``mirror_average`` (each forecast the mean over the scene and its mirror image),
+    /// half the cost and a little less accurate; any other model is unchanged. The
+    /// weights are shared, not copied.
+    fn single_pass(&self) -> Model {
+        Model {
+            inner: self.inner.single_pass(),
+            path: self.path.clone(),
+        }
+    }
+
     /// Preset name: highd, ngsim, argoverse or iargoverse.
     #[getter]
     fn preset(&self) -> &'static str {

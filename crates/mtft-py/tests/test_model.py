@@ -98,3 +98,27 @@ def test_typed_package():
     for name in mtft.__all__:
         assert getattr(mtft, name).__doc__ or name == "__version__"
     assert mtft.Model.predict.__doc__ and "GIL" in mtft.Model.predict.__doc__
+
+
+def test_single_pass_of_the_default_is_the_mean_it_leaves_out():
+    # The shipped default averages each forecast over the scene and its mirror image;
+    # single_pass() is one pass of the same weights: it differs, and mirroring a scene
+    # whose target drives along +x mirrors the averaged forecast but not the single one.
+    import numpy as np
+
+    model = mtft.Model.default("argoverse")
+    assert model.config["mirror_average"] is True and model.config["recentre"] is True
+    one = model.single_pass()
+    assert "mirror_average" not in one.config and one.path == model.path
+    rng = np.random.default_rng(0)
+    history = rng.uniform(-30, 30, size=(4, model.L, 2)).astype(np.float32)
+    history[0, :, 0] = np.linspace(-19, 0, model.L) * 1.2  # the target, along +x
+    history[0, :, 1] = 0.3 * np.sin(np.arange(model.L))
+    observed = np.ones((4, model.L), dtype=np.uint8)
+    sizes = np.array([4])
+    flip = history * np.array([1, -1], dtype=np.float32)
+    both, single = model.predict(history, observed, sizes), one.predict(history, observed, sizes)
+    assert np.abs(both - single).max() > 1e-3
+    mirror_of = one.predict(flip, observed, sizes) * np.array([1, -1], dtype=np.float32)
+    np.testing.assert_allclose(both, 0.5 * (single + mirror_of), atol=1e-4)
+    np.testing.assert_allclose(model.predict(flip, observed, sizes) * np.array([1, -1]), both, atol=1e-3)

@@ -78,6 +78,11 @@ pub struct Args {
     pub input: Vec<PathBuf>,
     #[command(flatten)]
     pub weights: ModelArgs,
+    /// One forward pass per forecast for models that record mirror averaging (the
+    /// mean over the scene and its mirror image, twice the cost): half the time, a
+    /// little less accurate.
+    #[arg(long)]
+    pub single_pass: bool,
     /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
     #[arg(
         long = "model",
@@ -217,7 +222,7 @@ pub fn run(args: Args) -> Result<()> {
 
     let specs = inputs::parse_models(&args.models)?;
     let mut classified: Option<Inputs> = None;
-    let resolved = inputs::resolve(&specs, &args.weights, || {
+    let resolved = inputs::resolve(&specs, &args.weights, args.single_pass, || {
         inputs::input_preset(&args.input, args.scene.format, &read, &mut classified)
     })?;
     let classified = match classified {

@@ -91,6 +91,18 @@ pub fn run(args: Args) -> Result<()> {
             "the target's own history reaches the decoder through dec_skip (history_skip)"
         )?;
     }
+    if config.recentre {
+        writeln!(
+            out,
+            "each scene re-centred on its target's last observed position before the forward pass (recentre)"
+        )?;
+    }
+    if config.mirror_average {
+        writeln!(
+            out,
+            "each forecast the mean over the scene and its mirror image, two passes (mirror_average)"
+        )?;
+    }
     if let Some(summary) = training_summary(path) {
         writeln!(out, "{summary}")?;
     }

@@ -349,12 +349,14 @@ pub struct Resolved {
     pub future_len: usize,
 }
 
-/// Loads the models of `specs`. Weights named on the command line are loaded first, so
+/// Loads the models of `specs` (each with one forward pass a forecast when
+/// `single_pass`). Weights named on the command line are loaded first, so
 /// their errors come before any input is read; `input_preset` is called (once) only when
 /// no flag or weight file fixes the preset, or for a `.pth` checkpoint without --preset.
 pub fn resolve(
     specs: &[ModelSpec],
     args: &ModelArgs,
+    single_pass: bool,
     input_preset: impl FnOnce() -> Result<Preset>,
 ) -> Result<Resolved> {
     // The input's preset, asked for at most once.
@@ -436,6 +438,7 @@ pub fn resolve(
             _ => {
                 let (j, m) = next.take().context("model not loaded")?;
                 debug_assert_eq!(i, j);
+                let m = if single_pass { m.single_pass() } else { m };
                 predictors.push(Predictor::Model {
                     name: s.name(),
                     model: Box::new(m),

@@ -62,6 +62,11 @@ pub struct Args {
     pub follow: bool,
     #[command(flatten)]
     pub weights: ModelArgs,
+    /// One forward pass per forecast for models that record mirror averaging (the
+    /// mean over the scene and its mirror image, twice the cost): half the time, a
+    /// little less accurate.
+    #[arg(long)]
+    pub single_pass: bool,
     /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
     #[arg(
         long = "model",
@@ -118,7 +123,7 @@ pub fn run(args: Args) -> Result<()> {
         return Err(inputs::Exit::usage("--follow needs an INPUT file (not stdin)").into());
     }
     let default_preset = args.weights.preset.unwrap_or(Preset::Argoverse);
-    let resolved = inputs::resolve(&specs, &args.weights, || Ok(default_preset))?;
+    let resolved = inputs::resolve(&specs, &args.weights, args.single_pass, || Ok(default_preset))?;
     let build =
         args.rules
             .build_options(resolved.preset, resolved.history_len, resolved.future_len)?;

@@ -79,6 +79,13 @@ pub struct Args {
     /// heading alignment) with probability 1/2. Not in the release.
     #[arg(long, conflicts_with = "resume")]
     pub mirror: bool,
+    /// Record test-time mirror averaging in the model's config: every later forecast is
+    /// the mean of the network on the scene and on its mirror image (y -> -y after the
+    /// heading alignment), at twice the cost (`--single-pass` on predict, eval and
+    /// stream turns it off for a run). Training and its validation pass are unchanged.
+    /// Not in the release.
+    #[arg(long, conflicts_with = "resume")]
+    pub mirror_average: bool,
     /// Random hiding of target steps: k from int(L*lo) to int(L*hi)-1.
     #[arg(long, default_value_t = 0.0)]
     pub hide_lo: f64,
@@ -347,6 +354,12 @@ pub fn run(args: Args) -> Result<()> {
                     None,
                 ),
             };
+            // How later forecasts place a scene: a model trained with the origin at the
+            // last observed position re-centres every scene there; the mirror mean is
+            // asked for.
+            let config = config
+                .with_recentre(args.origin == Origin::LastObserved)
+                .with_mirror_average(args.mirror_average);
             let mut options = TrainOptions::released(&config);
             options.epochs = args.epochs.unwrap_or(options.epochs);
             options.batch_size = args.batch_size;

@@ -126,6 +126,9 @@ class Model:
         in ``./models`` (as the ``mtft`` command), or shipped in the package
         (``mtft/models/``); ``FileNotFoundError`` saying how to make the weights
         (``mtft train``, ``mtft import``) when there is none."""
+    def single_pass(self) -> "Model":
+        """The same model with one forward pass per forecast (no mirror averaging, when
+        the config records it): half the cost. The weights are shared."""
     def predict(self, history: _ArrayLike, observed: _ArrayLike, scene_sizes: _ArrayLike) -> npt.NDArray[np.float32]:
         """Predictions ``[B, T, 2]`` float32 from ``history`` ``[N, L, 2]``, ``observed``
         ``[N, L]`` and ``scene_sizes`` ``[B]``. Any float/int dtype or memory layout is
