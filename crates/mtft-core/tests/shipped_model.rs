@@ -2,7 +2,7 @@
 //! `fixtures/models/argoverse_case.safetensors` holds real Argoverse scenes (with and
 //! without hidden target steps) and the predictions that `fixtures/reference/
 //! make_model_case.py` computed from the same weight file, heading alignment, the kf-ca
-//! prior and the history skip included.
+//! prior, the history skip, re-centring and mirror averaging included.
 
 mod common;
 
@@ -28,6 +28,7 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
         Some(mtft_core::baselines::BaselineKind::KfCa)
     );
     assert!(model.config().history_skip);
+    assert!(model.config().recentre && model.config().mirror_average);
     let case = Batch::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let bytes = std::fs::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).unwrap();
@@ -43,6 +44,18 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
         case.num_scenes()
     );
     assert!(d < 1e-4, "{d}");
+    // The mirror mean is part of what the reference computes: one pass is metres off.
+    let one = model.single_pass().predict_batch(&case).unwrap();
+    assert!(max_abs_diff(&one, &expected) > 0.05);
+    // The case moves scenes by re-centring: a quarter of its scenes have the target's
+    // last steps hidden, so its last observed position is not the origin.
+    let moved = (0..case.num_scenes())
+        .filter(|&b| {
+            let row = case.scene_ranges()[b].start;
+            case.observed[(row + 1) * case.history_len - 1] == 0
+        })
+        .count();
+    assert!(moved >= case.num_scenes() / 4, "{moved}");
     // The case exercises the model: predictions differ between scenes by metres.
     let finals: Vec<f32> = expected
         .chunks_exact(2)
