@@ -13,10 +13,13 @@ times, scenes, vehicle encodings per prediction time, wall time, CPU time, and t
 real-time factor (log duration / wall time; above 1 is faster than real time) and the
 same from CPU time spread over the cores (log duration / (CPU time / cores)), which a
 busy machine disturbs less. Threads: mtft uses RAYON_NUM_THREADS (default: all cores).
+With --single-pass each stride is timed twice, side by side: with the model's own setting
+(two passes a forecast for a model that averages over the scene's mirror image), then
+with `mtft predict --single-pass`.
 
 Usage:
     python3 benches/forecast_log.py [--minutes 10] [--vehicles 50] [--strides 5,1]
-        [--binary target/release/mtft] [--keep DIR]
+        [--binary target/release/mtft] [--keep DIR] [--single-pass]
 """
 import argparse
 import math
@@ -70,6 +73,8 @@ def main():
     ap.add_argument("--strides", default="5,1")
     ap.add_argument("--binary", default="target/release/mtft")
     ap.add_argument("--keep", help="write the log and outputs here instead of a temporary folder")
+    ap.add_argument("--single-pass", action="store_true",
+                    help="also time each stride with mtft predict --single-pass")
     args = ap.parse_args()
     out_dir = args.keep or tempfile.mkdtemp(prefix="mtft-forecast-")
     os.makedirs(out_dir, exist_ok=True)
@@ -80,14 +85,15 @@ def main():
     print(f"log: {args.vehicles} vehicles, {duration:.0f} s at 10 Hz ({mcap}); "
           f"threads: {os.environ.get('RAYON_NUM_THREADS', os.cpu_count())}")
     cores = int(os.environ.get("RAYON_NUM_THREADS", os.cpu_count()))
-    print("stride | prediction times | scenes | vehicles per time | wall s | CPU s | "
+    print("stride | passes | prediction times | scenes | vehicles per time | wall s | CPU s | "
           "real-time factor (wall) | (CPU / cores)")
-    for stride in [int(s) for s in args.strides.split(",")]:
+    settings = [("model's own", [])] + ([("single", ["--single-pass"])] if args.single_pass else [])
+    for stride, (passes, flags) in [(int(s), p) for s in args.strides.split(",") for p in settings]:
         pred = os.path.join(out_dir, f"forecast-{stride}.csv")
         start = time.perf_counter()
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        p = subprocess.run([args.binary, "predict", "-i", mcap, "--stride", str(stride), "-o", pred],
-                           capture_output=True, text=True)
+        p = subprocess.run([args.binary, "predict", "-i", mcap, "--stride", str(stride), "-o", pred]
+                           + flags, capture_output=True, text=True)
         wall = time.perf_counter() - start
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -102,7 +108,7 @@ def main():
             vehicles = f"{int(b['scene_sizes'].sum()) / times:.0f}"
         except ImportError:
             pass
-        print(f"{stride} ({stride / 10:.1f} s) | {times} | {scenes} | {vehicles} | {wall:.1f} | {cpu:.1f} | "
+        print(f"{stride} ({stride / 10:.1f} s) | {passes} | {times} | {scenes} | {vehicles} | {wall:.1f} | {cpu:.1f} | "
               f"{duration / wall:.2f}x | {duration / (cpu / cores):.2f}x")
 
 
