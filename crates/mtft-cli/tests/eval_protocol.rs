@@ -901,3 +901,36 @@ fn incomplete_futures_are_scored_over_their_known_steps() {
     near(num(row, "ade_1s"), ade1);
     near(num(row, "fde_1s"), fde1);
 }
+
+#[test]
+fn the_default_re_centres_so_both_origins_agree_and_single_pass_differs() {
+    // The shipped default records re-centring and mirror averaging: with the origin at
+    // a hidden target's true position (current) it forecasts exactly as with the origin
+    // at its last observed position; --single-pass runs one pass and scores otherwise.
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut a: Vec<std::ffi::OsString> = ["eval", "-i"].iter().map(Into::into).collect();
+        a.push(logs("argoverse1").into());
+        a.extend(["-m", "mtft,kf-ca", "-q", "-o"].iter().map(Into::into));
+        a.push(out.clone().into());
+        a.extend(extra.iter().map(Into::into));
+        ok(&mtft(&a));
+        table(&out)
+    };
+    let last = run("last.csv", &["--origin", "last-observed"]);
+    let current = run("current.csv", &["--origin", "current"]);
+    let single = run("single.csv", &["--origin", "current", "--single-pass"]);
+    let hidden = ("(60,90%]".to_string(), "mtft".to_string());
+    // Equal up to f32 rounding of the two frames' positions (micrometres).
+    for key in last.keys().filter(|k| k.1 == "mtft") {
+        for col in ["ade", "fde"] {
+            let (a, b) = (num(&last[key], col), num(&current[key], col));
+            assert!((a - b).abs() < 1e-5, "{key:?} {col}: {a} != {b}");
+        }
+    }
+    assert!((num(&current[&hidden], "ade") - num(&single[&hidden], "ade")).abs() > 1e-3);
+    // The baseline is not a model: it has no passes to drop.
+    let kf = ("(60,90%]".to_string(), "kf-ca".to_string());
+    close(num(&current[&kf], "ade"), num(&single[&kf], "ade"));
+}
