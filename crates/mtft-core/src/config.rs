@@ -189,6 +189,13 @@ pub struct Config {
     /// costs a second forward pass. `single_pass` on a loaded model turns it off.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub mirror_average: bool,
+    /// A target that moved slower than [`crate::model::frame::STILL_SPEED`] over its
+    /// observed history (parked, queued) is forecast by this baseline instead of the
+    /// network. Ours, not the release's: a model trained on Argoverse's AGENT tracks,
+    /// which drive through the scene, has seen almost no such target (0.5 % of them),
+    /// and its learnt residual sends a parked car off as if it drove.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub still_baseline: Option<BaselineKind>,
 }
 
 impl Config {
@@ -213,6 +220,7 @@ impl Config {
             history_skip: false,
             recentre: false,
             mirror_average: false,
+            still_baseline: None,
         }
     }
 
@@ -243,6 +251,11 @@ impl Config {
 
     pub fn with_mirror_average(mut self, mirror: bool) -> Self {
         self.mirror_average = mirror;
+        self
+    }
+
+    pub fn with_still_baseline(mut self, baseline: Option<BaselineKind>) -> Self {
+        self.still_baseline = baseline;
         self
     }
 

@@ -206,7 +206,8 @@ impl Mtft {
     /// Around the network the config's frame options apply, in this order: re-centring
     /// on each target's last observed position ([`Config::recentre`]), heading alignment
     /// ([`Config::align_heading`]), and the mean over the scene and its mirror image
-    /// ([`Config::mirror_average`]); see [`crate::model::frame`].
+    /// ([`Config::mirror_average`]); see [`crate::model::frame`]. With
+    /// [`Config::still_baseline`] a still target's forecast is that baseline's.
     ///
     /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
@@ -220,6 +221,20 @@ impl Mtft {
         // both paths then read this copy, with 0 at missing steps.
         let mut filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
+        // Still targets' baseline paths, in the caller's frame (before any frame change).
+        let still = self.config.still_baseline.map(|kind| {
+            let rate = self.config.preset.rate_hz();
+            let paths = baselines::target_paths(
+                kind.build().as_ref(),
+                &filled,
+                observed,
+                scene_sizes,
+                l,
+                rate,
+                t,
+            );
+            (frame::still_scenes(&filled, observed, scene_sizes, l, rate), paths)
+        });
         let offsets = self
             .config
             .recentre
@@ -245,6 +260,16 @@ impl Mtft {
         }
         if let Some(offsets) = &offsets {
             frame::restore_offsets(&mut prediction, offsets);
+        }
+        if let Some((still, paths)) = &still {
+            for ((out, path), _) in prediction
+                .chunks_exact_mut(2 * t)
+                .zip(paths.chunks_exact(2 * t))
+                .zip(still)
+                .filter(|(_, &s)| s)
+            {
+                out.copy_from_slice(path);
+            }
         }
         // The last guard: no caller (Python included) gets a NaN back as a prediction.
         if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {

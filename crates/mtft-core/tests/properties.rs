@@ -350,3 +350,47 @@ fn a_mirror_averaging_model_mirrors_its_predictions_with_the_scene() {
         "one pass should see the mirror (off by {one_worst})"
     );
 }
+
+#[test]
+fn a_still_target_is_forecast_by_the_still_baseline_and_the_others_by_the_network() {
+    use mtft_core::baselines::{self, BaselineKind};
+    let mut rng = SplitMix64::new(10);
+    let config = Config::preset(Preset::Argoverse).with_align_heading(true);
+    let with = fixture_model(
+        &config.clone().with_still_baseline(Some(BaselineKind::KfCv)),
+        11,
+    );
+    let without = fixture_model(&config, 11);
+    let l = config.history_len;
+    let mut s = random_scenes(&mut rng, l, &[3, 5, 1], 0.3);
+    // Scene 1's target is parked at (4, -7) give or take 1 cm; the others drive 1 m a step.
+    let rows = [0, 3, 8];
+    for (scene, &row) in rows.iter().enumerate() {
+        for i in 0..l {
+            let k = (row * l + i) * 2;
+            let wobble = 0.01 * (i as f32).sin();
+            (s.history[k], s.history[k + 1]) = match scene {
+                1 => (4.0 + wobble, -7.0 - wobble),
+                _ => (i as f32 - 20.0, wobble),
+            };
+            s.observed[row * l + i] = 1;
+        }
+    }
+    let (got, network) = (predict(&with, &s), predict(&without, &s));
+    let t2 = config.future_len * 2;
+    let kf = baselines::target_paths(
+        BaselineKind::KfCv.build().as_ref(),
+        &s.history,
+        &s.observed,
+        &s.sizes,
+        l,
+        10.0,
+        config.future_len,
+    );
+    assert!(max_abs_diff(&got[t2..2 * t2], &kf[t2..2 * t2]) < 1e-6);
+    assert!(max_abs_diff(&network[t2..2 * t2], &kf[t2..2 * t2]) > 0.1);
+    for b in [0, 2] {
+        let part = b * t2..(b + 1) * t2;
+        assert_eq!(got[part.clone()], network[part]);
+    }
+}

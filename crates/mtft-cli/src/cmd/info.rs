@@ -103,6 +103,12 @@ pub fn run(args: Args) -> Result<()> {
             "each forecast the mean over the scene and its mirror image, two passes (mirror_average)"
         )?;
     }
+    if let Some(baseline) = config.still_baseline {
+        writeln!(
+            out,
+            "a target slower than 0.5 m/s over its history is forecast by {baseline} (still_baseline)"
+        )?;
+    }
     if let Some(summary) = training_summary(path) {
         writeln!(out, "{summary}")?;
     }

@@ -86,6 +86,13 @@ pub struct Args {
     /// Not in the release.
     #[arg(long, conflicts_with = "resume")]
     pub mirror_average: bool,
+    /// Record in the model's config that a target slower than 0.5 m/s over its observed
+    /// history (parked, queued) is forecast by this baseline (cv, kf-cv or kf-ca) instead
+    /// of the network, in every later forecast. For models trained on moving targets
+    /// only (Argoverse's AGENT), which send a parked car off as if it drove. Training is
+    /// unchanged. Not in the release.
+    #[arg(long, value_name = "BASELINE", conflicts_with = "resume")]
+    pub still_baseline: Option<BaselineKind>,
     /// Random hiding of target steps: k from int(L*lo) to int(L*hi)-1.
     #[arg(long, default_value_t = 0.0)]
     pub hide_lo: f64,
@@ -355,11 +362,12 @@ pub fn run(args: Args) -> Result<()> {
                 ),
             };
             // How later forecasts place a scene: a model trained with the origin at the
-            // last observed position re-centres every scene there; the mirror mean is
-            // asked for.
+            // last observed position re-centres every scene there; the mirror mean and
+            // the baseline for still targets are asked for.
             let config = config
                 .with_recentre(args.origin == Origin::LastObserved)
-                .with_mirror_average(args.mirror_average);
+                .with_mirror_average(args.mirror_average)
+                .with_still_baseline(args.still_baseline);
             let mut options = TrainOptions::released(&config);
             options.epochs = args.epochs.unwrap_or(options.epochs);
             options.batch_size = args.batch_size;

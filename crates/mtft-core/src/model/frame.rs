@@ -12,7 +12,15 @@
 //!   side of the road is which, so the network's forecast of the mirror image, mirrored
 //!   back, is as good a forecast as the direct one, and their mean errs less than either.
 //!
+//! * Still targets: a target slower than [`STILL_SPEED`] over its observed history is
+//!   outside what a model trained on moving targets has seen ([`still_scenes`]); a model
+//!   with `Config::still_baseline` forecasts it by that baseline instead.
+//!
 //! Positions are `[x, y, x, y, ..]` with 0 at missing steps; missing steps stay 0.
+
+/// Speed (m/s) below which a target counts as still: from its first to its last observed
+/// history position, about 1 m over a 2 s history.
+pub const STILL_SPEED: f32 = 0.5;
 
 /// Moves every scene so that its target's (row 0) last observed position is the
 /// origin: every observed position of the scene's rows moves by the same offset.
@@ -61,6 +69,43 @@ pub fn restore_offsets(prediction: &mut [f32], offsets: &[[f32; 2]]) {
     }
 }
 
+/// Whether each scene's target (row 0) is still: at least two observed steps, and its
+/// displacement from the first to the last observed one over their time apart is below
+/// [`STILL_SPEED`]. A target seen once has no speed and is not still.
+pub fn still_scenes(
+    history: &[f32],
+    observed: &[u8],
+    scene_sizes: &[usize],
+    history_len: usize,
+    rate_hz: f64,
+) -> Vec<bool> {
+    let l = history_len;
+    let mut row = 0;
+    scene_sizes
+        .iter()
+        .map(|&size| {
+            let target = &observed[row * l..(row + 1) * l];
+            let at = |i: usize| {
+                let k = (row * l + i) * 2;
+                [history[k], history[k + 1]]
+            };
+            let still = match (
+                target.iter().position(|&o| o == 1),
+                target.iter().rposition(|&o| o == 1),
+            ) {
+                (Some(first), Some(last)) if last > first => {
+                    let (p, q) = (at(first), at(last));
+                    let seconds = (last - first) as f64 / rate_hz;
+                    (((q[0] - p[0]).hypot(q[1] - p[1])) as f64) < STILL_SPEED as f64 * seconds
+                }
+                _ => false,
+            };
+            row += size;
+            still
+        })
+        .collect()
+}
+
 /// Mirrors points `[x, y, x, y, ..]` across the x axis (`y -> -y`); its own inverse.
 pub fn mirror(points: &mut [f32]) {
     points.iter_mut().skip(1).step_by(2).for_each(|y| *y = -*y);
@@ -93,6 +138,21 @@ mod tests {
         let mut prediction = vec![1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0];
         restore_offsets(&mut prediction, &offsets);
         assert_eq!(prediction, vec![4.0, 6.0, 5.0, 7.0, 1.0, 1.0, 2.0, 2.0]);
+    }
+
+    #[test]
+    fn a_target_slower_than_half_a_metre_a_second_is_still() {
+        // L = 4 at 10 Hz: 0.1 m over 0.3 s (0.33 m/s) is still, 0.2 m over 0.3 s
+        // (0.67 m/s) is not; one observed step has no speed; a gap counts its time.
+        let history = [
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, // still
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0, // moving
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0, 5.0, // seen once
+            0.0, 0.0, 9.0, 9.0, 9.0, 9.0, 0.12, 0.0, // 0.12 m over 0.3 s, middle missing
+        ];
+        let observed = [1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 1, 1, 0, 0, 1];
+        let still = still_scenes(&history, &observed, &[1, 1, 1, 1], 4, 10.0);
+        assert_eq!(still, vec![true, false, false, true]);
     }
 
     #[test]
