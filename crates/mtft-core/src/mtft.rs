@@ -1,7 +1,8 @@
 //! The model as its users see it: [`Mtft`] checks a batch, puts each scene in the frame
 //! the network was trained in (re-centred, heading-aligned, when the config says so), runs
 //! one of the two engines on it (twice, on the scene and its mirror image, for a model
-//! with mirror averaging) and adds the physics prior when the config has one.
+//! with mirror averaging) and adds the physics prior when the config has one; a model
+//! with a still baseline forecasts a parked target by that baseline instead.
 //!
 //! * [`Engine::Graph`]: the candle reference ([`crate::model::Graph`]), differentiable,
 //!   the one training runs ([`Mtft::forward`]).

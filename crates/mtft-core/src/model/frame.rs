@@ -1,5 +1,6 @@
-//! Frame changes around the forward pass, options of ours recorded in the config
-//! (`Config::recentre`, `Config::mirror_average`); the network itself is unchanged.
+//! What happens around the forward pass, options of ours recorded in the config
+//! (`Config::recentre`, `Config::mirror_average`, `Config::still_baseline`); the network
+//! itself is unchanged.
 //!
 //! * Re-centring: a model trained with the origin at its target's last observed
 //!   position (`mtft train --origin last-observed`) has only ever seen scenes in that
@@ -11,7 +12,6 @@
 //!   heading-aligned scene stays aligned). Without a map nothing in a scene says which
 //!   side of the road is which, so the network's forecast of the mirror image, mirrored
 //!   back, is as good a forecast as the direct one, and their mean errs less than either.
-//!
 //! * Still targets: a target slower than [`STILL_SPEED`] over its observed history is
 //!   outside what a model trained on moving targets has seen ([`still_scenes`]); a model
 //!   with `Config::still_baseline` forecasts it by that baseline instead.
