@@ -190,3 +190,26 @@ fn info_usage_shows_both_forms() {
     let o = mtft(&[arg("info")]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 }
+
+#[test]
+fn info_names_the_frame_options_of_the_shipped_default() {
+    let default = fixtures().join("../models/argoverse.safetensors");
+    let o = mtft(&[arg("info"), arg("--weights"), s(&default)]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for option in [
+        "(align_heading)",
+        "(prior)",
+        "(history_skip)",
+        "(recentre)",
+        "(mirror_average)",
+        "(still_baseline)",
+    ] {
+        assert!(stdout.contains(option), "{option}: {stdout}");
+    }
+    // The tiny fixture is a release-shaped model: none of ours.
+    let tiny = fixtures().join("tiny/tiny.safetensors");
+    let o = mtft(&[arg("info"), arg("--weights"), s(&tiny)]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && !stdout.contains("(recentre)") && !stdout.contains("(mirror_average)"));
+}

@@ -2,7 +2,8 @@
 //! `fixtures/models/argoverse_case.safetensors` holds real Argoverse scenes (with and
 //! without hidden target steps) and the predictions that `fixtures/reference/
 //! make_model_case.py` computed from the same weight file, heading alignment, the kf-ca
-//! prior, the history skip, re-centring and mirror averaging included.
+//! prior, the history skip, re-centring, mirror averaging and the kf-cv forecast of still
+//! targets included.
 
 mod common;
 
@@ -29,6 +30,10 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
     );
     assert!(model.config().history_skip);
     assert!(model.config().recentre && model.config().mirror_average);
+    assert_eq!(
+        model.config().still_baseline,
+        Some(mtft_core::baselines::BaselineKind::KfCv)
+    );
     let case = Batch::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let bytes = std::fs::read(fixtures().join("models/argoverse_case.safetensors")).unwrap();
     let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu).unwrap();
@@ -55,7 +60,17 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
             case.observed[(row + 1) * case.history_len - 1] == 0
         })
         .count();
-    assert!(moved >= case.num_scenes() / 4, "{moved}");
+    assert!(moved >= case.num_scenes() / 5, "{moved}");
+    // A fifth of its scenes have a parked target, forecast by kf-cv.
+    let still = mtft_core::model::frame::still_scenes(
+        &case.history,
+        &case.observed,
+        &case.scene_sizes,
+        case.history_len,
+        10.0,
+    );
+    assert!(still.iter().filter(|&&s| s).count() >= case.num_scenes() / 5);
+    assert!(still.iter().any(|&s| !s));
     // The case exercises the model: predictions differ between scenes by metres.
     let finals: Vec<f32> = expected
         .chunks_exact(2)

@@ -108,6 +108,7 @@ def test_single_pass_of_the_default_is_the_mean_it_leaves_out():
 
     model = mtft.Model.default("argoverse")
     assert model.config["mirror_average"] is True and model.config["recentre"] is True
+    assert model.config["still_baseline"] == "kf-cv"
     one = model.single_pass()
     assert "mirror_average" not in one.config and one.path == model.path
     rng = np.random.default_rng(0)
