@@ -33,10 +33,8 @@ pub fn recentre(
     history_len: usize,
 ) -> Vec<[f32; 2]> {
     let l = history_len;
-    let mut row = 0;
-    scene_sizes
-        .iter()
-        .map(|&size| {
+    scenes(scene_sizes)
+        .map(|(row, size)| {
             let target = &observed[row * l..(row + 1) * l];
             let offset = match target.iter().rposition(|&o| o == 1) {
                 Some(i) => [history[(row * l + i) * 2], history[(row * l + i) * 2 + 1]],
@@ -52,10 +50,18 @@ pub fn recentre(
                     xy[1] -= offset[1];
                 }
             }
-            row += size;
             offset
         })
         .collect()
+}
+
+/// Each scene's first row (its target) and its number of rows, in order.
+fn scenes(scene_sizes: &[usize]) -> impl Iterator<Item = (usize, usize)> + '_ {
+    scene_sizes.iter().scan(0, |row, &size| {
+        let first = *row;
+        *row += size;
+        Some((first, size))
+    })
 }
 
 /// Undoes [`recentre`] on predictions `[B, T, 2]`.
@@ -80,16 +86,14 @@ pub fn still_scenes(
     rate_hz: f64,
 ) -> Vec<bool> {
     let l = history_len;
-    let mut row = 0;
-    scene_sizes
-        .iter()
-        .map(|&size| {
+    scenes(scene_sizes)
+        .map(|(row, _)| {
             let target = &observed[row * l..(row + 1) * l];
             let at = |i: usize| {
                 let k = (row * l + i) * 2;
                 [history[k], history[k + 1]]
             };
-            let still = match (
+            match (
                 target.iter().position(|&o| o == 1),
                 target.iter().rposition(|&o| o == 1),
             ) {
@@ -99,9 +103,7 @@ pub fn still_scenes(
                     (((q[0] - p[0]).hypot(q[1] - p[1])) as f64) < STILL_SPEED as f64 * seconds
                 }
                 _ => false,
-            };
-            row += size;
-            still
+            }
         })
         .collect()
 }
