@@ -224,17 +224,15 @@ impl Mtft {
         let (l, t) = (self.config.history_len, self.config.future_len);
         // Still targets' baseline paths, in the caller's frame (before any frame change).
         let still = self.config.still_baseline.map(|kind| {
-            let rate = self.config.preset.rate_hz();
-            let paths = baselines::target_paths(
+            frame::still_forecasts(
                 kind.build().as_ref(),
                 &filled,
                 observed,
                 scene_sizes,
                 l,
-                rate,
+                self.config.preset.rate_hz(),
                 t,
-            );
-            (frame::still_scenes(&filled, observed, scene_sizes, l, rate), paths)
+            )
         });
         let offsets = self
             .config
@@ -262,15 +260,8 @@ impl Mtft {
         if let Some(offsets) = &offsets {
             frame::restore_offsets(&mut prediction, offsets);
         }
-        if let Some((still, paths)) = &still {
-            for ((out, path), _) in prediction
-                .chunks_exact_mut(2 * t)
-                .zip(paths.chunks_exact(2 * t))
-                .zip(still)
-                .filter(|(_, &s)| s)
-            {
-                out.copy_from_slice(path);
-            }
+        for (b, path) in still.into_iter().flatten() {
+            prediction[b * 2 * t..(b + 1) * 2 * t].copy_from_slice(&path);
         }
         // The last guard: no caller (Python included) gets a NaN back as a prediction.
         if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {

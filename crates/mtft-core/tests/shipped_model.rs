@@ -67,7 +67,7 @@ fn the_shipped_argoverse_model_predicts_as_the_reference() {
         &case.observed,
         &case.scene_sizes,
         case.history_len,
-        10.0,
+        model.config().preset.rate_hz(),
     );
     assert!(still.iter().filter(|&&s| s).count() >= case.num_scenes() / 5);
     assert!(still.iter().any(|&s| !s));

@@ -95,19 +95,33 @@ impl FromStr for Origin {
 
 /// The target's last observed position of each scene, `None` when it has none.
 pub fn last_observed_positions(batch: &Batch) -> Vec<Option<[f32; 2]>> {
-    let l = batch.history_len;
-    batch
-        .scene_ranges()
-        .into_iter()
-        .map(|r| {
-            let row = r.start;
-            (0..l)
-                .rev()
-                .find(|&s| batch.observed[row * l + s] == 1)
-                .map(|s| {
-                    let i = (row * l + s) * 2;
-                    [batch.history[i], batch.history[i + 1]]
-                })
+    target_last_observed(
+        &batch.history,
+        &batch.observed,
+        &batch.scene_sizes,
+        batch.history_len,
+    )
+}
+
+/// [`last_observed_positions`] on plain arrays: history `[N, L, 2]`, observed `[N, L]`,
+/// the target being each scene's first row.
+pub fn target_last_observed(
+    history: &[f32],
+    observed: &[u8],
+    scene_sizes: &[usize],
+    history_len: usize,
+) -> Vec<Option<[f32; 2]>> {
+    let l = history_len;
+    let mut row = 0;
+    scene_sizes
+        .iter()
+        .map(|&size| {
+            let last = (0..l).rev().find(|&s| observed[row * l + s] == 1).map(|s| {
+                let i = (row * l + s) * 2;
+                [history[i], history[i + 1]]
+            });
+            row += size;
+            last
         })
         .collect()
 }

@@ -18,6 +18,9 @@
 //!
 //! Positions are `[x, y, x, y, ..]` with 0 at missing steps; missing steps stay 0.
 
+use crate::baselines::Baseline;
+use crate::data::origin::target_last_observed;
+
 /// Speed (m/s) below which a target counts as still: from its first to its last observed
 /// history position, about 1 m over a 2 s history.
 pub const STILL_SPEED: f32 = 0.5;
@@ -33,13 +36,11 @@ pub fn recentre(
     history_len: usize,
 ) -> Vec<[f32; 2]> {
     let l = history_len;
+    let last = target_last_observed(history, observed, scene_sizes, l);
     scenes(scene_sizes)
-        .map(|(row, size)| {
-            let target = &observed[row * l..(row + 1) * l];
-            let offset = match target.iter().rposition(|&o| o == 1) {
-                Some(i) => [history[(row * l + i) * 2], history[(row * l + i) * 2 + 1]],
-                None => [0.0, 0.0],
-            };
+        .zip(last)
+        .map(|((row, size), last)| {
+            let offset = last.unwrap_or([0.0, 0.0]);
             let rows = row * l..(row + size) * l;
             for (xy, &o) in history[rows.start * 2..rows.end * 2]
                 .chunks_exact_mut(2)
@@ -104,6 +105,36 @@ pub fn still_scenes(
                 }
                 _ => false,
             }
+        })
+        .collect()
+}
+
+/// The baseline's forecast `[T, 2]` of each still target ([`still_scenes`]), with its
+/// scene's index; the other scenes' targets are not forecast.
+pub fn still_forecasts(
+    baseline: &dyn Baseline,
+    history: &[f32],
+    observed: &[u8],
+    scene_sizes: &[usize],
+    history_len: usize,
+    rate_hz: f64,
+    future_len: usize,
+) -> Vec<(usize, Vec<f32>)> {
+    let l = history_len;
+    let still = still_scenes(history, observed, scene_sizes, l, rate_hz);
+    scenes(scene_sizes)
+        .zip(still)
+        .enumerate()
+        .filter(|(_, (_, still))| *still)
+        .map(|(b, ((row, _), _))| {
+            let mut path = vec![0.0; 2 * future_len];
+            baseline.predict_track(
+                &history[row * l * 2..(row + 1) * l * 2],
+                &observed[row * l..(row + 1) * l],
+                rate_hz,
+                &mut path,
+            );
+            (b, path)
         })
         .collect()
 }
