@@ -208,7 +208,8 @@ impl Mtft {
     /// on each target's last observed position ([`Config::recentre`]), heading alignment
     /// ([`Config::align_heading`]), and the mean over the scene and its mirror image
     /// ([`Config::mirror_average`]); see [`crate::model::frame`]. With
-    /// [`Config::still_baseline`] a still target's forecast is that baseline's.
+    /// [`Config::still_baseline`] a still target's forecast is that baseline's, and the
+    /// network runs on the other scenes only.
     ///
     /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
@@ -220,11 +221,11 @@ impl Mtft {
     ) -> Result<Vec<f32>> {
         // Check the whole batch first, so that errors name rows of the caller's batch;
         // both paths then read this copy, with 0 at missing steps.
-        let mut filled = self.inputs_check(history, observed, scene_sizes)?;
+        let filled = self.inputs_check(history, observed, scene_sizes)?;
         let (l, t) = (self.config.history_len, self.config.future_len);
         // Still targets' baseline paths, in the caller's frame (before any frame change).
-        let still = self.config.still_baseline.map(|kind| {
-            frame::still_forecasts(
+        let still = match self.config.still_baseline {
+            Some(kind) => frame::still_forecasts(
                 kind.build().as_ref(),
                 &filled,
                 observed,
@@ -232,8 +233,44 @@ impl Mtft {
                 l,
                 self.config.preset.rate_hz(),
                 t,
-            )
-        });
+            ),
+            None => vec![None; scene_sizes.len()],
+        };
+        let prediction = if still.iter().all(Option::is_none) {
+            self.network_forecast(filled, observed, scene_sizes)?
+        } else {
+            // The network sees only the other scenes: on a real log about half of the
+            // targets stand still, and their network forecast would be thrown away.
+            let moving =
+                frame::keep_scenes(&filled, observed, scene_sizes, l, |b| still[b].is_none());
+            let moved = if moving.scene_sizes.is_empty() {
+                Vec::new()
+            } else {
+                self.network_forecast(moving.history, &moving.observed, &moving.scene_sizes)?
+            };
+            frame::merge_forecasts(still, &moved, t)
+        };
+        // The last guard: no caller (Python included) gets a NaN back as a prediction.
+        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "the model predicted a non-finite value for scene {} at step {} \
+                 (an input or weight out of range)",
+                i / (2 * t),
+                i % (2 * t) / 2 + 1
+            )));
+        }
+        Ok(prediction)
+    }
+
+    /// The network's forecast with the frame options around it, on checked inputs (0 at
+    /// missing steps) in the caller's frame.
+    fn network_forecast(
+        &self,
+        mut filled: Vec<f32>,
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
+        let l = self.config.history_len;
         let offsets = self
             .config
             .recentre
@@ -259,18 +296,6 @@ impl Mtft {
         }
         if let Some(offsets) = &offsets {
             frame::restore_offsets(&mut prediction, offsets);
-        }
-        for (b, path) in still.into_iter().flatten() {
-            prediction[b * 2 * t..(b + 1) * 2 * t].copy_from_slice(&path);
-        }
-        // The last guard: no caller (Python included) gets a NaN back as a prediction.
-        if let Some(i) = prediction.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!(
-                "the model predicted a non-finite value for scene {} at step {} \
-                 (an input or weight out of range)",
-                i / (2 * t),
-                i % (2 * t) / 2 + 1
-            )));
         }
         Ok(prediction)
     }

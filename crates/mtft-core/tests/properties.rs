@@ -297,10 +297,8 @@ fn a_recentring_model_moves_its_predictions_with_the_scene() {
         };
         let worst = max_abs_diff(&predict(&recentring, &moved), &shifted(&base, by));
         assert!(worst < 1e-3, "shift {by:?}: off by {worst} m");
-        let plain_worst = max_abs_diff(
-            &predict(&plain, &moved),
-            &shifted(&predict(&plain, &s), by),
-        );
+        let plain_worst =
+            max_abs_diff(&predict(&plain, &moved), &shifted(&predict(&plain, &s), by));
         assert!(
             plain_worst > 1e-2,
             "the plain model should see the shift (off by {plain_worst})"
@@ -393,4 +391,11 @@ fn a_still_target_is_forecast_by_the_still_baseline_and_the_others_by_the_networ
         let part = b * t2..(b + 1) * t2;
         assert_eq!(got[part.clone()], network[part]);
     }
+    // A batch of still targets alone (nothing left for the network) gets the baseline too.
+    let parked = Scenes {
+        history: s.history[3 * l * 2..8 * l * 2].to_vec(),
+        observed: s.observed[3 * l..8 * l].to_vec(),
+        sizes: vec![5],
+    };
+    assert_eq!(predict(&with, &parked), got[t2..2 * t2]);
 }

@@ -109,8 +109,8 @@ pub fn still_scenes(
         .collect()
 }
 
-/// The baseline's forecast `[T, 2]` of each still target ([`still_scenes`]), with its
-/// scene's index; the other scenes' targets are not forecast.
+/// Each scene's baseline forecast `[T, 2]` when its target is still ([`still_scenes`]),
+/// else `None`; the moving targets are not forecast.
 pub fn still_forecasts(
     baseline: &dyn Baseline,
     history: &[f32],
@@ -119,24 +119,70 @@ pub fn still_forecasts(
     history_len: usize,
     rate_hz: f64,
     future_len: usize,
-) -> Vec<(usize, Vec<f32>)> {
+) -> Vec<Option<Vec<f32>>> {
     let l = history_len;
     let still = still_scenes(history, observed, scene_sizes, l, rate_hz);
     scenes(scene_sizes)
         .zip(still)
-        .enumerate()
-        .filter(|(_, (_, still))| *still)
-        .map(|(b, ((row, _), _))| {
-            let mut path = vec![0.0; 2 * future_len];
-            baseline.predict_track(
-                &history[row * l * 2..(row + 1) * l * 2],
-                &observed[row * l..(row + 1) * l],
-                rate_hz,
-                &mut path,
-            );
-            (b, path)
+        .map(|((row, _), still)| {
+            still.then(|| {
+                let mut path = vec![0.0; 2 * future_len];
+                baseline.predict_track(
+                    &history[row * l * 2..(row + 1) * l * 2],
+                    &observed[row * l..(row + 1) * l],
+                    rate_hz,
+                    &mut path,
+                );
+                path
+            })
         })
         .collect()
+}
+
+/// The scenes of a batch for which `keep` holds, in order, as a batch of their own.
+#[derive(Debug)]
+pub struct Kept {
+    pub history: Vec<f32>,
+    pub observed: Vec<u8>,
+    pub scene_sizes: Vec<usize>,
+}
+
+/// Copies out the scenes `b` with `keep(b)` (rows `[x, y]` per step, `history_len` steps).
+pub fn keep_scenes(
+    history: &[f32],
+    observed: &[u8],
+    scene_sizes: &[usize],
+    history_len: usize,
+    keep: impl Fn(usize) -> bool,
+) -> Kept {
+    let l = history_len;
+    let mut kept = Kept {
+        history: Vec::new(),
+        observed: Vec::new(),
+        scene_sizes: Vec::new(),
+    };
+    for (_, (row, size)) in scenes(scene_sizes).enumerate().filter(|(b, _)| keep(*b)) {
+        kept.history
+            .extend_from_slice(&history[row * l * 2..(row + size) * l * 2]);
+        kept.observed
+            .extend_from_slice(&observed[row * l..(row + size) * l]);
+        kept.scene_sizes.push(size);
+    }
+    kept
+}
+
+/// Every scene's forecast `[T, 2]` in order: its own where it has one, else the next of
+/// `others` (the forecasts of the scenes without one, in order).
+pub fn merge_forecasts(own: Vec<Option<Vec<f32>>>, others: &[f32], future_len: usize) -> Vec<f32> {
+    let mut others = others.chunks_exact(2 * future_len);
+    let mut merged = Vec::with_capacity(own.len() * 2 * future_len);
+    for path in own {
+        match path {
+            Some(path) => merged.extend(path),
+            None => merged.extend_from_slice(others.next().unwrap_or(&[])),
+        }
+    }
+    merged
 }
 
 /// Mirrors points `[x, y, x, y, ..]` across the x axis (`y -> -y`); its own inverse.
@@ -186,6 +232,20 @@ mod tests {
         let observed = [1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 1, 1, 0, 0, 1];
         let still = still_scenes(&history, &observed, &[1, 1, 1, 1], 4, 10.0);
         assert_eq!(still, vec![true, false, false, true]);
+    }
+
+    #[test]
+    fn kept_scenes_and_their_forecasts_merge_back_in_order() {
+        // Three scenes of 1, 2 and 1 rows, one step each; the middle one has its own path.
+        let history = [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5];
+        let observed = [1, 1, 0, 1];
+        let own = [None, Some(vec![9.0, 9.5]), None];
+        let kept = keep_scenes(&history, &observed, &[1, 2, 1], 1, |b| own[b].is_none());
+        assert_eq!(kept.history, [1.0, 1.5, 4.0, 4.5]);
+        assert_eq!(kept.observed, [1, 1]);
+        assert_eq!(kept.scene_sizes, [1, 1]);
+        let merged = merge_forecasts(own.to_vec(), &[1.0, 1.0, 4.0, 4.0], 1);
+        assert_eq!(merged, [1.0, 1.0, 9.0, 9.5, 4.0, 4.0]);
     }
 
     #[test]
