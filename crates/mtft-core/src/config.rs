@@ -396,6 +396,37 @@ impl Config {
             .map(|(_, s)| s.iter().product::<usize>())
             .sum()
     }
+
+    /// Floating-point operations (a multiply and an add count two) of one vehicle's
+    /// encoding, forward, from the embedding to `e_temp`: the part whose cost grows with
+    /// the vehicles of a scene, and almost all of a forecast's. Products only: masks,
+    /// softmax, layer norms and activations add about one per element and are left out.
+    pub fn encoding_flops(&self) -> u64 {
+        let (l, d, h) = (
+            self.history_len as u64,
+            self.hidden as u64,
+            self.heads as u64,
+        );
+        let linear = |rows: u64, inputs: u64, outputs: u64| 2 * rows * inputs * outputs;
+        let embedding = linear(l, 2, d);
+        // One pass of the shared encoder layer: Q, K, V to H heads, scores and context
+        // per head, the feed-forward on each head's rows.
+        let pass = 3 * linear(l, d, h * d)
+            + 2 * h * linear(l, d, l)
+            + h * (linear(l, d, 2 * d) + linear(l, 2 * d, d));
+        // enc_l2 merges the heads after passes 1-3, and after pass 4 for the ablations.
+        let merges = if self.variant.has_crmf() { 3 } else { 4 };
+        let merge = linear(l, h * d, d);
+        let fusion = if self.variant.has_crmf() {
+            // W_Q on R_c, W_K and W_V on R_m, then a score and a weighted sum per step and scale.
+            linear(h, d, d) + 2 * linear(h * l, d, d) + 2 * linear(l * h, d, 1)
+        } else {
+            0
+        };
+        let flat = self.temporal_rows() as u64 * d;
+        let mlp = linear(1, flat, flat / 2) + linear(1, flat / 2, d);
+        embedding + 4 * pass + merges * merge + fusion + mlp
+    }
 }
 
 /// The physics baselines by name: `mtft eval --model`, and a model's prior
@@ -454,6 +485,21 @@ mod tests {
         let c = Config::preset(Preset::Highd);
         assert_eq!(c.tensor_shapes().len(), 48);
         assert_eq!(c.parameter_count(), 4_360_610);
+    }
+
+    #[test]
+    fn a_vehicle_encoding_costs_what_its_products_add_up_to() {
+        // D = 32, H = 5, L = 20, counted by hand as multiply-adds:
+        // embedding 20*2*32 = 1,280; a pass 3*20*32*160 + 2*5*20*20*32 + 5*(20*32*64*2)
+        // = 307,200 + 128,000 + 409,600 = 844,800, four of them 3,379,200; enc_l2 three
+        // times 3*20*160*32 = 307,200; fusion 5*32*32 + 2*100*32*32 + 2*100*32 = 216,320;
+        // enc_l3 800*400 = 320,000 and enc_l4 400*32 = 12,800. Sum 4,236,800.
+        let c = Config::preset(Preset::Argoverse).with_hidden(32);
+        assert_eq!(c.encoding_flops(), 2 * 4_236_800);
+        // M-TF: enc_l2 a fourth time, no fusion, enc_l3 on the L merged rows (640 -> 320).
+        let m = c.clone().with_variant(Variant::MTf);
+        let expected = 4_236_800 + 102_400 - 216_320 - 320_000 + 640 * 320 - 12_800 + 320 * 32;
+        assert_eq!(m.encoding_flops(), 2 * expected);
     }
 
     #[test]

@@ -69,9 +69,10 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     writeln!(
         out,
-        "{} tensors, {} parameters",
+        "{} tensors, {} parameters, {:.1} MFLOP per vehicle encoding",
         tensors.len(),
-        config.parameter_count()
+        config.parameter_count(),
+        config.encoding_flops() as f64 / 1e6
     )?;
     if config.align_heading {
         writeln!(
