@@ -15,11 +15,14 @@ same from CPU time spread over the cores (log duration / (CPU time / cores)), wh
 busy machine disturbs less. Threads: mtft uses RAYON_NUM_THREADS (default: all cores).
 With --single-pass each stride is timed twice, side by side: with the model's own setting
 (two passes a forecast for a model that averages over the scene's mirror image), then
-with `mtft predict --single-pass`.
+with `mtft predict --single-pass`. With --weights A,B,.. each model is timed in turn
+instead of the default (say models of several widths), and --rounds N repeats the whole
+set N times, taking turns, so a noisy machine's drift falls on all of them alike.
 
 Usage:
     python3 benches/forecast_log.py [--minutes 10] [--vehicles 50] [--strides 5,1]
         [--binary target/release/mtft] [--keep DIR] [--single-pass]
+        [--weights FILE,FILE] [--rounds 1]
 """
 import argparse
 import math
@@ -75,6 +78,8 @@ def main():
     ap.add_argument("--keep", help="write the log and outputs here instead of a temporary folder")
     ap.add_argument("--single-pass", action="store_true",
                     help="also time each stride with mtft predict --single-pass")
+    ap.add_argument("--weights", help="comma-separated model files to time instead of the default")
+    ap.add_argument("--rounds", type=int, default=1)
     args = ap.parse_args()
     out_dir = args.keep or tempfile.mkdtemp(prefix="mtft-forecast-")
     os.makedirs(out_dir, exist_ok=True)
@@ -85,31 +90,37 @@ def main():
     print(f"log: {args.vehicles} vehicles, {duration:.0f} s at 10 Hz ({mcap}); "
           f"threads: {os.environ.get('RAYON_NUM_THREADS', os.cpu_count())}")
     cores = int(os.environ.get("RAYON_NUM_THREADS", os.cpu_count()))
-    print("stride | passes | prediction times | scenes | vehicles per time | wall s | CPU s | "
-          "real-time factor (wall) | (CPU / cores)")
+    print("round | model | stride | passes | prediction times | scenes | vehicles per time | wall s | "
+          "CPU s | real-time factor (wall) | (CPU / cores)")
     settings = [("model's own", [])] + ([("single", ["--single-pass"])] if args.single_pass else [])
-    for stride, (passes, flags) in [(int(s), p) for s in args.strides.split(",") for p in settings]:
-        pred = os.path.join(out_dir, f"forecast-{stride}.csv")
-        start = time.perf_counter()
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        p = subprocess.run([args.binary, "predict", "-i", mcap, "--stride", str(stride), "-o", pred]
-                           + flags, capture_output=True, text=True)
-        wall = time.perf_counter() - start
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-        if p.returncode != 0:
-            sys.exit(p.stderr)
-        m = re.search(r"in ([\d,]+) scenes? \(?.*?at ([\d,]+) prediction times?", p.stderr)
-        scenes, times = (int(g.replace(",", "")) for g in m.groups())
-        vehicles = ""
-        try:
-            import mtft
-            b = mtft.prepare(mcap, "argoverse", future="optional", stride=stride)
-            vehicles = f"{int(b['scene_sizes'].sum()) / times:.0f}"
-        except ImportError:
-            pass
-        print(f"{stride} ({stride / 10:.1f} s) | {passes} | {times} | {scenes} | {vehicles} | {wall:.1f} | {cpu:.1f} | "
-              f"{duration / wall:.2f}x | {duration / (cpu / cores):.2f}x")
+    models = [(w, ["-w", w]) for w in args.weights.split(",")] if args.weights else [("default", [])]
+    runs = [(int(s), m, p) for s in args.strides.split(",") for m in models for p in settings]
+    vehicles_at = {}
+    for round_ in range(1, args.rounds + 1):
+        for stride, (model, weights), (passes, flags) in runs:
+            pred = os.path.join(out_dir, f"forecast-{stride}.csv")
+            start = time.perf_counter()
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            p = subprocess.run([args.binary, "predict", "-i", mcap, "--stride", str(stride), "-o", pred]
+                               + weights + flags, capture_output=True, text=True)
+            wall = time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            if p.returncode != 0:
+                sys.exit(p.stderr)
+            m = re.search(r"in ([\d,]+) scenes? \(?.*?at ([\d,]+) prediction times?", p.stderr)
+            scenes, times = (int(g.replace(",", "")) for g in m.groups())
+            if stride not in vehicles_at:
+                vehicles_at[stride] = ""
+                try:
+                    import mtft
+                    b = mtft.prepare(mcap, "argoverse", future="optional", stride=stride)
+                    vehicles_at[stride] = f"{int(b['scene_sizes'].sum()) / times:.0f}"
+                except ImportError:
+                    pass
+            print(f"{round_} | {model} | {stride} ({stride / 10:.1f} s) | {passes} | {times} | {scenes} | "
+                  f"{vehicles_at[stride]} | {wall:.1f} | {cpu:.1f} | "
+                  f"{duration / wall:.2f}x | {duration / (cpu / cores):.2f}x", flush=True)
 
 
 if __name__ == "__main__":
