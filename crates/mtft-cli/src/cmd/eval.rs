@@ -94,7 +94,7 @@ pub struct Args {
     /// Hiding rule: released or exact.
     #[arg(long, value_name = "RULE", default_value = "released")]
     pub rule: MaskRule,
-    /// Which steps are hidden: uniform, contiguous, trailing or mix.
+    /// Which steps are hidden: uniform, contiguous, trailing, leading or mix.
     #[arg(long, value_name = "PATTERN", default_value = "uniform")]
     pub hide_pattern: HidePattern,
     /// The scenes' frame after hiding: last-observed or current (the release).

@@ -99,7 +99,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0.9)]
     pub hide_hi: f64,
     /// Which steps are hidden: uniform (the release), contiguous (one run), trailing
-    /// (the last k steps) or mix (one of the three per scene).
+    /// (the last k steps), leading (the first k) or mix (one of the first three per scene).
     #[arg(long, value_name = "PATTERN", default_value = "mix")]
     pub hide_pattern: HidePattern,
     /// Share of training scenes whose target is not hidden at all (0-1; 0: every scene

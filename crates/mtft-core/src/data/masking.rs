@@ -34,18 +34,21 @@
 //! * `contiguous`: the `k` consecutive steps `s .. s+k`, `s` uniform among the starts
 //!   `0 ..= L-k` that leave at least one observed step outside the run.
 //! * `trailing`: the last `k` steps `L-k .. L`, the run that hides the prediction time.
-//! * `mix`: per scene, one of the three, uniformly: after the count is drawn, one more
+//! * `leading`: the first `k` steps `0 .. k`, a vehicle that came into view: most real
+//!   gaps of Argoverse's tracks are of this kind. Not part of `mix`.
+//! * `mix`: per scene, one of the first three, uniformly: after the count is drawn, one more
 //!   draw from the same stream picks the pattern, which then places the hidden steps.
 //!
 //! The run patterns always keep one observed step of the target: when no start leaves
 //! one (real gaps plus a long run), the run is shortened, one step at a time, until one
-//! does (`trailing`: it stops just after the earliest observed step). A complete history
+//! does (`trailing`: it stops just after the earliest observed step, `leading` just
+//! before the latest). A complete history
 //! is never shortened, since `k <= int(0.9 L) - 1 < L`.
 //!
 //! With the exact-interval rule, `h = m - already missing` of the observed steps are
 //! hidden: `uniform` chooses them uniformly (as above), `contiguous` takes `h`
 //! consecutive ones in the order of the observed steps (the first uniform among the
-//! possible places), `trailing` the last `h` observed steps. So after hiding, the steps
+//! possible places), `trailing` the last `h` observed steps, `leading` the first `h`. So after hiding, the steps
 //! from the first to the last one hidden are all missing: one run, real gaps inside it
 //! included. `m < L` keeps at least one step observed.
 //!
@@ -79,6 +82,8 @@ pub enum HidePattern {
     Contiguous,
     /// The last steps of the history.
     Trailing,
+    /// The first steps of the history: a vehicle that came into view (most real gaps).
+    Leading,
     /// One of the three per scene, uniformly.
     Mix,
 }
@@ -89,6 +94,7 @@ impl HidePattern {
             HidePattern::Uniform => "uniform",
             HidePattern::Contiguous => "contiguous",
             HidePattern::Trailing => "trailing",
+            HidePattern::Leading => "leading",
             HidePattern::Mix => "mix",
         }
     }
@@ -104,6 +110,9 @@ impl HidePattern {
             }
             HidePattern::Trailing => {
                 "the hidden steps are the last ones of the history (the prediction time included)"
+            }
+            HidePattern::Leading => {
+                "the hidden steps are the first ones of the history (a vehicle coming into view)"
             }
             HidePattern::Mix => "per scene one of uniform, contiguous and trailing, uniformly",
         }
@@ -135,9 +144,10 @@ impl FromStr for HidePattern {
             "uniform" | "released" => Ok(HidePattern::Uniform),
             "contiguous" | "run" => Ok(HidePattern::Contiguous),
             "trailing" | "last" => Ok(HidePattern::Trailing),
+            "leading" | "first" => Ok(HidePattern::Leading),
             "mix" | "mixed" => Ok(HidePattern::Mix),
             _ => Err(Error::Config(format!(
-                "unknown hiding pattern `{s}` (expected uniform, contiguous, trailing or mix)"
+                "unknown hiding pattern `{s}` (expected uniform, contiguous, trailing, leading or mix)"
             ))),
         }
     }
@@ -234,6 +244,14 @@ pub fn hide_count(
             hide_run(observed, l - k, k);
             k
         }
+        HidePattern::Leading => {
+            let k = match observed.iter().rposition(|&o| o == 1) {
+                Some(last) => k.min(last),
+                None => k,
+            };
+            hide_run(observed, 0, k);
+            k
+        }
     }
 }
 
@@ -296,6 +314,11 @@ pub fn hide_exact(
         }
         HidePattern::Trailing => {
             for &i in &visible[n - hide..] {
+                observed[i] = 0;
+            }
+        }
+        HidePattern::Leading => {
+            for &i in &visible[..hide] {
                 observed[i] = 0;
             }
         }
@@ -408,6 +431,9 @@ mod tests {
                 let mut o = full.clone();
                 assert_eq!(hide_count(&mut rng, &mut o, k, HidePattern::Trailing), k);
                 assert_eq!(hidden(&full, &o), (20 - k..20).collect::<Vec<_>>());
+                let mut o = full.clone();
+                assert_eq!(hide_count(&mut rng, &mut o, k, HidePattern::Leading), k);
+                assert_eq!(hidden(&full, &o), (0..k).collect::<Vec<_>>());
                 let mut o = full.clone();
                 assert_eq!(hide_count(&mut rng, &mut o, k, HidePattern::Uniform), k);
                 assert_eq!(hidden(&full, &o).len(), k);
