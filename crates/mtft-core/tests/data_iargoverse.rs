@@ -300,3 +300,60 @@ fn generic_logs_with_an_object_type() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn recording_from_csv(name: &str, text: &str) -> Recording {
+    let dir = std::env::temp_dir().join(format!("mtft-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("log.csv");
+    std::fs::write(&file, text).unwrap();
+    let input = discover(&file, None).unwrap().remove(0);
+    let rec = data::read_input(&input, &ReadOptions::default())
+        .unwrap()
+        .remove(0);
+    let _ = std::fs::remove_dir_all(&dir);
+    rec
+}
+
+/// The `challenging` rule drops the OTHERS and the gap tests. A hand-made 10 Hz CSV, 50
+/// frames, one prediction time at frame 19; every track at 5 m/s along x until then:
+/// E (type AV, complete history) speeds up to 15 m/s after frame 19 (36 km/h more);
+/// H (car, complete history) does the same; G (car, frames 5-9 missing) too; F (car,
+/// complete history) keeps 5 m/s. `incomplete` takes G alone (E is not OTHERS, H and F
+/// have no gap); `challenging` takes E, G and H, and F is not challenging.
+#[test]
+fn the_challenging_rule_keeps_hard_tracks_with_or_without_gaps() {
+    let x = |k: i32, faster: bool| {
+        if k <= 19 || !faster {
+            0.5 * k as f64
+        } else {
+            9.5 + 1.5 * (k - 19) as f64
+        }
+    };
+    let mut s = String::from("time,id,type,x,y\n");
+    for k in 0..50 {
+        let t = k as f64 / 10.0;
+        s += &format!("{t},E,AV,{},50\n", x(k, true));
+        s += &format!("{t},H,car,{},20\n", x(k, true));
+        if !(5..=9).contains(&k) {
+            s += &format!("{t},G,car,{},0\n", x(k, true));
+        }
+        s += &format!("{t},F,car,{},30\n", x(k, false));
+    }
+    let rec = recording_from_csv("challenging", &s);
+    let names = |ids: &[&str]| ids.iter().map(|s| s.to_string()).collect::<BTreeSet<_>>();
+    let incomplete = BuildOptions::new(Preset::Iargoverse);
+    let (sc, st) = build_scenes(&rec, &incomplete).unwrap();
+    assert_eq!(targets(&sc), names(&["G"]));
+    assert_eq!(counts(&st.selection), [1, 1, 0, 2, 0, 0]);
+    let challenging = BuildOptions {
+        targets: TargetRule::Challenging,
+        ..incomplete
+    };
+    let (sc, st) = build_scenes(&rec, &challenging).unwrap();
+    assert_eq!(targets(&sc), names(&["E", "G", "H"]));
+    assert_eq!(counts(&st.selection), [3, 0, 0, 0, 0, 1]);
+    assert_eq!(st.selection.missing_steps[0], 2);
+    assert_eq!(st.selection.missing_steps[5], 1);
+    assert_eq!("challenging".parse::<TargetRule>(), Ok(TargetRule::Challenging));
+    assert_eq!(TargetRule::Challenging.to_string(), "challenging");
+}

@@ -244,10 +244,10 @@ pub fn run(args: Args) -> Result<()> {
                 _ => FutureRule::Required,
             });
             if build.future == FutureRule::Optional
-                && build.target_rule(false) == TargetRule::Incomplete
+                && matches!(build.target_rule(false), TargetRule::Incomplete | TargetRule::Challenging)
             {
                 return Err(inputs::Exit::usage(
-                    "--future optional: the incomplete (IArgoverse) rule needs complete futures",
+                    "--future optional: the incomplete (IArgoverse) and challenging rules need complete futures",
                 )
                 .into());
             }

@@ -73,7 +73,7 @@ pub struct Args {
     #[arg(long, value_name = "FORMAT")]
     pub format: Option<Format>,
     /// Targets: auto (incomplete with --preset iargoverse; else the dataset's own, else
-    /// all), dataset, all, incomplete, or ids:ID,ID,...
+    /// all), dataset, all, incomplete, challenging, or ids:ID,ID,...
     ///
     /// incomplete (IArgoverse, the paper's rule): OTHERS tracks (not AGENT/AV/EGO, not
     /// the dataset target) whose L-step history ending at the prediction time misses
@@ -86,6 +86,10 @@ pub struct Args {
     /// undefined: the lateral test is off and future speeds are speed magnitudes; with a
     /// single observed history step the speed change is the range of the future speeds.
     /// Future speeds over 5-step windows. Details: the mtft_core::data::scene docs.
+    ///
+    /// challenging: the same without the OTHERS and the gap tests: every track with a
+    /// complete future that does something hard, complete histories included (hard
+    /// cases to train a model for real gaps on, with --hide-pattern leading).
     #[arg(long, value_name = "RULE", default_value = "auto")]
     pub targets: TargetRule,
     /// Neighbour rule: auto (lanes on highway presets, radius otherwise), lanes or radius.
@@ -109,11 +113,11 @@ pub struct Args {
     /// Observed history steps an `all` target needs (default: all L).
     #[arg(long, value_name = "N")]
     pub min_history: Option<usize>,
-    /// incomplete targets: lateral displacement (m, from the heading line at the
+    /// incomplete and challenging targets: lateral displacement (m, from the heading line at the
     /// prediction time) a challenging target must exceed within the future.
     #[arg(long, value_name = "M", default_value_t = 5.0)]
     pub min_lateral_m: f64,
-    /// incomplete targets: change of longitudinal speed (km/h, from the speed at the
+    /// incomplete and challenging targets: change of longitudinal speed (km/h, from the speed at the
     /// prediction time) a challenging target must exceed within the future.
     #[arg(long, value_name = "KMH", default_value_t = 20.0)]
     pub min_speed_change_kmh: f64,
@@ -194,14 +198,15 @@ pub fn run(args: Args) -> Result<()> {
         .validate()
         .map_err(|e| super::inputs::Exit::usage(format!("invalid options: {e}")))?;
     let incomplete = match build.targets {
-        TargetRule::Incomplete => true,
+        TargetRule::Incomplete | TargetRule::Challenging => true,
         TargetRule::Auto => args.preset == Preset::Iargoverse,
         _ => false,
     };
     if incomplete && build.future == FutureRule::Optional {
-        return Err(super::inputs::Exit::usage(
-            "--future optional: the incomplete (IArgoverse) rule needs complete futures",
-        )
+        return Err(super::inputs::Exit::usage(format!(
+            "--future optional: the {} rule needs complete futures",
+            build.target_rule(false)
+        ))
         .into());
     }
     if args.plot.is_some() && !incomplete {
@@ -303,7 +308,8 @@ pub fn run(args: Args) -> Result<()> {
         }
         if sel.examined() > 0 {
             eprintln!(
-                "incomplete targets: {} selected of {} tracks examined ({} with an undefined heading); rejected: {} not OTHERS, {} history empty, {} history complete, {} future incomplete, {} not challenging (lateral <= {} m and speed change <= {} km/h)",
+                "{} targets: {} selected of {} tracks examined ({} with an undefined heading); rejected: {} not OTHERS, {} history empty, {} history complete, {} future incomplete, {} not challenging (lateral <= {} m and speed change <= {} km/h)",
+                opts.build.target_rule(false),
                 sel.selected,
                 sel.examined(),
                 sel.heading_undefined,

@@ -16,6 +16,9 @@
 //!      steps, and observed at `min_history` history steps or more (default L: complete).
 //!    * `ids`: the listed ids, with the `dataset` rule's requirements.
 //!    * `incomplete` (IArgoverse, the paper's Datasets section): see below.
+//!    * `challenging`: the `incomplete` rule without its tests 1 and 3 (below): any
+//!      track, gaps or not, whose future is complete and does something hard. A model
+//!      for real gaps can learn from these with hiding, where the gaps are few.
 //!    * `auto` (default): `incomplete` with the `iargoverse` preset; else `dataset` when
 //!      the recording has a dataset target, else `all`.
 //! 4. Frame: positions relative to the target's last observed history position (the
@@ -74,6 +77,8 @@
 //!   future only: a vehicle first seen at the prediction time is not taken as starting
 //!   from standstill).
 //!
+//! The `challenging` rule counts its rejections the same way, under tests 2, 4 and 5.
+//!
 //! The selected targets' numbers of missing history steps are counted in
 //! [`SelectionStats::missing_steps`] (`mtft prepare` prints them as a histogram of
 //! missing shares in 10 % bins).
@@ -128,15 +133,20 @@ pub enum TargetRule {
     /// OTHERS tracks with real history gaps, a complete future and a challenging motion
     /// (IArgoverse; see the module doc).
     Incomplete,
+    /// Every track with a complete future and a challenging motion, whatever its history
+    /// and type: the `incomplete` rule without its tests 1 and 3. Hard cases to train on
+    /// with hiding, real gaps included (see the module doc).
+    Challenging,
     Ids(BTreeSet<String>),
 }
 
-/// The rule names `--targets` takes (aliases after the first four).
-const TARGET_RULES: [&str; 6] = [
+/// The rule names `--targets` takes (aliases after the first five).
+const TARGET_RULES: [&str; 7] = [
     "auto",
     "dataset",
     "all",
     "incomplete",
+    "challenging",
     "agent",
     "iargoverse",
 ];
@@ -144,7 +154,7 @@ const TARGET_RULES: [&str; 6] = [
 impl FromStr for TargetRule {
     type Err = String;
     /// A rule, `auto`, `dataset` (also `agent`), `all`, `incomplete` (also
-    /// `iargoverse`), or track ids: `ids:7,12,...`, which is the way for any id, or,
+    /// `iargoverse`), `challenging`, or track ids: `ids:7,12,...`, which is the way for any id, or,
     /// without the prefix, a comma list (`7,12`) or one number (`7`). Any other bare word
     /// is a mistyped rule, not an id: an error that names the closest rule.
     fn from_str(s: &str) -> Result<Self, String> {
@@ -154,9 +164,10 @@ impl FromStr for TargetRule {
             "dataset" | "agent" => return Ok(TargetRule::Dataset),
             "all" => return Ok(TargetRule::All),
             "incomplete" | "iargoverse" => return Ok(TargetRule::Incomplete),
+            "challenging" => return Ok(TargetRule::Challenging),
             _ => {}
         }
-        let expected = "expected auto, dataset, all, incomplete, or track ids as ids:ID,ID,... \
+        let expected = "expected auto, dataset, all, incomplete, challenging, or track ids as ids:ID,ID,... \
                         (without `ids:`, a comma list or a single number)";
         let prefixed = word
             .get(..4)
@@ -224,6 +235,7 @@ impl fmt::Display for TargetRule {
             TargetRule::Dataset => f.write_str("dataset"),
             TargetRule::All => f.write_str("all"),
             TargetRule::Incomplete => f.write_str("incomplete"),
+            TargetRule::Challenging => f.write_str("challenging"),
             TargetRule::Ids(ids) => write!(
                 f,
                 "ids:{}",
@@ -518,6 +530,7 @@ impl BuildOptions {
             at: &'a [PredictionTime],
         }
         let incomplete = self.target_rule(false) == TargetRule::Incomplete;
+        let challenge = incomplete || self.targets == TargetRule::Challenging;
         serde_json::to_string(&J {
             preset: self.preset.name(),
             rate_hz: self.preset.rate_hz(),
@@ -537,8 +550,8 @@ impl BuildOptions {
             min_history: self.min_history_steps(),
             tolerance_s: self.tolerance,
             max_gap_s: self.max_gap,
-            min_lateral_m: incomplete.then_some(self.min_lateral_m),
-            min_speed_change_kmh: incomplete.then_some(self.min_speed_change_kmh),
+            min_lateral_m: challenge.then_some(self.min_lateral_m),
+            min_speed_change_kmh: challenge.then_some(self.min_speed_change_kmh),
             future: (self.future != FutureRule::Required).then_some(self.future),
             at: &self.at,
         })
@@ -759,14 +772,16 @@ pub fn motion(rs: &resample::Resampled, k0: i64, l: i64, t: i64, dt: f64) -> Opt
     })
 }
 
-/// The `incomplete` rule's verdict on a track observed in the history window.
+/// The `incomplete` rule's verdict on a track observed in the history window; without
+/// `gaps_only` (the `challenging` rule) a complete history passes too.
 fn incomplete_verdict(
     rs: &resample::Resampled,
     k0: i64,
     opts: &BuildOptions,
+    gaps_only: bool,
 ) -> Result<Motion, Reject> {
     let (l, t) = (opts.history_len as i64, opts.future_len as i64);
-    if rs.count_observed_in(k0 - l + 1, k0) >= opts.history_len {
+    if gaps_only && rs.count_observed_in(k0 - l + 1, k0) >= opts.history_len {
         return Err(Reject::HistoryComplete);
     }
     let m = motion(rs, k0, l, t, opts.dt()).ok_or(Reject::FutureIncomplete)?;
@@ -1081,13 +1096,14 @@ impl Builder<'_> {
                             && (k0 + 1..=k0 + t_len).all(|k| rs.is_observed(k))
                             && rs.count_observed_in(w0, w1) >= min_hist
                     }
-                    TargetRule::Incomplete => {
+                    TargetRule::Incomplete | TargetRule::Challenging => {
                         let sel = &mut stats.selection;
-                        if !is_others(tr) {
+                        let gaps_only = rule_t == TargetRule::Incomplete;
+                        if gaps_only && !is_others(tr) {
                             sel.not_others += 1;
                             false
                         } else {
-                            match incomplete_verdict(rs, k0, opts) {
+                            match incomplete_verdict(rs, k0, opts, gaps_only) {
                                 Ok(m) => {
                                     sel.selected += 1;
                                     if m.heading.is_none() {
@@ -1238,12 +1254,13 @@ impl Builder<'_> {
                     future_filled: filled,
                 });
             }
-            if rule_t == TargetRule::Incomplete {
+            if matches!(rule_t, TargetRule::Incomplete | TargetRule::Challenging) {
                 // Tracks (Argoverse) or pieces (sliding prediction times) with no observed
                 // history step.
                 let sel = &mut stats.selection;
+                let others_only = rule_t == TargetRule::Incomplete;
                 let mut count = |tr: &super::Track| {
-                    if is_others(tr) {
+                    if is_others(tr) || !others_only {
                         sel.history_empty += 1;
                     } else {
                         sel.not_others += 1;
