@@ -619,3 +619,98 @@ fn urban_logs_use_the_shipped_default_model_without_weights() {
         assert!(num(r, "x").abs() > 100.0 && miss < 30.0, "{r:?}");
     }
 }
+
+/// `NAME=A+B` forecasts the step-by-step mean of A's and B's forecasts; members that do
+/// not fit together are refused with the member's file named.
+#[test]
+fn an_ensemble_forecasts_the_mean_of_its_members() {
+    use mtft_core::{weights, Config, Preset, Storage};
+    let dir = tempfile::tempdir().unwrap();
+    let save = |name: &str, c: &Config, seed: u64| {
+        let path = dir.path().join(name);
+        let w = weights::init(c, seed).unwrap();
+        weights::save(&path, &w, c, &BTreeMap::new(), Storage::F32).unwrap();
+        path
+    };
+    let c = Config::preset(Preset::Highd).with_hidden(16);
+    let (a, b) = (save("a.safetensors", &c, 3), save("b.safetensors", &c, 4));
+    let out = dir.path().join("p.csv");
+    let models = format!(
+        "a={},b={},ab={}+{}",
+        a.display(),
+        b.display(),
+        a.display(),
+        b.display()
+    );
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        out,
+        "-m",
+        models
+    ]);
+    ok(&o);
+    let rows = read_csv(&out);
+    let mut by_model: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
+    for r in &rows {
+        by_model
+            .entry(r["model"].clone())
+            .or_default()
+            .push([num(r, "x"), num(r, "y")]);
+    }
+    let (pa, pb, pab) = (&by_model["a"], &by_model["b"], &by_model["ab"]);
+    assert!(!pab.is_empty() && pa.len() == pab.len() && pb.len() == pab.len());
+    let mut apart = 0.0f64;
+    for ((pa, pb), pab) in pa.iter().zip(pb).zip(pab) {
+        for k in 0..2 {
+            // f32 forecasts in the log's frame, hundreds of metres from its origin.
+            assert!(
+                (pab[k] - 0.5 * (pa[k] + pb[k])).abs() < 2e-3,
+                "{pa:?} {pb:?} {pab:?}"
+            );
+            apart = apart.max((pa[k] - pb[k]).abs());
+        }
+    }
+    assert!(
+        apart > 0.1,
+        "the members should differ, by {apart} m at most"
+    );
+
+    // A member of another preset (10 Hz): an error naming the ensemble and the file.
+    let other = save(
+        "urban.safetensors",
+        &Config::preset(Preset::Argoverse).with_hidden(16),
+        5,
+    );
+    let models = format!("ab={}+{}", a.display(), other.display());
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        out,
+        "-m",
+        models
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("`ab` (") && stderr(&o).contains("urban.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    // An empty member is a usage error.
+    let models = format!("ab={}+", a.display());
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-o",
+        out,
+        "-m",
+        models
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("empty file name"), "{}", stderr(&o));
+}

@@ -56,7 +56,8 @@ use super::ModelArgs;
 /// Models (--model, comma-separated): mtft (--weights, or the preset's default model),
 /// cv, kf-cv, kf-ca (physics baselines: constant velocity; Kalman filters with a
 /// constant-velocity or constant-acceleration state that predict through missing steps),
-/// and NAME=FILE for other weights, e.g. m-tf=mtf.safetensors,v-tf=vtf.safetensors.
+/// and NAME=FILE for other weights, e.g. m-tf=mtf.safetensors,v-tf=vtf.safetensors;
+/// NAME=A+B+... averages the forecasts of several weight files (an ensemble).
 ///
 /// The table goes to stdout; --output writes it as CSV or JSON (by extension). The same
 /// inputs, options and seed give the same numbers, byte for byte.
@@ -83,7 +84,7 @@ pub struct Args {
     /// little less accurate.
     #[arg(long)]
     pub single_pass: bool,
-    /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
+    /// Models: mtft, cv, kf-cv, kf-ca, NAME=FILE or NAME=A+B (an ensemble), comma-separated.
     #[arg(
         long = "model",
         short = 'm',

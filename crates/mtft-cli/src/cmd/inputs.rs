@@ -173,8 +173,9 @@ pub enum ModelSpec {
     /// `mtft`: the weights of --weights, or the default model of the preset.
     Mtft,
     Baseline(BaselineKind),
-    /// `NAME=FILE`: weights from FILE (any variant), labelled NAME.
-    Named(String, PathBuf),
+    /// `NAME=FILE`: weights from FILE (any variant), labelled NAME; `NAME=A+B+...`: the
+    /// mean forecast of several weight files (an ensemble).
+    Named(String, Vec<PathBuf>),
 }
 
 impl ModelSpec {
@@ -203,7 +204,7 @@ fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
                     if name.is_empty() || file.trim().is_empty() {
                         bail!("--model `{item}`: expected NAME=FILE");
                     }
-                    ModelSpec::Named(name.to_string(), PathBuf::from(file.trim()))
+                    ModelSpec::Named(name.to_string(), weight_files(file.trim())?)
                 }
                 None if item.eq_ignore_ascii_case("mtft") => ModelSpec::Mtft,
                 None => match item.parse::<BaselineKind>() {
@@ -223,6 +224,19 @@ fn model_specs(values: &[String]) -> Result<Vec<ModelSpec>> {
         bail!("--model: no model given");
     }
     Ok(out)
+}
+
+/// The files of `FILE` or `A+B+...`: a `+` joins the members of an ensemble, unless
+/// the whole text names an existing file.
+fn weight_files(text: &str) -> Result<Vec<PathBuf>> {
+    if !text.contains('+') || Path::new(text).exists() {
+        return Ok(vec![PathBuf::from(text)]);
+    }
+    let files: Vec<PathBuf> = text.split('+').map(|f| PathBuf::from(f.trim())).collect();
+    if files.iter().any(|f| f.as_os_str().is_empty()) {
+        bail!("--model `{text}`: expected FILE+FILE+... (an empty file name)");
+    }
+    Ok(files)
 }
 
 /// Sorts the inputs (kept in `classified`) and the preset they call for: the logs'
@@ -368,25 +382,32 @@ pub fn resolve(
         }
         from_input.context("the input's preset")
     };
-    let mut loaded: Vec<(usize, Mtft)> = Vec::new();
+    // Each loaded file with the index of its spec (an ensemble's members share one)
+    // and its label in messages.
+    let mut loaded: Vec<(usize, String, Mtft)> = Vec::new();
     for (i, s) in specs.iter().enumerate() {
-        let path = match s {
-            ModelSpec::Mtft => args.weights.as_deref(),
-            ModelSpec::Named(_, w) => Some(w.as_path()),
-            ModelSpec::Baseline(_) => None,
+        let paths: Vec<&Path> = match s {
+            ModelSpec::Mtft => args.weights.as_deref().into_iter().collect(),
+            ModelSpec::Named(_, w) => w.iter().map(PathBuf::as_path).collect(),
+            ModelSpec::Baseline(_) => Vec::new(),
         };
-        if let Some(path) = path {
+        let ensemble = paths.len() > 1;
+        for path in paths {
             // A .pth checkpoint without --preset takes the input's.
             let preset = match args.preset {
                 None if sniff::is_pth(path) && std::fs::metadata(path).is_ok() => Some(input()?),
                 p => p,
             };
-            loaded.push((i, load_as(path, args, preset)?));
+            let label = match ensemble {
+                true => format!("`{}` ({})", s.name(), path.display()),
+                false => format!("`{}`", s.name()),
+            };
+            loaded.push((i, label, load_as(path, args, preset)?));
         }
     }
     let preset = match (args.preset, loaded.first()) {
         (Some(p), _) => p,
-        (None, Some((_, m))) => m.config().preset,
+        (None, Some((_, _, m))) => m.config().preset,
         (None, None) => input()?,
     };
     if specs.contains(&ModelSpec::Mtft) && args.weights.is_none() {
@@ -395,22 +416,21 @@ pub fn resolve(
             .position(|s| *s == ModelSpec::Mtft)
             .unwrap_or(0);
         let path = default_weights(preset)?;
-        loaded.push((i, load(&path, args)?));
+        loaded.push((i, "`mtft`".into(), load(&path, args)?));
     }
-    loaded.sort_by_key(|(i, _)| *i);
+    loaded.sort_by_key(|(i, _, _)| *i);
     let (history_len, future_len) = match loaded.first() {
-        Some((_, m)) => (m.config().history_len, m.config().future_len),
+        Some((_, _, m)) => (m.config().history_len, m.config().future_len),
         None => {
             let c = Config::preset(preset);
             (c.history_len, c.future_len)
         }
     };
-    for (i, m) in &loaded {
+    for (_, label, m) in &loaded {
         let c = m.config();
         if !c.preset.compatible(preset) {
             bail!(
-                "model `{}` is a {} model ({} Hz), but the scenes are built for the {preset} preset ({} Hz)",
-                specs[*i].name(),
+                "model {label} is a {} model ({} Hz), but the scenes are built for the {preset} preset ({} Hz)",
                 c.preset,
                 c.preset.rate_hz(),
                 preset.rate_hz()
@@ -418,34 +438,39 @@ pub fn resolve(
         }
         if (c.history_len, c.future_len) != (history_len, future_len) {
             bail!(
-                "model `{}` has L = {}, T = {}, but `{}` has L = {history_len}, T = {future_len}",
-                specs[*i].name(),
+                "model {label} has L = {}, T = {}, but {} has L = {history_len}, T = {future_len}",
                 c.history_len,
                 c.future_len,
-                specs[loaded[0].0].name()
+                loaded[0].1
             );
         }
     }
-    let mut models = loaded.into_iter();
-    let mut next = models.next();
     let mut predictors = Vec::with_capacity(specs.len());
+    let mut loaded = loaded.into_iter().peekable();
     for (i, s) in specs.iter().enumerate() {
-        match s {
-            ModelSpec::Baseline(kind) => predictors.push(Predictor::Baseline {
+        if let ModelSpec::Baseline(kind) = s {
+            predictors.push(Predictor::Baseline {
                 kind: *kind,
                 rate_hz: preset.rate_hz(),
-            }),
-            _ => {
-                let (j, m) = next.take().context("model not loaded")?;
-                debug_assert_eq!(i, j);
-                let m = if single_pass { m.single_pass() } else { m };
-                predictors.push(Predictor::Model {
-                    name: s.name(),
-                    model: Box::new(m),
-                });
-                next = models.next();
-            }
+            });
+            continue;
         }
+        let mut members = Vec::new();
+        while let Some((_, _, m)) = loaded.next_if(|(j, _, _)| *j == i) {
+            members.push(if single_pass { m.single_pass() } else { m });
+        }
+        let name = s.name();
+        predictors.push(match members.len() {
+            0 => bail!("model `{name}` not loaded"),
+            1 => Predictor::Model {
+                name,
+                model: Box::new(members.remove(0)),
+            },
+            _ => Predictor::Ensemble {
+                name,
+                models: members,
+            },
+        });
     }
     Ok(Resolved {
         predictors,

@@ -45,7 +45,8 @@ use super::ModelArgs;
 ///
 /// Models (--model, comma-separated, one or more): mtft (the weights of --weights, or the
 /// default model of the preset: models/PRESET.safetensors), cv, kf-cv, kf-ca (physics
-/// baselines, no weights), or NAME=FILE for other weights (e.g. m-tf=ablation.safetensors).
+/// baselines, no weights), or NAME=FILE for other weights (e.g. m-tf=ablation.safetensors);
+/// NAME=A+B+... averages the forecasts of several weight files (an ensemble).
 ///
 /// Exit codes: 0 success; 1 an error (unreadable or malformed input, weights missing or
 /// not matching the input, output not writable), named with its file; 2 a usage error;
@@ -73,7 +74,7 @@ pub struct Args {
     /// little less accurate.
     #[arg(long)]
     pub single_pass: bool,
-    /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
+    /// Models: mtft, cv, kf-cv, kf-ca, NAME=FILE or NAME=A+B (an ensemble), comma-separated.
     #[arg(
         long = "model",
         short = 'm',
@@ -424,10 +425,10 @@ fn distinct_times(scenes: &[scene::Scene]) -> usize {
 fn check_paths(args: &Args, specs: &[inputs::ModelSpec]) -> Result<()> {
     let mut ins: Vec<&Path> = args.input.iter().map(PathBuf::as_path).collect();
     ins.extend(args.weights.weights.as_deref());
-    ins.extend(specs.iter().filter_map(|s| match s {
-        inputs::ModelSpec::Named(_, f) => Some(f.as_path()),
-        _ => None,
-    }));
+    ins.extend(specs.iter().flat_map(|s| match s {
+        inputs::ModelSpec::Named(_, files) => files.as_slice(),
+        _ => &[],
+    }).map(PathBuf::as_path));
     if args.output.as_os_str() == "-" && args.plot.as_deref() == Some(Path::new("-")) {
         return Err(inputs::Exit::usage(
             "--plot -: stdout already takes the --output CSV; give the plot a file name",

@@ -67,7 +67,7 @@ pub struct Args {
     /// little less accurate.
     #[arg(long)]
     pub single_pass: bool,
-    /// Models: mtft, cv, kf-cv, kf-ca or NAME=FILE, comma-separated.
+    /// Models: mtft, cv, kf-cv, kf-ca, NAME=FILE or NAME=A+B (an ensemble), comma-separated.
     #[arg(
         long = "model",
         short = 'm',

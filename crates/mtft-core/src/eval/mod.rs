@@ -116,6 +116,9 @@ impl FromStr for MaskRule {
 pub enum Predictor {
     /// Weights loaded from a file; `name` labels it in tables and outputs.
     Model { name: String, model: Box<Mtft> },
+    /// Several models of the same L, T and preset whose forecasts are averaged step by
+    /// step: models trained apart err apart, and the mean errs less than each.
+    Ensemble { name: String, models: Vec<Mtft> },
     /// A physics baseline at the preset's rate.
     Baseline { kind: BaselineKind, rate_hz: f64 },
 }
@@ -123,16 +126,24 @@ pub enum Predictor {
 impl Predictor {
     pub fn name(&self) -> &str {
         match self {
-            Predictor::Model { name, .. } => name,
+            Predictor::Model { name, .. } | Predictor::Ensemble { name, .. } => name,
             Predictor::Baseline { kind, .. } => kind.name(),
         }
     }
 
-    /// The model's weights, if it has any.
+    /// The model's weights, if it has any (an ensemble's first member, which shares
+    /// its L, T and preset with the others).
     pub fn model(&self) -> Option<&Mtft> {
+        self.members().first()
+    }
+
+    /// The models whose forecasts this predictor averages: one for a model, none for a
+    /// baseline.
+    pub fn members(&self) -> &[Mtft] {
         match self {
-            Predictor::Model { model, .. } => Some(model),
-            Predictor::Baseline { .. } => None,
+            Predictor::Model { model, .. } => std::slice::from_ref(model.as_ref()),
+            Predictor::Ensemble { models, .. } => models,
+            Predictor::Baseline { .. } => &[],
         }
     }
 
@@ -150,11 +161,12 @@ impl Predictor {
         future_len: usize,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<Vec<f32>> {
-        if let Predictor::Model { name, model } = self {
+        for model in self.members() {
             let t = model.config().future_len;
             if t != future_len {
                 return Err(Error::Input(format!(
-                    "model `{name}` predicts {t} steps, the scenes have {future_len}"
+                    "model `{}` predicts {t} steps, the scenes have {future_len}",
+                    self.name()
                 )));
             }
         }
@@ -168,6 +180,7 @@ impl Predictor {
             let piece = piece.as_ref().unwrap_or(batch);
             let pred = match self {
                 Predictor::Model { model, .. } => model.predict_batch(piece)?,
+                Predictor::Ensemble { models, .. } => mean_forecast(models, piece)?,
                 Predictor::Baseline { kind, rate_hz } => {
                     kind.build().predict_targets(piece, *rate_hz, future_len)?
                 }
@@ -193,6 +206,22 @@ impl Predictor {
             None => Ok(()),
         }
     }
+}
+
+/// The step-by-step mean of the members' forecasts of a batch.
+fn mean_forecast(models: &[Mtft], batch: &Batch) -> Result<Vec<f32>> {
+    let mut sum: Vec<f32> = Vec::new();
+    for model in models {
+        let pred = model.predict_batch(batch)?;
+        if sum.is_empty() {
+            sum = pred;
+        } else {
+            sum.iter_mut().zip(pred).for_each(|(s, p)| *s += p);
+        }
+    }
+    let n = models.len().max(1) as f32;
+    sum.iter_mut().for_each(|s| *s /= n);
+    Ok(sum)
 }
 
 /// The scenes `range` of a batch (arrays only; the preset is kept, other metadata is not).
