@@ -16,7 +16,8 @@ busy machine disturbs less. Threads: mtft uses RAYON_NUM_THREADS (default: all c
 With --single-pass each stride is timed twice, side by side: with the model's own setting
 (two passes a forecast for a model that averages over the scene's mirror image), then
 with `mtft predict --single-pass`. With --weights A,B,.. each model is timed in turn
-instead of the default (say models of several widths), and --rounds N repeats the whole
+instead of the default (say models of several widths; A+B times the ensemble of A and B,
+`-m ensemble=A+B`), and --rounds N repeats the whole
 set N times, taking turns, so a noisy machine's drift falls on all of them alike.
 
 Usage:
@@ -93,7 +94,9 @@ def main():
     print("round | model | stride | passes | prediction times | scenes | vehicles per time | wall s | "
           "CPU s | real-time factor (wall) | (CPU / cores)")
     settings = [("model's own", [])] + ([("single", ["--single-pass"])] if args.single_pass else [])
-    models = [(w, ["-w", w]) for w in args.weights.split(",")] if args.weights else [("default", [])]
+    def flags_of(w):
+        return ["-m", f"ensemble={w}"] if "+" in w else ["-w", w]
+    models = [(w, flags_of(w)) for w in args.weights.split(",")] if args.weights else [("default", [])]
     runs = [(int(s), m, p) for s in args.strides.split(",") for m in models for p in settings]
     vehicles_at = {}
     for round_ in range(1, args.rounds + 1):
