@@ -635,6 +635,17 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
     let c = Config::preset(Preset::Highd).with_hidden(16);
     let (a, b) = (save("a.safetensors", &c, 3), save("b.safetensors", &c, 4));
     let out = dir.path().join("p.csv");
+    let predict = |models: &str| {
+        mtft(&args![
+            "predict",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-o",
+            out,
+            "-m",
+            models
+        ])
+    };
     let models = format!(
         "a={},b={},ab={}+{}",
         a.display(),
@@ -642,15 +653,7 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
         a.display(),
         b.display()
     );
-    let o = mtft(&args![
-        "predict",
-        "-i",
-        logs("highd/01_tracks.csv"),
-        "-o",
-        out,
-        "-m",
-        models
-    ]);
+    let o = predict(&models);
     ok(&o);
     let rows = read_csv(&out);
     let mut by_model: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
@@ -685,15 +688,7 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
         5,
     );
     let models = format!("ab={}+{}", a.display(), other.display());
-    let o = mtft(&args![
-        "predict",
-        "-i",
-        logs("highd/01_tracks.csv"),
-        "-o",
-        out,
-        "-m",
-        models
-    ]);
+    let o = predict(&models);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("`ab` (") && stderr(&o).contains("urban.safetensors"),
@@ -702,15 +697,7 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
     );
     // An empty member is a usage error.
     let models = format!("ab={}+", a.display());
-    let o = mtft(&args![
-        "predict",
-        "-i",
-        logs("highd/01_tracks.csv"),
-        "-o",
-        out,
-        "-m",
-        models
-    ]);
+    let o = predict(&models);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("empty file name"), "{}", stderr(&o));
 }

@@ -253,14 +253,7 @@ fn generic_logs_with_an_object_type() {
             s += &format!("{t},P,car,{},40\n", 0.5 * k as f64);
         }
     }
-    let dir = std::env::temp_dir().join(format!("mtft-iarg-generic-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let file = dir.join("log.csv");
-    std::fs::write(&file, s).unwrap();
-    let input = discover(&file, None).unwrap().remove(0);
-    let rec = data::read_input(&input, &ReadOptions::default())
-        .unwrap()
-        .remove(0);
+    let rec = recording_from_csv("iarg-generic", &s);
     let opts = BuildOptions::new(Preset::Iargoverse);
     let (scenes, stats) = build_scenes(&rec, &opts).unwrap();
     let t: BTreeSet<String> = targets(&scenes);
@@ -298,7 +291,6 @@ fn generic_logs_with_an_object_type() {
         targets(&sc),
         ["W".to_string()].into_iter().collect::<BTreeSet<_>>()
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn recording_from_csv(name: &str, text: &str) -> Recording {
