@@ -259,14 +259,7 @@ pub fn run(args: Args) -> Result<()> {
         Inputs::Logs(logs) => {
             let mut build = args.scene.build_options(preset, l, t, TargetRule::Auto)?;
             build.future = args.future;
-            if build.future == FutureRule::Optional
-                && matches!(build.target_rule(false), TargetRule::Incomplete | TargetRule::Challenging)
-            {
-                return Err(inputs::Exit::usage(
-                    "--future optional: the incomplete (IArgoverse) and challenging rules need complete futures",
-                )
-                .into());
-            }
+            inputs::check_future_rule(&build)?;
             let bar = inputs::progress(logs.len() as u64, "evaluating", args.quiet);
             let stats = inputs::for_each_log(&logs, &build, &read, &bar, |input, loaded| {
                 let scenes = loaded.into_scenes();

@@ -167,6 +167,21 @@ impl SceneArgs {
     }
 }
 
+/// `--future optional` with a rule that selects targets by their future (incomplete,
+/// challenging) is a usage error: those rules need the whole future to judge a track.
+pub fn check_future_rule(build: &BuildOptions) -> Result<()> {
+    let rule = build.target_rule(false);
+    if build.future == data::scene::FutureRule::Optional
+        && matches!(rule, TargetRule::Incomplete | TargetRule::Challenging)
+    {
+        return Err(Exit::usage(format!(
+            "--future optional: the {rule} rule needs complete futures"
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 /// One `--model` entry.
 #[derive(Clone, Debug, PartialEq)]
 pub enum ModelSpec {

@@ -244,14 +244,7 @@ pub fn run(args: Args) -> Result<()> {
                 TargetRule::All | TargetRule::Ids(_) => FutureRule::Optional,
                 _ => FutureRule::Required,
             });
-            if build.future == FutureRule::Optional
-                && matches!(build.target_rule(false), TargetRule::Incomplete | TargetRule::Challenging)
-            {
-                return Err(inputs::Exit::usage(
-                    "--future optional: the incomplete (IArgoverse) and challenging rules need complete futures",
-                )
-                .into());
-            }
+            inputs::check_future_rule(&build)?;
             build.at = args.at.clone();
             let (unit, unit_warning) = inputs::log_unit(&logs, &read);
             let bar = inputs::progress(logs.len() as u64, "reading", args.quiet);

@@ -202,13 +202,7 @@ pub fn run(args: Args) -> Result<()> {
         TargetRule::Auto => args.preset == Preset::Iargoverse,
         _ => false,
     };
-    if incomplete && build.future == FutureRule::Optional {
-        return Err(super::inputs::Exit::usage(format!(
-            "--future optional: the {} rule needs complete futures",
-            build.target_rule(false)
-        ))
-        .into());
-    }
+    super::inputs::check_future_rule(&build)?;
     if args.plot.is_some() && !incomplete {
         bail!("--plot draws the missing shares of incomplete targets: use it with --preset iargoverse or --targets incomplete");
     }
