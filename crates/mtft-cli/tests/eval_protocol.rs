@@ -310,6 +310,95 @@ fn the_same_seed_gives_the_same_bytes_and_another_seed_other_masks() {
     );
 }
 
+/// `--draws N` hides every scene N times in each bucket and pools the copies: the first
+/// draw is the single draw's, draw k is the same whatever N, so a row of N draws is the
+/// mean of its draws' rows (the released rule keeps every copy and the futures are
+/// whole, so each draw weighs the same).
+#[test]
+fn draws_pool_independent_hidings_whose_first_is_the_single_draw() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |draws: &str| {
+        let out = dir.path().join(format!("draws{draws}.csv"));
+        let o = mtft(&args![
+            "eval",
+            "-i",
+            logs("argoverse1"),
+            "-m",
+            "kf-cv,kf-ca",
+            "--draws",
+            draws,
+            "-o",
+            out
+        ]);
+        ok(&o);
+        (String::from_utf8_lossy(&o.stdout).into_owned(), table(&out))
+    };
+    let (text1, one) = run("1");
+    let (_, two) = run("2");
+    let (text3, three) = run("3");
+    assert!(!text1.contains("draws"), "{text1}");
+    assert!(
+        text3.contains("3 hiding draws per scene and bucket"),
+        "{text3}"
+    );
+    for ((bucket, model), row1) in &one {
+        let (row2, row3) = (
+            &two[&(bucket.clone(), model.clone())],
+            &three[&(bucket.clone(), model.clone())],
+        );
+        assert_eq!(row3["draws"], "3");
+        if bucket == "as observed" {
+            // Nothing is hidden there: one copy, the same numbers.
+            for (col, v) in row1 {
+                if col != "draws" {
+                    assert_eq!(&row3[col], v, "{bucket} {model} {col}");
+                }
+            }
+            continue;
+        }
+        if bucket == "last step missing" {
+            continue; // its copies per draw differ in number
+        }
+        let scenes = num(row1, "scenes");
+        assert_eq!(num(row3, "scenes"), 3.0 * scenes, "{bucket} {model}");
+        for col in ["ade", "fde", "missing_share_mean"] {
+            let d0 = num(row1, col);
+            let d1 = 2.0 * num(row2, col) - d0;
+            let d2 = 3.0 * num(row3, col) - 2.0 * num(row2, col);
+            assert!(
+                d1 > 0.0 && d2 > 0.0,
+                "{bucket} {model} {col}: {d0} {d1} {d2}"
+            );
+            assert!(
+                (d1 - d0).abs() > 1e-6 && (d2 - d1).abs() > 1e-6,
+                "{bucket} {model} {col}: the draws hide other steps ({d0} {d1} {d2})"
+            );
+        }
+    }
+    // A bad count is a usage error, and draws mean nothing for given predictions.
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("argoverse1"),
+        "-m",
+        "kf-cv",
+        "--draws",
+        "0"
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let o = mtft(&args![
+        "eval",
+        "-i",
+        logs("argoverse1"),
+        "--predictions",
+        "p.safetensors",
+        "--draws",
+        "2"
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--predictions"), "{}", stderr(&o));
+}
+
 #[test]
 fn urban_presets_report_up_to_three_seconds() {
     let dir = tempfile::tempdir().unwrap();

@@ -44,6 +44,8 @@ use super::ModelArgs;
 ///   current       the origin stays at the true position at the prediction time, even
 ///                 when that step is hidden: the released protocol (with --rule released
 ///                 --hide-pattern uniform, the release's numbers)
+/// Draws (--draws N): every scene is hidden N times in each bucket row, with independent
+/// streams of the seed, and the copies pooled; the first draw is the single draw's.
 /// Metrics: paper RMSE at 1..N s (cumulative over steps and both coordinates),
 /// per-step RMSE at 1..N s (CS-LSTM: Euclidean error at that step), ADE, FDE and MR
 /// (FDE > 2 m) over the whole future. 5 Hz presets: 1 s = 5 steps, up to 5 s;
@@ -104,6 +106,13 @@ pub struct Args {
     /// Seed of the hiding.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Hide each scene this many times in every bucket (independent draws of the seed's
+    /// stream) and pool the copies: the rows then average over which steps are hidden,
+    /// which on a few hundred scenes moves a row by a point or two. The first draw is
+    /// the one of --draws 1 (the default). Costs that many forecasts per bucket.
+    #[arg(long, value_name = "N", default_value_t = 1, conflicts_with = "predictions",
+          value_parser = clap::value_parser!(u16).range(1..))]
+    pub draws: u16,
     /// Missing-rate buckets, percent of the history: LO-HI,LO-HI,... for (LO, HI].
     #[arg(long, value_name = "LIST", default_value = "0-30,30-60,60-90")]
     pub buckets: String,
@@ -246,6 +255,7 @@ pub fn run(args: Args) -> Result<()> {
             args.horizons.clone()
         },
         miss_threshold_m: args.miss_threshold,
+        draws: usize::from(args.draws),
         ..EvalOptions::paper(t, rate)
     };
     for &h in &opts.horizons_s {

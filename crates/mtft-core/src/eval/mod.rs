@@ -32,8 +32,16 @@
 //! [`EvalOptions::chunk_scenes`] scenes (the last may be shorter), whatever the files
 //! they came from. The masks of chunk `c` in row `r` are drawn from a stream named by the
 //! seed, the rule, the pattern (except `uniform`, whose names are the release's), the
-//! bucket and `c`. Sums are f64 in a fixed order. So the same inputs,
-//! options and seed give the same table, byte for byte, on every run and thread count.
+//! bucket and `c` (and, for the draws after the first, the draw's number). Sums are f64
+//! in a fixed order. So the same inputs, options and seed give the same table, byte for
+//! byte, on every run and thread count.
+//!
+//! ## Draws
+//! One hiding draw per scene and row leaves a bucket's numbers at the mercy of which steps
+//! that draw hid: on a few hundred scenes, another seed moves a row by a point or two.
+//! [`EvalOptions::draws`] hides each scene that many times in every bucket (independent
+//! streams) and pools the copies, so a row averages over the hiding as well as the
+//! scenes. The first draw is the single draw's, so `draws = 1` is the table as before.
 
 pub mod metrics;
 
@@ -302,6 +310,9 @@ pub struct EvalOptions {
     pub miss_threshold_m: f64,
     /// Scenes per masking chunk (part of the seed's meaning: keep it fixed).
     pub chunk_scenes: usize,
+    /// Hidden copies of each scene in every bucket row, pooled (at least 1). The
+    /// as-observed row hides nothing, so it has one copy whatever this is.
+    pub draws: usize,
 }
 
 impl EvalOptions {
@@ -319,6 +330,7 @@ impl EvalOptions {
             horizons_s: default_horizons(future_len, rate_hz),
             miss_threshold_m: DEFAULT_MISS_THRESHOLD_M,
             chunk_scenes: 256,
+            draws: 1,
         }
     }
 }
@@ -615,73 +627,89 @@ impl Evaluator {
         Ok(())
     }
 
-    fn chunk_seed(&self, bounds: Option<(f64, f64)>) -> u64 {
+    fn chunk_seed(&self, bounds: Option<(f64, f64)>, draw: usize) -> u64 {
         // `uniform` keeps the release's stream names (and so its masks).
         let rule = match self.opts.pattern {
             HidePattern::Uniform => self.opts.rule.to_string(),
             p => format!("{}/{p}", self.opts.rule),
         };
-        let name = match bounds {
+        let mut name = match bounds {
             Some((lo, hi)) => format!("eval/{rule}/{lo}/{hi}/chunk{}", self.chunks),
             None => format!("eval/observed/chunk{}", self.chunks),
         };
+        // The first draw keeps the single draw's stream, and so its masks.
+        if draw > 0 {
+            let _ = write!(name, "/draw{draw}");
+        }
         SplitMix64::named(self.opts.seed, &name).next_u64()
     }
 
     fn run_chunk(&mut self, chunk: &Batch) -> Result<()> {
-        let pattern = self.opts.pattern;
         for r in 0..self.rows.len() {
-            let bounds = self.rows[r].bounds;
-            let seed = self.chunk_seed(bounds);
-            let mut masked = chunk.clone();
-            let mut masked = match bounds {
-                None => masked,
-                Some((lo, hi)) => match self.opts.rule {
-                    MaskRule::Released => {
-                        masking::mask_targets_released(&mut masked, lo, hi, pattern, seed);
-                        masked
-                    }
-                    MaskRule::Exact => {
-                        let m = masking::mask_targets_exact(&mut masked, lo, hi, pattern, seed);
-                        let keep: Vec<bool> = m.iter().map(Option::is_some).collect();
-                        let excluded = keep.iter().filter(|k| !**k).count() as u64;
-                        self.rows[r].excluded += excluded;
-                        if excluded > 0 {
-                            select_scenes(&masked, &keep)
-                        } else {
-                            masked
-                        }
-                    }
-                },
+            let draws = match self.rows[r].bounds {
+                Some(_) => self.opts.draws.max(1),
+                None => 1,
             };
-            if masked.num_scenes() == 0 {
-                continue;
-            }
-            self.opts.origin.apply(&mut masked)?;
-            self.rows[r].count(&masked);
-            let last = origin::last_step_missing(&masked);
-            let any_last = last.contains(&true);
-            if any_last {
-                self.last_missing.count(&select_scenes(&masked, &last));
-            }
-            let future = masked.future.as_deref().unwrap_or(&[]);
-            let known = masked.future_observed.as_deref();
-            let t = self.future_len;
-            let known_last = known.map(|k| keep_rows(k, t, &last));
-            for (m, model) in self.models.iter().enumerate() {
-                let pred = model.predict(&masked, t)?;
-                self.rows[r].accs[m].add_known(&pred, future, known)?;
-                if any_last {
-                    self.last_missing.accs[m].add_known(
-                        &keep_scenes(&pred, t, &last),
-                        &keep_scenes(future, t, &last),
-                        known_last.as_deref(),
-                    )?;
-                }
+            for draw in 0..draws {
+                self.run_draw(chunk, r, draw)?;
             }
         }
         self.chunks += 1;
         self.evaluated += chunk.num_scenes() as u64;
+        Ok(())
+    }
+
+    /// One hidden copy of `chunk` for row `r`, predicted by every model and scored.
+    fn run_draw(&mut self, chunk: &Batch, r: usize, draw: usize) -> Result<()> {
+        let pattern = self.opts.pattern;
+        let bounds = self.rows[r].bounds;
+        let seed = self.chunk_seed(bounds, draw);
+        let mut masked = chunk.clone();
+        let mut masked = match bounds {
+            None => masked,
+            Some((lo, hi)) => match self.opts.rule {
+                MaskRule::Released => {
+                    masking::mask_targets_released(&mut masked, lo, hi, pattern, seed);
+                    masked
+                }
+                MaskRule::Exact => {
+                    let m = masking::mask_targets_exact(&mut masked, lo, hi, pattern, seed);
+                    let keep: Vec<bool> = m.iter().map(Option::is_some).collect();
+                    let excluded = keep.iter().filter(|k| !**k).count() as u64;
+                    self.rows[r].excluded += excluded;
+                    if excluded > 0 {
+                        select_scenes(&masked, &keep)
+                    } else {
+                        masked
+                    }
+                }
+            },
+        };
+        if masked.num_scenes() == 0 {
+            return Ok(());
+        }
+        self.opts.origin.apply(&mut masked)?;
+        self.rows[r].count(&masked);
+        let last = origin::last_step_missing(&masked);
+        let any_last = last.contains(&true);
+        if any_last {
+            self.last_missing.count(&select_scenes(&masked, &last));
+        }
+        let future = masked.future.as_deref().unwrap_or(&[]);
+        let known = masked.future_observed.as_deref();
+        let t = self.future_len;
+        let known_last = known.map(|k| keep_rows(k, t, &last));
+        for (m, model) in self.models.iter().enumerate() {
+            let pred = model.predict(&masked, t)?;
+            self.rows[r].accs[m].add_known(&pred, future, known)?;
+            if any_last {
+                self.last_missing.accs[m].add_known(
+                    &keep_scenes(&pred, t, &last),
+                    &keep_scenes(future, t, &last),
+                    known_last.as_deref(),
+                )?;
+            }
+        }
         Ok(())
     }
 
@@ -706,6 +734,7 @@ impl Evaluator {
             origin: self.opts.origin,
             origin_description: self.opts.origin.description().to_string(),
             seed: self.opts.seed,
+            draws: self.opts.draws.max(1),
             preset: None,
             rate_hz: self.rate_hz,
             history_len: self.history_len,
@@ -778,6 +807,7 @@ pub fn evaluate_predictions(
         origin_description:
             "not applied (predictions were given: the scenes keep their own frames)".into(),
         seed: opts.seed,
+        draws: 1,
         preset: None,
         rate_hz,
         history_len: batch.history_len,
@@ -824,6 +854,9 @@ pub struct EvalTable {
     pub origin: Origin,
     pub origin_description: String,
     pub seed: u64,
+    /// Hidden copies of each scene in every bucket row ([`EvalOptions::draws`]); a row's
+    /// `scenes` counts copies.
+    pub draws: usize,
     /// Set by the caller.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub preset: Option<String>,
@@ -858,7 +891,7 @@ impl EvalTable {
         let whole = self.future_len as f64 / self.rate_hz;
         let _ = writeln!(
             s,
-            "{} scenes{}, {} Hz, L = {}, T = {} ({} ahead), seed {}",
+            "{} scenes{}, {} Hz, L = {}, T = {} ({} ahead), seed {}{}",
             self.scenes,
             self.preset
                 .as_ref()
@@ -868,7 +901,12 @@ impl EvalTable {
             self.history_len,
             self.future_len,
             secs(whole),
-            self.seed
+            self.seed,
+            if self.draws > 1 {
+                format!(", {} hiding draws per scene and bucket, pooled", self.draws)
+            } else {
+                String::new()
+            }
         );
         let _ = writeln!(s, "rule {}: {}", self.rule, self.rule_description);
         let _ = writeln!(s, "pattern {}: {}", self.pattern, self.pattern_description);
@@ -1003,7 +1041,7 @@ impl EvalTable {
         s
     }
 
-    /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,model,scenes,
+    /// One line per (row, model): `bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,draws,model,scenes,
     /// excluded,missing_share_mean,_min,_max,paper_rmse_1s,...,per_step_rmse_1s,...,
     /// ade_1s,...,fde_1s,...,mr_1s,...,ade,fde,mr,scored_1s,...,scored` (ade, fde, mr over the
     /// whole future; scored: the targets whose truth is known at that horizon's last step). `bucket` is the paper's label (quoted: it holds a comma), `bucket_lo`
@@ -1018,7 +1056,7 @@ impl EvalTable {
                 format!("{h}s")
             }
         };
-        s.push_str("bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
+        s.push_str("bucket,bucket_lo,bucket_hi,rule,pattern,origin,seed,draws,model,scenes,excluded,missing_share_mean,missing_share_min,missing_share_max");
         for &h in &self.horizons_s {
             let _ = write!(s, ",paper_rmse_{}", tag(h));
         }
@@ -1039,12 +1077,13 @@ impl EvalTable {
             };
             let _ = write!(
                 s,
-                "{},{lo},{hi},{},{},{},{},{},{},{},{},{},{}",
+                "{},{lo},{hi},{},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&r.bucket),
                 self.rule,
                 self.pattern,
                 self.origin,
                 self.seed,
+                self.draws,
                 csv_field(&r.model),
                 r.scenes,
                 r.excluded,
