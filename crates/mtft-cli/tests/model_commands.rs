@@ -211,5 +211,102 @@ fn info_names_the_frame_options_of_the_shipped_default() {
     let tiny = fixtures().join("tiny/tiny.safetensors");
     let o = mtft(&[arg("info"), arg("--weights"), s(&tiny)]);
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && !stdout.contains("(recentre)") && !stdout.contains("(mirror_average)"));
+    assert!(
+        o.status.success()
+            && !stdout.contains("(recentre)")
+            && !stdout.contains("(mirror_average)")
+    );
+}
+
+/// `mtft options` sets the options around a network and copies its weights and record
+/// byte for byte; bad values are usage errors, and an ensemble is refused.
+#[test]
+fn options_set_the_forecast_options_and_keep_the_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let tiny = fixtures().join("tiny/tiny.safetensors");
+    let out = dir.path().join("o.safetensors");
+    let o = mtft(&[
+        arg("options"),
+        s(&tiny),
+        arg("--mirror-average"),
+        arg("on"),
+        arg("--still-baseline"),
+        arg("kf-cv"),
+        arg("-o"),
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = mtft(&[arg("info"), arg("--weights"), s(&out)]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("(mirror_average)") && stdout.contains("by kf-cv (still_baseline)"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("(recentre)"), "not asked for: {stdout}");
+    let (a, b) = (std::fs::read(&tiny).unwrap(), std::fs::read(&out).unwrap());
+    let (a, b) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    assert_eq!(a.len(), b.len());
+    for (name, t) in a.tensors() {
+        let u = b.tensor(&name).unwrap();
+        assert_eq!(
+            (t.dtype(), t.shape(), t.data()),
+            (u.dtype(), u.shape(), u.data()),
+            "{name}"
+        );
+    }
+    // And back: off and none undo them.
+    let back = dir.path().join("back.safetensors");
+    let o = mtft(&[
+        arg("options"),
+        s(&out),
+        arg("--mirror-average"),
+        arg("off"),
+        arg("--still-baseline"),
+        arg("none"),
+        arg("-o"),
+        s(&back),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = mtft(&[arg("info"), arg("--weights"), s(&back)]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        !stdout.contains("(mirror_average)") && !stdout.contains("(still_baseline)"),
+        "{stdout}"
+    );
+
+    for bad in [["--mirror-average", "yes"], ["--still-baseline", "kf-xx"]] {
+        let o = mtft(&[
+            arg("options"),
+            s(&tiny),
+            arg(bad[0]),
+            arg(bad[1]),
+            arg("-o"),
+            s(&back),
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+    }
+    // Over its own input: refused before anything is written.
+    let o = mtft(&[arg("options"), s(&out), arg("-o"), s(&out)]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // An ensemble's networks are set before joining them.
+    let ens = dir.path().join("ens.safetensors");
+    let o = mtft(&[arg("ensemble"), s(&tiny), s(&out), arg("-o"), s(&ens)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = mtft(&[
+        arg("options"),
+        s(&ens),
+        arg("--recentre"),
+        arg("on"),
+        arg("-o"),
+        s(&back),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("ensemble of 2 networks"),
+        "{}",
+        stderr(&o)
+    );
 }

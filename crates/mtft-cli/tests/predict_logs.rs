@@ -701,3 +701,155 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("empty file name"), "{}", stderr(&o));
 }
+
+/// `mtft ensemble A B -o AB` writes one file whose forecasts are the mean of A's and B's;
+/// `--single-pass` runs its first network alone; files that do not fit together, a
+/// training start from an ensemble and forged member counts are refused, naming why.
+#[test]
+fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
+    use mtft_core::{weights, Config, Preset, Storage};
+    let dir = tempfile::tempdir().unwrap();
+    let save = |name: &str, c: &Config, seed: u64| {
+        let path = dir.path().join(name);
+        let w = weights::init(c, seed).unwrap();
+        weights::save(&path, &w, c, &BTreeMap::new(), Storage::F32).unwrap();
+        path
+    };
+    let c = Config::preset(Preset::Highd).with_hidden(16);
+    let (a, b) = (save("a.safetensors", &c, 3), save("b.safetensors", &c, 4));
+    let ab = dir.path().join("ab.safetensors");
+    ok(&mtft(&args!["ensemble", a, b, "-o", ab]));
+    let out = dir.path().join("p.csv");
+    let forecasts = |extra: &[&str]| {
+        let models = format!("a={},b={},ab={}", a.display(), b.display(), ab.display());
+        let mut call = args![
+            "predict",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-o",
+            out,
+            "-m",
+            models
+        ]
+        .to_vec();
+        call.extend(extra.iter().map(std::ffi::OsString::from));
+        ok(&mtft(&call));
+        let mut by_model: BTreeMap<String, Vec<[f64; 2]>> = BTreeMap::new();
+        for r in &read_csv(&out) {
+            let xy = [num(r, "x"), num(r, "y")];
+            by_model.entry(r["model"].clone()).or_default().push(xy);
+        }
+        by_model
+    };
+    let close = |p: &[f64; 2], q: [f64; 2]| (0..2).all(|k| (p[k] - q[k]).abs() < 2e-3);
+    let f = forecasts(&[]);
+    let (pa, pb, pab) = (&f["a"], &f["b"], &f["ab"]);
+    assert!(!pab.is_empty() && pa.len() == pab.len() && pb.len() == pab.len());
+    for ((pa, pb), pab) in pa.iter().zip(pb).zip(pab) {
+        let mean = [0.5 * (pa[0] + pb[0]), 0.5 * (pa[1] + pb[1])];
+        assert!(close(pab, mean), "{pa:?} {pb:?} {pab:?}");
+    }
+    assert!(
+        pa.iter().zip(pb).any(|(p, q)| !close(p, *q)),
+        "the networks should differ"
+    );
+    // One pass: the first network alone.
+    let f = forecasts(&["--single-pass"]);
+    assert_eq!(f["ab"], f["a"]);
+    let o = mtft(&args!["info", "--weights", ab]);
+    ok(&o);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("an ensemble of 2 networks"), "{text}");
+    assert!(text.contains("  member1.enc_l1.weight [16, 2]"), "{text}");
+
+    // A 10 Hz network does not average with a 5 Hz one: the error names its file.
+    let urban = save(
+        "urban.safetensors",
+        &Config::preset(Preset::Argoverse).with_hidden(16),
+        5,
+    );
+    let o = mtft(&args![
+        "ensemble",
+        a,
+        urban,
+        "-o",
+        dir.path().join("x.safetensors")
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("urban.safetensors"), "{}", stderr(&o));
+    assert!(!dir.path().join("x.safetensors").exists());
+    // One file is no ensemble: a usage error.
+    let o = mtft(&args![
+        "ensemble",
+        a,
+        "-o",
+        dir.path().join("x.safetensors")
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // Training starts from one network.
+    let prep = dir.path().join("prep");
+    ok(&mtft(&args![
+        "prepare",
+        logs("argoverse1"),
+        "--preset",
+        "argoverse",
+        "--split",
+        "none",
+        "-o",
+        prep,
+        "-q"
+    ]));
+    let o = mtft(&args![
+        "train",
+        "--train",
+        prep.join("all.safetensors"),
+        "--val",
+        prep.join("all.safetensors"),
+        "--init",
+        ab,
+        "-o",
+        dir.path().join("t.safetensors"),
+        "--epochs",
+        "1"
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("ensemble of 2 networks"),
+        "{}",
+        stderr(&o)
+    );
+
+    // Forged counts of networks (as long as the true one, so the header stays valid).
+    let bytes = std::fs::read(&ab).unwrap();
+    let key = br#""mtft.members":"1""#;
+    let at = bytes
+        .windows(key.len())
+        .position(|w| w == key)
+        .expect("the count in the header");
+    for (count, says) in [
+        (b'0', "`mtft.members`: \"0\" is not a count"),
+        (
+            b'2',
+            "`member2.mtft.config`: network 2 of the ensemble has no config",
+        ),
+        (b'x', "`mtft.members`: \"x\" is not a count"),
+    ] {
+        let mut forged = bytes.clone();
+        forged[at + key.len() - 2] = count;
+        let path = dir
+            .path()
+            .join(format!("forged-{}.safetensors", count as char));
+        std::fs::write(&path, &forged).unwrap();
+        let o = mtft(&args![
+            "predict",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-w",
+            path,
+            "-o",
+            dir.path().join("forged.csv")
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{}", stderr(&o));
+    }
+}

@@ -2,7 +2,10 @@
 //! the network was trained in (re-centred, heading-aligned, when the config says so), runs
 //! one of the two engines on it (twice, on the scene and its mirror image, for a model
 //! with mirror averaging) and adds the physics prior when the config has one; a model
-//! with a still baseline forecasts a parked target by that baseline instead.
+//! with a still baseline forecasts a parked target by that baseline instead. A model
+//! loaded from an ensemble file ([`crate::weights::load_networks`]) holds further
+//! networks, each with its own config, and forecasts the step-by-step mean of all of
+//! them: networks trained apart err apart.
 //!
 //! * [`Engine::Graph`]: the candle reference ([`crate::model::Graph`]), differentiable,
 //!   the one training runs ([`Mtft::forward`]).
@@ -52,6 +55,8 @@ pub struct Mtft {
     config: Config,
     graph: Graph,
     engine: Engine,
+    /// An ensemble file's networks after the first (none for a model file).
+    members: Vec<Mtft>,
 }
 
 impl Mtft {
@@ -68,26 +73,45 @@ impl Mtft {
             config: config.clone(),
             graph,
             engine,
+            members: Vec::new(),
         })
     }
 
     /// Loads a safetensors file or a PyTorch `.pth` checkpoint (strict: every tensor
-    /// present with its shape, nothing unexpected but `enc_l5`).
+    /// present with its shape, nothing unexpected but `enc_l5`); an ensemble file gives
+    /// a model with all its networks.
     pub fn load(path: impl AsRef<Path>, options: &LoadOptions) -> Result<Self> {
-        let (config, tensors) = weights::load(path.as_ref(), options)?;
-        let vb = VarBuilder::from_tensors(tensors, candle_core::DType::F32, &Device::Cpu);
-        Mtft::new(vb, &config)
+        let mut networks = weights::load_networks(path.as_ref(), options)?
+            .into_iter()
+            .map(|(config, tensors)| {
+                let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+                Mtft::new(vb, &config)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut model = networks.remove(0);
+        model.members = networks;
+        Ok(model)
     }
 
+    /// The first network's config (an ensemble's other networks share its preset, L
+    /// and T: [`Mtft::members`]).
     pub fn config(&self) -> &Config {
         &self.config
     }
 
-    /// The same model with one forward pass per forecast: mirror averaging
-    /// ([`Config::mirror_average`]) off, at half the cost. The weights are shared.
+    /// An ensemble file's networks after the first, whose forecasts [`Mtft::predict`]
+    /// averages with the first's (empty for a model file).
+    pub fn members(&self) -> &[Mtft] {
+        &self.members
+    }
+
+    /// The same model with one forward pass per forecast: its first network alone, with
+    /// mirror averaging ([`Config::mirror_average`]) off; the fastest forecast a file
+    /// gives. The weights are shared.
     pub fn single_pass(&self) -> Mtft {
         let mut model = self.clone();
         model.config.mirror_average = false;
+        model.members.clear();
         model
     }
 
@@ -213,7 +237,30 @@ impl Mtft {
     ///
     /// Scenes are run in chunks of at most about [`PREDICT_CHUNK_ROWS`] vehicles, so memory stays
     /// bounded whatever the batch size (scenes are independent: the result is the same).
+    ///
+    /// An ensemble's forecast is the step-by-step mean of its networks', each with its
+    /// own options.
     pub fn predict(
+        &self,
+        history: &[f32],
+        observed: &[u8],
+        scene_sizes: &[usize],
+    ) -> Result<Vec<f32>> {
+        let mut prediction = self.predict_alone(history, observed, scene_sizes)?;
+        if self.members.is_empty() {
+            return Ok(prediction);
+        }
+        for member in &self.members {
+            let other = member.predict_alone(history, observed, scene_sizes)?;
+            prediction.iter_mut().zip(other).for_each(|(p, q)| *p += q);
+        }
+        let n = (1 + self.members.len()) as f32;
+        prediction.iter_mut().for_each(|p| *p /= n);
+        Ok(prediction)
+    }
+
+    /// [`Mtft::predict`] of this network alone.
+    fn predict_alone(
         &self,
         history: &[f32],
         observed: &[u8],

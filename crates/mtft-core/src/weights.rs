@@ -4,7 +4,12 @@
 //! Metadata written (and read) by this project:
 //! * `mtft.config`: the whole [`Config`] as JSON;
 //! * `mtft.preset`, `mtft.variant`: the same, readable at a glance;
-//! * anything else the caller passes (the training record, for example).
+//! * anything else the caller passes (the training record, for example);
+//! * `mtft.members`, in an ensemble file only: how many networks it holds after the
+//!   first. Network `k` (from 1) has its tensors and its metadata keys under the prefix
+//!   `member{k}.` (its config is `member{k}.mtft.config`); the first network is stored
+//!   as a model file stores it. [`load`] reads files of one network, [`load_networks`]
+//!   ensembles too.
 //!
 //! A file without `mtft.config` (an imported checkpoint, a file from another tool)
 //! needs the preset from the caller; the hidden size is then read off `enc_l1.weight`.
@@ -22,6 +27,23 @@ use crate::model::nn::to_f32;
 
 pub const CONFIG_KEY: &str = "mtft.config";
 pub const VARIANT_KEY: &str = "mtft.variant";
+/// An ensemble file's count of networks after the first.
+pub const MEMBERS_KEY: &str = "mtft.members";
+/// The most networks one file may hold: a bound on what a forged count can ask for.
+pub const MAX_NETWORKS: usize = 16;
+
+/// One network of a weight file: its config and its tensors by checkpoint key.
+pub type Network = (Config, HashMap<String, Tensor>);
+
+/// The prefix of network `k`'s tensors and metadata keys in an ensemble file (none for
+/// the first, so that it reads as a model file).
+pub fn member_prefix(k: usize) -> String {
+    if k == 0 {
+        String::new()
+    } else {
+        format!("member{k}.")
+    }
+}
 use crate::batch::PRESET_KEY;
 
 /// Tensors released checkpoints carry that the forward pass does not use.
@@ -47,9 +69,29 @@ pub enum Storage {
     F16,
 }
 
-/// Reads a safetensors or `.pth` weight file (chosen by its first bytes), resolves its
-/// config and checks every tensor against it.
-pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<String, Tensor>)> {
+/// Reads a safetensors or `.pth` weight file of one network (chosen by its first
+/// bytes), resolves its config and checks every tensor against it. An ensemble file is
+/// refused, saying so: what asks for one network (training, conversion) cannot pick one.
+pub fn load(path: &Path, options: &LoadOptions) -> Result<Network> {
+    let mut networks = load_networks(path, options)?;
+    if networks.len() > 1 {
+        return Err(Error::Metadata {
+            path: path.into(),
+            key: MEMBERS_KEY.into(),
+            reason: format!(
+                "the file is an ensemble of {} networks whose forecasts are averaged; \
+                 this needs a file of one network (one of those `mtft ensemble` joined)",
+                networks.len()
+            ),
+        });
+    }
+    Ok(networks.remove(0))
+}
+
+/// Reads a weight file as [`load`] does, and every further network of an ensemble file:
+/// each checked against its own config, which must share the first's preset, L and T.
+/// Errors about a further network's tensors name them with its prefix.
+pub fn load_networks(path: &Path, options: &LoadOptions) -> Result<Vec<Network>> {
     let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
     // torch.save writes a zip archive ("PK"); anything else is taken for safetensors.
     let (tensors, metadata) = if bytes.starts_with(b"PK") {
@@ -69,14 +111,155 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Config, HashMap<Strin
     // The tensors are copies: let the file's bytes go before converting them (the
     // allocator keeps freed memory a while, so transient copies add to the peak).
     drop(bytes);
-    let config = resolve_config(path, &tensors, &metadata, options)?;
-    check(path, &tensors, &config)?;
-    let tensors = tensors
+    let count = members_count(path, &metadata)?;
+    // Each tensor to its network by prefix; what has none is the first network's (a
+    // prefix beyond the count stays there, and the strict check names it).
+    let mut parts: Vec<HashMap<String, Tensor>> = vec![HashMap::new(); count + 1];
+    for (name, t) in tensors {
+        match (1..=count).find(|&k| name.starts_with(&member_prefix(k))) {
+            Some(k) => parts[k].insert(name[member_prefix(k).len()..].to_string(), t),
+            None => parts[0].insert(name, t),
+        };
+    }
+    let mut networks: Vec<Network> = Vec::with_capacity(count + 1);
+    for (k, tensors) in parts.into_iter().enumerate() {
+        let prefix = member_prefix(k);
+        let config = match networks.first() {
+            None => resolve_config(path, &tensors, &metadata, options)?,
+            Some((first, _)) => member_config(path, &metadata, k, first)?,
+        };
+        check(path, &tensors, &config).map_err(|e| prefixed(e, &prefix))?;
+        let tensors = tensors
+            .into_iter()
+            .map(|(k, v)| Ok((k, to_f32(&v)?)))
+            .collect::<Result<HashMap<_, _>>>()?;
+        check_finite(path, &tensors).map_err(|e| prefixed(e, &prefix))?;
+        networks.push((config, tensors));
+    }
+    Ok(networks)
+}
+
+/// The number of networks after the first that the metadata announces (0 without
+/// `mtft.members`).
+fn members_count(path: &Path, metadata: &BTreeMap<String, String>) -> Result<usize> {
+    let Some(text) = metadata.get(MEMBERS_KEY) else {
+        return Ok(0);
+    };
+    match text.trim().parse::<usize>() {
+        Ok(n) if (1..MAX_NETWORKS).contains(&n) => Ok(n),
+        _ => Err(Error::Metadata {
+            path: path.into(),
+            key: MEMBERS_KEY.into(),
+            reason: format!(
+                "{text:?} is not a count of further networks from 1 to {}",
+                MAX_NETWORKS - 1
+            ),
+        }),
+    }
+}
+
+/// Network `k`'s config in an ensemble file, which must fit the first's.
+fn member_config(
+    path: &Path,
+    metadata: &BTreeMap<String, String>,
+    k: usize,
+    first: &Config,
+) -> Result<Config> {
+    let key = format!("{}{CONFIG_KEY}", member_prefix(k));
+    let bad = |reason: String| Error::Metadata {
+        path: path.into(),
+        key: key.clone(),
+        reason,
+    };
+    let json = metadata
+        .get(&key)
+        .ok_or_else(|| bad(format!("network {k} of the ensemble has no config")))?;
+    let c: Config =
+        serde_json::from_str(json).map_err(|e| bad(format!("not a valid config: {e}")))?;
+    c.validate().map_err(|e| bad(e.to_string()))?;
+    fits(first, &c).map_err(bad)?;
+    Ok(c)
+}
+
+/// Whether a network can be averaged with `first`: the same preset, L and T.
+fn fits(first: &Config, other: &Config) -> std::result::Result<(), String> {
+    if (other.preset, other.history_len, other.future_len)
+        != (first.preset, first.history_len, first.future_len)
+    {
+        return Err(format!(
+            "a {} network with L = {}, T = {} cannot be averaged with the first, \
+             a {} network with L = {}, T = {}",
+            other.preset,
+            other.history_len,
+            other.future_len,
+            first.preset,
+            first.history_len,
+            first.future_len
+        ));
+    }
+    Ok(())
+}
+
+/// `e` with the tensor it names under `prefix`, as the file spells it.
+fn prefixed(e: Error, prefix: &str) -> Error {
+    let with = |name: String| format!("{prefix}{name}");
+    match e {
+        Error::MissingTensor {
+            path,
+            name,
+            expected,
+        } => Error::MissingTensor {
+            path,
+            name: with(name),
+            expected,
+        },
+        Error::UnexpectedTensor {
+            path,
+            name,
+            found,
+            variant,
+        } => Error::UnexpectedTensor {
+            path,
+            name: with(name),
+            found,
+            variant,
+        },
+        Error::WrongShape {
+            path,
+            name,
+            expected,
+            found,
+        } => Error::WrongShape {
+            path,
+            name: with(name),
+            expected,
+            found,
+        },
+        Error::NonFiniteTensor { path, name, what } => Error::NonFiniteTensor {
+            path,
+            name: with(name),
+            what,
+        },
+        other => other,
+    }
+}
+
+/// A weight file's metadata as stored (empty for a `.pth` checkpoint, which has none).
+pub fn metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+    let bytes = crate::files::read_regular(path).map_err(|e| Error::io(path, e))?;
+    if bytes.starts_with(b"PK") {
+        return Ok(BTreeMap::new());
+    }
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| Error::Safetensors {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
+    Ok(meta
+        .metadata()
+        .clone()
+        .unwrap_or_default()
         .into_iter()
-        .map(|(k, v)| Ok((k, to_f32(&v)?)))
-        .collect::<Result<HashMap<_, _>>>()?;
-    check_finite(path, &tensors)?;
-    Ok((config, tensors))
+        .collect())
 }
 
 /// Weights holding NaN or infinity would only show later as a non-finite prediction:
@@ -307,7 +490,61 @@ pub fn save(
     extra: &BTreeMap<String, String>,
     storage: Storage,
 ) -> Result<()> {
-    check(path, tensors, config)?;
+    save_networks(path, &[(tensors, config, extra)], storage)
+}
+
+/// Writes several networks to one file, an ensemble whose forecasts are averaged: the
+/// first as [`save`] writes it, each other under its [`member_prefix`], with its config
+/// and its `extra` metadata there too. They must share the first's preset, L and T.
+pub fn save_networks(
+    path: &Path,
+    networks: &[(&HashMap<String, Tensor>, &Config, &BTreeMap<String, String>)],
+    storage: Storage,
+) -> Result<()> {
+    let Some(&(_, first, _)) = networks.first() else {
+        return Err(Error::Input("no network to save".into()));
+    };
+    if networks.len() > MAX_NETWORKS {
+        return Err(Error::Input(format!(
+            "{} networks in one file; at most {MAX_NETWORKS}",
+            networks.len()
+        )));
+    }
+    let mut raw = Vec::new();
+    let mut metadata = BTreeMap::new();
+    for (k, &(tensors, config, extra)) in networks.iter().enumerate() {
+        let prefix = member_prefix(k);
+        fits(first, config).map_err(|e| Error::Input(format!("network {k}: {e}")))?;
+        check(path, tensors, config).map_err(|e| prefixed(e, &prefix))?;
+        raw.extend(
+            raw_tensors(tensors, config, storage)?
+                .into_iter()
+                .map(|(name, dtype, shape, data)| (format!("{prefix}{name}"), dtype, shape, data)),
+        );
+        for (key, value) in extra {
+            metadata.insert(format!("{prefix}{key}"), value.clone());
+        }
+        metadata.insert(
+            format!("{prefix}{CONFIG_KEY}"),
+            serde_json::to_string(config).map_err(|e| Error::Config(e.to_string()))?,
+        );
+    }
+    metadata.insert(PRESET_KEY.into(), first.preset.to_string());
+    metadata.insert(VARIANT_KEY.into(), first.variant.to_string());
+    if networks.len() > 1 {
+        metadata.insert(MEMBERS_KEY.into(), (networks.len() - 1).to_string());
+    }
+    write_tensors(path, raw, &metadata)
+}
+
+/// One network's tensors as stored: name, dtype, shape and bytes, in checkpoint order.
+type RawTensor = (String, Dtype, Vec<usize>, Vec<u8>);
+
+fn raw_tensors(
+    tensors: &HashMap<String, Tensor>,
+    config: &Config,
+    storage: Storage,
+) -> Result<Vec<RawTensor>> {
     let mut raw = Vec::new();
     for (name, shape) in config.tensor_shapes() {
         let Some(t) = tensors.get(&name) else {
@@ -339,14 +576,7 @@ pub fn save(
         };
         raw.push((name, dtype, shape, data));
     }
-    let mut metadata = extra.clone();
-    metadata.insert(
-        CONFIG_KEY.into(),
-        serde_json::to_string(config).map_err(|e| Error::Config(e.to_string()))?,
-    );
-    metadata.insert(PRESET_KEY.into(), config.preset.to_string());
-    metadata.insert(VARIANT_KEY.into(), config.variant.to_string());
-    write_tensors(path, raw, &metadata)
+    Ok(raw)
 }
 
 /// Fresh weights as PyTorch initialises the released model, from a seed: Linear

@@ -160,8 +160,8 @@ impl Model {
 
     /// The same model with one forward pass per forecast: for a model whose config has
     /// ``mirror_average`` (each forecast the mean over the scene and its mirror image),
-    /// half the cost and a little less accurate; any other model is unchanged. The
-    /// weights are shared, not copied.
+    /// half the cost and a little less accurate; for an ensemble file (``mtft
+    /// ensemble``), its first network alone. The weights are shared, not copied.
     fn single_pass(&self) -> Model {
         Model {
             inner: self.inner.single_pass(),

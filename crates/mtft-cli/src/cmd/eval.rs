@@ -81,9 +81,9 @@ pub struct Args {
     pub input: Vec<PathBuf>,
     #[command(flatten)]
     pub weights: ModelArgs,
-    /// One forward pass per forecast for models that record mirror averaging (the
-    /// mean over the scene and its mirror image, twice the cost): half the time, a
-    /// little less accurate.
+    /// One forward pass per forecast: a model file's network without the mirror
+    /// averaging it may record (the mean over the scene and its mirror image, twice the
+    /// cost), an ensemble file's first network alone; faster, a little less accurate.
     #[arg(long)]
     pub single_pass: bool,
     /// Models: mtft, cv, kf-cv, kf-ca, NAME=FILE or NAME=A+B (an ensemble), comma-separated.

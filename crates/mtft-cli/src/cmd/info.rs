@@ -1,11 +1,12 @@
 //! `mtft info`: what a weight file or batch file holds.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use std::io::Write;
 
 use anyhow::Result;
-use mtft_core::{weights, Batch};
+use mtft_core::{weights, Batch, Config};
 
 use super::ModelArgs;
 
@@ -55,11 +56,41 @@ pub fn run(args: Args) -> Result<()> {
     let Some(path) = &w.weights else {
         anyhow::bail!("give --weights FILE or --batch FILE");
     };
-    let (config, tensors) = weights::load(path, &w.options())?;
+    let networks = weights::load_networks(path, &w.options())?;
+    let metadata = weights::metadata(path).unwrap_or_default();
+    if networks.len() > 1 {
+        writeln!(
+            out,
+            "{}: an ensemble of {} networks; a forecast is the step-by-step mean of theirs",
+            path.display(),
+            networks.len()
+        )?;
+    }
+    for (k, (config, tensors)) in networks.iter().enumerate() {
+        let prefix = weights::member_prefix(k);
+        let name = if networks.len() > 1 {
+            format!("network {}", k + 1)
+        } else {
+            path.display().to_string()
+        };
+        describe(&mut out, &name, config, tensors.len())?;
+        if let Some(summary) = training_summary(&metadata, &prefix) {
+            writeln!(out, "{summary}")?;
+        }
+        for (name, shape) in config.tensor_shapes() {
+            if tensors.contains_key(&name) {
+                writeln!(out, "  {prefix}{name} {shape:?}")?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One network's config in words: its size and the options around it.
+fn describe(out: &mut impl Write, name: &str, config: &Config, tensors: usize) -> Result<()> {
     writeln!(
         out,
-        "{}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}",
-        path.display(),
+        "{name}: {} model, preset {}, L = {}, T = {}, D = {}, H = {}",
         config.variant,
         config.preset,
         config.history_len,
@@ -69,8 +100,7 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     writeln!(
         out,
-        "{} tensors, {} parameters, {:.1} MFLOP per vehicle encoding",
-        tensors.len(),
+        "{tensors} tensors, {} parameters, {:.1} MFLOP per vehicle encoding",
         config.parameter_count(),
         config.encoding_flops() as f64 / 1e6
     )?;
@@ -110,14 +140,6 @@ pub fn run(args: Args) -> Result<()> {
             "a target slower than 0.5 m/s over its history is forecast by {baseline} (still_baseline)"
         )?;
     }
-    if let Some(summary) = training_summary(path) {
-        writeln!(out, "{summary}")?;
-    }
-    for (name, shape) in config.tensor_shapes() {
-        if tensors.contains_key(&name) {
-            writeln!(out, "  {name} {shape:?}")?;
-        }
-    }
     Ok(())
 }
 
@@ -131,11 +153,11 @@ fn truncate(s: &str) -> String {
 
 /// How a model file written by `mtft train` was trained, from its metadata: the epochs and
 /// the kept one, then the recipe of its last `mtft train` run.
-fn training_summary(path: &std::path::Path) -> Option<String> {
-    let bytes = mtft_core::files::read_regular(path).ok()?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
-    let meta = meta.metadata().as_ref()?;
-    let record: serde_json::Value = serde_json::from_str(meta.get("mtft.training.record")?).ok()?;
+/// `prefix`: the network's in an ensemble file ([`weights::member_prefix`]).
+fn training_summary(meta: &BTreeMap<String, String>, prefix: &str) -> Option<String> {
+    let key = |name: &str| format!("{prefix}{name}");
+    let record: serde_json::Value =
+        serde_json::from_str(meta.get(&key("mtft.training.record"))?).ok()?;
     let epochs = record.as_array()?;
     let best = epochs
         .iter()
@@ -155,7 +177,7 @@ fn training_summary(path: &std::path::Path) -> Option<String> {
         best.2
     );
     if let Some(recipe) = meta
-        .get("mtft.training.options")
+        .get(&key("mtft.training.options"))
         .and_then(|o| serde_json::from_str(o).ok())
         .and_then(|o| recipe(&o))
     {

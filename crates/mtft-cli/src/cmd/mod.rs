@@ -1,9 +1,11 @@
 pub mod convert;
+pub mod ensemble;
 pub mod eval;
 pub mod import;
 pub mod info;
 pub mod inputs;
 pub mod live;
+pub mod options;
 pub mod plot;
 pub mod predict;
 pub mod prepare;

@@ -297,7 +297,14 @@ pub fn run(args: Args) -> Result<()> {
                     };
                     let (mut config, tensors) =
                         weights::load(path, &mtft_core::LoadOptions::default())
-                            .or_else(|_| weights::load(path, &as_data))
+                            .or_else(|e| match e {
+                                mtft_core::Error::Metadata { ref key, .. }
+                                    if key == mtft_core::batch::PRESET_KEY =>
+                                {
+                                    weights::load(path, &as_data)
+                                }
+                                e => Err(e),
+                            })
                             .with_context(|| format!("loading --init {}", path.display()))?;
                     // A model of another preset with the same L and T (argoverse and
                     // iargoverse) is fine-tuned as the data's preset, with its dropout.

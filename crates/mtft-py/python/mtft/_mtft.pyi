@@ -128,7 +128,8 @@ class Model:
         (``mtft train``, ``mtft import``) when there is none."""
     def single_pass(self) -> "Model":
         """The same model with one forward pass per forecast (no mirror averaging, when
-        the config records it): half the cost. The weights are shared."""
+        the config records it; an ensemble file's first network alone): half the cost
+        or less. The weights are shared."""
     def predict(self, history: _ArrayLike, observed: _ArrayLike, scene_sizes: _ArrayLike) -> npt.NDArray[np.float32]:
         """Predictions ``[B, T, 2]`` float32 from ``history`` ``[N, L, 2]``, ``observed``
         ``[N, L]`` and ``scene_sizes`` ``[B]``. Any float/int dtype or memory layout is
