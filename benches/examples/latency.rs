@@ -2,7 +2,7 @@
 //! `cargo run --release -p mtft-benches --example latency -- PRESET SCENES ITERATIONS [PATH [MODEL]]`
 //! with PATH `predict` (the inference path users run, the default) or `graph` (the candle
 //! forward pass training uses), and MODEL a checkpoint of that preset (say
-//! `models/argoverse.safetensors`, stored in f16) instead of seeded f32 weights.
+//! `models/argoverse.safetensors`) instead of seeded f32 weights.
 //! Threads: `RAYON_NUM_THREADS`.
 
 use candle_core::Device;

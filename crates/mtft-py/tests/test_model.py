@@ -101,9 +101,10 @@ def test_typed_package():
 
 
 def test_single_pass_of_the_default_is_the_mean_it_leaves_out():
-    # The shipped default averages each forecast over the scene and its mirror image;
-    # single_pass() is one pass of the same weights: it differs, and mirroring a scene
-    # whose target drives along +x mirrors the averaged forecast but not the single one.
+    # The shipped default is an ensemble: its D = 32 network (each forecast the mean over
+    # the scene and its mirror image) and a D = 64 one. single_pass() is one pass of the
+    # D = 32 network alone; that network's own file averages the mirror image, which the
+    # single pass leaves out.
     import numpy as np
 
     model = mtft.Model.default("argoverse")
@@ -111,6 +112,7 @@ def test_single_pass_of_the_default_is_the_mean_it_leaves_out():
     assert model.config["still_baseline"] == "kf-cv"
     one = model.single_pass()
     assert "mirror_average" not in one.config and one.path == model.path
+    d32 = mtft.Model.load(FIXTURES.parent / "runs" / "d32-disp-ft" / "model.safetensors")
     rng = np.random.default_rng(0)
     history = rng.uniform(-30, 30, size=(4, model.L, 2)).astype(np.float32)
     history[0, :, 0] = np.linspace(-19, 0, model.L) * 1.2  # the target, along +x
@@ -118,8 +120,31 @@ def test_single_pass_of_the_default_is_the_mean_it_leaves_out():
     observed = np.ones((4, model.L), dtype=np.uint8)
     sizes = np.array([4])
     flip = history * np.array([1, -1], dtype=np.float32)
-    both, single = model.predict(history, observed, sizes), one.predict(history, observed, sizes)
+    single = one.predict(history, observed, sizes)
+    np.testing.assert_array_equal(single, d32.single_pass().predict(history, observed, sizes))
+    both = d32.predict(history, observed, sizes)
     assert np.abs(both - single).max() > 1e-3
     mirror_of = one.predict(flip, observed, sizes) * np.array([1, -1], dtype=np.float32)
     np.testing.assert_allclose(both, 0.5 * (single + mirror_of), atol=1e-4)
-    np.testing.assert_allclose(model.predict(flip, observed, sizes) * np.array([1, -1]), both, atol=1e-3)
+    np.testing.assert_allclose(d32.predict(flip, observed, sizes) * np.array([1, -1]), both, atol=1e-3)
+    # The ensemble's second network moves the forecast, by less than the scene's size.
+    ensemble = model.predict(history, observed, sizes)
+    assert 1e-3 < np.abs(ensemble - both).max() < 30
+
+
+def test_an_ensemble_file_predicts_the_mean_of_its_networks(mtft_bin, tmp_path):
+    # Two networks that forecast apart: the tiny model, and the same weights averaged
+    # over the mirror image (set by `mtft options`), joined by `mtft ensemble`.
+    import numpy as np
+
+    mirrored, joined = tmp_path / "mirrored.safetensors", tmp_path / "joined.safetensors"
+    run_cli(mtft_bin, "options", TINY_WEIGHTS, "--mirror-average", "on", "-o", mirrored)
+    run_cli(mtft_bin, "ensemble", TINY_WEIGHTS, mirrored, "-o", joined)
+    a, b, ab = (mtft.Model.load(p) for p in (TINY_WEIGHTS, mirrored, joined))
+    case = mtft.read_batch(FIXTURES / "tiny" / "tiny_case.safetensors")
+    args = (case["history"], case["observed"], case["scene_sizes"])
+    pa, pb, pab = a.predict(*args), b.predict(*args), ab.predict(*args)
+    assert np.abs(pa - pb).max() > 1e-2
+    np.testing.assert_allclose(pab, 0.5 * (pa + pb), atol=1e-5)
+    np.testing.assert_array_equal(ab.single_pass().predict(*args), pa)
+    assert ab.hidden == a.hidden and ab.preset == a.preset
