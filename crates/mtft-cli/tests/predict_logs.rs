@@ -6,6 +6,8 @@ use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use mtft_core::{Config, Preset};
+
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
 }
@@ -620,18 +622,20 @@ fn urban_logs_use_the_shipped_default_model_without_weights() {
     }
 }
 
+/// A model file of `c` with seeded random weights (two seeds forecast apart).
+fn random_model(dir: &Path, name: &str, c: &Config, seed: u64) -> PathBuf {
+    let path = dir.join(name);
+    let w = mtft_core::weights::init(c, seed).unwrap();
+    mtft_core::weights::save(&path, &w, c, &BTreeMap::new(), mtft_core::Storage::F32).unwrap();
+    path
+}
+
 /// `NAME=A+B` forecasts the step-by-step mean of A's and B's forecasts; members that do
 /// not fit together are refused with the member's file named.
 #[test]
 fn an_ensemble_forecasts_the_mean_of_its_members() {
-    use mtft_core::{weights, Config, Preset, Storage};
     let dir = tempfile::tempdir().unwrap();
-    let save = |name: &str, c: &Config, seed: u64| {
-        let path = dir.path().join(name);
-        let w = weights::init(c, seed).unwrap();
-        weights::save(&path, &w, c, &BTreeMap::new(), Storage::F32).unwrap();
-        path
-    };
+    let save = |name: &str, c: &Config, seed: u64| random_model(dir.path(), name, c, seed);
     let c = Config::preset(Preset::Highd).with_hidden(16);
     let (a, b) = (save("a.safetensors", &c, 3), save("b.safetensors", &c, 4));
     let out = dir.path().join("p.csv");
@@ -707,14 +711,8 @@ fn an_ensemble_forecasts_the_mean_of_its_members() {
 /// training start from an ensemble and forged member counts are refused, naming why.
 #[test]
 fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
-    use mtft_core::{weights, Config, Preset, Storage};
     let dir = tempfile::tempdir().unwrap();
-    let save = |name: &str, c: &Config, seed: u64| {
-        let path = dir.path().join(name);
-        let w = weights::init(c, seed).unwrap();
-        weights::save(&path, &w, c, &BTreeMap::new(), Storage::F32).unwrap();
-        path
-    };
+    let save = |name: &str, c: &Config, seed: u64| random_model(dir.path(), name, c, seed);
     let c = Config::preset(Preset::Highd).with_hidden(16);
     let (a, b) = (save("a.safetensors", &c, 3), save("b.safetensors", &c, 4));
     let ab = dir.path().join("ab.safetensors");

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use mtft_core::weights::{self, member_prefix, Network};
-use mtft_core::{LoadOptions, Preset, Storage};
+use mtft_core::{LoadOptions, Preset};
 
 /// Join weight files into one ensemble file: every forecast from it is the step-by-step
 /// mean of the networks' forecasts, each with the options its file records (re-centring,
@@ -31,20 +31,13 @@ pub struct Args {
     /// The preset of inputs whose file does not record it (imported .pth files).
     #[arg(long, value_name = "PRESET")]
     pub preset: Option<Preset>,
-    /// Output safetensors file.
-    #[arg(long, short = 'o', value_name = "FILE")]
-    pub output: PathBuf,
-    /// Store the weights as f16 (half the size; loading converts back to f32).
-    #[arg(long)]
-    pub f16: bool,
-    /// Print nothing but errors.
-    #[arg(long, short = 'q')]
-    pub quiet: bool,
+    #[command(flatten)]
+    pub out: super::WeightsOutput,
 }
 
 pub fn run(args: Args) -> Result<()> {
     let inputs: Vec<&std::path::Path> = args.weights.iter().map(PathBuf::as_path).collect();
-    super::inputs::check_outputs(&inputs, &[("--output", &args.output)])?;
+    super::inputs::check_outputs(&inputs, &[("--output", &args.out.output)])?;
     let options = LoadOptions {
         preset: args.preset,
         variant: None,
@@ -106,9 +99,9 @@ pub fn run(args: Args) -> Result<()> {
         .iter()
         .map(|((config, tensors), extra, _)| (tensors, config, extra))
         .collect();
-    let storage = if args.f16 { Storage::F16 } else { Storage::F32 };
-    weights::save_networks(&args.output, &parts, storage)?;
-    if !args.quiet {
+    let storage = args.out.storage();
+    weights::save_networks(&args.out.output, &parts, storage)?;
+    if !args.out.quiet {
         let widths: Vec<String> = networks
             .iter()
             .map(|((c, _), _, _)| format!("D = {}", c.hidden))
@@ -118,7 +111,7 @@ pub fn run(args: Args) -> Result<()> {
             networks.len(),
             widths.join(", "),
             first.preset,
-            args.output.display()
+            args.out.output.display()
         );
     }
     Ok(())

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use mtft_core::{weights, Preset, Storage, Variant};
+use mtft_core::{weights, Preset, Variant};
 
 /// Convert a released PyTorch checkpoint (.pth state_dict of the FMSTF model) into a
 /// safetensors file that records its preset, without Python.
@@ -26,19 +26,12 @@ pub struct Args {
     /// The variant (the released checkpoints are all mtft).
     #[arg(long, default_value = "mtft")]
     pub variant: Variant,
-    /// Output safetensors file.
-    #[arg(long, short = 'o', value_name = "FILE")]
-    pub output: PathBuf,
-    /// Store the weights as f16 (half the size; loading converts back to f32).
-    #[arg(long)]
-    pub f16: bool,
-    /// Print nothing but errors.
-    #[arg(long, short = 'q')]
-    pub quiet: bool,
+    #[command(flatten)]
+    pub out: super::WeightsOutput,
 }
 
 pub fn run(args: Args) -> Result<()> {
-    super::inputs::check_outputs(&[&args.checkpoint], &[("--output", &args.output)])?;
+    super::inputs::check_outputs(&[&args.checkpoint], &[("--output", &args.out.output)])?;
     let options = mtft_core::LoadOptions {
         preset: Some(args.preset),
         variant: Some(args.variant),
@@ -53,9 +46,9 @@ pub fn run(args: Args) -> Result<()> {
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
     );
-    let storage = if args.f16 { Storage::F16 } else { Storage::F32 };
-    weights::save(&args.output, &tensors, &config, &extra, storage)?;
-    if args.quiet {
+    let storage = args.out.storage();
+    weights::save(&args.out.output, &tensors, &config, &extra, storage)?;
+    if args.out.quiet {
         return Ok(());
     }
     eprintln!(
@@ -64,7 +57,7 @@ pub fn run(args: Args) -> Result<()> {
         config.parameter_count(),
         config.preset,
         config.hidden,
-        args.output.display()
+        args.out.output.display()
     );
     Ok(())
 }

@@ -14,7 +14,7 @@ pub mod train;
 
 use std::path::PathBuf;
 
-use mtft_core::{LoadOptions, Preset, Variant};
+use mtft_core::{LoadOptions, Preset, Storage, Variant};
 
 /// The weight flags of every command that loads a model (predict, eval, info).
 #[derive(Debug, clap::Args)]
@@ -47,5 +47,29 @@ impl ModelArgs {
 
     pub fn options(&self) -> LoadOptions {
         self.options_with(self.preset)
+    }
+}
+
+/// The output flags of the commands that write a weight file (import, ensemble).
+#[derive(Debug, clap::Args)]
+pub struct WeightsOutput {
+    /// Output safetensors file.
+    #[arg(long, short = 'o', value_name = "FILE")]
+    pub output: PathBuf,
+    /// Store the weights as f16 (half the size; loading converts back to f32).
+    #[arg(long)]
+    pub f16: bool,
+    /// Print nothing but errors.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
+}
+
+impl WeightsOutput {
+    pub fn storage(&self) -> Storage {
+        if self.f16 {
+            Storage::F16
+        } else {
+            Storage::F32
+        }
     }
 }
