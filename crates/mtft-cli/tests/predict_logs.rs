@@ -817,6 +817,32 @@ fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
         stderr(&o)
     );
 
+    // A second network whose config says another preset: refused, naming its key.
+    let bytes = std::fs::read(&ab).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = meta.metadata().clone().unwrap();
+    let config = meta["member1.mtft.config"].replace(r#""preset":"highd""#, r#""preset":"ngsim""#);
+    assert_ne!(config, meta["member1.mtft.config"]);
+    meta.insert("member1.mtft.config".into(), config);
+    let forged = dir.path().join("forged-preset.safetensors");
+    safetensors::serialize_to_file(file.tensors(), Some(meta), &forged).unwrap();
+    let o = mtft(&args![
+        "predict",
+        "-i",
+        logs("highd/01_tracks.csv"),
+        "-w",
+        forged,
+        "-o",
+        dir.path().join("forged.csv")
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("`member1.mtft.config`: a network for ngsim"),
+        "{}",
+        stderr(&o)
+    );
+
     // Forged counts of networks (as long as the true one, so the header stays valid).
     let bytes = std::fs::read(&ab).unwrap();
     let key = br#""mtft.members":"1""#;

@@ -187,8 +187,8 @@ fn fits(first: &Config, other: &Config) -> std::result::Result<(), String> {
         != (first.preset, first.history_len, first.future_len)
     {
         return Err(format!(
-            "a {} network with L = {}, T = {} cannot be averaged with the first, \
-             a {} network with L = {}, T = {}",
+            "a network for {} with L = {}, T = {} cannot be averaged with the first, \
+             one for {} with L = {}, T = {}",
             other.preset,
             other.history_len,
             other.future_len,

@@ -70,8 +70,8 @@ pub fn run(args: Args) -> Result<()> {
             != (first.preset, first.history_len, first.future_len)
         {
             anyhow::bail!(
-                "{file}: a {} network with L = {}, T = {} cannot be averaged with {}'s, a {} \
-                 network with L = {}, T = {}",
+                "{file}: a network for {} with L = {}, T = {} cannot be averaged with {}'s, \
+                 one for {} with L = {}, T = {}",
                 config.preset,
                 config.history_len,
                 config.future_len,
