@@ -817,6 +817,20 @@ fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
         stderr(&o)
     );
 
+    // A forged file is refused by predict, saying why.
+    let refused = |weights: &Path, says: &str| {
+        let o = mtft(&args![
+            "predict",
+            "-i",
+            logs("highd/01_tracks.csv"),
+            "-w",
+            weights,
+            "-o",
+            dir.path().join("forged.csv")
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{}", stderr(&o));
+    };
     // A second network whose config says another preset: refused, naming its key.
     let bytes = std::fs::read(&ab).unwrap();
     let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -827,21 +841,7 @@ fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
     meta.insert("member1.mtft.config".into(), config);
     let forged = dir.path().join("forged-preset.safetensors");
     safetensors::serialize_to_file(file.tensors(), Some(meta), &forged).unwrap();
-    let o = mtft(&args![
-        "predict",
-        "-i",
-        logs("highd/01_tracks.csv"),
-        "-w",
-        forged,
-        "-o",
-        dir.path().join("forged.csv")
-    ]);
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    assert!(
-        stderr(&o).contains("`member1.mtft.config`: a network for ngsim"),
-        "{}",
-        stderr(&o)
-    );
+    refused(&forged, "`member1.mtft.config`: a network for ngsim");
 
     // Forged counts of networks (as long as the true one, so the header stays valid).
     let bytes = std::fs::read(&ab).unwrap();
@@ -864,16 +864,6 @@ fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
             .path()
             .join(format!("forged-{}.safetensors", count as char));
         std::fs::write(&path, &forged).unwrap();
-        let o = mtft(&args![
-            "predict",
-            "-i",
-            logs("highd/01_tracks.csv"),
-            "-w",
-            path,
-            "-o",
-            dir.path().join("forged.csv")
-        ]);
-        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-        assert!(stderr(&o).contains(says), "{}", stderr(&o));
+        refused(&path, says);
     }
 }
