@@ -225,17 +225,20 @@ fn options_set_the_forecast_options_and_keep_the_weights() {
     let dir = tempfile::tempdir().unwrap();
     let tiny = fixtures().join("tiny/tiny.safetensors");
     let out = dir.path().join("o.safetensors");
-    let o = mtft(&[
-        arg("options"),
-        s(&tiny),
-        arg("--mirror-average"),
-        arg("on"),
-        arg("--still-baseline"),
-        arg("kf-cv"),
-        arg("-o"),
-        s(&out),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let set = |from: &std::path::Path, mirror: &str, still: &str, to: &std::path::Path| {
+        let o = mtft(&[
+            arg("options"),
+            s(from),
+            arg("--mirror-average"),
+            arg(mirror),
+            arg("--still-baseline"),
+            arg(still),
+            arg("-o"),
+            s(to),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    set(&tiny, "on", "kf-cv", &out);
     let o = mtft(&[arg("info"), arg("--weights"), s(&out)]);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(
@@ -259,17 +262,7 @@ fn options_set_the_forecast_options_and_keep_the_weights() {
     }
     // And back: off and none undo them.
     let back = dir.path().join("back.safetensors");
-    let o = mtft(&[
-        arg("options"),
-        s(&out),
-        arg("--mirror-average"),
-        arg("off"),
-        arg("--still-baseline"),
-        arg("none"),
-        arg("-o"),
-        s(&back),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    set(&out, "off", "none", &back);
     let o = mtft(&[arg("info"), arg("--weights"), s(&back)]);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(

@@ -181,8 +181,9 @@ fn member_config(
     Ok(c)
 }
 
-/// Whether a network can be averaged with `first`: the same preset, L and T.
-fn fits(first: &Config, other: &Config) -> std::result::Result<(), String> {
+/// Whether a network can be averaged with `first`: the same preset, L and T (the
+/// reason, when not).
+pub fn fits(first: &Config, other: &Config) -> std::result::Result<(), String> {
     if (other.preset, other.history_len, other.future_len)
         != (first.preset, first.history_len, first.future_len)
     {

@@ -66,21 +66,8 @@ pub fn run(args: Args) -> Result<()> {
     }
     let first = networks[0].0 .0.clone();
     for ((config, _), _, file) in &networks[1..] {
-        if (config.preset, config.history_len, config.future_len)
-            != (first.preset, first.history_len, first.future_len)
-        {
-            anyhow::bail!(
-                "{file}: a network for {} with L = {}, T = {} cannot be averaged with {}'s, \
-                 one for {} with L = {}, T = {}",
-                config.preset,
-                config.history_len,
-                config.future_len,
-                networks[0].2,
-                first.preset,
-                first.history_len,
-                first.future_len
-            );
-        }
+        weights::fits(&first, config)
+            .map_err(|reason| anyhow::anyhow!("{file}: {reason} ({})", networks[0].2))?;
     }
     let sources: Vec<String> = args
         .weights

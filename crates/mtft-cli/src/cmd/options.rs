@@ -93,11 +93,11 @@ pub fn run(args: Args) -> Result<()> {
             .contains(&k.as_str())
         })
         .collect();
-    // f16 weights stay f16 (the file's first tensor tells).
-    let storage = if tensors.is_empty() || !stored_f16(&args.weights)? {
-        Storage::F32
-    } else {
+    // f16 weights stay f16.
+    let storage = if stored_f16(&args.weights)? {
         Storage::F16
+    } else {
+        Storage::F32
     };
     weights::save(&args.output, &tensors, &config, &extra, storage)?;
     if !args.quiet {
