@@ -14,10 +14,29 @@ from safetensors.numpy import load_file, save_file
 KEEP_METADATA = ("mtft.preset", "mtft.rate_hz", "mtft.split", "mtft.builder")
 
 
-def main() -> None:
-    src, dst = sys.argv[1], sys.argv[2]
+def save_scenes(src: str, dst: str, keep: np.ndarray, note: str) -> None:
+    """Writes the scenes of `src` where `keep` is true to `dst`, with the batch-wide metadata."""
     with safe_open(src, framework="numpy") as f:
         meta = f.metadata() or {}
+    d = load_file(src)
+    sizes = d["scene_sizes"]
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    rows = np.concatenate([np.arange(st, st + n) for st, n, k in zip(starts, sizes, keep) if k])
+    out = {
+        "history": d["history"][rows],
+        "observed": d["observed"][rows],
+        "scene_sizes": sizes[keep],
+        "future": d["future"][keep],
+    }
+    # Per-scene metadata (ids, times, frames) would no longer line up: only the batch-wide keys.
+    kept = {k: v for k, v in meta.items() if k in KEEP_METADATA}
+    kept["mtft.note"] = f"{src}: {note}"
+    save_file(out, dst, metadata=kept)
+    print(f"{dst}: {keep.sum()} of {len(sizes)} scenes, {len(rows)} rows")
+
+
+def main() -> None:
+    src, dst = sys.argv[1], sys.argv[2]
     d = load_file(src)
     sizes = d["scene_sizes"]
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
@@ -29,18 +48,7 @@ def main() -> None:
         h = d["history"][st]
         moved = len(seen) > 1 and np.hypot(*(h[seen[-1]] - h[seen[0]])) > 1.0
         keep[s] = moved or draws[s] < 0.1
-    rows = np.concatenate([np.arange(st, st + n) for st, n, k in zip(starts, sizes, keep) if k])
-    out = {
-        "history": d["history"][rows],
-        "observed": d["observed"][rows],
-        "scene_sizes": sizes[keep],
-        "future": d["future"][keep],
-    }
-    # Per-scene metadata (ids, times, frames) would no longer line up: only the batch-wide keys.
-    kept = {k: v for k, v in meta.items() if k in KEEP_METADATA}
-    kept["mtft.note"] = f"{src}: targets moved > 1 m in the history, plus 10 % of the rest (seed 0)"
-    save_file(out, dst, metadata=kept)
-    print(f"{dst}: {keep.sum()} of {len(sizes)} scenes, {len(rows)} rows")
+    save_scenes(src, dst, keep, "targets moved > 1 m in the history, plus 10 % of the rest (seed 0)")
 
 
 if __name__ == "__main__":

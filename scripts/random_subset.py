@@ -1,0 +1,26 @@
+"""A random share of a batch file's scenes, for learning curves over the amount of data:
+each scene is kept when its uniform draw (numpy, seed 0) is below the share, so a smaller
+share is a subset of a larger one.
+
+    python3 scripts/random_subset.py av/train.safetensors half.safetensors 0.5
+"""
+
+import sys
+
+import numpy as np
+from safetensors.numpy import load_file
+
+from moving_subset import save_scenes
+
+
+def main() -> None:
+    src, dst, share = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    if not 0.0 < share <= 1.0:
+        sys.exit(f"share must be in (0, 1], got {share}")
+    n = len(load_file(src)["scene_sizes"])
+    keep = np.random.default_rng(0).random(n) < share
+    save_scenes(src, dst, keep, f"a random {share:g} of the scenes (seed 0)")
+
+
+if __name__ == "__main__":
+    main()
