@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use mtft_core::{default_weights, LoadOptions, Mtft, Preset, Variant};
+use mtft_core::{default_weights, Config, LoadOptions, Mtft, Preset, Variant};
 use numpy::{PyArray1, PyArray3, PyArrayMethods};
 use pyo3::exceptions::PyFileNotFoundError;
 use pyo3::prelude::*;
@@ -38,7 +38,18 @@ fn parse_variant(variant: Option<&str>) -> PyResult<Option<Variant>> {
         .transpose()
 }
 
+fn config_dict<'py>(py: Python<'py>, config: &Config) -> PyResult<Bound<'py, PyDict>> {
+    let value = serde_json::to_value(config)
+        .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
+    Ok(json_to_py(py, &value)?.cast_into::<PyDict>()?)
+}
+
 impl Model {
+    /// Every network's config, the first first.
+    fn networks_configs(&self) -> impl Iterator<Item = &Config> {
+        std::iter::once(self.inner.config()).chain(self.inner.members().iter().map(Mtft::config))
+    }
+
     /// The loaded weights (a `Forecaster` keeps its own copy).
     pub(crate) fn mtft(&self) -> &Mtft {
         &self.inner
@@ -223,10 +234,20 @@ impl Model {
         self.inner.config().preset.rate_hz()
     }
 
-    /// Number of parameters.
+    /// Number of parameters, of every network together for an ensemble file.
     #[getter]
     fn parameter_count(&self) -> usize {
-        self.inner.config().parameter_count()
+        self.networks_configs().map(Config::parameter_count).sum()
+    }
+
+    /// Each network's config as a dict, the first first: one for a model file, several
+    /// for an ensemble file (``mtft ensemble``), whose forecast is their mean. ``config``,
+    /// ``hidden`` and ``heads`` are the first network's.
+    #[getter]
+    fn networks<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, PyDict>>> {
+        self.networks_configs()
+            .map(|c| config_dict(py, c))
+            .collect()
     }
 
     /// The file the weights came from.
@@ -235,18 +256,21 @@ impl Model {
         self.path.clone()
     }
 
-    /// The whole config as a dict (as recorded in ``mtft.config`` of weight files).
+    /// The whole config as a dict (as recorded in ``mtft.config`` of weight files); for an
+    /// ensemble file, its first network's (``networks`` has them all).
     #[getter]
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let value = serde_json::to_value(self.inner.config())
-            .map_err(|e| pyo3::exceptions::PyRuntimeError::new_err(e.to_string()))?;
-        Ok(json_to_py(py, &value)?.cast_into::<PyDict>()?)
+        config_dict(py, self.inner.config())
     }
 
     fn __repr__(&self) -> String {
         let c = self.inner.config();
+        let networks = match self.inner.members().len() {
+            0 => String::new(),
+            n => format!(", networks={}", n + 1),
+        };
         format!(
-            "Model(preset='{}', variant='{}', L={}, T={}, D={}, H={}, path='{}')",
+            "Model(preset='{}', variant='{}', L={}, T={}, D={}, H={}{networks}, path='{}')",
             c.preset,
             c.variant,
             c.history_len,

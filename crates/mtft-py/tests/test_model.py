@@ -148,3 +148,7 @@ def test_an_ensemble_file_predicts_the_mean_of_its_networks(mtft_bin, tmp_path):
     np.testing.assert_allclose(pab, 0.5 * (pa + pb), atol=1e-5)
     np.testing.assert_array_equal(ab.single_pass().predict(*args), pa)
     assert ab.hidden == a.hidden and ab.preset == a.preset
+    assert [n.get("mirror_average", False) for n in ab.networks] == [False, True]
+    assert a.networks == [a.config] and ab.networks[0] == a.config
+    assert ab.parameter_count == 2 * a.parameter_count
+    assert "networks=2" in repr(ab) and "networks" not in repr(a)

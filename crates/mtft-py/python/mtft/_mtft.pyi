@@ -158,7 +158,12 @@ class Model:
     @property
     def rate_hz(self) -> float: ...
     @property
-    def parameter_count(self) -> int: ...
+    def parameter_count(self) -> int:
+        """Parameters, of every network together for an ensemble file."""
+    @property
+    def networks(self) -> List[Dict[str, Union[str, int, float]]]:
+        """Each network's config, the first first (several for an ensemble file, whose
+        forecast is their mean); ``config``, ``hidden`` and ``heads`` are the first's."""
     @property
     def path(self) -> pathlib.Path: ...
     @property
