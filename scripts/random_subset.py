@@ -14,9 +14,15 @@ from moving_subset import save_scenes
 
 
 def main() -> None:
-    src, dst, share = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    if len(sys.argv) != 4:
+        sys.exit("usage: random_subset.py SRC.safetensors DST.safetensors SHARE")
+    src, dst = sys.argv[1], sys.argv[2]
+    try:
+        share = float(sys.argv[3])
+    except ValueError:
+        share = float("nan")
     if not 0.0 < share <= 1.0:
-        sys.exit(f"share must be in (0, 1], got {share}")
+        sys.exit(f"SHARE must be a number in (0, 1], got {sys.argv[3]!r}")
     n = len(load_file(src)["scene_sizes"])
     keep = np.random.default_rng(0).random(n) < share
     save_scenes(src, dst, keep, f"a random {share:g} of the scenes (seed 0)")
