@@ -172,7 +172,8 @@ pub struct Args {
     /// Seed of initialisation, shuffling, hiding, rotation and dropout.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Scenes per epoch (default: all); validation and checkpoints come every epoch.
+    /// Scenes per epoch (default, and at most: all the training scenes); validation and
+    /// checkpoints come every epoch.
     #[arg(long, value_name = "N")]
     pub epoch_scenes: Option<usize>,
     /// Start from these weights (a model file) with a fresh optimiser, e.g. to continue
