@@ -93,8 +93,8 @@ pub struct TrainOptions {
     #[serde(default)]
     pub origin: Origin,
     pub seed: u64,
-    /// Scenes per epoch (default, and at most: all). Smaller epochs on a large set mean more
-    /// frequent validation and checkpoints; the scenes are still drawn from one
+    /// Scenes per epoch (default, and at most: all). Smaller epochs on a large set mean
+    /// more frequent validation and checkpoints; the scenes are still drawn from one
     /// shuffled pass over the data, reshuffled when it is used up.
     #[serde(default)]
     pub epoch_scenes: Option<usize>,
