@@ -14,11 +14,11 @@ from safetensors.numpy import load_file, save_file
 KEEP_METADATA = ("mtft.preset", "mtft.rate_hz", "mtft.split", "mtft.builder")
 
 
-def save_scenes(src: str, dst: str, keep: np.ndarray, note: str) -> None:
-    """Writes the scenes of `src` where `keep` is true to `dst`, with the batch-wide metadata."""
+def save_scenes(src: str, d: dict, dst: str, keep: np.ndarray, note: str) -> None:
+    """Writes the scenes of `d` (the tensors of `src`) where `keep` is true to `dst`, with
+    the batch-wide metadata of `src`."""
     with safe_open(src, framework="numpy") as f:
         meta = f.metadata() or {}
-    d = load_file(src)
     sizes = d["scene_sizes"]
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     rows = np.concatenate([np.arange(st, st + n) for st, n, k in zip(starts, sizes, keep) if k])
@@ -48,7 +48,7 @@ def main() -> None:
         h = d["history"][st]
         moved = len(seen) > 1 and np.hypot(*(h[seen[-1]] - h[seen[0]])) > 1.0
         keep[s] = moved or draws[s] < 0.1
-    save_scenes(src, dst, keep, "targets moved > 1 m in the history, plus 10 % of the rest (seed 0)")
+    save_scenes(src, d, dst, keep, "targets moved > 1 m in the history, plus 10 % of the rest (seed 0)")
 
 
 if __name__ == "__main__":

@@ -23,9 +23,9 @@ def main() -> None:
         share = float("nan")
     if not 0.0 < share <= 1.0:
         sys.exit(f"SHARE must be a number in (0, 1], got {sys.argv[3]!r}")
-    n = len(load_file(src)["scene_sizes"])
-    keep = np.random.default_rng(0).random(n) < share
-    save_scenes(src, dst, keep, f"a random {share:g} of the scenes (seed 0)")
+    d = load_file(src)
+    keep = np.random.default_rng(0).random(len(d["scene_sizes"])) < share
+    save_scenes(src, d, dst, keep, f"a random {share:g} of the scenes (seed 0)")
 
 
 if __name__ == "__main__":
