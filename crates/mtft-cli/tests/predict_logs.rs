@@ -844,7 +844,6 @@ fn an_ensemble_file_forecasts_the_mean_of_its_networks() {
     refused(&forged, "`member1.mtft.config`: a network for ngsim");
 
     // Forged counts of networks (as long as the true one, so the header stays valid).
-    let bytes = std::fs::read(&ab).unwrap();
     let key = br#""mtft.members":"1""#;
     let at = bytes
         .windows(key.len())
